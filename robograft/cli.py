@@ -244,13 +244,18 @@ def build_parser() -> argparse.ArgumentParser:
     de.set_defaults(fn=cmd_demo)
     from robograft import drive
     drive.add_parser(sub)
-    from robograft import demos, lfd
-    demos.add_parser(sub)
-    lfd.add_parser(sub)
-    from robograft import adapt, calibrate
-    calibrate.add_parser(sub)
-    adapt.add_parser(sub)
+    for ep in procedure_commands():
+        ep.load()(sub)
     return p
+
+
+def procedure_commands():
+    """The commands of the thesis's procedures (experiments/) and benchmarks (bench/).
+
+    They are declared as `robograft.commands` entry points in pyproject.toml, each an
+    `add_parser(subparsers)`: the product finds them without importing upwards."""
+    from importlib.metadata import entry_points
+    return sorted(entry_points(group="robograft.commands"), key=lambda e: e.name)
 
 
 def _interrupt(signum, frame):

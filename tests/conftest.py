@@ -8,9 +8,17 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+# Tests import helpers as `tests.conftest`; make that this very module, so the port register
+# below is one register whoever imports it.
+sys.modules.setdefault("tests.conftest", sys.modules[__name__])
+
+
+_BUS_USED = set()  # the tests that took a router port
+_CURRENT = []  # the test being run
 
 
 def free_port() -> int:
+    _BUS_USED.update(_CURRENT)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -49,3 +57,34 @@ def start_tapped(st, make_tap):
     taps = []
     st.start(before_simulator=lambda: taps.append(make_tap(st.session)))
     return taps[0]
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "bus: starts a router, services or stacks as real processes (slower)")
+    config.addinivalue_line("markers", "core: pure cores, nets and files, no bus: `pytest -m core` runs them alone in seconds")
+
+
+def pytest_collection_modifyitems(config, items):
+    """A test marked `bus` (or taking the `endpoint` fixture) is a bus test; every other test
+    is a core test. `_markers_hold` below fails a core test that takes a port after all."""
+    for item in items:
+        if "endpoint" in getattr(item, "fixturenames", ()) or item.get_closest_marker("bus"):
+            item.add_marker(pytest.mark.bus)
+        else:
+            item.add_marker(pytest.mark.core)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    _CURRENT[:] = [item]
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Every router port of the suite comes from `free_port`: a core test that takes one
+    (itself or through its fixtures) is mislabelled and fails, so `-m core` stays bus-free."""
+    outcome = yield
+    rep = outcome.get_result()
+    if rep.when == "teardown" and item in _BUS_USED and item.get_closest_marker("bus") is None:
+        rep.outcome = "failed"
+        rep.longrepr = f"{item.nodeid} uses the bus (it took a port): mark it @pytest.mark.bus"

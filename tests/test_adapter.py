@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from bus_schema import decode, obs_field_names
-from robograft import calibrate as cal
+from experiments import calibrate as cal
 from services.adapter import (Adapter, AdapterFieldError, GeometricAdapter, LearnedAdapter, adapter_input_fields,
                               adapter_output_fields)
 from tests.conftest import ROOT, free_port, kill_new_standby, start_tapped
@@ -77,7 +77,7 @@ def test_calibration_is_recorded_to_mcap_and_read_back(small_calibration):
 
 
 def _mse(data, adapter, numbers):
-    from robograft.adapt import adapter_mse
+    from experiments.adapt import adapter_mse
     return adapter_mse(data, "target", adapter, numbers)
 
 
@@ -87,7 +87,7 @@ def small_nets(small_calibration, tmp_path_factory):
     shape) made of it and an untrained obstacle net."""
     from learning.policy import save_policy
     from learning.train import TrainConfig, train_policy
-    from robograft.adapt import combine, demos
+    from experiments.adapt import combine, demos
     _, data = small_calibration
     res = train_policy(demos(data, "target", "train"), demos(data, "target", "test"),
                        input_fields=adapter_input_fields("target"), output_fields=adapter_output_fields("target"),
@@ -173,6 +173,7 @@ def test_geometric_adapter_follows_the_nao_camera_chain():
     assert abs(out["x"]) < 1e-9 and out["visible"] == 1
 
 
+@pytest.mark.bus
 def test_a_model_that_does_not_fit_is_refused_with_its_field_names(small_nets, tmp_path):
     from learning.policy import save_policy
     net, d = small_nets
@@ -249,6 +250,7 @@ def _nao_stack(tmp, mode, timeout_s, episodes=1, adapter="geometric"):
     return st, scen
 
 
+@pytest.mark.bus
 def test_lockstep_adapter_swap_mid_episode_loses_and_doubles_no_tick(tmp_path):
     from robograft.pipeline import Pipeline
     from sim import scenario as scenario_mod
@@ -292,6 +294,7 @@ def test_lockstep_adapter_swap_mid_episode_loses_and_doubles_no_tick(tmp_path):
         assert [ep[t] for t in sorted(ep)] == [tuple(p) for p in local.path]
 
 
+@pytest.mark.bus
 def test_realtime_adapter_swap_to_a_learned_model_gaps_at_most_one_tick(tmp_path, small_nets):
     _, d = small_nets
     st, _ = _nao_stack(tmp_path, "realtime", 40.0, episodes=3)
@@ -312,6 +315,7 @@ def test_realtime_adapter_swap_to_a_learned_model_gaps_at_most_one_tick(tmp_path
     assert any(src == f"adapter/{res['new']}" for *_, src, _ in tap.adapted)
 
 
+@pytest.mark.bus
 def test_refused_swap_and_dead_standby_leave_the_old_adapter_active(tmp_path):
     from learning.policy import save_policy
     bad = _random_net(["target.x", "target.colour"], ["target.x", "target.y", "target.size", "target.visible"])
@@ -352,6 +356,7 @@ def test_nao_stack_and_pipeline_put_the_adapter_between_detector_and_controller(
     assert obs_field_names("nao")[:7] == [f"target.{f}" for f in ("x", "y", "size", "yaw", "pitch", "time", "visible")]
 
 
+@pytest.mark.bus
 def test_adapter_service_drops_bad_input_and_keeps_adapting(tmp_path):
     import zenoh
 

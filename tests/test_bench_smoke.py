@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 
-from robograft import bench
+from bench import run as bench
 
 
 def test_service_relay_hop_delivers_every_sample(tmp_path, endpoint):

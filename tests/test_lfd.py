@@ -15,7 +15,7 @@ from learning.data import split_demos
 from learning.datasets import read_demos, read_episodes
 from learning.policy import load_policy, make_composite, save_policy
 from learning.train import TrainConfig, train_policy
-from robograft import demos as demos_mod
+from experiments import demos as demos_mod
 from robograft.launcher import Stack
 from services.controller import ControllerConfig, DefinedController
 from services.learned import LearnedController
@@ -23,6 +23,8 @@ from services.presenter import Presenter
 from services.recorder import McapRecorder
 from sim.episode import OUTCOMES
 from tests.conftest import free_port, write_scenarios
+
+pytestmark = pytest.mark.bus  # every test here starts real services
 
 ROOT = Path(__file__).resolve().parent.parent
 A4 = ["target.x", "target.y", "target.size", "target.visible"]

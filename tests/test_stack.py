@@ -14,6 +14,8 @@ from robograft.pipeline import Pipeline
 from sim import scenario as scenario_mod
 from tests.conftest import write_scenarios
 
+pytestmark = pytest.mark.bus  # every test here starts real services
+
 HERE = Path(__file__).parent
 EXPECTED_KEYS = {f"rg/pioneer/{k}" for k in ("camera", "pose", "obs", "decision", "cmd", "events")}
 

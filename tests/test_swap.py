@@ -11,6 +11,8 @@ from robograft.pipeline import Pipeline
 from sim import scenario as scenario_mod
 from tests.conftest import free_port, kill_new_standby, start_tapped, write_scenarios
 
+pytestmark = pytest.mark.bus  # every test here starts real services
+
 
 class Tap:
     """Records (tick, source, arrival) of every decision, and the poses, from outside."""

@@ -6,7 +6,7 @@ avoid     the obstacle presented ahead from various distances and sides, the tar
           behind the robot (out of view): the avoid demonstrations of 3.3.2.
 combined  the obstacle between start and target (figure 3.7), from 9 starts, jittered.
 
-The demonstration sets of thesis chapter 3 (`robograft demos`, robograft/demos.py):
+The demonstration sets of thesis chapter 3 (`robograft demos`, experiments/demos.py):
 
 avoid_demo_train / avoid_demo_test
           the avoid demonstrations of 3.3.2 (table 3.3): the ball presented ahead of the

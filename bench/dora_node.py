@@ -1,5 +1,5 @@
 """The dora-rs side of `make bench`: one sender node and one receiver node, in a dataflow
-that `robograft.bench` writes and runs with `dora run` inside `.bench-venv/`.
+that `bench` writes and runs with `dora run` inside `.bench-venv/`.
 
 Same convention as the zenoh workers of the bench: the sender unpacks the payload template
 once, then per message sets `t_ns = time.monotonic_ns()` and `i`, packs it with msgpack and

@@ -2,7 +2,7 @@
 
     robograft lfd [--quick] [--seeds N] [--jobs N] [--out-dir docs] [--models-dir models]
 
-1. demonstrations over the bus (robograft/demos.py): approach grid, avoid, extended sets -> MCAP;
+1. demonstrations over the bus (experiments/demos.py): approach grid, avoid, extended sets -> MCAP;
 2. datasets read back from those MCAP files (learning/datasets.py), split by demonstration;
 3. table 3.1: the net families on the approach demonstrations (thesis settings: SGD lr 0.05,
    momentum 0.8, 100 epochs, ESN 1000 annealing epochs; plus the modern option), N seeds;
@@ -36,7 +36,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from tqdm import tqdm
 
-from robograft.calibrate import QUICK_DIR  # where a --quick run writes unless told otherwise
+from experiments.calibrate import QUICK_DIR  # where a --quick run writes unless told otherwise
 
 BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -464,7 +464,7 @@ def run(out_dir: str | Path = "docs", models_dir: str | Path = "models", recordi
         quick: bool = False, seeds: int | None = None, jobs: int = 2, reuse_demos: bool = False,
         listen: str | None = None) -> dict:
     from learning.datasets import n_samples
-    from robograft import demos as demos_mod
+    from experiments import demos as demos_mod
     b = Budget.make(quick, seeds)
     # One BLAS thread per worker process (they inherit the environment at spawn): the workers
     # already use the cores, and OpenBLAS's own threads on a busy 2-core machine made the ESN's
@@ -631,7 +631,7 @@ def ship_models(approach: list, avoid: list, combined: list, models_dir: Path) -
 def bus_check(stem: str, b: Budget, listen: str | None, work: Path) -> dict:
     """The first episodes of the combined evaluation, re-run over the bus (Pioneer stack,
     lockstep, the model in the controller service) against the in-process result."""
-    from robograft.demos import free_endpoint
+    from experiments.demos import free_endpoint
     from robograft.launcher import Stack
     from sim import scenario as scenario_mod
     plan = _plan("combined", [0], b.eval_timeout, index_major=True)[:b.bus_check]

@@ -8,8 +8,8 @@ same without distortion (no remap), 160x120 without distortion, and the body alo
 rendering). With `detect=True` the Nao's detector runs on every frame as well, as in the
 Gymnasium env. `cv2.setNumThreads(1)` and the process pinned to one CPU make it one core.
 
-    from robograft.bench_nao import bench_nao; bench_nao()
-    python -m robograft.bench_nao
+    from bench.nao import bench_nao; bench_nao()
+    python -m bench.nao
 """
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """`make bench`: what robograft's bus costs on this machine, beside its peer, in one run.
 
-  python -m robograft.bench [--quick] [--out docs/benchmarks.md] [--json F] [--skip zenoh,dora,...]
+  python -m bench [--quick] [--out docs/benchmarks.md] [--json F] [--skip zenoh,dora,...]
 
 Sections (each figure with p50 / p99 / n, its target and PASS / MISS), written to
 docs/benchmarks.md with the machine they were measured on:
@@ -13,7 +13,7 @@ docs/benchmarks.md with the machine they were measured on:
   3. dora-rs 1.1 (in its own venv, `.bench-venv/`): a sender and a receiver node, same payloads;
   4. the Pioneer stack's frame-to-command latency in realtime mode, observed from here;
   5. lockstep ticks per second over the bus, and in-process, with where the tick goes;
-  6. optional hooks: robograft.bench_nao / bench_policy / bench_swap, when present.
+  6. hooks: bench.nao, bench.policy, bench.swap.
 
 Latency is one-way: the sender stamps `time.monotonic_ns()` into the sample just before it
 packs and publishes it, the receiver reads the clock once it has unpacked it (same machine,
@@ -49,7 +49,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BENCH_VENV = ROOT / ".bench-venv"
 DOCS = ROOT / "docs" / "benchmarks.md"
 DORA_PACKAGES = ("dora-rs==1.1.*", "dora-rs-cli==1.1.*", "msgpack")
-DORA_NODE = Path(__file__).resolve().parent / "bench_dora_node.py"
+DORA_NODE = Path(__file__).resolve().parent / "dora_node.py"
 
 SERVICE_RATIO_TARGET = 1.3  # service hop p50 <= 1.3 x raw hop p50, same payload
 BUS_TICKS_TARGET = 200.0  # lockstep ticks/s over the bus
@@ -307,7 +307,7 @@ def make_templates(d: Path) -> dict:
     return out
 
 
-# ---- workers (run as `python -m robograft.bench worker ROLE SPEC_JSON`) ----------------------
+# ---- workers (run as `python -m bench worker ROLE SPEC_JSON`) ----------------------
 PEER_LISTEN = "tcp/127.0.0.1:0"
 
 
@@ -509,7 +509,7 @@ class Ctx:
 
 
 def _worker_cmd(role: str, spec: dict) -> list[str]:
-    return [sys.executable, "-m", "robograft.bench", "worker", role, json.dumps(spec)]
+    return [sys.executable, "-m", "bench", "worker", role, json.dumps(spec)]
 
 
 def variant(name: str, payload: str, mode: str = "client", express: bool = False, shm: bool = False,
@@ -703,7 +703,7 @@ def ensure_bench_venv() -> tuple[Path | None, str]:
 
 
 DATAFLOW = """\
-# written by robograft.bench: a sender and a receiver node, the receiver says when it is ready
+# written by bench: a sender and a receiver node, the receiver says when it is ready
 nodes:
   - id: receiver
     path: {node}
@@ -1136,7 +1136,7 @@ HOOKS = (("bench_nao", "bench_nao", "Nao stack"), ("bench_policy", "bench_policy
 def bench_hooks(ctx: Ctx) -> None:
     out = ctx.results.setdefault("hooks", {})
     for mod, fn, what in HOOKS:
-        name = f"robograft.{mod}"
+        name = f"bench.{mod.removeprefix('bench_')}"
         if importlib.util.find_spec(name) is None:
             log(f"[hook] {name}: not present")
             out[mod] = {"present": False}
@@ -1254,7 +1254,7 @@ def write_report(ctx: Ctx, path: Path) -> str:
     w = L.append
     w("# robograft benchmarks")
     w("")
-    w(f"Written by `make bench` (`python -m robograft.bench{' --quick' if ctx.cfg.quick else ''}`) on "
+    w(f"Written by `make bench` (`python -m bench{' --quick' if ctx.cfg.quick else ''}`) on "
       f"{m['date']}; total bench time {R.get('total_s', 0):.0f} s. Every ratio below compares figures "
       "measured in this same run. Latencies are in µs, as **p50 / p99 (n)**.")
     if ctx.cfg.quick:
@@ -1407,7 +1407,7 @@ def write_report(ctx: Ctx, path: Path) -> str:
         w("")
     elif d:
         w(f"dora-rs {d.get('version')} from PyPI in `.bench-venv/`, `dora run` (no coordinator), a Python sender "
-          "node and a Python receiver node (`robograft/bench_dora_node.py`); same payload bytes, same stamping, "
+          "node and a Python receiver node (`bench/dora_node.py`); same payload bytes, same stamping, "
           "same period, input `queue_size` 64. Measured right after section 1, not interleaved with it (another "
           "framework); compare with care when the machine was busy.")
         w("")
@@ -1545,11 +1545,11 @@ def write_report(ctx: Ctx, path: Path) -> str:
         if h is None:
             continue
         if not h.get("present"):
-            w(f"- `robograft.{mod}` ({what}): not present")
+            w(f"- `bench.{mod.removeprefix('bench_')}` ({what}): not present")
         elif "error" in h:
-            w(f"- `robograft.{mod}` ({what}): **error** {h['error']}")
+            w(f"- `bench.{mod.removeprefix('bench_')}` ({what}): **error** {h['error']}")
         else:
-            w(f"- `robograft.{mod}` ({what}), {h['wall_s']:.1f} s:")
+            w(f"- `bench.{mod.removeprefix('bench_')}` ({what}), {h['wall_s']:.1f} s:")
             w("")
             w("```json")
             w(json.dumps(h["result"], indent=1, default=str))
@@ -1668,7 +1668,7 @@ def main(argv=None) -> int:
     if argv[:1] == ["worker"]:
         WORKERS[argv[1]](json.loads(argv[2]))
         return 0
-    p = argparse.ArgumentParser(prog="python -m robograft.bench", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bench", description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="small n everywhere: a smoke run, not a measurement")
     p.add_argument("--out", default=str(DOCS), help="markdown report (default docs/benchmarks.md)")
     p.add_argument("--json", default=None, help="also write every figure as JSON here")

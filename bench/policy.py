@@ -6,8 +6,8 @@ loaded back exactly as ``--policy models/NAME`` loads it, and a step includes re
 fields out of the observation and building the decision dict. Weights are the families' random
 initialisations: inference time does not depend on the values. One thread, interpreter warm.
 
-    from robograft.bench_policy import bench_policy; bench_policy()
-    python -m robograft.bench_policy
+    from bench.policy import bench_policy; bench_policy()
+    python -m bench.policy
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Adapter inference per step, and the live swap of the adapter service: command -> new active.
 
-  from robograft.bench_swap import bench_swap; bench_swap()
-  python -m robograft.bench_swap
+  from bench.swap import bench_swap; bench_swap()
+  python -m bench.swap
 
 inference  the adapter core's `step` on a Nao observation (the service's whole per-sample
            work besides decode/encode), for the geometric adapter and for a learned

@@ -3,7 +3,7 @@ controller on the Nao's eyes.
 
   robograft adapt [--quick] [--out-dir docs] [--calibration recordings/calibration] [--models models]
 
-1. The calibration (robograft/calibrate.py, 4.3.2) is read from its MCAP files, recorded
+1. The calibration (experiments/calibrate.py, 4.3.2) is read from its MCAP files, recorded
    first when they are missing (or with --recalibrate).
 2. Adapters (4.3.1): one feed-forward net per object and hidden size (5, 7, 10), Nao
    (x, y, size, yaw, pitch, visible) -> Pioneer (x, y, size, visible), with the thesis's
@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from robograft import calibrate as cal_mod
+from experiments import calibrate as cal_mod
 
 ROOT = Path(__file__).resolve().parent.parent
 DECISION = ("forward", "turn")
