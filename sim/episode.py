@@ -7,6 +7,8 @@ Outcomes (the scenario file contract):
   lost     stopped for 2 s with the target nowhere in the image (the controller's memory
            has expired, or it would still be moving);
   timeout  none of those within the scenario's timeout_s.
+An exploration scenario (task "explore", thesis 5.3.3) never succeeds: the robot stops
+between random commands wherever it is; it ends lost, crashed or at its timeout.
 The band is judged on a noise-free render of the target alone, through the Pioneer's
 camera and lens, so that the judge sees what a perfect detector would. On another robot
 the judge's camera is a virtual Pioneer camera at that robot's body pose: the task is the
@@ -130,7 +132,7 @@ class Episode:
         if ticks >= stop_ticks and (ticks - stop_ticks) % stop_ticks == 0:
             f = self.target_fraction()
             self.last_fraction = f
-            if j.band[0] - j.band_tol <= f <= j.band[1] + j.band_tol:
+            if self.scenario.task == "approach" and j.band[0] - j.band_tol <= f <= j.band[1] + j.band_tol:
                 self.outcome = "success"
                 return
             if f == 0.0 and ticks >= lost_ticks:

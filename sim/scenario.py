@@ -3,7 +3,10 @@
 Metres and radians, world frame, heading 0 along +x, counter-clockwise positive; the
 target heading is the direction its face points. Optional per scenario: "start_jitter":
 [m, rad], the std of the seeded noise on the start pose of each episode, so that many
-seeded episodes of one scenario sample the neighbourhood of its start.
+seeded episodes of one scenario sample the neighbourhood of its start. "task": "approach"
+(the default: success is stopping in the approach band) or "explore" (random exploration,
+thesis 5.3.3: an episode never succeeds; it ends when the target is lost, on a crash, or at
+its timeout, i.e. when enough data is in).
 """
 from __future__ import annotations
 
@@ -13,6 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
+
+
+TASKS = ("approach", "explore")
 
 
 class ScenarioError(ValueError):
@@ -29,11 +35,15 @@ class Scenario:
     timeout_s: float
     # Optional: std of the seeded start noise per episode (m, rad); None = the world's default.
     start_jitter: tuple | None = None
+    # "approach" (success = stopped in the band) or "explore" (never succeeds: thesis 5.3.3).
+    task: str = "approach"
 
     def to_dict(self) -> dict:
         d = {"name": self.name, "start": list(self.start), "target": list(self.target),
              "obstacle": None if self.obstacle is None else list(self.obstacle),
              "seed": self.seed, "timeout_s": self.timeout_s}
+        if self.task != "approach":
+            d["task"] = self.task
         if self.start_jitter is not None:
             d["start_jitter"] = list(self.start_jitter)
         return d
@@ -72,9 +82,12 @@ def parse(d: dict, source: str = "<dict>") -> list[Scenario]:
             jitter = _vec(f"{where}.start_jitter", jitter, 2)
             if min(jitter) < 0:
                 raise ScenarioError(f"{where}.start_jitter: expected [m, rad] >= 0, got {list(jitter)}")
+        task = s.get("task", "approach")
+        if task not in TASKS:
+            raise ScenarioError(f"{where}.task: expected one of {', '.join(TASKS)}, got {task!r}")
         out.append(Scenario(name, _vec(f"{where}.start", s["start"], 3), _vec(f"{where}.target", s["target"], 3),
                             None if obstacle is None else _vec(f"{where}.obstacle", obstacle, 2), seed, float(t),
-                            jitter))
+                            jitter, task))
     return out
 
 

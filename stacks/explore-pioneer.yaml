@@ -1,0 +1,21 @@
+# Random exploration of the Pioneer (thesis 5.3.3): what `robograft explore --robot pioneer`
+# starts. The explorer draws Gaussian commands in controller-output space and publishes them
+# as decisions; the Pioneer's own action mapper (the original conversion) turns them into
+# (v, w), as it does for the controller's decisions. Scenarios have task "explore": an
+# episode ends when the target is lost, on a crash or at its timeout, never on "success".
+robot: pioneer
+services:
+  - name: recorder
+    module: services.recorder
+    args: ["--out", "{run_dir}/{robot}.mcap"]
+  - name: detector
+    module: services.detector
+  - name: explorer
+    module: services.explorer
+    args: ["--seed", "{seed}"]
+  - name: action_mapper
+    module: services.action_mapper
+  - name: simulator
+    module: services.simulator
+    args: ["--scenarios", "{scenarios}", "--episodes", "{episodes}", "--sim-mode", "{mode}",
+           "--require", "recorder,detector,explorer,action_mapper"]
