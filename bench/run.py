@@ -591,15 +591,21 @@ def experiment(ctx: Ctx, title: str, payload: str, variants: list[dict]) -> dict
 
 
 def codec_costs(ctx: Ctx) -> dict:
-    """What the service shell does to one sample, in this process: decode + validate, encode."""
+    """What the service shell does to one sample, in this process: decode + validate, encode.
+
+    `decode` is bus_schema's: a typed msgspec decode that validates (the "validate" column
+    alone), then the same bytes decoded untyped into the dict a handler gets."""
+    import msgspec
+
     from bus_schema import decode, header
-    from bus_schema.samples import HEADER, encode
+    from bus_schema.samples import HEADER, encode, sample_type_for_key
     out = {}
     for name, (path, size) in ctx.templates.items():
         k_in, k_out = PAYLOADS[name][0], PAYLOADS[name][1]
         b = path.read_bytes()
         d = decode(k_in, b)
         body = {k: v for k, v in d.items() if k not in HEADER}
+        typed = msgspec.msgpack.Decoder(sample_type_for_key(k_in))
 
         def republish():
             h = header(1, d["stamp"], d["tick"], d["episode"], "relay/relay")
@@ -607,11 +613,12 @@ def codec_costs(ctx: Ctx) -> dict:
             return encode(k_out, h)
         out[name] = {"bytes": size,
                      "unpackb": _median_us(lambda: msgpack.unpackb(b, raw=False), 300),
-                     "decode (unpack + validate)": _median_us(lambda: decode(k_in, b), 300),
+                     "validate (typed decode)": _median_us(lambda: typed.decode(b), 300),
+                     "decode (validate + dict)": _median_us(lambda: decode(k_in, b), 300),
                      "header + encode": _median_us(republish, 300),
                      "packb": _median_us(lambda: msgpack.packb(d, use_bin_type=True), 300),
                      "bytes copy": _median_us(lambda: bytearray(b), 300)}
-    log("  codec: " + "; ".join(f"{k} decode {v['decode (unpack + validate)']:.1f} µs, encode "
+    log("  codec: " + "; ".join(f"{k} decode {v['decode (validate + dict)']:.1f} µs, encode "
                                f"{v['header + encode']:.1f} µs" for k, v in out.items()))
     return out
 

@@ -5,12 +5,19 @@ client can read the bus without this package. This package imports nothing of
 robograft's.
 """
 from bus_schema.keys import (  # noqa: F401
+    DEFAULT_ENDPOINT,
     KeyError_,
-    alive_key,
     active_key,
+    active_pattern,
+    alive_key,
+    alive_pattern,
+    ctl_key,
+    data_pattern,
     key,
     parse_key,
+    parse_key_or_none,
     status_key,
+    status_pattern,
 )
 from bus_schema.samples import (  # noqa: F401
     SCHEMA_VERSION,

@@ -1,24 +1,70 @@
 """Sample types and the one codec.
 
 Every sample is a msgpack map: the header fields (seq, stamp, tick, episode, source,
-schema) plus the fields of its type. `decode` validates against the type the key
-implies and raises `DecodeError` naming the key, the field and the reason.
+schema) plus the fields of its type, declared once below as msgspec Structs whose
+ranges and sizes are `msgspec.Meta` constraints, checked in C while decoding. `decode`
+validates against the type the key implies and raises `DecodeError` naming the key, the
+field path (``target.x``, ``camera_pose[2]``) and the reason.
 
 `episode` is in the header (beyond the minimal seq/stamp/tick/source/schema) so that
 every service can reset its per-episode memory from the sample itself, without relying
 on the order in which samples on two different keys arrive.
+
+Bounds (DESIGN.md, "Bad input": a value outside them is rejected like malformed bytes):
+
+| field | accepted |
+|---|---|
+| seq | int, 0 <= seq < 2**53 |
+| stamp | float (int accepted), 0 <= stamp <= 1e7 s (about 116 days of sim time) |
+| tick | int, -1 <= tick <= 10**9 (-1: not of a tick, e.g. the launcher's events) |
+| episode | int, -1 <= episode <= 10**6 (-1: of no episode) |
+| source | str, 1..128 characters |
+| schema | == SCHEMA_VERSION |
+| every float | finite: NaN and +-inf are outside every range below |
+| camera | width, height int in [1, 4096]; encoding "bgr8"; data bytes, len == width*height*3 <= 16 MiB; camera_pose 6 floats in [-1e6, 1e6] |
+| joints, head_cmd | yaw, pitch in [-pi, pi] rad |
+| pose | x, y (and optional z) in [-1e4, 1e4] m; heading in [-pi, pi]; v, w in [-1e3, 1e3] |
+| obs, obs_as/<kind> | kind "pioneer" or "nao" (obs_as: the key's kind); target and obstacle, each x, y in [-1, 1], size in [0, 1], time in [0, 1e7] s, visible 0/1 (or bool); the Nao's also yaw, pitch in [-pi, pi] |
+| decision | forward, turn in [-10, 10] |
+| cmd | kind "pioneer": v in [-2, 2] m/s, w in [-5, 5] rad/s; kind "nao": forward, strafe, turn in [-1, 1] |
+| events | event str 1..64; text str <= 4096; data a map of <= 64 entries, keys str <= 64, values null, bool, int in [-2**53, 2**53], finite float, str <= 1024, or a list (<= 64) or map (<= 64) of those scalars: two levels deep at most |
+| whole sample | <= 64 KiB of msgpack; a camera frame <= 16 MiB + 64 KiB |
+
+Unknown fields are ignored, not rejected: validation skips them, and the dict a handler
+gets carries them as they were sent (the bench's latency probe rides on them through a
+relay service; a newer sender's extra field does not break an older receiver). No service
+reads a field it does not declare, and the whole-sample limit bounds what they can weigh.
+
+Handlers get plain dicts (`d["target"]["x"]`): after the typed decode has validated the
+bytes, the same bytes are decoded again untyped, which is faster than converting the
+Structs to builtins and keeps unknown fields (see bench/run.py codec_costs).
 """
-from __future__ import annotations
-
 import math
-from dataclasses import dataclass, field
+import re
+from typing import Annotated, Literal, Union
 
-import msgpack
+import msgspec
+from msgspec import UNSET, Meta, Struct, UnsetType
 
 from bus_schema.keys import KeyError_, parse_key
 
 SCHEMA_VERSION = 1
 OBJECTS = ("target", "obstacle")
+KINDS = ("pioneer", "nao")
+
+MAX_SEQ = 2**53 - 1
+MAX_STAMP_S = 1e7
+MAX_TICK = 10**9
+MAX_EPISODE = 10**6
+MAX_SOURCE_CHARS = 128
+MAX_IMAGE_SIDE = 4096
+MAX_FRAME_BYTES = 16 * 2**20
+MAX_TEXT_CHARS = 4096
+MAX_DATA_ITEMS = 64
+MAX_DATA_STR_CHARS = 1024
+MAX_DATA_INT = 2**53
+MAX_SAMPLE_BYTES = 64 * 2**10
+MAX_CAMERA_SAMPLE_BYTES = MAX_FRAME_BYTES + MAX_SAMPLE_BYTES
 
 
 class DecodeError(ValueError):
@@ -30,43 +76,145 @@ class DecodeError(ValueError):
         super().__init__(f"bad sample on {key!r}:{where} {reason}")
 
 
-# A field spec: (python types accepted, (lo, hi) bounds or None).
-NUM = (int, float)
-_INT = (int,)
-_STR = (str,)
-_BYTES = (bytes,)
-_LIST = (list, tuple)
-_MAP = (dict,)
-_BOOL = (bool, int)
-
-HEADER = {
-    "seq": (_INT, (0, None)),
-    "stamp": (NUM, (0.0, None)),
-    "tick": (_INT, (-1, None)),
-    "episode": (_INT, (-1, None)),
-    "source": (_STR, None),
-    "schema": (_INT, None),
-}
+def _range(lo: float, hi: float):
+    """A float in [lo, hi]; NaN fails both comparisons and +-inf one, so neither gets in."""
+    return Annotated[float, Meta(ge=lo, le=hi)]
 
 
-@dataclass(frozen=True)
-class SampleType:
-    name: str
-    fields: dict
-    # Keys whose value is a map of per-object fields (observations).
-    objects: dict = field(default_factory=dict)
-    # Fields that may be absent.
-    optional: tuple = ()
+def _int(lo: int, hi: int):
+    return Annotated[int, Meta(ge=lo, le=hi)]
 
 
-OBJ_PIONEER = {
-    "x": (NUM, (-1.0, 1.0)),
-    "y": (NUM, (-1.0, 1.0)),
-    "size": (NUM, (0.0, 1.0)),
-    "time": (NUM, (0.0, None)),
-    "visible": (_BOOL, (0, 1)),
-}
-OBJ_NAO = {**OBJ_PIONEER, "yaw": (NUM, (-math.pi, math.pi)), "pitch": (NUM, (-math.pi, math.pi))}
+def _str(lo: int, hi: int):
+    return Annotated[str, Meta(min_length=lo, max_length=hi)]
+
+
+Unit = _range(-1.0, 1.0)
+Angle = _range(-math.pi, math.pi)
+Seconds = _range(0.0, MAX_STAMP_S)
+Metres = _range(-1e4, 1e4)
+Finite = _range(-1.7976931348623157e308, 1.7976931348623157e308)
+
+
+class Header(Struct, kw_only=True):
+    """Carried by every sample."""
+    seq: _int(0, MAX_SEQ)
+    stamp: Seconds
+    tick: _int(-1, MAX_TICK)
+    episode: _int(-1, MAX_EPISODE)
+    source: _str(1, MAX_SOURCE_CHARS)
+    schema: Literal[SCHEMA_VERSION]  # type: ignore[valid-type]
+
+
+class _FieldError(ValueError):
+    """A check across fields, raised in __post_init__; msgspec keeps it as the cause."""
+
+    def __init__(self, fld: str, reason: str):
+        super().__init__(reason)
+        self.field = fld
+
+
+class Image(Header):
+    """rg/<r>/camera: one bgr8 frame, rows top to bottom, and the camera pose (x, y, z, yaw, pitch, roll)."""
+    width: _int(1, MAX_IMAGE_SIDE)
+    height: _int(1, MAX_IMAGE_SIDE)
+    encoding: Literal["bgr8"]
+    # A view into the received buffer: validating a frame copies none of its pixels (the
+    # handler's dict holds them as bytes).
+    data: Annotated[memoryview, Meta(max_length=MAX_FRAME_BYTES)]
+    camera_pose: Annotated[list[_range(-1e6, 1e6)], Meta(min_length=6, max_length=6)]
+
+    def __post_init__(self):
+        if len(self.data) != self.width * self.height * 3:
+            raise _FieldError("data", f"{len(self.data)} bytes for {self.width}x{self.height} bgr8 "
+                                      f"(expected {self.width * self.height * 3})")
+
+
+class Joints(Header):
+    """rg/<r>/joints: the Nao's head angles the next frame is taken at."""
+    yaw: Angle
+    pitch: Angle
+
+
+class HeadCommand(Header):
+    """rg/<r>/head_cmd: head angle targets (Nao)."""
+    yaw: Angle
+    pitch: Angle
+
+
+class Pose(Header):
+    """rg/<r>/pose: ground truth, for evaluation and Rerun only."""
+    x: Metres
+    y: Metres
+    heading: Angle
+    v: _range(-1e3, 1e3)
+    w: _range(-1e3, 1e3)
+    z: Union[Metres, UnsetType] = UNSET
+
+
+Visible = Union[bool, _int(0, 1)]
+
+
+class PioneerObject(Struct):
+    """One object as the Pioneer observes it (thesis 2.2.1)."""
+    x: Unit
+    y: Unit
+    size: _range(0.0, 1.0)
+    time: Seconds
+    visible: Visible
+
+
+class NaoObject(PioneerObject):
+    """One object as the Nao observes it: the Pioneer's fields and the head angles."""
+    yaw: Angle
+    pitch: Angle
+
+
+class PioneerObservation(Header, tag_field="kind", tag="pioneer"):
+    target: PioneerObject
+    obstacle: PioneerObject
+
+
+class NaoObservation(Header, tag_field="kind", tag="nao"):
+    target: NaoObject
+    obstacle: NaoObject
+
+
+Observation = Union[PioneerObservation, NaoObservation]
+OBSERVATIONS = {"pioneer": PioneerObservation, "nao": NaoObservation}
+
+
+class Decision(Header):
+    """rg/<r>/decision: the controller's output in thesis units."""
+    forward: _range(-10.0, 10.0)
+    turn: _range(-10.0, 10.0)
+
+
+class PioneerCommand(Header, tag_field="kind", tag="pioneer"):
+    v: _range(-2.0, 2.0)
+    w: _range(-5.0, 5.0)
+
+
+class NaoCommand(Header, tag_field="kind", tag="nao"):
+    forward: Unit
+    strafe: Unit
+    turn: Unit
+
+
+Command = Union[PioneerCommand, NaoCommand]
+
+_Scalar = Union[None, bool, _int(-MAX_DATA_INT, MAX_DATA_INT), Finite, _str(0, MAX_DATA_STR_CHARS)]
+_Name = _str(0, 64)
+_DataValue = Union[_Scalar, Annotated[list[_Scalar], Meta(max_length=MAX_DATA_ITEMS)],
+                   Annotated[dict[_Name, _Scalar], Meta(max_length=MAX_DATA_ITEMS)]]
+
+
+class Event(Header):
+    """rg/<r>/events: episode start/end, outcome, swaps, faults."""
+    event: _str(1, 64)
+    text: _str(0, MAX_TEXT_CHARS)
+    data: Annotated[dict[_Name, _DataValue], Meta(max_length=MAX_DATA_ITEMS)]
+
 
 # Field order of an observation vector per robot kind (thesis 2.2.1, 4.3): models name
 # their inputs "<object>.<field>" in this order.
@@ -74,189 +222,162 @@ OBS_FIELDS = {
     "pioneer": ("x", "y", "size", "time", "visible"),
     "nao": ("x", "y", "size", "yaw", "pitch", "time", "visible"),
 }
+assert set(OBS_FIELDS["pioneer"]) == set(PioneerObject.__struct_fields__)
+assert set(OBS_FIELDS["nao"]) == set(NaoObject.__struct_fields__)
 
 SAMPLE_TYPES = {
-    "camera": SampleType("Image", {
-        "width": (_INT, (1, 8192)),
-        "height": (_INT, (1, 8192)),
-        "encoding": (_STR, None),
-        "data": (_BYTES, None),
-        "camera_pose": (_LIST, None),
-    }),
-    "joints": SampleType("Joints", {"yaw": (NUM, (-math.pi, math.pi)), "pitch": (NUM, (-math.pi, math.pi))}),
-    "pose": SampleType("Pose", {
-        "x": (NUM, None), "y": (NUM, None), "heading": (NUM, None),
-        "v": (NUM, None), "w": (NUM, None),
-    }, optional=("z",)),
-    "obs": SampleType("Observation", {"kind": (_STR, None)}, objects={"target": None, "obstacle": None}),
-    "obs_as": SampleType("Observation", {"kind": (_STR, None)}, objects={"target": None, "obstacle": None}),
-    "decision": SampleType("Decision", {"forward": (NUM, (-10.0, 10.0)), "turn": (NUM, (-10.0, 10.0))}),
-    "cmd": SampleType("Command", {"kind": (_STR, None)}),
-    "head_cmd": SampleType("HeadCommand", {"yaw": (NUM, (-math.pi, math.pi)), "pitch": (NUM, (-math.pi, math.pi))}),
-    "events": SampleType("Event", {"event": (_STR, None), "text": (_STR, None), "data": (_MAP, None)}),
+    "camera": Image,
+    "joints": Joints,
+    "pose": Pose,
+    "obs": Observation,
+    "obs_as": Observation,
+    "decision": Decision,
+    "cmd": Command,
+    "head_cmd": HeadCommand,
+    "events": Event,
 }
-
-CMD_FIELDS = {
-    "pioneer": {"v": (NUM, (-2.0, 2.0)), "w": (NUM, (-5.0, 5.0))},
-    "nao": {"forward": (NUM, (-1.0, 1.0)), "strafe": (NUM, (-1.0, 1.0)), "turn": (NUM, (-1.0, 1.0))},
-}
-OBJ_FIELDS = {"pioneer": OBJ_PIONEER, "nao": OBJ_NAO}
+HEADER = Header.__struct_fields__
 
 
-def sample_type_for_key(key: str) -> SampleType:
+def sample_type_for_key(key: str):
+    """The type a sample on `key` must have (for obs_as/<kind>, that kind's observation)."""
     try:
-        topic = parse_key(key)["topic"]
+        p = parse_key(key)
+        topic = p["topic"]
     except (KeyError_, KeyError) as e:
         raise DecodeError(key, None, f"no sample type for this key ({e})") from None
+    if topic == "obs_as":
+        if p["kind"] not in OBSERVATIONS:
+            raise DecodeError(key, None, f"no sample type for observations adapted to {p['kind']!r}; "
+                                         f"known kinds: {', '.join(OBSERVATIONS)}")
+        return OBSERVATIONS[p["kind"]]
     return SAMPLE_TYPES[topic]
 
 
-def _check(key: str, name: str, value, spec) -> None:
-    types, bounds = spec
-    if isinstance(value, bool) and types is not _BOOL:
-        raise DecodeError(key, name, f"expected {'/'.join(t.__name__ for t in types)}, got bool")
-    if not isinstance(value, types):
-        raise DecodeError(key, name, f"expected {'/'.join(t.__name__ for t in types)}, got {type(value).__name__}")
-    if types is NUM and not math.isfinite(value):
-        raise DecodeError(key, name, f"not a finite number: {value!r}")
-    if bounds is not None:
-        lo, hi = bounds
-        if (lo is not None and value < lo) or (hi is not None and value > hi):
-            raise DecodeError(key, name, f"value {value!r} outside [{lo}, {hi}]")
+class _KeyCodec:
+    """What decoding one key needs, built once per key."""
+    __slots__ = ("decoder", "expect", "max_bytes")
+
+    def __init__(self, key: str):
+        t = sample_type_for_key(key)
+        # obs_as/<kind> decodes as any observation and then checks the kind: a tagged Struct
+        # decoded on its own would take a sample without its tag.
+        self.expect = t if t in OBSERVATIONS.values() else None
+        self.decoder = msgspec.msgpack.Decoder(Observation if self.expect else t)
+        self.max_bytes = MAX_CAMERA_SAMPLE_BYTES if t is Image else MAX_SAMPLE_BYTES
 
 
-def _check_fields(key: str, d: dict, spec: dict, prefix: str = "", optional=()) -> None:
-    for name, s in spec.items():
-        if name not in d:
-            if name in optional:
-                continue
-            raise DecodeError(key, prefix + name, "missing")
-        _check(key, prefix + name, d[name], s)
+_CODECS: dict = {}
+_PLAIN = msgspec.msgpack.Decoder()
 
 
-# ---- the fast path -------------------------------------------------------------------------
-# Validation runs on every sample every service receives. The checks below, written out per
-# key as straight-line code (one function per sample type and robot kind), accept exactly
-# what `_validate_slow` accepts when the values are of the builtin types msgpack gives; for
-# anything else they answer "not sure" and the slow path decides, and names what is wrong.
-# (8 us -> ~2 us per observation, and far less Python to run cold between samples.)
-_CLASS_TESTS = {
-    NUM: "(v.__class__ is float or v.__class__ is int) and v - v == 0",
-    _INT: "v.__class__ is int",
-    _BOOL: "(v.__class__ is int or v.__class__ is bool)",
-    _STR: "v.__class__ is str",
-    _BYTES: "v.__class__ is bytes",
-    _LIST: "(v.__class__ is list or v.__class__ is tuple)",
-    _MAP: "v.__class__ is dict",
-}
+def _codec(key: str) -> _KeyCodec:
+    c = _CODECS.get(key)
+    if c is None:
+        c = _KeyCodec(key)  # raises DecodeError for a key without a sample type
+        if len(_CODECS) < 4096:  # keys are few; a stranger's stream of new ones is not cached
+            _CODECS[key] = c
+    return c
 
 
-def _field_lines(src: str, spec: dict, optional=(), indent: str = "    ") -> list[str]:
-    lines = []
-    for name, (types, bounds) in spec.items():
-        test = _CLASS_TESTS[types]
-        if bounds is not None:
-            lo, hi = bounds
-            test += "".join([f" and v >= {lo!r}" if lo is not None else "", f" and v <= {hi!r}" if hi is not None else ""])
-        pad = indent
-        if name in optional:
-            lines.append(f"{indent}if {name!r} in {src}:")
-            pad = indent + "    "
-        lines += [f"{pad}v = {src}[{name!r}]", f"{pad}if not ({test}): return False"]
-    return lines
+_REASONS = {"kind": lambda v: f"unknown robot kind {v}; known: {', '.join(KINDS)}",
+            "schema": lambda v: f"version {v} but this build speaks {SCHEMA_VERSION}",
+            "encoding": lambda v: f"unsupported encoding {v} (only 'bgr8')"}
 
 
-def _build_fast(st: SampleType):
-    lines = ["def fast(d):", "  try:"]
-    lines += _field_lines("d", HEADER, indent="    ")
-    lines += [f"    if d['schema'] != {SCHEMA_VERSION}: return False"]
-    lines += _field_lines("d", st.fields, st.optional, indent="    ")
-    if st.name == "Image":
-        lines += ["    if d['encoding'] != 'bgr8' or len(d['data']) != d['width'] * d['height'] * 3: return False"]
-    elif st.name == "Command" or st.objects:
-        lines += ["    g = KINDS.get(d['kind'])", "    if g is None or not g(d): return False"]
-    lines += ["  except (KeyError, TypeError):", "    return False", "  return True"]
-    kinds = {}
-    for kind in (CMD_FIELDS if st.name == "Command" else OBJ_FIELDS if st.objects else {}):
-        sub = ["def kind_fast(d):"]
-        if st.name == "Command":
-            sub += _field_lines("d", CMD_FIELDS[kind])
-        else:
-            for obj in st.objects:
-                sub += [f"    o = d[{obj!r}]", "    if o.__class__ is not dict: return False"]
-                sub += _field_lines("o", OBJ_FIELDS[kind])
-        sub += ["    return True"]
-        ns: dict = {}
-        exec("\n".join(sub), {}, ns)  # noqa: S102 - our own generated checks, no input in them
-        kinds[kind] = ns["kind_fast"]
-    ns = {}
-    exec("\n".join(lines), {"KINDS": kinds}, ns)  # noqa: S102
-    return ns["fast"]
+_STEP = re.compile(r"\.([^.\[]+)|\[(\d+)\]")
 
 
-_FAST: dict = {}  # key -> its fast check (None: the key has no sample type)
+def _got(payload, fld: str) -> str:
+    """" (got <value>)" for the value at `fld` in the sample, or "" where it cannot be found."""
+    try:
+        v = _PLAIN.decode(payload)
+        for name, index in _STEP.findall("." + fld):
+            v = v[name] if name else v[int(index)]
+    except Exception:  # noqa: BLE001 - only a hint for the log line
+        return ""
+    r = repr(v)
+    return f" (got {r if len(r) <= 40 else r[:37] + '...'})"
 
 
-def validate(key: str, d) -> dict:
-    """Check that `d` is a valid sample for `key`; returns it unchanged."""
-    fast = _FAST.get(key, False)
-    if fast is False:
-        try:
-            fast = _build_fast(sample_type_for_key(key))
-        except DecodeError:
-            fast = None
-        if len(_FAST) < 4096:  # keys are few; a stranger's stream of new ones is not cached
-            _FAST[key] = fast
-    if fast is not None and d.__class__ is dict and fast(d):
-        return d
-    return _validate_slow(key, d)
+def _error(key: str, e: msgspec.ValidationError, payload=None) -> DecodeError:
+    """msgspec's "<reason> - at `$.a.b[2]`" as DecodeError(key, "a.b[2]", reason)."""
+    msg = str(e)
+    reason, sep, at = msg.rpartition(" - at `")
+    if not sep:
+        reason, at = msg, "$`"
+    path = at[:-1]
+    if path.startswith("key` in `"):  # a map key of the wrong type, e.g. an int key
+        path, reason = path[len("key` in `"):], f"{reason} (a map key)"
+    fld = path[1:].lstrip(".")
+    cause = e.__cause__
+    if isinstance(cause, _FieldError):
+        fld, reason = ".".join(p for p in (fld, cause.field) if p), str(cause)
+    elif reason.startswith("Object missing required field `"):
+        fld, reason = ".".join(p for p in (fld, reason.split("`")[1]) if p), "missing"
+    elif reason.startswith(("Invalid value ", "Invalid enum value ")) and fld in _REASONS:
+        reason = _REASONS[fld](reason.rpartition(" value ")[2])
+    elif reason.startswith("Expected `object`") and not fld:
+        reason = f"expected a msgpack map, {reason.split(', ', 1)[-1]}"
+    elif reason.startswith(("Expected `float` >=", "Expected `float` <=")):
+        reason += " and finite" + _got(payload, fld)
+    elif reason.startswith("Expected `") and " got " not in reason and "[...]" not in fld:
+        reason += _got(payload, fld)
+    elif fld == "schema":
+        reason += f" (this build speaks schema {SCHEMA_VERSION})"
+    return DecodeError(key, fld or None, reason)
 
 
-def _validate_slow(key: str, d) -> dict:
-    """The reference checks, naming the field and the reason of the first failure."""
-    if not isinstance(d, dict):
-        raise DecodeError(key, None, f"expected a msgpack map, got {type(d).__name__}")
-    st = sample_type_for_key(key)
-    _check_fields(key, d, HEADER)
-    if d["schema"] != SCHEMA_VERSION:
-        raise DecodeError(key, "schema", f"version {d['schema']} but this build speaks {SCHEMA_VERSION}")
-    _check_fields(key, d, st.fields, optional=st.optional)
-    if st.name == "Image":
-        if d["encoding"] != "bgr8":
-            raise DecodeError(key, "encoding", f"unsupported encoding {d['encoding']!r} (only 'bgr8')")
-        if len(d["data"]) != d["width"] * d["height"] * 3:
-            raise DecodeError(key, "data", f"{len(d['data'])} bytes for {d['width']}x{d['height']} bgr8")
-    elif st.name == "Command":
-        spec = CMD_FIELDS.get(d["kind"])
-        if spec is None:
-            raise DecodeError(key, "kind", f"unknown robot kind {d['kind']!r}; known: {', '.join(CMD_FIELDS)}")
-        _check_fields(key, d, spec)
-    elif st.objects:
-        spec = OBJ_FIELDS.get(d["kind"])
-        if spec is None:
-            raise DecodeError(key, "kind", f"unknown robot kind {d['kind']!r}; known: {', '.join(OBJ_FIELDS)}")
-        for obj in st.objects:
-            o = d.get(obj)
-            if not isinstance(o, dict):
-                raise DecodeError(key, obj, "missing" if o is None else f"expected a map, got {type(o).__name__}")
-            _check_fields(key, o, spec, prefix=obj + ".")
+def decode(key: str, payload) -> dict:
+    """Decode and validate; raises DecodeError naming key, field and reason.
+
+    Returns the sample as a plain dict, with any unknown fields as they were sent.
+    """
+    c = _codec(key)
+    if len(payload) > c.max_bytes:
+        raise DecodeError(key, None, f"{len(payload)} bytes: over the {c.max_bytes}-byte limit of a sample on this key")
+    try:
+        s = c.decoder.decode(payload)
+        d = _PLAIN.decode(payload)
+    except msgspec.ValidationError as e:
+        raise _error(key, e, payload) from None
+    except msgspec.DecodeError as e:
+        raise DecodeError(key, None, f"not msgpack ({e})") from None
+    if c.expect is not None and type(s) is not c.expect:
+        raise DecodeError(key, "kind", f"robot kind {d.get('kind')!r} on a key adapted to "
+                                       f"{c.expect.__struct_config__.tag!r}")
     return d
 
 
-def encode(key: str, d: dict, check: bool = False) -> bytes:
-    """msgpack bytes of a sample; `check=True` validates first (tests, untrusted callers)."""
+def _enc_hook(obj):
+    # What msgpack-python packs too: subclasses of float and int (numpy.float64, IntEnum).
+    if isinstance(obj, float):
+        return float(obj)
+    if isinstance(obj, int):
+        return int(obj)
+    raise TypeError(f"cannot encode a {type(obj).__name__} in a sample")
+
+
+_ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
+
+
+def encode(key: str, d, check: bool = False) -> bytes:
+    """msgpack bytes of a sample (a dict, or one of the Structs above); `check=True` then
+    decodes those bytes as a receiver would, raising DecodeError (tests, untrusted callers)."""
+    b = _ENCODER.encode(d)
     if check:
-        validate(key, d)
-    return msgpack.packb(d, use_bin_type=True)
+        decode(key, b)
+    return b
 
 
-def decode(key: str, payload: bytes) -> dict:
-    """Decode and validate; raises DecodeError naming key, field and reason."""
+def validate(key: str, d) -> dict:
+    """Check that `d` is a valid sample for `key`, as a receiver of its bytes would; returns it unchanged."""
     try:
-        d = msgpack.unpackb(payload, raw=False, strict_map_key=True)
-    except Exception as e:  # msgpack raises several unrelated types for garbage
-        raise DecodeError(key, None, f"not msgpack ({type(e).__name__}: {e})") from None
-    return validate(key, d)
+        b = _ENCODER.encode(d)
+    except TypeError as e:
+        raise DecodeError(key, None, f"not encodable: {e}") from None
+    decode(key, b)
+    return d
 
 
 def header(seq: int, stamp: float, tick: int, episode: int, source: str) -> dict:

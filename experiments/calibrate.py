@@ -46,8 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bus_schema import header, key
-from bus_schema.samples import encode
+from bus_schema import encode, header, key, parse_key_or_none
 
 OBJECTS = ("target", "obstacle")
 # The notebook's stand centre at (1.6, 0), its face at x = 1.45 facing the robots; or the
@@ -273,18 +272,18 @@ def load_calibration(path: str | Path) -> dict[int, PositionData]:
     pos: dict[int, PositionData] = {}
     joints_by_tick = {}
     for k, d, _ in read_messages(path):
-        if k.endswith("/events") and d.get("event") == "calibration_position":
+        if (parse_key_or_none(k) or {}).get("topic") == "events" and d.get("event") == "calibration_position":
             data = d["data"]
             pos.setdefault(data["position"], PositionData(data["position"], data["set"], tuple(data["pose"]), [], [], []))
     for k, d, _ in read_messages(path):
         p = pos.get(d.get("episode"))
         if p is None:
             continue
-        if k == "rg/pioneer/obs":
+        if k == key("pioneer", "obs"):
             p.pioneer.append(d)
-        elif k == "rg/nao/obs":
+        elif k == key("nao", "obs"):
             p.nao.append(d)
-        elif k == "rg/nao/joints":
+        elif k == key("nao", "joints"):
             joints_by_tick[d["tick"]] = d
     for p in pos.values():
         p.joints = [joints_by_tick[d["tick"]] for d in p.nao]

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from bus_schema import DEFAULT_ENDPOINT
 from robograft.evaluation import format_table, summarise
 
 
@@ -123,17 +124,20 @@ def cmd_eval(args) -> int:
 def cmd_ps(args) -> int:
     import zenoh
 
+    from bus_schema import alive_pattern, parse_key_or_none, status_pattern
     from services.runtime import query_status, zenoh_config
     with zenoh.open(zenoh_config("client", connect=[args.connect])) as s:
-        alive = sorted(str(r.ok.key_expr) for r in s.liveliness().get(f"rg/{args.robot}/@alive/**", timeout=2.0) if r.ok)
-        status = {f"{st['robot']}/{st['service']}/{st['instance']}": st for st in query_status(s, f"rg/{args.robot}/@status/**")}
+        tokens = [parse_key_or_none(str(r.ok.key_expr))
+                  for r in s.liveliness().get(alive_pattern(args.robot), timeout=2.0) if r.ok]
+        alive = sorted((t["robot"], t["service"], t["instance"]) for t in tokens if t)
+        status = {(st.get("robot"), st.get("service"), st.get("instance")): st
+                  for st in query_status(s, status_pattern(args.robot))}
     if not alive:
-        print(f"no live services under rg/{args.robot} at {args.connect}")
+        print(f"no live services ({alive_pattern(args.robot)}) at {args.connect}")
         return 1
     print(f"{'robot':<10} {'service':<14} {'instance':<22} {'state':<8} {'pid':>7} {'in':>8} {'rej':>5} {'out':>8}  model")
-    for k in alive:
-        _, robot, _, service, instance = k.split("/")
-        st = status.get(f"{robot}/{service}/{instance}", {})
+    for robot, service, instance in alive:
+        st = status.get((robot, service, instance), {})
         state = "active" if st.get("active", True) else "standby"
         print(f"{robot:<10} {service:<14} {instance:<22} {state:<8} {st.get('pid', '?'):>7} "
               f"{sum(st.get('received', {}).values()):>8} {sum(st.get('rejected', {}).values()):>5} "
@@ -145,13 +149,14 @@ def cmd_swap(args) -> int:
     import msgpack
     import zenoh
 
+    from bus_schema import ctl_key
     from services.runtime import zenoh_config
     req = {"service": args.service, "model": args.model, "args": args.arg or [], "timeout": args.timeout}
     with zenoh.open(zenoh_config("client", connect=[args.connect])) as s:
-        replies = list(s.get(f"rg/{args.robot}/@ctl/swap", payload=msgpack.packb(req), timeout=args.timeout + 10))
+        replies = list(s.get(ctl_key(args.robot, "swap"), payload=msgpack.packb(req), timeout=args.timeout + 10))
     oks = [msgpack.unpackb(r.ok.payload.to_bytes(), raw=False) for r in replies if r.ok is not None]
     if not oks:
-        print(f"robograft: error: no stack for rg/{args.robot} answers at {args.connect} (is `robograft up` running?)",
+        print(f"robograft: error: no stack answers {ctl_key(args.robot, 'swap')} at {args.connect} (is `robograft up` running?)",
               file=sys.stderr)
         return 2
     res = oks[0]
@@ -199,7 +204,7 @@ def add_run_args(p, mode_default="lockstep"):
     p.add_argument("--episodes", type=int, default=1, help="seeded episodes per scenario")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default=mode_default)
     p.add_argument("--scenarios", default="approach", help="shipped set (approach, avoid, combined) or a JSON file")
-    p.add_argument("--listen", default="tcp/127.0.0.1:7447", help="endpoint of the embedded router")
+    p.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router")
     p.add_argument("--session", choices=("client", "peer"), default="client",
                    help="services' zenoh sessions: through the router (client) or linked directly (peer)")
     p.add_argument("--behaviour", choices=("approach", "avoid", "combined"), default="combined")
@@ -228,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--rerun", choices=("off", "save", "connect"), default="off")
     ev.set_defaults(fn=cmd_eval)
     ps = sub.add_parser("ps", help="list the live services of a running stack")
-    ps.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    ps.add_argument("--connect", default=DEFAULT_ENDPOINT)
     ps.add_argument("--robot", default="*")
     ps.set_defaults(fn=cmd_ps)
     sw = sub.add_parser("swap", help="hot-swap a service of a running stack (adapter, controller, ...)")
@@ -236,11 +241,11 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--robot", default="pioneer")
     sw.add_argument("--model", default=None, help="models/NAME for the new instance")
     sw.add_argument("--arg", action="append", help="extra argument for the new instance (repeatable)")
-    sw.add_argument("--connect", default="tcp/127.0.0.1:7447", help="the running stack's router")
+    sw.add_argument("--connect", default=DEFAULT_ENDPOINT, help="the running stack's router")
     sw.add_argument("--timeout", type=float, default=30.0, help="seconds the new instance has to prove ready")
     sw.set_defaults(fn=cmd_swap)
     de = sub.add_parser("demo", help="the main job as it stands")
-    de.add_argument("--listen", default="tcp/127.0.0.1:7447")
+    de.add_argument("--listen", default=DEFAULT_ENDPOINT)
     de.set_defaults(fn=cmd_demo)
     from robograft import drive
     drive.add_parser(sub)

@@ -24,8 +24,8 @@ import msgpack
 import yaml
 import zenoh
 
-from bus_schema import active_key, decode, header, key
-from bus_schema.samples import encode
+from bus_schema import (DEFAULT_ENDPOINT, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
+                        key, parse_key_or_none, status_key, status_pattern)
 from services.runtime import query_status, zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -70,7 +70,7 @@ class Proc:
 class Stack:
     stack: str = "pioneer"
     robot: str | None = None
-    endpoint: str = "tcp/127.0.0.1:7447"
+    endpoint: str = DEFAULT_ENDPOINT
     params: dict = field(default_factory=dict)
     rerun: str = "off"  # off | save | connect
     rerun_url: str = "rerun+http://127.0.0.1:9876/proxy"
@@ -136,8 +136,8 @@ class Stack:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.session = zenoh.open(zenoh_config("router", listen=[self.endpoint]))
         self._ev_sub = self.session.declare_subscriber(key(self.robot, "events"), self._on_event)
-        self._active_q = self.session.declare_queryable(f"rg/{self.robot}/@active/*", self._on_active)
-        self._swap_q = self.session.declare_queryable(f"rg/{self.robot}/@ctl/swap", self._on_swap)
+        self._active_q = self.session.declare_queryable(active_pattern(self.robot), self._on_active)
+        self._swap_q = self.session.declare_queryable(ctl_key(self.robot, "swap"), self._on_swap)
         services = self.spec["services"]
         # Everything but the simulator first: it waits for the others anyway, and starting
         # it last keeps tick 0 from racing the subscribers' declarations.
@@ -156,10 +156,10 @@ class Stack:
 
     def alive(self) -> set[tuple[str, str]]:
         out = set()
-        for r in self.session.liveliness().get(f"rg/{self.robot}/@alive/**", timeout=1.0):
-            if r.ok is not None:
-                parts = str(r.ok.key_expr).split("/")
-                out.add((parts[3], parts[4]))
+        for r in self.session.liveliness().get(alive_pattern(self.robot), timeout=1.0):
+            t = parse_key_or_none(str(r.ok.key_expr)) if r.ok is not None else None
+            if t is not None:
+                out.add((t["service"], t["instance"]))
         return out
 
     def wait_alive(self, instances: list[str], timeout: float) -> None:
@@ -261,7 +261,7 @@ class Stack:
             if proc.popen.poll() is not None:
                 raise StackError(f"swap refused: new {proc.name} exited (code {proc.popen.returncode}) before it was ready:\n"
                                  f"{proc.tail(8)}")
-            st = query_status(self.session, f"rg/{self.robot}/@status/{proc.name}/{proc.instance}", timeout=1.0)
+            st = query_status(self.session, status_key(self.robot, proc.name, proc.instance), timeout=1.0)
             if st:
                 if st[0].get("fatal"):
                     raise StackError(f"swap refused: new {proc.name} cannot serve: {st[0]['fatal']}")
@@ -275,7 +275,7 @@ class Stack:
         outputs up to the handover are out before it is stopped."""
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
-            st = query_status(self.session, f"rg/{self.robot}/@status/{service}/{instance}", timeout=2.0)
+            st = query_status(self.session, status_key(self.robot, service, instance), timeout=2.0)
             if not st:
                 return False
             st = st[0]
@@ -286,7 +286,7 @@ class Stack:
 
     def _control(self, service: str, instance: str, cmd: str, **params) -> dict:
         q = ";".join([f"cmd={cmd}"] + [f"{k}={v}" for k, v in params.items()])  # zenoh separates with ';'
-        st = query_status(self.session, f"rg/{self.robot}/@status/{service}/{instance}?{q}", timeout=5.0)
+        st = query_status(self.session, f"{status_key(self.robot, service, instance)}?{q}", timeout=5.0)
         if not st:
             raise StackError(f"{service}/{instance} did not answer {cmd}")
         return st[0]
@@ -331,7 +331,7 @@ class Stack:
                 return results
 
     def status(self) -> list[dict]:
-        return query_status(self.session, f"rg/{self.robot}/@status/**")
+        return query_status(self.session, status_pattern(self.robot))
 
     # ---- stop -------------------------------------------------------------------------
     def _terminate(self, procs: list[Proc], timeout: float = 10.0) -> None:

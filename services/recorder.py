@@ -16,7 +16,7 @@ from pathlib import Path
 import msgpack
 from mcap.writer import CompressionType, Writer
 
-from bus_schema import DecodeError, decode
+from bus_schema import DecodeError, data_pattern, decode
 
 log = logging.getLogger("robograft")
 
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     p.add_argument("--keys", default=None, help="key expression to record (default rg/<robot>/**)")
     args = p.parse_args(argv)
     out = args.out or f"recordings/{args.robot}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
-    pattern = args.keys or f"rg/{args.robot}/**"
+    pattern = args.keys or data_pattern(args.robot)
     rec = McapRecorder(out, metadata={"robot": args.robot, "keys": pattern})
     svc = runtime.Service("recorder", args, {"out": out, "keys": pattern})
 

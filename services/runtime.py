@@ -24,10 +24,8 @@ from pathlib import Path
 import msgpack
 import zenoh
 
-from bus_schema import DecodeError, active_key, alive_key, decode, header, key, status_key
-from bus_schema.samples import encode
+from bus_schema import DEFAULT_ENDPOINT, DecodeError, active_key, alive_key, decode, encode, header, key, status_key
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 log = logging.getLogger("robograft")
 
 

@@ -23,7 +23,7 @@ import math
 import threading
 import time
 
-from bus_schema import obs_field_names  # noqa: F401 - keeps the schema import explicit for readers
+from bus_schema import alive_pattern, parse_key_or_none
 from sim import scenario as scenario_mod
 from sim.episode import Episode
 from sim.robots import make_robot
@@ -192,7 +192,9 @@ def main(argv=None) -> int:
         need = [s for s in args.require.split(",") if s]
         t_end = time.monotonic() + args.start_timeout
         while need and time.monotonic() < t_end and not svc.stop_event.is_set():
-            alive = {str(r.ok.key_expr).split("/")[3] for r in svc.session.liveliness().get(f"rg/{svc.robot}/@alive/**", timeout=1.0) if r.ok}
+            tokens = [parse_key_or_none(str(r.ok.key_expr))
+                      for r in svc.session.liveliness().get(alive_pattern(svc.robot), timeout=1.0) if r.ok]
+            alive = {t["service"] for t in tokens if t}
             missing = [s for s in need if s not in alive]
             if not missing:
                 return True
