@@ -19,6 +19,9 @@ import numpy as np
 from bus_schema import OBS_FIELDS
 
 TIME_CAP = 60.0  # s: 'never seen' and 'seen long ago' look alike to every controller
+# Nao: joints and frames waiting for their other half (the pair's window is 20 ticks; a frame
+# is a whole image, so fewer of those).
+PENDING_JOINTS, PENDING_FRAMES = 64, 8
 
 
 @dataclass(frozen=True)
@@ -144,11 +147,13 @@ def main(argv=None) -> int:
     # A Nao frame is taken at the head angles of the joints sample of the same tick. The two
     # come on different keys and their callbacks race: whichever arrives second completes the
     # pair, so an observation never carries the angles of another tick.
-    state = {"episode": None, "joints": {}, "frames": {}}
+    # Bounded, least recently set dropped first: forged samples of thousands of made-up ticks
+    # cannot grow them, and the pair being completed is always among the most recent.
+    state = {"episode": None, "joints": runtime.RecentMap(PENDING_JOINTS), "frames": runtime.RecentMap(PENDING_FRAMES)}
 
     def on_joints(d):
         tick = (d["episode"], d["tick"])
-        state["joints"][tick] = {"yaw": d["yaw"], "pitch": d["pitch"]}
+        state["joints"].put(tick, {"yaw": d["yaw"], "pitch": d["pitch"]})
         # Ticks count through the whole run, so age is by tick alone: the next episode's first
         # joints can overtake the last frame of this one (a 230 KB frame against a few bytes),
         # and that frame still needs its joints.
@@ -163,7 +168,7 @@ def main(argv=None) -> int:
         if kind == "nao":
             joints = state["joints"].get((d["episode"], d["tick"]))
             if joints is None:
-                state["frames"][(d["episode"], d["tick"])] = d
+                state["frames"].put((d["episode"], d["tick"]), d)
                 for old in [k for k in state["frames"] if k[1] < d["tick"] - 20]:
                     del state["frames"][old]
                 return

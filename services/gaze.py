@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from sim.nao import NAO_CAMERA, NaoConfig
 
 LOST_MODES = ("hold", "centre", "scan")
+PENDING = 64  # ticks kept per buffer waiting for their pair (the window is 20)
 
 
 @dataclass(frozen=True)
@@ -144,12 +145,17 @@ def main(argv=None) -> int:
     # The head angles an observation was taken at are those of the joints sample of the
     # same tick; the two arrive on different keys, so whichever comes second completes the
     # pair. Answers are kept per tick, so a frame the simulator re-sends gets the same one.
-    state = {"episode": None, "joints": {}, "obs": {}, "answered": {}}
+    # Bounded, least recently set dropped first: forged samples of thousands of made-up ticks
+    # cannot grow them, and the tick being paired is always among the most recent.
+    def buffer():
+        return runtime.RecentMap(PENDING)
+
+    state = {"episode": None, "joints": buffer(), "obs": buffer(), "answered": buffer()}
 
     def answer(tick):
         d, j = state["obs"].pop(tick), state["joints"].pop(tick)
         head = core.step(d, j, d["stamp"])
-        state["answered"][tick] = head
+        state["answered"].put(tick, head)
         for pending in (state["answered"], state["joints"], state["obs"]):
             for old in [k for k in pending if k < tick - 20]:
                 del pending[old]
@@ -167,7 +173,7 @@ def main(argv=None) -> int:
             return False
         if ep != state["episode"]:
             core.reset()
-            state.update(episode=ep, joints={}, obs={}, answered={})
+            state.update(episode=ep, joints=buffer(), obs=buffer(), answered=buffer())
         return True
 
     def on_joints(d):
@@ -176,7 +182,7 @@ def main(argv=None) -> int:
         tick = d["tick"]
         if tick in state["answered"]:
             return
-        state["joints"][tick] = {"yaw": d["yaw"], "pitch": d["pitch"]}
+        state["joints"].put(tick, {"yaw": d["yaw"], "pitch": d["pitch"]})
         if tick in state["obs"]:
             answer(tick)
 
@@ -187,7 +193,7 @@ def main(argv=None) -> int:
         if tick in state["answered"]:
             publish(state["answered"][tick], d)
             return
-        state["obs"][tick] = d
+        state["obs"].put(tick, d)
         if tick in state["joints"]:
             answer(tick)
 

@@ -114,6 +114,29 @@ class Rerun:
                 log.warning("rerun disconnect: %s", e)
 
 
+class RecentMap(dict):
+    """A dict that keeps only its `cap` most recently set keys (`put`), dropping the least
+    recently set: per-sender state that a stream of forged senders or ticks cannot grow
+    without bound, while the senders that are live, set again and again, stay in it.
+
+    `put` may run on several zenoh callback threads at once; a plain ``dict(m)`` copy of it
+    stays atomic (no iteration method is overridden)."""
+
+    def __init__(self, cap: int):
+        super().__init__()
+        self.cap = cap
+        self.dropped = 0
+        self._lock = threading.Lock()
+
+    def put(self, k, v) -> None:
+        with self._lock:
+            self.pop(k, None)  # re-inserted last: most recent
+            self[k] = v
+            while len(self) > self.cap:
+                del self[next(iter(self))]
+                self.dropped += 1
+
+
 class Publisher:
     """Typed publisher: adds the header, counts, and obeys the service's active window."""
 
@@ -161,6 +184,8 @@ class Publisher:
 class Service:
     """A running service: session, counters, liveliness, status, rerun, shutdown."""
 
+    SENDERS = 1024  # (key, sender) pairs whose last seq is kept
+
     def __init__(self, name: str, args, config: dict | None = None):
         logging.basicConfig(level=getattr(args, "log_level", "INFO"), stream=sys.stderr,
                             format=f"%(asctime)s {name} %(levelname)s %(message)s")
@@ -171,7 +196,10 @@ class Service:
         self.config = dict(config or {})
         self.received, self.rejected, self.published, self.suppressed = Counter(), Counter(), Counter(), Counter()
         self.handled = Counter()  # samples whose handling is over (used or rejected): a stop drains to it
-        self.seen_seq: dict[str, int] = {}  # "key|source" -> last seq handled from that sender
+        # "key|source" -> last seq handled from that sender. A stack has a few dozen senders;
+        # a stranger can make up thousands: the least recently heard are dropped first, so a
+        # live sender (heard every tick) keeps its entry for the stop's drain.
+        self.seen_seq = RecentMap(self.SENDERS)
         self.session_mode = args.mode
         self.errors: list[str] = []
         # Active window in ticks: this instance publishes outputs of ticks in
@@ -250,7 +278,7 @@ class Service:
     def note_seen(self, ks: str, d: dict) -> None:
         """The last seq handled from each (key, sender): a stop drains until every live
         sender's last sample is handled (a late joiner knows nothing of earlier ones)."""
-        self.seen_seq[f"{ks}|{d['source']}"] = d["seq"]
+        self.seen_seq.put(f"{ks}|{d['source']}", d["seq"])
 
     def _reject(self, ks: str, s, reason: str) -> None:
         self.rejected[ks] += 1
