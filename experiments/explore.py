@@ -52,7 +52,7 @@ class ExploreConfig:
     seed: int = 5
 
 
-QUICK = ExploreConfig(pairs={"pioneer": 600, "nao": 600}, max_rounds=3, max_copies=10)
+QUICK = ExploreConfig(pairs={"pioneer": 400, "nao": 400}, max_rounds=3, max_copies=10)
 
 
 def camera_forward(robot: str) -> float:
@@ -94,34 +94,66 @@ class Transitions:
     episode: np.ndarray
     held: np.ndarray
     """ticks the action had been held when it was taken (0 at a change): multi-tick effects"""
+    tick: np.ndarray
 
     def __len__(self) -> int:
         return len(self.o)
 
     def take(self, idx) -> "Transitions":
         return Transitions(self.robot, self.o[idx], self.a[idx], self.o2[idx], self.position[idx],
-                           self.episode[idx], self.held[idx])
+                           self.episode[idx], self.held[idx], self.tick[idx])
+
+    def horizon(self, h: int) -> "Transitions":
+        """Transitions over `h` ticks under one held action: (o_t, a_t, o_t+h), from runs of h
+        one-tick transitions of one episode, consecutive, with the same action throughout."""
+        if h == 1:
+            return self
+        j = np.arange(len(self) - h + 1) + h - 1
+        i = np.arange(len(j))
+        ok = ((self.episode[j] == self.episode[i]) & (self.tick[j] - self.tick[i] == h - 1)
+              & (self.held[j] - self.held[i] == h - 1))
+        i, j = i[ok], j[ok]
+        return Transitions(self.robot, self.o[i], self.a[i], self.o2[j], self.position[i], self.episode[i],
+                           self.held[i], self.tick[i])
 
     @classmethod
     def concat(cls, parts: list["Transitions"]) -> "Transitions":
         r = parts[0].robot
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
-        return cls(r, cat("o"), cat("a"), cat("o2"), cat("position"), cat("episode"), cat("held"))
+        return cls(r, cat("o"), cat("a"), cat("o2"), cat("position"), cat("episode"), cat("held"), cat("tick"))
+
+
+def _messages(mcap: str | Path, topics: tuple):
+    """(key, raw bytes) of the given topics only: the frames, most of the file, are never
+    unpacked. A file without a summary (its recorder was killed) is streamed instead."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+    with open(mcap, "rb") as f:
+        try:
+            reader = make_reader(f)
+            if reader.get_summary() is None:
+                raise McapError("no summary")
+            for _s, ch, m in reader.iter_messages(topics=list(topics)):
+                yield ch.topic, m.data
+            return
+        except (McapError, ValueError, EOFError):
+            pass
+    from services.recorder import read_messages
+    for k, d, _t in read_messages(mcap):
+        if k in topics:
+            yield k, msgpack.packb(d)
 
 
 def read_transitions(mcap: str | Path, robot: str, episode_offset: int = 0) -> Transitions:
     """The transitions of one exploration recording, matched by (episode, tick)."""
     from bus_schema import DecodeError, decode
-    from services.recorder import read_messages
     obs_key = key(robot, "obs") if robot == "pioneer" else key(robot, "obs_as", "pioneer")
     act_key = key(robot, "decision") if robot == "pioneer" else key(robot, "cmd")
     ev_key = key(robot, "events")
     obs, act, position = {}, {}, {}
-    for k, d, _t in read_messages(mcap):
-        if k not in (obs_key, act_key, ev_key):
-            continue
+    for k, raw in _messages(mcap, (obs_key, act_key, ev_key)):
         try:
-            decode(k, msgpack.packb(d))
+            d = decode(k, raw)
         except DecodeError:
             continue  # a recording holds what was sent; the dataset keeps what validates
         if k == obs_key:
@@ -132,7 +164,7 @@ def read_transitions(mcap: str | Path, robot: str, episode_offset: int = 0) -> T
         elif d["event"] == "episode_end":
             name = str(d["data"].get("scenario", ""))
             position[d["episode"]] = int(name.rsplit("-", 1)[-1]) - 1 if name[-1:].isdigit() else -1
-    rows = {"o": [], "a": [], "o2": [], "position": [], "episode": [], "held": []}
+    rows = {"o": [], "a": [], "o2": [], "position": [], "episode": [], "held": [], "tick": []}
     by_ep: dict[int, list[int]] = {}
     for (ep, tick) in obs:
         by_ep.setdefault(ep, []).append(tick)
@@ -150,12 +182,12 @@ def read_transitions(mcap: str | Path, robot: str, episode_offset: int = 0) -> T
             if o[3] < 0.5 or o2[3] < 0.5:
                 continue  # the thesis's pairs see the target
             for name, v in (("o", o), ("a", a), ("o2", o2), ("position", position.get(ep, -1)),
-                            ("episode", ep + episode_offset), ("held", held)):
+                            ("episode", ep + episode_offset), ("held", held), ("tick", t0)):
                 rows[name].append(v)
     n_a = len(ACTIONS[robot])
     return Transitions(robot, np.array(rows["o"], float).reshape(-1, 4), np.array(rows["a"], float).reshape(-1, n_a),
                        np.array(rows["o2"], float).reshape(-1, 4), np.array(rows["position"], int),
-                       np.array(rows["episode"], int), np.array(rows["held"], int))
+                       np.array(rows["episode"], int), np.array(rows["held"], int), np.array(rows["tick"], int))
 
 
 def explore(robot: str, out_dir: str | Path, cfg: ExploreConfig = ExploreConfig(), adapter: str = "models/adapter-best",
@@ -247,7 +279,7 @@ def cmd_explore(args) -> int:
 def add_parser(sub) -> None:
     p = sub.add_parser("explore", help="random exploration of a robot over the bus, to MCAP (thesis 5.3.3)")
     p.add_argument("--robot", choices=ROBOTS, required=True)
-    p.add_argument("--quick", action="store_true", help="600 transitions, under recordings/quick/explore")
+    p.add_argument("--quick", action="store_true", help="400 transitions, under recordings/quick/explore")
     p.add_argument("--pairs", type=int, default=None, help="transitions to collect (default: the thesis's count)")
     p.add_argument("--out", default=None, help="where <robot>/round-N/<robot>.mcap go (default recordings/explore)")
     p.add_argument("--adapter", default="models/adapter-best", help="nao: the chapter 4 adapter its observations go through")

@@ -5,6 +5,9 @@ approach  the 9-position grid of thesis figure 3.1: 3 x 3 positions 35 cm apart,
 avoid     the obstacle presented ahead from various distances and sides, the target
           behind the robot (out of view): the avoid demonstrations of 3.3.2.
 combined  the obstacle between start and target (figure 3.7), from 9 starts, jittered.
+combined_val / combined_report
+          the combined set's starts and ball moved at random, two disjoint draws: the
+          first chooses "best" models (chapter 5), the second is the one rates are reported on.
 
 The demonstration sets of thesis chapter 3 (`robograft demos`, experiments/demos.py):
 
@@ -71,6 +74,37 @@ def combined():
                         "obstacle": obstacle, "seed": 300 + k, "timeout_s": 45.0, "start_jitter": [0.08, 0.08]})
             k += 1
     return out
+
+
+def combined_moved(n: int, seed: int, prefix: str, seed0: int):
+    """The combined set's starts and obstacle moved at random: each of `n` scenarios takes one
+    of the 9 starts, moved by up to 0.25 m (x and y) and 20 deg of heading, and the ball moved
+    by up to 0.1 m. Validation (`combined_val`, selection only) and report
+    (`combined_report`, reported rates only) sets come from different seeds, so no rate is
+    measured on a start that chose a model."""
+    import random
+    rng = random.Random(seed)
+    base = combined()
+    out = []
+    for k in range(1, n + 1):
+        b = base[(k - 1) % len(base)]
+        x, y, h = b["start"]
+        x, y = x + rng.uniform(-0.25, 0.25), y + rng.uniform(-0.25, 0.25)
+        h = facing(x, y) + math.radians(rng.uniform(-20, 20))
+        ox, oy = b["obstacle"]
+        out.append({"name": f"{prefix}-{k}", "start": [round(x, 3), round(y, 3), round(h, 4)],
+                    "target": list(TARGET), "obstacle": [round(ox + rng.uniform(-0.1, 0.1), 3),
+                                                         round(oy + rng.uniform(-0.1, 0.1), 3)],
+                    "seed": seed0 + k, "timeout_s": 45.0, "start_jitter": [0.08, 0.08]})
+    return out
+
+
+def combined_val():
+    return combined_moved(20, 11, "combined-val", 7000)
+
+
+def combined_report():
+    return combined_moved(40, 23, "combined-report", 8000)
 
 
 def avoid_demo(distances, sides, seed0, prefix):
@@ -183,6 +217,7 @@ def avoid_ext_test():
 
 
 SETS = (("approach", approach), ("avoid", avoid), ("combined", combined),
+        ("combined_val", combined_val), ("combined_report", combined_report),
         ("avoid_demo_train", avoid_demo_train), ("avoid_demo_test", avoid_demo_test),
         ("approach_ext_train", approach_ext_train), ("approach_ext_test", approach_ext_test),
         ("avoid_ext_train", avoid_ext_train), ("avoid_ext_test", avoid_ext_test))

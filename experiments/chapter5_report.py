@@ -1,0 +1,213 @@
+"""docs/chapter5.md and its figures, rendered from the results of `robograft migrate`
+(docs/chapter5.json): every number on the page is read from the results, and every sentence
+that compares numbers is computed from them.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+THESIS_5_1 = {"5": 0.000439, "10": 0.000452, "20": 0.000394, "50": 0.000415, "100": 0.000406, "200": 0.000423}
+THESIS_5_2 = {"2": 0.1417, "5": 0.1412, "7": 0.1404}
+THESIS_5_3 = {"2": 0.2615, "5": 0.2600, "7": 0.2602}
+THESIS_5_4 = {"pioneer_defined": ("81 %", 30), "pioneer_learned": ("87 %", 30), "nao_learned_best": ("78 %", 23)}
+METHOD_NAMES = {"model": "model-based (5.3.1)", "euclid": "Euclidean matching (5.3.2 a)",
+                "product": "product matching (5.3.2 b)", "effect": "effect matching (ours)"}
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    return path
+
+
+def figures(r: dict, fig_dir: Path) -> dict:
+    out = {}
+    f52 = r["mappers"]["figure_5_2"]
+    fig = Figure(figsize=(9, 3.4))
+    for i, way in enumerate(("forward", "backward")):
+        ax = fig.add_subplot(1, 2, i + 1)
+        for s, v in f52.items():
+            ax.plot(np.arange(len(v[way])) * 0.1, v[way], label=f"FFNN-{s}h")
+        ax.set_title(f"moving {way} (command {'+' if way == 'forward' else '-'}1, 0, 0)")
+        ax.set_xlabel("s ahead (the model fed its own predictions)")
+        ax.set_ylabel("predicted target size")
+    fig.axes[0].legend(fontsize=7)
+    out["5.2"] = _save(fig, fig_dir / "ch5-fig5.2-forward-model.png")
+    for key, metric, name in (("5.3", "euclid", "minimum Euclidean distance"), ("5.4", "product", "maximum product")):
+        m = r["mappers"][metric]
+        fig = Figure(figsize=(6, 3.4))
+        ax = fig.add_subplot(1, 1, 1)
+        s = np.array(m["score_sorted"])
+        ax.plot(np.arange(len(s)), s, lw=1)
+        ax.axhline(m["match"]["mean"], color="k", ls="--", lw=0.8, label=f"mean {m['match']['mean']:.3g} (the cut)")
+        if metric == "euclid":
+            ax.set_yscale("log")
+        else:
+            ax.set_yscale("symlog", linthresh=1e-5)
+        ax.set_xlabel("Nao transitions, sorted")
+        ax.set_ylabel(name)
+        ax.set_title(f"{name} to a Pioneer transition")
+        ax.legend(fontsize=8)
+        out[key] = _save(fig, fig_dir / f"ch5-fig{key}-{metric}.png")
+    fig = Figure(figsize=(11, 3.4))
+    panels = [("forward model (5.3.1)", r["mappers"]["forward_model"]["history"])] + \
+        [(METHOD_NAMES[m], r["mappers"][m]["history"]) for m in ("model", "euclid", "product", "effect")]
+    for i, (title, h) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1)
+        for k, v in h.items():
+            if k.endswith("/val"):
+                ax.plot(v, lw=0.8, label=k.split("/")[0] + "h")
+        ax.set_yscale("log")
+        ax.set_title(title, fontsize=8)
+        ax.set_xlabel("epoch", fontsize=8)
+        if i == 0:
+            ax.set_ylabel("validation MSE (standardised)", fontsize=8)
+        ax.legend(fontsize=6)
+    out["curves"] = _save(fig, fig_dir / "ch5-training.png")
+    t = r["table_5_4"]
+    fig = Figure(figsize=(8, 0.35 * len(t) + 1))
+    ax = fig.add_subplot(1, 1, 1)
+    names = list(t)
+    rates = [100 * t[n]["rate"] for n in names]
+    err = np.array([[100 * (t[n]["rate"] - t[n]["ci95"][0]) for n in names],
+                    [100 * (t[n]["ci95"][1] - t[n]["rate"]) for n in names]])
+    ax.barh(np.arange(len(names)), rates, xerr=err, color="tab:blue", alpha=0.7)
+    ax.set_yticks(np.arange(len(names)), [t[n]["label"] for n in names], fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel("success % (95 % Wilson interval)")
+    out["5.4"] = _save(fig, fig_dir / "ch5-table5.4.png")
+    return out
+
+
+def _pct(row) -> str:
+    lo, hi = row["ci95"]
+    return f"{100 * row['rate']:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def _f(x, nd=4) -> str:
+    if x is None or (isinstance(x, float) and not np.isfinite(x)):
+        return "-"
+    return f"{x:.{nd}g}" if abs(x) < 1e-3 else f"{x:.{nd}f}"
+
+
+def _gap(a: dict, b: dict) -> str:
+    d = 100 * (b["rate"] - a["rate"])
+    overlap = not (a["ci95"][1] < b["ci95"][0] or b["ci95"][1] < a["ci95"][0])
+    where = "within" if abs(d) <= 5 else "outside"
+    return (f"{d:+.0f} points ({where} the 5-point target; the intervals "
+            f"{'overlap' if overlap else 'do not overlap'})")
+
+
+def write_report(r: dict, docs_dir: Path) -> Path:
+    docs_dir = Path(docs_dir)
+    figs = figures(r, docs_dir / "figures")
+    rel = {k: str(Path(v).relative_to(docs_dir)) for k, v in figs.items()}
+    m, t, cfg = r["mappers"], r["table_5_4"], r["config"]
+    L = []
+    w = L.append
+    w("# Chapter 5: the action mapper learned from exploration\n")
+    w(f"Generated by `robograft migrate{' --quick' if r['quick'] else ''}` on {r['created']} from "
+      "`chapter5.json` beside this file (every number below is read from it). Thesis sections 5.3-5.5.\n")
+    w("## What was used for what\n")
+    w("| data | used for | never used for |\n|---|---|---|")
+    ex = r["exploration"]
+    w(f"| exploration, Pioneer: {r['used']['pioneer']} transitions ({ex['pioneer']['total']} recorded, "
+      f"{len(ex['pioneer']['rounds'])} round(s)) | training (45 % of the episodes), choosing the epoch and the size "
+      "within a method (15 %) | the test errors of tables 5.1-5.3 (40 %) |")
+    w(f"| exploration, Nao (through adapter `{r['adapter']['adapter']}`): {r['used']['nao']} transitions "
+      f"({ex['nao']['total']} recorded) | the same | the same |")
+    w(f"| `{cfg['val_scenarios']}`, episodes {cfg['val_indices']} | which method's mapper becomes "
+      "`models/mapper-best` (closed-loop success, mean over the controllers) | any reported rate |")
+    w(f"| `{cfg['report_scenarios']}`, episodes {cfg['report_indices']} | every rate of table 5.4 | any choice |\n")
+    w("The thesis collected 6,203 Pioneer and 5,770 Nao pairs; ours are the positions' shares of the same totals, "
+      "a transition being two consecutive observations that both see the target. Splits are by episode, never by "
+      "sample (the thesis split its samples 60/40 in pseudo-random order).\n")
+    fm = m["forward_model"]
+    w("## Table 5.1: forward models of the Nao (model-based, 5.3.1)\n")
+    w("FFNN (target x, y, size, visible + forward, strafe, turn) -> the observation 0.1 s later; online SGD, "
+      f"lr {cfg['mapper']['model_lr']}, {cfg['mapper']['model_epochs']} epochs (compiled per-sample updates, "
+      "learning/fastsgd.py), the epoch of lowest validation error kept.\n")
+    w("| hidden | test MSE (ours) | thesis | validation MSE | epoch kept |\n|---|---|---|---|---|")
+    for s, v in fm["sizes"].items():
+        w(f"| {s} | {_f(v['test_raw'])} | {THESIS_5_1.get(s, '-')} | {_f(v['val_raw'])} | {v['epoch']} |")
+    w(f"\nThe converter (figure 5.1) is trained through FFNN-{fm['chosen']}h (lowest validation error). "
+      f"![figure 5.2]({rel['5.2']})\n")
+    f52 = m["figure_5_2"][str(fm["chosen"])]
+    grows = f52["forward"][-1] > f52["forward"][0]
+    shrinks = f52["backward"][-1] < f52["backward"][0]
+    w(f"Figure 5.2 (ours): started at x = 0, y = -0.2, size 0.1, the chosen model predicts a target size of "
+      f"{f52['forward'][-1]:.3f} after 4 s forward ({'growing' if grows else 'not growing'}, as it should) and "
+      f"{f52['backward'][-1]:.3f} after 4 s backward ({'shrinking' if shrinks else 'not shrinking'}).\n")
+    w("## Tables 5.2 and 5.3: model-free mappers (5.3.2)\n")
+    for metric, thesis, title in (("euclid", THESIS_5_2, "5.2: Euclidean metric"), ("product", THESIS_5_3, "5.3: product metric")):
+        e = m[metric]
+        w(f"### Table {title}\n")
+        w(f"{e['kept']} of {e['of']} Nao transitions kept (mean {_f(e['match']['mean'])}, sd {_f(e['match']['sd'])}; "
+          f"thesis: {'mean 8.849e-4, sd 0.026' if metric == 'euclid' else '4,473 kept'}). "
+          f"FFNN decision -> API command, full-batch gradient descent, {cfg['mapper']['mapper_epochs']} epochs. "
+          f"![figure {'5.3' if metric == 'euclid' else '5.4'}]({rel['5.3' if metric == 'euclid' else '5.4']})\n")
+        w("| hidden | test MSE (ours, raw) | thesis | validation | epoch kept |\n|---|---|---|---|---|")
+        for h, v in e["sizes"].items():
+            w(f"| {h} | {_f(v.get('test_raw'))} | {thesis.get(h, '-')} | {_f(v.get('val_raw'))} | {v['epoch']} |")
+        w("")
+    w("## Beyond the thesis: effect matching\n")
+    ef = m["effect"]
+    cm = ef.get("change_models", {})
+    w("A model of the observation *change* over 1 s of a held action for each robot (FFNN, 20 hidden), then a "
+      "converter trained so that the Nao's predicted change under its command equals the Pioneer's predicted change "
+      "under the decision, over the Pioneer's visited states, each component (x, y, size) weighted by its spread. "
+      "Explained variance of the change on the test episodes (x, y, size): Pioneer "
+      f"{', '.join(f'{v:.2f}' for v in cm.get('pioneer', {}).get('r2_test', []))}; Nao "
+      f"{', '.join(f'{v:.2f}' for v in cm.get('nao', {}).get('r2_test', []))}.\n")
+    w("| hidden | test loss (weighted change error) | validation | epoch kept |\n|---|---|---|---|")
+    for h, v in ef["sizes"].items():
+        w(f"| {h} | {_f(v.get('test'))} | {_f(v.get('val'))} | {v['epoch']} |")
+    w(f"\nTraining curves: ![training]({rel['curves']})\n")
+    w("## What each chosen mapper does\n")
+    w("API command (forward, strafe, turn) for a few decisions; the modelled mapper is forward -> forward, "
+      "turn -> turn.\n")
+    w("| mapper | d=(0,0) | (0.5,0) | (1,0) | (0.3,-1) | (0.3,1) |\n|---|---|---|---|---|---|")
+    for meth in ("model", "euclid", "product", "effect"):
+        b = m[meth]["sizes"][str(m[meth]["chosen"])]["behaviour"]
+        cells = {tuple(x[:2]): x[2:] for x in b["forward"] + b["turn"]}
+        pick = [(0.0, 0.0), (0.5, 0.0), (1.0, 0.0), (0.3, -1.0), (0.3, 1.0)]
+        w(f"| {METHOD_NAMES[meth]}, {m[meth]['chosen']}h | " + " | ".join(
+            "(" + ", ".join(f"{v:+.2f}" for v in cells[p]) + ")" if p in cells else "-" for p in pick) + " |")
+    w("\n## Choosing mapper-best (validation starts, never reported)\n")
+    ctrls = cfg["controllers"]
+    w("| method | model | " + " | ".join(f"`{c}`" for c in ctrls) + " | mean |\n|---|---|" + "---|" * (len(ctrls) + 1))
+    for meth, v in r["validation"].items():
+        w(f"| {METHOD_NAMES[meth]} | `{Path(v['model']).name}` | " + " | ".join(_pct(v[c]) for c in ctrls)
+          + f" | {100 * v['mean_rate']:.0f} % |")
+    w(f"\n`models/mapper-best` = {r['best']['method']} (`{Path(r['candidates'][r['best']['method']]).name}`).\n")
+    w("## Table 5.4: the migration in closed loop\n")
+    w(f"`{cfg['report_scenarios']}`, {next(iter(t.values()))['episodes']} seeded episodes a row, 95 % Wilson intervals; "
+      "ball side counted over the successful episodes.\n")
+    w("| row | success | thesis | crash: ball | crash: notebook | lost | timeout | passed ball right / left |")
+    w("|---|---|---|---|---|---|---|---|")
+    for name, row in t.items():
+        th = THESIS_5_4.get(name)
+        k = row["kinds"]
+        w(f"| {row['label']} | {_pct(row)} | {f'{th[0]} ({th[1]} runs)' if th else '-'} | {k['crash: ball']} | "
+          f"{k['crash: notebook']} | {k['lost']} | {k['timeout']} | {row['passed_right']} / {row['passed_left']} |")
+    w(f"\n![table 5.4]({rel['5.4']})\n")
+    w("### The target: the same controller within 5 points on the Nao as on the Pioneer\n")
+    pairs = [("pioneer_learned", "nao_learned_best"), ("pioneer_defined", "nao_defined_best")]
+    for a, b in pairs:
+        if a in t and b in t:
+            w(f"- {t[b]['label']}: {_pct(t[b])} against {_pct(t[a])} on the Pioneer: {_gap(t[a], t[b])}.")
+    for a, b in (("nao_learned_modelled_mapper", "nao_learned_best"), ("nao_defined_modelled_mapper", "nao_defined_best")):
+        if a in t and b in t:
+            w(f"- the learned mapper against the modelled one, same adapter and controller: {_gap(t[a], t[b])}.")
+    w("")
+    w("## Time\n")
+    w(f"`robograft migrate` took {r['wall_s'] / 60:.1f} min: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in r["stages"].items())
+      + f" (exploration {'reused' if any(ex[x].get('reused') for x in ex) else 'recorded in this run'}).\n")
+    path = docs_dir / "chapter5.md"
+    path.write_text("\n".join(L) + "\n")
+    return path

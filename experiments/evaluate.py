@@ -1,0 +1,85 @@
+"""Closed-loop evaluation of one row (robot, controller, adapter, mapper) on a scenario set,
+in-process on several processes: the cores of the stack, composed by robograft/pipeline.py,
+so a row gives the same outcomes as the same episodes over the bus in lockstep.
+
+Episode i of a scenario is seeded from the scenario's seed and i only (sim/episode.py), so a
+row is a fixed set of episodes whatever the number of processes.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import sys
+from dataclasses import asdict, dataclass
+
+from tqdm import tqdm
+
+_PIPE = None
+
+
+@dataclass(frozen=True)
+class Row:
+    robot: str
+    controller: str = "defined"
+    adapter: str | None = None
+    mapper: str = "modelled"
+    behaviour: str = "combined"
+
+    def label(self) -> str:
+        if self.robot == "pioneer":
+            return f"Pioneer, {self.controller}"
+        return f"Nao, {self.controller}, adapter {self.adapter}, mapper {self.mapper}"
+
+
+def _init(row: dict) -> None:
+    global _PIPE
+    from robograft.pipeline import Pipeline
+    r = Row(**row)
+    kw = {"adapter": r.adapter} if r.robot == "nao" else {}
+    _PIPE = Pipeline(r.robot, r.controller, r.behaviour, mapper=r.mapper, **kw)
+
+
+def _episode(task) -> dict:
+    from sim.scenario import parse
+    sc, i = task
+    s = parse({"scenarios": [sc]})[0]
+    res = _PIPE.run(s, i)
+    d = res.to_dict()
+    # The side on which the robot passed the ball: the sign of its lateral offset from the
+    # start-to-ball line where it was closest to the ball (left = +, as the world's y).
+    if s.obstacle is not None and res.path:
+        import math
+        ox, oy = s.obstacle
+        sx, sy = res.path[0]
+        ux, uy = ox - sx, oy - sy
+        n = math.hypot(ux, uy) or 1.0
+        best = min(res.path, key=lambda p: math.hypot(p[0] - ox, p[1] - oy))
+        cross = (ux * (best[1] - sy) - uy * (best[0] - sx)) / n
+        d["ball_side"] = "left" if cross > 0 else "right"
+        d["ball_clearance"] = round(math.hypot(best[0] - ox, best[1] - oy), 3)
+    return d
+
+
+def plan(scenarios: str, indices, limit: int | None = None) -> list:
+    """(scenario, episode index) tasks: the first `limit` scenarios of the set (all: None)."""
+    from sim import scenario
+    return [(s.to_dict(), i) for s in scenario.load(scenarios)[:limit] for i in indices]
+
+
+def run_row(row: Row, tasks: list, jobs: int = 2, progress: bool = True, desc: str | None = None) -> list[dict]:
+    """The episodes of `tasks` ((scenario dict, index) pairs) for one row, in task order."""
+    bar = tqdm(total=len(tasks), desc=desc or row.label()[:60], unit="ep", file=sys.stderr, leave=False,
+               disable=not progress, dynamic_ncols=True)
+    if jobs <= 1 or len(tasks) < 4 * jobs:  # a pool's start-up (seconds) is not worth a few episodes
+        _init(asdict(row))
+        out = []
+        for t in tasks:
+            out.append(_episode(t))
+            bar.update(1)
+    else:
+        with mp.get_context("spawn").Pool(jobs, initializer=_init, initargs=(asdict(row),)) as pool:
+            out = []
+            for d in pool.imap(_episode, tasks, chunksize=2):
+                out.append(d)
+                bar.update(1)
+    bar.close()
+    return out

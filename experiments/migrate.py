@@ -1,0 +1,244 @@
+"""`robograft migrate`: the whole migration of an existing Pioneer controller onto the Nao.
+
+    input adapter (chapter 4)  ->  exploration of both robots (5.3.3)  ->  mappers (5.3.1, 5.3.2
+    and one beyond the thesis)  ->  a "best" mapper chosen in closed loop on validation starts
+    ->  table 5.4 on report starts and seeds no choice used  ->  docs/chapter5.md, models/mapper-*
+
+Which data does what (the report says it again):
+  * exploration episodes, split by episode 45/15/40: training / choosing the epoch and the
+    size within a method / the test errors of tables 5.1-5.3;
+  * `combined_val` (20 starts and ball positions, 3 seeded episodes each): which method's
+    mapper becomes models/mapper-best (closed-loop success of the migrated controller);
+  * `combined_report` (40 other starts and ball positions, 5 seeded episodes each, 200 a row):
+    every success rate of table 5.4; nothing is chosen on it.
+
+The adapter is models/adapter-best when it exists (made by `robograft calibrate` and
+`robograft adapt`); else migrate makes one first (calibrate + adapt, quick with --quick).
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+from experiments import explore as explore_mod
+from experiments import mapper as mapper_mod
+from experiments.evaluate import Row, plan, run_row
+
+THESIS_5_4 = {"pioneer_defined": (0.81, 30), "pioneer_learned": (0.87, 30), "nao_learned": (0.78, 23)}
+THESIS_5_1 = {5: 0.000439, 10: 0.000452, 20: 0.000394, 50: 0.000415, 100: 0.000406, 200: 0.000423}
+THESIS_5_2 = {2: 0.1417, 5: 0.1412, 7: 0.1404}
+THESIS_5_3 = {2: 0.2615, 5: 0.2600, 7: 0.2602}
+
+
+@dataclass(frozen=True)
+class MigrateConfig:
+    controllers: tuple = ("models/controller-best", "defined")
+    """the controllers migrated: the first is the thesis's (its learned one); the mapper is
+    chosen on their mean validation success"""
+    adapter: str = "models/adapter-best"
+    val_scenarios: str = "combined_val"
+    val_indices: tuple = (0, 1, 2)
+    report_scenarios: str = "combined_report"
+    report_indices: tuple = (0, 1, 2, 3, 4)
+    scenario_limit: int | None = None
+    """the first N scenarios of each set only (--quick); None: all"""
+    jobs: int = 2
+    explore: explore_mod.ExploreConfig = field(default_factory=explore_mod.ExploreConfig)
+    mapper: mapper_mod.MapperConfig = field(default_factory=mapper_mod.MapperConfig)
+
+
+def quick_config(controllers) -> MigrateConfig:
+    return MigrateConfig(controllers=tuple(controllers), val_scenarios="combined_val", val_indices=(0,),
+                         report_scenarios="combined_report", report_indices=(0,), scenario_limit=2,
+                         explore=explore_mod.QUICK, mapper=mapper_mod.QUICK)
+
+
+def _exists(stem: str) -> bool:
+    p = Path(stem)
+    return p.with_suffix(".pt").exists() and p.with_suffix(".json").exists()
+
+
+def ensure_adapter(cfg: MigrateConfig, quick: bool, work: Path) -> dict:
+    if cfg.adapter in ("geometric", "identity") or _exists(cfg.adapter):
+        meta = {}
+        if _exists(cfg.adapter):
+            meta = {k: v for k, v in json.loads(Path(cfg.adapter).with_suffix(".json").read_text()).items()
+                    if k in ("selected_on", "recordings", "parts_summary", "name")}
+        return {"adapter": cfg.adapter, "made": False, "meta": meta}
+    from experiments import adapt as adapt_mod
+    from experiments import calibrate as cal_mod
+    print(f"migrate: no adapter {cfg.adapter}: calibrating and training one first (robograft calibrate, adapt)",
+          file=sys.stderr)
+    models = work / "adapter-models"
+    adapt_mod.run(adapt_mod.QUICK if quick else adapt_mod.AdaptConfig(), cal_mod.QUICK if quick else cal_mod.CalibrationConfig(),
+                  work / "calibration", models, work / "adapter-docs")
+    return {"adapter": str(models / "adapter-best"), "made": True}
+
+
+def explore_both(cfg: MigrateConfig, adapter: str, rec_dir: Path, fresh: bool, progress: bool) -> dict:
+    out = {}
+    for robot in explore_mod.ROBOTS:
+        man = rec_dir / robot / "explore.json"
+        old = json.loads(man.read_text()) if man.exists() and not fresh else None
+        if old and old.get("config") == json.loads(json.dumps(asdict(cfg.explore))) and \
+                (robot == "pioneer" or old.get("adapter") == adapter):
+            print(f"migrate: reusing the {robot}'s exploration {man} ({old['total']} transitions)", file=sys.stderr)
+            old["path"], old["reused"] = str(man), True
+            out[robot] = old
+            continue
+        if man.parent.exists():
+            shutil.rmtree(man.parent)
+        out[robot] = explore_mod.explore(robot, rec_dir, cfg.explore, adapter=adapter, progress=progress)
+    return out
+
+
+def _rate(eps: list[dict]) -> dict:
+    from robograft.evaluation import wilson
+    n = len(eps)
+    k = sum(e["outcome"] == "success" for e in eps)
+    lo, hi = wilson(k, n)
+    kinds = {"success": k, "crash: ball": sum(e["outcome"] == "crash" and e.get("crash_with") == "obstacle" for e in eps),
+             "crash: notebook": sum(e["outcome"] == "crash" and e.get("crash_with") == "target" for e in eps),
+             "crash: other": sum(e["outcome"] == "crash" and e.get("crash_with") not in ("obstacle", "target") for e in eps),
+             "lost": sum(e["outcome"] == "lost" for e in eps), "timeout": sum(e["outcome"] == "timeout" for e in eps)}
+    sides = [e.get("ball_side") for e in eps if e["outcome"] == "success" and e.get("ball_side")]
+    return {"episodes": n, "successes": k, "rate": k / n if n else 0.0, "ci95": [lo, hi], "kinds": kinds,
+            "passed_right": sum(s == "right" for s in sides), "passed_left": sum(s == "left" for s in sides),
+            "mean_time_s": (sum(e["time_s"] for e in eps if e["outcome"] == "success") / k) if k else None}
+
+
+def validate(cfg: MigrateConfig, adapter: str, candidates: dict, progress: bool) -> dict:
+    """Closed-loop success of each candidate mapper on the validation starts, per controller."""
+    tasks = plan(cfg.val_scenarios, cfg.val_indices, cfg.scenario_limit)
+    out = {}
+    for method, stem in candidates.items():
+        out[method] = {"model": stem}
+        for c in cfg.controllers:
+            eps = run_row(Row("nao", c, adapter, stem), tasks, cfg.jobs, progress, f"val {method} {Path(c).name}")
+            out[method][c] = _rate(eps)
+        out[method]["mean_rate"] = sum(out[method][c]["rate"] for c in cfg.controllers) / len(cfg.controllers)
+    return out
+
+
+def report_rows(cfg: MigrateConfig, adapter: str, best: str, candidates: dict) -> list[tuple[str, Row]]:
+    primary = cfg.controllers[0]
+    rows = [("pioneer_defined", Row("pioneer", "defined"))]
+    if _exists(primary) or primary != "defined":
+        rows.append(("pioneer_learned", Row("pioneer", primary)))
+    for c in cfg.controllers:
+        tag = "learned" if c == primary and c != "defined" else "defined"
+        rows.append((f"nao_{tag}_best", Row("nao", c, adapter, best)))
+        rows.append((f"nao_{tag}_modelled_mapper", Row("nao", c, adapter, "modelled")))
+        rows.append((f"nao_{tag}_baseline", Row("nao", c, "geometric", "modelled")))
+    for method, stem in candidates.items():
+        if stem != best:
+            rows.append((f"nao_{'learned' if primary != 'defined' else 'defined'}_{method}", Row("nao", primary, adapter, stem)))
+    return rows
+
+
+def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, quick: bool = False,
+        fresh: bool = False, progress: bool = True) -> dict:
+    t0 = time.monotonic()
+    stages = {}
+    docs_dir, models_dir, rec_dir = Path(docs_dir), Path(models_dir), Path(rec_dir)
+    for c in cfg.controllers:
+        if c != "defined" and not _exists(c):
+            raise FileNotFoundError(f"no controller {c!r}: expected {c}.pt and {c}.json "
+                                    "(make one with `robograft lfd`, or migrate `--controller defined`)")
+    ad = ensure_adapter(cfg, quick, rec_dir)
+    adapter = ad["adapter"]
+    stages["adapter_s"] = round(time.monotonic() - t0, 1)
+    ex = explore_both(cfg, adapter, rec_dir / "explore", fresh, progress)
+    stages["explore_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
+    P, N = explore_mod.load(ex["pioneer"]), explore_mod.load(ex["nao"])
+    sources = {r: ex[r]["path"] for r in ex}
+    trained = mapper_mod.train_all(P, N, cfg.mapper, models_dir, sources, progress)
+    stages["train_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
+    candidates = {m: trained[m]["sizes"][str(trained[m]["chosen"])]["model"] for m in mapper_mod.METHODS}
+    val = validate(cfg, adapter, candidates, progress)
+    best_method = max(val, key=lambda m: (val[m]["mean_rate"], m == "effect"))
+    best = str(models_dir / "mapper-best")
+    for suf in (".pt", ".json"):
+        shutil.copyfile(Path(candidates[best_method]).with_suffix(suf), Path(best).with_suffix(suf))
+    js = Path(best).with_suffix(".json")
+    meta = json.loads(js.read_text())
+    meta["selected_on"] = {"what": "closed-loop success on validation starts and seeds, mean over the controllers",
+                           "scenarios": cfg.val_scenarios, "episode_indices": list(cfg.val_indices),
+                           "controllers": list(cfg.controllers), "adapter": adapter,
+                           "rates": {m: round(v["mean_rate"], 4) for m, v in val.items()},
+                           "chosen": best_method, "copied_from": candidates[best_method],
+                           "size_within_method": "lowest error on the exploration's validation episodes",
+                           "never_used_for": f"reported rates ({cfg.report_scenarios})"}
+    js.write_text(json.dumps(meta, indent=1) + "\n")
+    stages["validate_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
+    tasks = plan(cfg.report_scenarios, cfg.report_indices, cfg.scenario_limit)
+    table = {}
+    for name, row in report_rows(cfg, adapter, best, candidates):
+        eps = run_row(row, tasks, cfg.jobs, progress, name)
+        table[name] = {"row": asdict(row), "label": row.label(), **_rate(eps)}
+        print(f"migrate: {name:<28} {table[name]['successes']:>4}/{table[name]['episodes']} "
+              f"({100 * table[name]['rate']:.0f} %)", file=sys.stderr)
+    stages["report_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
+    results = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "quick": quick, "adapter": ad,
+               "exploration": {r: {k: ex[r].get(k) for k in ("total", "transitions", "rounds", "wall_s", "per_position",
+                                                             "path", "reused")} for r in ex},
+               "used": {"pioneer": len(P), "nao": len(N)},
+               "mappers": trained, "candidates": candidates, "validation": val, "best": {"method": best_method,
+                                                                                        "model": best},
+               "table_5_4": table, "stages": stages, "wall_s": round(time.monotonic() - t0, 1),
+               "created": time.strftime("%Y-%m-%d %H:%M:%S")}
+    docs_dir.mkdir(parents=True, exist_ok=True)
+    rpath = docs_dir / "chapter5.json"
+    rpath.write_text(json.dumps(results, indent=1, default=float) + "\n")
+    from experiments.chapter5_report import write_report
+    results["report"] = str(write_report(results, docs_dir))
+    results["results_path"] = str(rpath)
+    return results
+
+
+def cmd_migrate(args) -> int:
+    from experiments.calibrate import QUICK_DIR
+    controllers = [args.controller] + [c for c in (args.also if args.also is not None else
+                                                   ([] if args.quick else ["defined"])) if c != args.controller]
+    if args.quick:
+        cfg = quick_config(controllers)
+        docs, models, rec = (args.out_dir or f"{QUICK_DIR}/docs", args.models_dir or f"{QUICK_DIR}/models",
+                             args.recordings or f"{QUICK_DIR}/migrate")
+    else:
+        cfg = MigrateConfig(controllers=tuple(controllers))
+        docs, models, rec = args.out_dir or "docs", args.models_dir or "models", args.recordings or "recordings/migrate"
+    cfg = replace(cfg, adapter=args.adapter, jobs=args.jobs)
+    r = run(cfg, Path(docs), Path(models), Path(rec), quick=args.quick, fresh=args.fresh, progress=not args.no_progress)
+    t = r["table_5_4"]
+    print(f"\nmapper-best: {r['best']['method']} (validation: "
+          + ", ".join(f"{m} {100 * v['mean_rate']:.0f} %" for m, v in r["validation"].items()) + ")")
+    for name, row in t.items():
+        lo, hi = row["ci95"]
+        print(f"  {row['label']:<70} {100 * row['rate']:5.1f} % [{100 * lo:.0f}, {100 * hi:.0f}]  n={row['episodes']}")
+    print(f"report: {r['report']}\nresults: {r['results_path']}\ntook {r['wall_s'] / 60:.1f} min "
+          f"({', '.join(f'{k[:-2]} {v:.0f} s' for k, v in r['stages'].items())})")
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("migrate", help="the whole migration onto the Nao: adapters, exploration, mappers, table 5.4")
+    p.add_argument("--controller", default="models/controller-best",
+                   help="the Pioneer controller to migrate: 'defined' or models/NAME")
+    p.add_argument("--also", action="append", help="another controller measured beside it (repeatable)",
+                   default=None)
+    p.add_argument("--adapter", default="models/adapter-best",
+                   help="the Nao's input adapter (made first by calibrate + adapt if it does not exist)")
+    p.add_argument("--quick", action="store_true", help="minutes: small exploration and budgets, under recordings/quick/")
+    p.add_argument("--fresh", action="store_true", help="explore again even if a matching exploration exists")
+    p.add_argument("--jobs", type=int, default=2, help="processes for the closed-loop episodes")
+    p.add_argument("--out-dir", default=None, help="where chapter5.md goes (default docs/, quick: recordings/quick/docs)")
+    p.add_argument("--models-dir", default=None, help="where mapper-* go (default models/, quick: recordings/quick/models)")
+    p.add_argument("--recordings", default=None,
+                   help="where the explorations (and a calibration, if one is made) go (default recordings/migrate, "
+                        "quick: recordings/quick/migrate)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=cmd_migrate)

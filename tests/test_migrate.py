@@ -1,0 +1,48 @@
+"""`robograft migrate --quick`: the whole chapter 5 pipeline from nothing but an existing
+controller and the shipped adapter — exploration of both robots over the bus, every mapper,
+the choice on validation starts, table 5.4 on report starts, the report and its figures."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import ROOT
+
+pytestmark = pytest.mark.bus  # the explorations run real stacks
+
+
+def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(tmp_path):
+    from robograft.cli import main
+    from services.action_mapper import NaoLearnedMapper
+    shipped = {p: p.stat().st_mtime for p in list((ROOT / "models").glob("*")) + list((ROOT / "docs").glob("*.md"))}
+    docs, models, rec = tmp_path / "docs", tmp_path / "models", tmp_path / "rec"
+    rc = main(["migrate", "--quick", "--controller", "defined", "--out-dir", str(docs), "--models-dir", str(models),
+               "--recordings", str(rec), "--no-progress"])
+    assert rc == 0
+    r = json.loads((docs / "chapter5.json").read_text())
+    # Both explorations went over the bus into MCAP files and gave transitions.
+    for robot in ("pioneer", "nao"):
+        assert r["used"][robot] > 100
+        assert all(Path(x["mcap"]).exists() for x in r["exploration"][robot]["rounds"])
+    # Every method made a model; mapper-best says what chose it, and that it is not the report set.
+    assert set(r["candidates"]) == {"model", "euclid", "product", "effect"}
+    meta = json.loads((models / "mapper-best.json").read_text())
+    sel = meta["selected_on"]
+    assert sel["scenarios"] == "combined_val" and sel["never_used_for"].endswith("(combined_report)")
+    assert sel["chosen"] == r["best"]["method"]
+    assert r["config"]["val_scenarios"] != r["config"]["report_scenarios"]
+    core = NaoLearnedMapper(models / "mapper-best")
+    cmd = core.step({"forward": 0.5, "turn": 0.0})
+    assert set(cmd) == {"kind", "forward", "strafe", "turn"} and all(-1 <= cmd[k] <= 1 for k in ("forward", "strafe", "turn"))
+    # Table 5.4 rows, each from the report set's episodes.
+    t = r["table_5_4"]
+    assert {"pioneer_defined", "nao_defined_best", "nao_defined_modelled_mapper", "nao_defined_baseline"} <= set(t)
+    assert all(row["episodes"] == 2 and 0 <= row["rate"] <= 1 for row in t.values())
+    md = (docs / "chapter5.md").read_text()
+    assert "Table 5.4" in md and "| model-based (5.3.1)" in md
+    for png in ("ch5-fig5.2-forward-model.png", "ch5-fig5.3-euclid.png", "ch5-fig5.4-product.png", "ch5-table5.4.png"):
+        assert (docs / "figures" / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # A quick run never writes over the shipped models and reports.
+    assert {p: p.stat().st_mtime for p in shipped} == shipped
