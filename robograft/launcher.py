@@ -2,13 +2,16 @@
 
 `Stack.start()` opens the router (listening where outside clients can connect), spawns
 every service of the stack file as `python -m <module>` (never fork: a zenoh session does
-not survive it), waits for each one's liveliness token, and follows rg/<robot>/events.
+not survive it), waits for each one's liveliness token, and follows rg/<robot>/events
+(episode events only from the run's own simulator instance, checked, into a bounded queue).
 `Stack.stop()` stops the simulator first, lets the rest drain (each service, the recorder
 among them, handles what it was sent), stops them, and the recorder last, then merges the
-per-service Rerun files into one.
+per-service Rerun files into one; a recording that stopped short makes it raise
+`RecordingIncomplete`.
 """
 from __future__ import annotations
 
+import math
 import os
 import queue
 import signal
@@ -17,6 +20,7 @@ import sys
 import threading
 import time
 import uuid
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,6 +38,55 @@ STACK_DIR = ROOT / "stacks"
 
 class StackError(RuntimeError):
     pass
+
+
+class RecordingIncomplete(StackError):
+    """The run's recording stopped short (disk full, a recorder killed): the run failed.
+    `paths` holds what `Stack.stop` would have returned."""
+
+    def __init__(self, msg: str, paths: dict):
+        super().__init__(msg)
+        self.paths = paths
+
+
+# Events that steer a run (its results, its end, the benchmarks' counts) are the simulator's:
+# they are believed only from the run's active simulator instance, with data of this shape.
+# Anything else on rg/<robot>/events (faults, swaps) only from a process of the stack.
+OUTCOMES = ("success", "crash", "lost", "timeout")
+_INT, _NAT, _STR, _SECONDS = "int", "int >= 0", "string", "seconds >= 0"
+SIMULATOR_EVENTS = {
+    "episode_start": {"scenario": _STR, "index": _NAT, "seed": _INT, "episode": _NAT},
+    "episode_end": {"scenario": _STR, "index": _NAT, "seed": _INT, "episode": _NAT, "outcome": OUTCOMES,
+                    "time_s": _SECONDS, "ticks": _NAT},
+    "run_end": {"episodes": _NAT},
+    "cmd_timeout": {"tick": _NAT},
+}
+EVENT_QUEUE = 4096  # accepted events not yet taken by run_episodes / next_event
+
+
+def event_data_problem(name: str, data) -> str | None:
+    """Why `data` is not what a simulator's `name` event carries; None if it is."""
+    spec = SIMULATOR_EVENTS.get(name)
+    if spec is None:
+        return None
+    if not isinstance(data, dict):
+        return f"data is {type(data).__name__}, not a map"
+    for f, want in spec.items():
+        if f not in data:
+            return f"data has no {f!r}"
+        v = data[f]
+        is_int = type(v) is int
+        ok = (v in want if isinstance(want, tuple) else
+              is_int if want == _INT else
+              is_int and v >= 0 if want == _NAT else
+              isinstance(v, str) and 0 < len(v) <= 256 if want == _STR else
+              type(v) in (int, float) and math.isfinite(v) and v >= 0)
+        if not ok:
+            expected = f"one of {', '.join(want)}" if isinstance(want, tuple) else want
+            return f"data {f!r} = {str(v)[:40]!r}, expected {expected}"
+    if name == "episode_end" and data.get("crash_with") is not None and not isinstance(data["crash_with"], str):
+        return "data 'crash_with' is not a string"
+    return None
 
 
 def load_stack(name_or_path: str) -> dict:
@@ -90,7 +143,10 @@ class Stack:
         self.run_id = f"{self.robot}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
         self.run_dir = Path(self.run_dir or (Path("recordings") / self.run_id))
         self.procs: dict[str, Proc] = {}
-        self.events: queue.Queue = queue.Queue()
+        self.events: queue.Queue = queue.Queue(maxsize=EVENT_QUEUE)
+        self.rejected_events: Counter = Counter()  # reason -> events not believed
+        self.event_errors: deque = deque(maxlen=20)  # the last few, in words
+        self._last_episode_end = -1
         self.session = None
         self.active: dict[str, str] = {}  # service -> active instance (hot swap)
         self._swap_lock = threading.Lock()
@@ -180,9 +236,56 @@ class Stack:
     # ---- events and control ----------------------------------------------------------
     def _on_event(self, s) -> None:
         try:
-            self.events.put(decode(str(s.key_expr), s.payload.to_bytes()))
+            ev = decode(str(s.key_expr), s.payload.to_bytes())
         except Exception as e:  # noqa: BLE001 - a bad event must not kill the launcher
-            self.events.put({"event": "fault", "text": f"undecodable event: {e}", "data": {}})
+            self._reject_event("undecodable", f"undecodable event: {e}")
+            return
+        try:
+            why = self._event_problem(ev)
+        except Exception as e:  # noqa: BLE001 - nor a well-formed one we cannot judge
+            why = ("unjudgeable", f"{type(e).__name__}: {e}")
+        if why is not None:
+            self._reject_event(*why)
+            return
+        if ev["event"] == "episode_end":
+            self._last_episode_end = ev["data"]["episode"]
+        try:
+            self.events.put_nowait(ev)
+        except queue.Full:
+            self._reject_event("queue full", f"{ev['event']} from {ev['source']} dropped: {EVENT_QUEUE} events "
+                                             "wait unread")
+
+    def simulator_source(self) -> str | None:
+        """`source` of the run's active simulator instance: the only one whose episode events count."""
+        inst = self.active.get("simulator")
+        return None if inst is None else f"simulator/{inst}"
+
+    def _event_problem(self, ev: dict) -> tuple[str, str] | None:
+        """(reason, text) if `ev` is not to be believed, None if it is."""
+        name, src = ev.get("event"), ev.get("source")
+        if name in SIMULATOR_EVENTS:
+            if src != self.simulator_source():
+                return "not from the simulator", (f"{name} from {src!r} ignored: episode events count only from "
+                                                  f"the run's simulator {self.simulator_source()!r}")
+            why = event_data_problem(name, ev.get("data"))
+            if why is not None:
+                return "bad data", f"{name} from {src} ignored: {why}"
+            if name == "episode_end" and ev["data"]["episode"] <= self._last_episode_end:
+                return "replayed", (f"episode_end of episode {ev['data']['episode']} from {src} ignored: episode "
+                                    f"{self._last_episode_end} has already ended")
+            return None
+        ours = {"launcher/launcher"} | {f"{p.name}/{p.instance}" for p in list(self.procs.values())}
+        if src not in ours:
+            return "stranger", f"{name} from {src!r} ignored: not a process of this stack"
+        return None
+
+    def _reject_event(self, reason: str, text: str) -> None:
+        self.rejected_events[reason] += 1
+        self.event_errors.append(text)
+        n = self.rejected_events[reason]
+        # The first few of each kind, then one in a thousand: a flood must not flood the terminal.
+        if not self.quiet and (n <= 3 or n % 1000 == 0):
+            print(f"[launcher] rejected event ({n} {reason} so far): {text}", file=sys.stderr)
 
     def _on_active(self, q) -> None:
         with q:
@@ -380,7 +483,10 @@ class Stack:
             time.sleep(poll)
 
     def stop(self) -> dict:
-        """Stop everything; returns {'mcap': path or None, 'rrd': path or None}.
+        """Stop everything; returns {'mcap': path or None, 'rrd': path or None, 'recording_faults': []}.
+
+        Raises :class:`RecordingIncomplete` (a StackError), once everything is stopped, if a
+        recording stopped short: a run whose recording is incomplete has failed.
 
         The simulator (the only service that acts on its own) stops first; then the stack
         drains, so the decision on the last frame is made and recorded before the rest stop.
@@ -403,12 +509,14 @@ class Stack:
                 for k, n in st.get("published", {}).items():
                     published[k] = published.get(k, 0) + n
         self._terminate(others)
+        incomplete = []
         if recorders:
             # The recorder goes last, once it holds what the others published before they
             # stopped. (Stopping it right after them, relying on the drain alone, once left
             # an MCAP file without its footer on a fresh-clone CI run: the recorder did not
             # exit within 10 s of its SIGTERM and was killed.)
             t_end = time.monotonic() + 10.0
+            rec = []
             while time.monotonic() < t_end:
                 rec = [s for s in self.status() if s.get("service") == "recorder"]
                 got = rec[0].get("received", {}) if rec else {}
@@ -418,6 +526,8 @@ class Stack:
             self._terminate(recorders)
             mc = self.run_dir / f"{self.robot}.mcap"
             out["mcap"] = str(mc) if mc.exists() else None
+            incomplete = self._recording_faults(recorders, rec)
+        out["recording_faults"] = incomplete
         try:
             self.session.close()
         except Exception:  # noqa: BLE001
@@ -425,7 +535,27 @@ class Stack:
         self.session = None
         if self.rerun == "save":
             out["rrd"] = merge_rrd(self.run_dir / "rrd", self.run_dir / f"{self.robot}.rrd")
+        if incomplete:
+            raise RecordingIncomplete("; ".join(incomplete) + f". The run failed (logs: {self.run_dir}/logs)", out)
         return out
+
+    @staticmethod
+    def _recording_faults(recorders: list[Proc], sts: list[dict]) -> list[str]:
+        """What went wrong with each recording, from the recorder's last status and how it exited."""
+        by = {st.get("instance"): st for st in sts}
+        faults = []
+        for p in recorders:
+            st = by.get(p.instance, {})
+            rec = st.get("config", {}).get("recording") or {}
+            path = rec.get("path") or st.get("config", {}).get("out") or "the recording"
+            rc = p.popen.returncode
+            if rec.get("fault"):
+                faults.append(f"recording {path} is incomplete: {rec['fault']}")
+            elif rc != 0:
+                faults.append(f"recording {path} is incomplete: the recorder {p.instance} exited with code {rc} "
+                              "before it finished the file (it has no summary; read_messages reads it up to its "
+                              "last whole record)")
+        return faults
 
 
 def rerun_binary() -> str:

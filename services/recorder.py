@@ -1,67 +1,261 @@
 """Recorder: every `rg/**` sample into one MCAP file, one channel per key.
 
-Message encoding `msgpack` (the bytes as they were on the wire), log time = receive time,
-publish time = the sample's sim stamp, sequence = the header's seq. Messages are written
-unchunked and flushed to the OS as they come, and the file is finalised (summary, footer)
-on shutdown: a recorder killed outright leaves a file that `read_messages` still reads up
-to its last complete message.
+Message encoding `msgpack` (the bytes as they were on the wire, valid or not), log time =
+receive time (the recorder's own clock), publish time = the sample's sim stamp when it is a
+usable one (else 0, counted), sequence = the header's seq. Messages are written unchunked and
+the file is finalised (summary, footer) on shutdown.
+
+Durability. The file only ever grows by whole records: each record is built in memory,
+checked, and then written with its own `write` calls; if one fails (disk full, ENOSPC; file
+too large, EFBIG) the file is cut back to the end of the last whole record and closed with a
+data-end record and a footer if there is room, so it stays readable, and the recorder stops
+writing, reports the fault (`fatal` in @status, a `fault` event on rg/<robot>/events) and
+exits non-zero when stopped. A recorder killed outright leaves a file that `read_messages`
+still reads up to its last complete message. fsync policy: the file is fsynced every
+`--fsync` seconds (default 1 s; 0 = after every record) and when it is closed, so a power
+loss can lose at most the last `--fsync` seconds of records (the file is readable up to the
+last record that reached the disk); a crash of the process alone loses nothing written.
 """
 from __future__ import annotations
 
 import argparse
+import errno
 import logging
+import math
+import os
+import threading
 import time
+from collections import Counter
 from pathlib import Path
 
 import msgpack
-from mcap.writer import CompressionType, Writer
+from mcap.data_stream import RecordBuilder
+from mcap.records import DataEnd, Footer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from bus_schema import DecodeError, data_pattern, decode
 
 log = logging.getLogger("robograft")
 
+U64 = (1 << 64) - 1
+MAX_STAMP_S = 1e9  # a publish time beyond ~31 years of sim time is not a sim stamp (u64 ns end at 1.8e10 s)
+MAX_RECORD_BYTES = 64 << 20  # a camera frame is ~230 KB
+MAX_CHANNELS = 4096  # distinct keys; a stack uses about ten per robot
+
+
+class _Pending:
+    """What the mcap Writer writes into: bytes wait here until the recorder writes them out
+    as whole records. `tell` is the file offset they will land at (for the summary)."""
+
+    def __init__(self):
+        self.buf = bytearray()
+        self.committed = 0
+
+    def write(self, b) -> int:
+        self.buf += b
+        return len(b)
+
+    def tell(self) -> int:
+        return self.committed + len(self.buf)
+
+    def flush(self) -> None:
+        pass
+
+
+def _stamp_ns(stamp) -> int | None:
+    """The publish time of a sim stamp in seconds, None if it cannot be one."""
+    if type(stamp) not in (int, float) or not math.isfinite(stamp) or not 0 <= stamp <= MAX_STAMP_S:
+        return None
+    return round(stamp * 1e9)
+
 
 class McapRecorder:
-    """Pure core: (key, payload) -> MCAP; no bus."""
+    """Pure core: (key, payload) -> MCAP; no bus.
 
-    def __init__(self, path: str | Path, metadata: dict | None = None):
+    `write` records a sample whole or not at all and says which; after a write error the
+    recorder is `fault`ed: it writes nothing more, and the file ends at its last whole record.
+    """
+
+    def __init__(self, path: str | Path, metadata: dict | None = None, fsync_s: float = 1.0):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "wb")
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._out = _Pending()
         # Unchunked: a chunk lives in memory until it is full, and a kill would lose it.
-        self._w = Writer(self._f, compression=CompressionType.NONE, use_chunking=False)
-        self._w.start(profile="robograft", library="robograft")
-        if metadata:
-            self._w.add_metadata("robograft", {k: str(v) for k, v in metadata.items()})
+        self._w = Writer(self._out, compression=CompressionType.NONE, use_chunking=False)
         self._channels: dict[str, int] = {}
         self.count = 0
         self.closed = False
+        self.fault: str | None = None
+        self.refused = Counter()  # reason -> samples not recorded
+        self.last_refusal: str | None = None
+        # Live counters for @status (the service puts this dict in its config).
+        self.stats = {"path": str(self.path), "records": 0, "bytes": 0, "stamp_unusable": 0,
+                      "refused": self.refused, "fault": None, "complete": False, "fsync_s": fsync_s}
+        self.fsync_s = fsync_s
+        self._last_sync = time.monotonic()
+        self._sync_error: OSError | None = None
+        self._stop_sync = threading.Event()
+        self._w.start(profile="robograft", library="robograft")
+        if metadata:
+            self._w.add_metadata("robograft", {k: str(v) for k, v in metadata.items()})
+        if self._commit() and fsync_s > 0:
+            # fsync off the write path, on a duplicate descriptor: samples keep coming while
+            # the disk catches up, and closing the file never races the timer.
+            threading.Thread(target=self._sync_loop, args=(os.dup(self._fd),), daemon=True,
+                             name="recorder-fsync").start()
 
-    def write(self, key: str, payload: bytes, log_time_ns: int | None = None) -> None:
+    # ---- writing -----------------------------------------------------------------------
+    def write(self, key: str, payload: bytes, log_time_ns: int | None = None, head: dict | None = None) -> bool:
+        """Record one sample; False if it was not (refused, or the recorder is faulted).
+
+        `head`: the sample already decoded, if it was valid; else the header is read from
+        the bytes as well as they allow.
+        """
+        if self.closed or self.fault:
+            return False
+        if self._sync_error is not None:
+            self._fail(self._sync_error, "fsync", cut=False)
+            return False
+        if len(payload) > MAX_RECORD_BYTES:
+            return self._refuse(f"larger than {MAX_RECORD_BYTES} bytes")
         ch = self._channels.get(key)
-        if ch is None:
-            ch = self._w.register_channel(topic=key, message_encoding="msgpack", schema_id=0)
-            self._channels[key] = ch
-        seq, stamp = 0, 0.0
-        try:
-            head = msgpack.unpackb(payload, raw=False)
-            seq, stamp = int(head.get("seq", 0)), float(head.get("stamp", 0.0))
-        except Exception:  # noqa: BLE001 - a malformed sample is still recorded, as it was sent
-            pass
+        if ch is None and len(self._channels) >= MAX_CHANNELS:
+            return self._refuse(f"a key beyond the first {MAX_CHANNELS}")
+        if head is None:
+            try:
+                head = msgpack.unpackb(payload, raw=False)
+            except Exception:  # noqa: BLE001 - undecodable: recorded all the same, as it was sent
+                head = None
+        if not isinstance(head, dict):
+            head = {}
+        seq = head.get("seq", 0)
+        seq = seq & 0xFFFFFFFF if type(seq) is int else 0
+        publish = _stamp_ns(head.get("stamp", 0.0))
+        if publish is None:
+            self.stats["stamp_unusable"] += 1
+            publish = 0
         now = log_time_ns if log_time_ns is not None else time.time_ns()
-        self._w.add_message(ch, log_time=now, data=payload, publish_time=int(stamp * 1e9), sequence=seq & 0xFFFFFFFF)
-        self._f.flush()
+        if type(now) is not int or not 0 <= now <= U64:
+            now = time.time_ns()
+        try:
+            if ch is None:
+                ch = self._w.register_channel(topic=key, message_encoding="msgpack", schema_id=0)
+                self._channels[key] = ch
+            self._w.add_message(ch, log_time=now, data=bytes(payload), publish_time=publish, sequence=seq)
+        except Exception as e:  # noqa: BLE001 - every field is checked above: this is a bug of ours
+            # The writer may hold half a record now: none of it reaches the file, and the
+            # writer is not used again.
+            self._out.buf.clear()
+            self._fail(e, "encoding a record")
+            return False
+        if not self._commit():
+            return False
         self.count += 1
+        self.stats["records"] = self.count
+        if self.fsync_s == 0:
+            self._sync_now()
+        return True
+
+    def _refuse(self, reason: str) -> bool:
+        self.refused[reason] += 1
+        self.last_refusal = reason
+        return False
+
+    def _commit(self) -> bool:
+        """Write what the Writer produced since the last commit: whole records, or nothing."""
+        data, self._out.buf = self._out.buf, bytearray()
+        try:
+            self._write_all(data)
+        except OSError as e:
+            self._fail(e, "writing")
+            return False
+        self._out.committed += len(data)
+        self.stats["bytes"] = self._out.committed
+        return True
+
+    def _write_all(self, data) -> None:
+        view = memoryview(data)
+        while view:
+            n = os.write(self._fd, view)
+            if n <= 0:
+                raise OSError(errno.EIO, "write returned nothing")
+            view = view[n:]
+
+    def _fail(self, e: BaseException, doing: str, cut: bool = True) -> None:
+        """Stop recording: cut the file back to its last whole record and end it there."""
+        if self.fault:
+            return
+        what = f"{type(e).__name__}: {e}" if not isinstance(e, OSError) else (
+            f"{errno.errorcode.get(e.errno, e.errno)} ({e.strerror})")
+        self.fault = f"{doing} failed after {self.count} records: {what}; the file ends at its last whole record"
+        self.stats["fault"] = self.fault
+        good = self._out.committed
+        if not cut:  # an fsync that failed: what was written stays as it is
+            return
+        try:
+            os.ftruncate(self._fd, good)
+            os.lseek(self._fd, good, os.SEEK_SET)
+        except OSError:
+            pass
+        if good == 0:
+            return
+        # A data-end record and a footer without summary (~50 bytes): a complete file that any
+        # MCAP reader opens. No room for them: the file stays cut at the last whole record,
+        # which `read_messages` reads as well.
+        rb = RecordBuilder()
+        DataEnd(data_section_crc=0).write(rb)
+        Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(rb)
+        try:
+            self._write_all(rb.end() + MCAP0_MAGIC)
+        except OSError:
+            try:
+                os.ftruncate(self._fd, good)
+            except OSError:
+                pass
+
+    # ---- durability --------------------------------------------------------------------
+    def _sync_now(self) -> None:
+        try:
+            os.fsync(self._fd)
+        except OSError as e:
+            self._fail(e, "fsync", cut=False)
+
+    def _sync_loop(self, fd: int) -> None:
+        try:
+            while not self._stop_sync.wait(self.fsync_s):
+                try:
+                    os.fsync(fd)
+                except OSError as e:
+                    self._sync_error = e  # the writer sees it on its next record
+                    return
+        finally:
+            os.close(fd)
 
     def close(self) -> None:
-        if not self.closed:
-            self._w.finish()
-            self._f.close()
+        """Finish the file (summary, footer) and fsync it; a fault on the way is kept in `fault`."""
+        if self.closed:
+            return
+        self._stop_sync.set()
+        try:
+            if not self.fault:
+                try:
+                    self._w.finish()
+                except Exception as e:  # noqa: BLE001 - a bug of ours must not leave the file open
+                    self._out.buf.clear()
+                    self._fail(e, "finishing")
+                if self._commit():
+                    self._sync_now()
+                self.stats["complete"] = self.fault is None
+        finally:
+            os.close(self._fd)
             self.closed = True
 
 
 def read_messages(path: str | Path):
-    """(key, decoded dict, log_time_ns) for every message of a robograft MCAP file.
+    """(key, decoded dict, log_time_ns) for every message of a robograft MCAP file that is a
+    msgpack map (a recording keeps what was sent, garbage too: that is skipped, and counted
+    in a warning).
 
     A file whose recorder was killed before it could finalise it has no summary: it is
     then streamed record by record, and every message written before the cut is returned.
@@ -70,6 +264,19 @@ def read_messages(path: str | Path):
     from mcap.reader import make_reader
     from mcap.records import Channel, Message
     from mcap.stream_reader import StreamReader
+    skipped = 0
+
+    def unpack(data: bytes):
+        nonlocal skipped
+        try:
+            d = msgpack.unpackb(data, raw=False)
+        except Exception:  # noqa: BLE001 - msgpack raises several unrelated types for garbage
+            d = None
+        if not isinstance(d, dict):
+            skipped += 1
+            return None
+        return d
+
     with open(path, "rb") as f:
         try:
             reader = make_reader(f)
@@ -78,18 +285,24 @@ def read_messages(path: str | Path):
             summary = None
         if summary is not None:
             for _schema, channel, message in reader.iter_messages():
-                yield channel.topic, msgpack.unpackb(message.data, raw=False), message.log_time
-            return
-        f.seek(0)
-        channels = {}
-        try:
-            for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
-                if isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
-                elif isinstance(rec, Message):
-                    yield channels[rec.channel_id], msgpack.unpackb(rec.data, raw=False), rec.log_time
-        except (McapError, EOFError):
-            log.warning("%s was cut short (no summary): read up to the last complete record", path)
+                d = unpack(message.data)
+                if d is not None:
+                    yield channel.topic, d, message.log_time
+        else:
+            f.seek(0)
+            channels = {}
+            try:
+                for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
+                    if isinstance(rec, Channel):
+                        channels[rec.id] = rec.topic
+                    elif isinstance(rec, Message) and rec.channel_id in channels:
+                        d = unpack(rec.data)
+                        if d is not None:
+                            yield channels[rec.channel_id], d, rec.log_time
+            except (McapError, EOFError):
+                log.warning("%s was cut short (no summary): read up to the last complete record", path)
+    if skipped:
+        log.warning("%s: %d message(s) that are not msgpack maps skipped", path, skipped)
 
 
 def main(argv=None) -> int:
@@ -99,30 +312,78 @@ def main(argv=None) -> int:
     runtime.add_common_args(p)
     p.add_argument("--out", default=None, help="MCAP file (default recordings/<robot>-<time>.mcap)")
     p.add_argument("--keys", default=None, help="key expression to record (default rg/<robot>/**)")
+    p.add_argument("--fsync", type=float, default=1.0, metavar="S",
+                   help="fsync the file every S seconds (0: after every record); a power loss loses at most S s")
     args = p.parse_args(argv)
     out = args.out or f"recordings/{args.robot}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
     pattern = args.keys or data_pattern(args.robot)
-    rec = McapRecorder(out, metadata={"robot": args.robot, "keys": pattern})
+    rec = McapRecorder(out, metadata={"robot": args.robot, "keys": pattern}, fsync_s=args.fsync)
     svc = runtime.Service("recorder", args, {"out": out, "keys": pattern})
+    svc.config["recording"] = rec.stats
+    events = svc.publisher("events")
+    last = {"stamp": 0.0, "tick": -1, "episode": -1}  # of the last valid sample: where a fault goes on the timeline
+    noted = Counter()
+
+    def note(reason: str, k: str, s) -> None:
+        # The first few of each kind in full, then one in a thousand: a flood must not fill the log.
+        noted[reason] += 1
+        if noted[reason] <= 5 or noted[reason] % 1000 == 0:
+            svc._reject(k, s, f"{reason} (not recorded; {noted[reason]} so far)")
+        else:
+            svc.rejected[k] += 1
+
+    def report_fault() -> None:
+        svc.fatal = f"recording {rec.path} stopped: {rec.fault}"
+        svc.errors.append(svc.fatal)
+        log.error(svc.fatal)
+        svc.rerun.text(f"{svc.robot}/events", svc.fatal, "ERROR")
+        try:
+            events.put({"event": "fault", "text": svc.fatal,
+                        "data": {"service": "recorder", "path": str(rec.path), "records": rec.count, "error": rec.fault}},
+                       last["stamp"], last["tick"], last["episode"])
+        except Exception:  # noqa: BLE001 - the status still says it
+            log.exception("could not publish the recorder's fault event")
 
     def on_sample(s):
         k = str(s.key_expr)
-        payload = s.payload.to_bytes()
         with svc.lock:
             svc.received[k] += 1
-            if not rec.closed:
-                rec.write(k, payload)
             try:
-                svc.note_seen(k, decode(k, payload))
-            except DecodeError as e:
-                # Recorded all the same (a recording shows what was sent), but counted.
-                svc._reject(k, s, str(e))
-            svc.handled[k] += 1
+                payload = s.payload.to_bytes()
+                d = None
+                try:
+                    d = decode(k, payload)
+                except DecodeError as e:
+                    # Recorded all the same (a recording shows what was sent), but counted.
+                    svc._reject(k, s, str(e))
+                faulted = rec.fault
+                if not rec.write(k, payload, head=d) and not faulted and not rec.closed:
+                    if rec.fault:
+                        report_fault()
+                    else:
+                        note(rec.last_refusal, k, s)
+                if d is not None:
+                    last.update(stamp=d["stamp"], tick=d["tick"], episode=d["episode"])
+                    svc.note_seen(k, d)
+            except Exception as e:  # noqa: BLE001 - the recorder never dies of one sample
+                log.exception("recording a sample on %s failed", k)
+                svc._reject(k, s, f"recorder error {type(e).__name__}: {e}")
+            finally:
+                svc.handled[k] += 1
+
+    def close():
+        had = rec.fault
+        rec.close()
+        if rec.fault and not had:
+            report_fault()
 
     # Raw subscription: the recorder keeps what was sent, valid or not, for later inspection.
     svc._subs.append(svc.session.declare_subscriber(pattern, on_sample))
-    svc.on_stop.append(rec.close)
-    return svc.run()
+    svc.on_stop.append(close)
+    if rec.fault:
+        report_fault()
+    rc = svc.run()
+    return rc or (3 if rec.fault else 0)
 
 
 if __name__ == "__main__":
