@@ -1137,7 +1137,7 @@ def bench_inprocess(ctx: Ctx) -> dict:
 
 # ---- hooks ------------------------------------------------------------------------------------------
 HOOKS = (("bench_nao", "bench_nao", "Nao stack"), ("bench_policy", "bench_policy", "learned-policy inference"),
-         ("bench_swap", "bench_swap", "hot swap"))
+         ("bench_swap", "bench_swap", "hot swap"), ("bench_mapper", "bench_mapper", "learned action mapper inference"))
 
 
 def bench_hooks(ctx: Ctx) -> None:

@@ -71,13 +71,36 @@ def _nao_adapter(choice: str | None) -> str:
     return "geometric"
 
 
+def _nao_mapper(choice: str | None) -> str:
+    """The Nao's action mapper: the one asked for, else the learned models/mapper-best, else
+    the modelled baseline, saying which."""
+    if choice:
+        return choice
+    best = Path("models/mapper-best")
+    if best.with_suffix(".json").exists() and best.with_suffix(".pt").exists():
+        print(f"nao: action mapper {best} (learned; `--mapper modelled` for the hand-written baseline)", file=sys.stderr)
+        return str(best)
+    print("nao: no learned action mapper (models/mapper-best): using the modelled one (forward -> forward, turn ->\n"
+          "     turn). Make a learned one from exploration with  robograft migrate  (thesis chapter 5)", file=sys.stderr)
+    return "modelled"
+
+
+def _no_mapper(cmd: str, robot: str) -> int:
+    print(f"robograft {cmd}: --mapper picks the Nao's action mapper; the {robot}'s is its fixed original "
+          "conversion and takes none", file=sys.stderr)
+    return 2
+
+
 def cmd_up(args) -> int:
     def show(d, bar):
         extra = f" ({d['crash_with']})" if d.get("crash_with") else ""
         bar.write(f"{d['scenario']:<14} #{d['index']}  {d['outcome']}{extra}  {d['time_s']:.1f} s")
     args.stack = args.stack_name
     if Path(args.stack).stem == "nao":
-        args.extra_args = {"adapter": ["--model", _nao_adapter(getattr(args, "adapter", None))]}
+        args.extra_args = {"adapter": ["--model", _nao_adapter(getattr(args, "adapter", None))],
+                           "action_mapper": ["--model", _nao_mapper(getattr(args, "mapper", None))]}
+    elif getattr(args, "mapper", None):
+        return _no_mapper("up", Path(args.stack).stem)
     results, paths = run_stack(args, show)
     if results:
         print(format_table(summarise(results)))
@@ -89,17 +112,23 @@ def cmd_up(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    adapter = None
+    adapter = mapper = None
     if Path(args.robot).stem == "nao":
-        adapter = _nao_adapter(args.adapter)
-        args.extra_args = {"adapter": ["--model", adapter]}
+        adapter, mapper = _nao_adapter(args.adapter), _nao_mapper(args.mapper)
+        args.extra_args = {"adapter": ["--model", adapter], "action_mapper": ["--model", mapper]}
     elif args.adapter:
         print(f"robograft eval: --adapter maps a Nao's observation; robot {args.robot!r} takes none", file=sys.stderr)
         return 2
+    elif args.mapper:
+        return _no_mapper("eval", args.robot)
     if args.in_process:
         from robograft.pipeline import Pipeline
         from sim import scenario
-        pipe = Pipeline(args.robot, args.controller, args.behaviour, adapter=adapter)
+        try:
+            pipe = Pipeline(args.robot, args.controller, args.behaviour, adapter=adapter, mapper=mapper or "modelled")
+        except OSError as e:  # a model file that is not there: one line naming it, not a traceback
+            print(f"robograft: error: {e}", file=sys.stderr)
+            return 2
         plan = [(s, i) for s in scenario.load(args.scenarios) for i in range(args.episodes)]
         results = []
         for s, i in tqdm(plan, desc="in-process", unit="ep", file=sys.stderr, leave=False):
@@ -109,11 +138,12 @@ def cmd_eval(args) -> int:
         results, _ = run_stack(args)
     summary = summarise(results)
     where = "in-process" if args.in_process else f"over the bus ({args.mode})"
-    via = f" via adapter {adapter}" if adapter else ""
+    via = f" via adapter {adapter}, mapper {mapper}" if adapter else ""
     print(format_table(summary, f"{args.robot}{via} / {args.controller} {args.behaviour} / {args.scenarios} / {where}"))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"robot": args.robot, "adapter": adapter, "controller": args.controller,
+        Path(args.json).write_text(json.dumps({"robot": args.robot, "adapter": adapter, "mapper": mapper,
+                                               "controller": args.controller,
                                                "behaviour": args.behaviour, "scenarios": args.scenarios,
                                                "episodes_per_scenario": args.episodes, "where": where,
                                                "summary": summary, "episodes": results}, indent=1))
@@ -221,12 +251,16 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--run-dir", default=None, help="where recordings and logs go (default recordings/<run>)")
     up.add_argument("--adapter", default=None,
                     help="nao: input adapter, 'geometric' or models/NAME (default models/adapter-best if it exists)")
+    up.add_argument("--mapper", default=None,
+                    help="nao: action mapper, 'modelled' or models/NAME (default models/mapper-best if it exists)")
     up.set_defaults(fn=cmd_up)
     ev = sub.add_parser("eval", help="seeded episodes -> success rate table")
     ev.add_argument("--robot", default="pioneer")
     ev.add_argument("--controller", default="defined", help="'defined' or models/NAME")
     ev.add_argument("--adapter", default=None,
                     help="nao: input adapter, 'geometric', 'identity' or models/NAME (default models/adapter-best if it exists)")
+    ev.add_argument("--mapper", default=None,
+                    help="nao: action mapper, 'modelled' or models/NAME (default models/mapper-best if it exists)")
     add_run_args(ev)
     ev.add_argument("--in-process", action="store_true", help="run the cores without a bus (same trajectories)")
     ev.add_argument("--json", default=None, help="write the numbers to this file")

@@ -155,7 +155,10 @@ class Stack:
 
     # ---- start ------------------------------------------------------------------------
     def _fill(self, a: str) -> str:
-        vals = {"robot": self.robot, "run_dir": str(self.run_dir), **{k: str(v) for k, v in self.params.items()}}
+        # A stack file's `defaults` fill the placeholders its callers need not all give
+        # (e.g. the Nao's {mapper}); parameters given override them.
+        given = {**(self.spec.get("defaults") or {}), **self.params}
+        vals = {"robot": self.robot, "run_dir": str(self.run_dir), **{k: str(v) for k, v in given.items()}}
         try:
             return a.format(**vals)
         except KeyError as e:

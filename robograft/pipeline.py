@@ -12,6 +12,9 @@ simulator with `--await head_cmd` does. The adapter (services/adapter.py, thesis
 stacks/nao.yaml does on the bus: detector -> gaze, and detector -> adapter -> controller ->
 mapper. `adapter` is its spec ('geometric', the default on the Nao, 'identity', or
 models/NAME); None leaves it out (the controller then reads the Nao's own observation).
+`mapper` is the action mapper: 'modelled' (the default: the Pioneer's fixed conversion, the
+Nao's hand-written baseline) or, on the Nao, a learned models/mapper-NAME, as the
+action_mapper service's `--model`.
 `command_source` replaces adapter, controller and mapper with any callable (observation,
 episode) -> API command.
 """
@@ -52,13 +55,13 @@ class Pipeline:
     def __init__(self, robot: str = "pioneer", controller: str = "defined", behaviour: str = "combined",
                  gaze: GazeConfig | None = None,
                  command_source: Callable[[dict, Episode], dict] | None = None,
-                 adapter: str | None = "default"):
+                 adapter: str | None = "default", mapper: str = "modelled"):
         self.robot_kind = robot
         bot, cam = make_robot(robot)
         self.episode = Episode(bot, cam)
         self.detector = Detector(robot)
         self.controller = make_controller(controller, behaviour)
-        self.mapper = make_mapper(robot)
+        self.mapper = make_mapper(robot, mapper)
         self.has_head = hasattr(bot, "joints")
         if gaze is not None and not self.has_head:
             raise ValueError(f"a gaze needs a head; a {robot} has none")

@@ -3,11 +3,29 @@
 On the Pioneer this is the fixed 'original conversion' (v = 0.3 m/s x forward,
 w = 0.6 rad/s x turn); on the Nao it is learned from exploration (thesis chapter 5) or,
 as the modelled baseline, the hand-written forward -> forward, turn -> turn.
+
+A learned mapper (`models/mapper-NAME`, saved by `learning.policy.save_policy`) is a
+feedforward net (ffnn, mffnn, or a composite of them) whose inputs are exactly
+["decision.forward", "decision.turn"] and whose outputs are exactly the Nao API
+["forward", "strafe", "turn"]. Anything else is refused at load, with a message naming
+the fields, before the service announces itself: a swap to it fails and the old mapper
+stays active. Its outputs are clipped to the API's [-1, 1]; a non-finite output makes the
+robot stop (0, 0, 0) rather than act on it.
 """
 from __future__ import annotations
 
 import argparse
+import math
+import sys
 from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+# The wiring of a learned Nao mapper: the decision sample's fields in, the Nao API out.
+MAPPER_INPUTS = ["decision.forward", "decision.turn"]
+NAO_API = ["forward", "strafe", "turn"]
+FEEDFORWARD = ("ffnn", "mffnn")
 
 
 @dataclass(frozen=True)
@@ -46,13 +64,60 @@ class NaoModelledMapper:
         return {"kind": "nao", "forward": clip(decision["forward"]), "strafe": 0.0, "turn": clip(decision["turn"])}
 
 
+class NaoLearnedMapper:
+    """A net learned from exploration: decision (forward, turn) -> Nao API (forward, strafe,
+    turn), each clipped to [-1, 1]; a non-finite output is a stop, counted in `stops`."""
+    kind = "nao"
+
+    def __init__(self, stem: str | Path):
+        from learning.policy import load_policy
+        from services.learned import resolve_model
+        self.stem = resolve_model(stem, "action mapper model", "`robograft migrate`, thesis chapter 5")
+        self.policy = load_policy(self.stem, expect_inputs=MAPPER_INPUTS, expect_outputs=NAO_API)
+        families = [p.family for p in getattr(self.policy, "parts", [self.policy])]
+        if any(f not in FEEDFORWARD for f in families):
+            # One decision -> one command: a recurrent net's state would make a mapper
+            # swapped in mid-episode answer differently from the one it replaces.
+            raise ValueError(f"action mapper model {self.stem} is a {self.policy.family} net "
+                             f"(parts: {families}); a mapper is feedforward: {', '.join(FEEDFORWARD)} "
+                             "or a composite of them")
+        info = self.policy.meta.get("mapper")
+        self.info = dict(info) if isinstance(info, dict) else {}
+        self.method = self.info.get("method")
+        self._x = np.zeros(len(MAPPER_INPUTS))
+        self.stops = 0
+
+    def reset(self) -> None:
+        self.policy.reset()
+
+    def step(self, decision: dict) -> dict:
+        x = self._x
+        x[0], x[1] = decision["forward"], decision["turn"]
+        f, s, t = (float(v) for v in self.policy.step(x))
+        if not (math.isfinite(f) and math.isfinite(s) and math.isfinite(t)):
+            self.stops += 1
+            return {"kind": "nao", "forward": 0.0, "strafe": 0.0, "turn": 0.0}
+        return {"kind": "nao", "forward": _clip(f), "strafe": _clip(s), "turn": _clip(t)}
+
+
+def _clip(v: float) -> float:
+    return -1.0 if v < -1.0 else 1.0 if v > 1.0 else v
+
+
 MAPPERS = {"pioneer": PioneerMapper, "nao": NaoModelledMapper}
 
 
-def make_mapper(kind: str):
+def make_mapper(kind: str, model: str | Path | None = None):
+    """The action mapper of robot `kind`: None or 'modelled' for today's (the Pioneer's fixed
+    conversion, the Nao's modelled baseline), else the Nao's learned models/mapper-NAME."""
     if kind not in MAPPERS:
         raise ValueError(f"no action mapper for robot kind {kind!r}; known: {', '.join(MAPPERS)}")
-    return MAPPERS[kind]()
+    if model is None or str(model) == "modelled":
+        return MAPPERS[kind]()
+    if kind != "nao":
+        raise ValueError(f"the {kind}'s action mapper is its fixed original conversion: it takes no model "
+                         f"(got {str(model)!r}); learned mappers are the Nao's")
+    return NaoLearnedMapper(model)
 
 
 def main(argv=None) -> int:
@@ -61,14 +126,41 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="robograft-action-mapper", description=__doc__.split("\n")[0])
     runtime.add_common_args(p)
     p.add_argument("--kind", default=None, help="robot kind (default: the robot name without digits)")
+    p.add_argument("--model", default=None,
+                   help="nao: 'modelled' (hand-written baseline, the default) or models/mapper-NAME (learned)")
     args = p.parse_args(argv)
     kind = args.kind or args.robot.rstrip("0123456789")
-    core = make_mapper(kind)
-    svc = runtime.Service("action_mapper", args, {"kind": kind, "mapper": type(core).__name__})
+    if args.model is not None and kind != "nao":
+        p.error(f"--model {args.model!r}: the {kind}'s action mapper is its fixed original conversion and "
+                "takes no model (learned mappers are the Nao's)")
+    try:
+        core = make_mapper(kind, args.model)
+    except (OSError, ValueError) as e:
+        # Refused before announcing: a swap to this instance fails and the old one stays.
+        print(f"action_mapper: cannot use model {args.model!r}: {e}", file=sys.stderr)
+        return 1
+    learned = isinstance(core, NaoLearnedMapper)
+    config = {"kind": kind, "mapper": type(core).__name__, "model": args.model or "modelled",
+              "input": "decision", "output": "cmd"}
+    if learned:
+        config["method"] = core.method  # how it was learned (its json's "mapper" entry)
+    svc = runtime.Service("action_mapper", args, config)
+    svc.model = str(args.model) if learned else None
     out = svc.publisher("cmd")
+    state = {"episode": None, "stops": 0}
 
     def on_decision(d):
+        if d["episode"] != state["episode"]:
+            core.reset()
+            state["episode"] = d["episode"]
         cmd = core.step(d)
+        if learned and core.stops != state["stops"]:
+            state["stops"] = core.stops
+            msg = (f"non-finite output of {core.stem} for decision ({d['forward']}, {d['turn']}) at tick "
+                   f"{d['tick']}: the robot stops instead ({core.stops} so far)")
+            if len(svc.errors) < 50:
+                svc.errors.append(msg)
+            runtime.log.warning(msg)
         out.put(cmd, d["stamp"], d["tick"], d["episode"])
         if svc.rerun.on:
             svc.rerun.time(d["tick"], d["stamp"])

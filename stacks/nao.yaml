@@ -1,5 +1,6 @@
 # The Nao stack: what `robograft up nao` starts, one OS process per service.
-# {placeholders} are filled from the command line of `robograft up`.
+# {placeholders} are filled from the command line of `robograft up`; `defaults` below holds
+# the value of any that it does not give.
 #
 # The Pioneer's controller on the Nao's eyes (thesis chapters 4 and 6):
 #   simulator -> detector -> gaze -> simulator (the head follows the target, 4.3.2)
@@ -7,9 +8,12 @@
 # The adapter turns rg/nao/obs (the Nao's x, y, size, yaw, pitch, time, visible) into
 # rg/nao/obs_as/pioneer (what the Pioneer's camera would see at the Nao's place); the
 # controller, defined or learned (`--policy`), is the Pioneer's own and reads only that.
-# The action mapper is the modelled baseline (forward -> forward, turn -> turn).
+# The action mapper is the modelled baseline (forward -> forward, turn -> turn) or one learned
+# from exploration (`--mapper models/mapper-NAME`, thesis chapter 5).
 # robograft/pipeline.py composes the same cores in the same order for Pipeline("nao").
 robot: nao
+defaults:
+  mapper: modelled
 services:
   - name: recorder
     module: services.recorder
@@ -32,8 +36,13 @@ services:
     args: ["--behaviour", "{behaviour}", "--policy", "{policy}", "--input", "obs_as/pioneer",
            "--sim-mode", "{mode}"]
     model_arg: --policy
+  # `robograft up nao` uses models/mapper-best when it exists and says so (`--mapper modelled`
+  # for the baseline); `robograft swap action_mapper --robot nao --model models/mapper-NAME`
+  # replaces it live.
   - name: action_mapper
     module: services.action_mapper
+    args: ["--model", "{mapper}"]
+    model_arg: --model
   # The simulator starts last and waits for the others' liveliness before tick 0; in
   # lockstep it waits for the gaze's head command of each tick as well as the command.
   - name: simulator

@@ -1,7 +1,6 @@
 """The input adapter (thesis chapter 4): the calibration's positions and sweep, its MCAP files,
 learned and geometric adapters against no adapter, refusal of models that do not fit, and the
-live hot swap of the adapter service in the Nao stack (no tick lost or doubled in lockstep, at
-most one in realtime, a refused swap or a standby that dies leave the old adapter active)."""
+adapter service on bad input. Its live hot swap in the Nao stack is a case of tests/test_swap.py."""
 from __future__ import annotations
 
 import json
@@ -9,7 +8,6 @@ import math
 import subprocess
 import sys
 import threading
-import time
 
 import msgpack
 import numpy as np
@@ -19,7 +17,7 @@ from bus_schema import decode, obs_field_names
 from experiments import calibrate as cal
 from services.adapter import (Adapter, AdapterFieldError, GeometricAdapter, LearnedAdapter, adapter_input_fields,
                               adapter_output_fields)
-from tests.conftest import ROOT, free_port, kill_new_standby, start_tapped
+from tests.conftest import ROOT, free_port
 
 SMALL = cal.CalibrationConfig(sweep_step_deg=8.7, pioneer_samples=3)
 SMALL_TRAIN = [1, 2, 4, 5, 8, 11, 13]
@@ -187,159 +185,6 @@ def test_a_model_that_does_not_fit_is_refused_with_its_field_names(small_nets, t
     r = subprocess.run([sys.executable, "-m", "services.adapter", "--robot", "nao", "--model", str(tmp_path / "bad"),
                         "--connect", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.returncode == 1 and "target.colour" in r.stderr and "cannot use model" in r.stderr, r.stderr
-
-
-# ---- the Nao stack over the bus: hot swap of the adapter -------------------------------------
-class Tap:
-    """(tick, source) of every adapted observation and decision, and the pose ticks, from outside."""
-
-    def __init__(self, session, robot="nao"):
-        self.adapted, self.decisions, self.poses = [], [], {}
-        self.cond = threading.Condition()
-        self._subs = [session.declare_subscriber(f"rg/{robot}/obs_as/pioneer", lambda s: self._add(self.adapted, s)),
-                      session.declare_subscriber(f"rg/{robot}/decision", lambda s: self._add(self.decisions, s)),
-                      session.declare_subscriber(f"rg/{robot}/pose", self._pose)]
-
-    def _add(self, where, s):
-        d = msgpack.unpackb(s.payload.to_bytes())
-        with self.cond:
-            where.append((d["episode"], d["tick"], d["source"], time.monotonic()))
-            self.cond.notify_all()
-
-    def _pose(self, s):
-        d = msgpack.unpackb(s.payload.to_bytes())
-        with self.cond:
-            self.poses.setdefault(d["episode"], {})[d["tick"]] = (d["x"], d["y"])
-            self.cond.notify_all()
-
-    def wait(self, n, timeout=60):
-        with self.cond:
-            assert self.cond.wait_for(lambda: len(self.adapted) >= n, timeout), "the stack made no progress"
-
-    def wait_episode(self, episode, timeout=60):
-        """Until the first adapted observation of `episode`: a swap asked for then lands inside it
-        when the episode outlasts the swap."""
-        with self.cond:
-            assert self.cond.wait_for(lambda: any(e >= episode for e, *_ in self.adapted), timeout), \
-                "the stack made no progress"
-
-    def settle(self, frames: int, timeout=20):
-        """Until all `frames` published frames are here, each with its adapted observation and
-        its decision (the last frame's are still in flight when run_end arrives)."""
-        def done():
-            return sum(len(ep) for ep in self.poses.values()) >= frames and \
-                len(self.adapted) >= frames and len(self.decisions) >= frames
-        with self.cond:
-            ok = self.cond.wait_for(done, timeout)
-            seen = {(e, t) for e, t, *_ in self.adapted}
-            missing = sorted((e, t) for e, ep in self.poses.items() for t in ep if (e, t) not in seen)
-            assert ok, (f"{frames} frames published; here: {sum(len(ep) for ep in self.poses.values())} poses, "
-                        f"{len(self.adapted)} adapted, {len(self.decisions)} decisions; not adapted: {missing[:5]}")
-
-
-def _nao_stack(tmp, mode, timeout_s, episodes=1, adapter="geometric"):
-    from robograft.launcher import Stack
-    from sim import scenario as scenario_mod
-    s = next(x for x in scenario_mod.load("approach") if x.name == "approach-5").to_dict()
-    s["timeout_s"] = timeout_s
-    scen = tmp / "s.json"
-    scen.write_text(json.dumps({"scenarios": [s]}))
-    st = Stack("nao", endpoint=f"tcp/127.0.0.1:{free_port()}", rerun="off", run_dir=tmp / "run", quiet=True,
-               params={"scenarios": str(scen), "episodes": episodes, "mode": mode, "behaviour": "approach",
-                       "policy": "defined"}, extra_args={"adapter": ["--model", adapter]})
-    return st, scen
-
-
-@pytest.mark.bus
-def test_lockstep_adapter_swap_mid_episode_loses_and_doubles_no_tick(tmp_path):
-    from robograft.pipeline import Pipeline
-    from sim import scenario as scenario_mod
-    # Identity adapter: the Nao stops short and every episode runs to its 30 s timeout (300
-    # ticks, ~1.5 s of lockstep), so a swap asked for at an episode's start lands inside it
-    # even when a new process takes a second to come up (a fresh clone compiles every import).
-    st, scen = _nao_stack(tmp_path, "lockstep", 30.0, episodes=4, adapter="identity")
-    try:
-        tap = start_tapped(st, Tap)
-        tap.wait_episode(1)
-        res = st.swap("adapter", ["--model", "identity"], timeout=30)
-        results = st.run_episodes(timeout=120)
-        # The run is over: the stack drains, the adapter swapped in late included.
-        drained = st.drain(timeout=20)
-        tap.settle(frames=sum(r["ticks"] + 1 for r in results))  # ticks 0..ticks of each episode
-    finally:
-        st.stop()
-    assert drained, st.drain_report
-    old, new = "adapter/adapter", f"adapter/{res['new']}"
-    assert {src for *_, src, _ in tap.adapted} == {old, new}
-    ticks = [t for _, t, _, _ in tap.adapted]
-    assert len(ticks) == len(set(ticks)), "a tick was adapted twice"
-    last_old = max(t for _, t, src, _ in tap.adapted if src == old)
-    first_new = min(t for _, t, src, _ in tap.adapted if src == new)
-    assert first_new == last_old + 1 == res["from_tick"]
-    # The swap landed inside an episode, not in a pause between two.
-    ep_new = next(e for e, t, _, _ in tap.adapted if t == first_new)
-    ep_ticks = [t for e, t, _, _ in tap.adapted if e == ep_new]
-    assert min(ep_ticks) < first_new < max(ep_ticks)
-    # Every frame the simulator published was adapted once and decided once...
-    pose_ticks = sorted(t for ep in tap.poses.values() for t in ep)
-    assert sorted(ticks) == pose_ticks
-    assert sorted(t for _, t, _, _ in tap.decisions) == pose_ticks
-    # ...and the run is the in-process one, tick for tick: the swap changed nothing.
-    s = scenario_mod.load(scen)[0]
-    pipe = Pipeline("nao", "defined", "approach", adapter="identity")
-    for r in results:
-        local = pipe.run(s, r["index"])
-        assert (r["outcome"], r["ticks"]) == (local.outcome, local.ticks)
-        ep = tap.poses[r["episode"]]
-        assert [ep[t] for t in sorted(ep)] == [tuple(p) for p in local.path]
-
-
-@pytest.mark.bus
-def test_realtime_adapter_swap_to_a_learned_model_gaps_at_most_one_tick(tmp_path, small_nets):
-    _, d = small_nets
-    st, _ = _nao_stack(tmp_path, "realtime", 40.0, episodes=3)
-    try:
-        tap = start_tapped(st, Tap)
-        tap.wait(3)
-        res = st.swap("adapter", ["--model", str(d / "adapter-best")], timeout=30)
-        n = len(tap.adapted)
-        tap.wait(n + 5)
-        status = {s["instance"]: s for s in st.status() if s.get("service") == "adapter"}
-    finally:
-        st.stop()
-    assert status[res["new"]]["model"] == str(d / "adapter-best") and status[res["new"]]["active"]
-    ticks = sorted({t for _, t, _, _ in tap.adapted})
-    around = [t for t in ticks if res["from_tick"] - 5 <= t <= res["from_tick"] + 5]
-    gaps = [b - a for a, b in zip(around, around[1:])]
-    assert gaps and max(gaps) <= 2, (res, around)  # at most one tick missing
-    assert any(src == f"adapter/{res['new']}" for *_, src, _ in tap.adapted)
-
-
-@pytest.mark.bus
-def test_refused_swap_and_dead_standby_leave_the_old_adapter_active(tmp_path):
-    from learning.policy import save_policy
-    bad = _random_net(["target.x", "target.colour"], ["target.x", "target.y", "target.size", "target.visible"])
-    save_policy(bad, tmp_path / "wrong-fields")
-    st, _ = _nao_stack(tmp_path, "lockstep", 60.0, episodes=30)
-    try:
-        tap = start_tapped(st, Tap)
-        tap.wait(5)
-        with pytest.raises(Exception, match="swap refused: new adapter exited") as e:
-            st.swap("adapter", ["--model", str(tmp_path / "wrong-fields")], timeout=30)
-        assert "target.colour" in str(e.value)
-        killer = threading.Thread(target=kill_new_standby, args=(st, "adapter-"), daemon=True)
-        killer.start()
-        with pytest.raises(Exception, match="swap refused"):
-            st.swap("adapter", ["--model", "geometric"], timeout=30)
-        killer.join(10)
-        n = len(tap.adapted)
-        tap.wait(n + 10)  # the old adapter still adapts
-        assert st.active["adapter"] == "adapter"
-        assert {src for *_, src, _ in tap.adapted} == {"adapter/adapter"}
-    finally:
-        st.stop()
-
-
 
 
 def test_nao_stack_and_pipeline_put_the_adapter_between_detector_and_controller():
