@@ -135,7 +135,7 @@ def test_forged_events_on_a_running_stack_change_nothing(endpoint, tmp_path):
                       event("run_end", "simulator/evil", seq=sent["n"] + 1, episodes=0),
                       event("episode_end", "simulator/simulator-2", seq=sent["n"] + 2),  # empty data
                       event("run_end", "controller/controller-1", seq=sent["n"] + 3, episodes=0)):
-                forger.put(KEY, b)
+                forger.put(KEY, b, congestion_control=zenoh.CongestionControl.BLOCK)
             sent["n"] += 4
 
     try:

@@ -44,6 +44,7 @@ from services.runtime import query_status, zenoh_config  # noqa: E402
 from tests.conftest import write_scenarios  # noqa: E402
 
 MAGIC = b"\x89MCAP0\r\n"
+BLOCK = zenoh.CongestionControl.BLOCK  # a loaded machine must not drop the test's own samples
 
 
 def decision(n: int, source: str = "good/x", **over) -> dict:
@@ -143,7 +144,7 @@ def test_absurd_stamps_on_the_bus_leave_a_readable_file_with_the_good_samples(en
     hostile += [decision(0, source="evil/x", tick=2**63), [1, 2, 3]]
     raw = [msgpack.packb(h, use_bin_type=True) for h in hostile] + [b"\xc1garbage"]
     with recorder(endpoint, robot, out) as (router, proc):
-        pub = router.declare_publisher(f"rg/{robot}/decision")
+        pub = router.declare_publisher(f"rg/{robot}/decision", congestion_control=BLOCK)
         n = 0
         for i in range(10):
             pub.put(msgpack.packb(decision(i), use_bin_type=True))
@@ -183,7 +184,7 @@ def test_a_full_disk_stops_the_recording_at_its_last_whole_record_and_says_so(en
 
     with recorder(endpoint, robot, out, fsize=150_000) as (router, proc):
         sub = router.declare_subscriber(f"rg/{robot}/events", on_event)  # noqa: F841
-        pub = router.declare_publisher(f"rg/{robot}/camera")
+        pub = router.declare_publisher(f"rg/{robot}/camera", congestion_control=BLOCK)
         for i in range(30):  # ~19 KB each: the limit is reached after a few
             pub.put(msgpack.packb(camera(i), use_bin_type=True))
         st = status_when(router, robot, lambda st: st["handled"].get(f"rg/{robot}/camera", 0) >= 30)
@@ -253,7 +254,7 @@ def test_thousands_of_made_up_senders_do_not_grow_the_recorders_state(endpoint, 
     from services.runtime import Service
     robot, key = "t6", "rg/t6/decision"
     with recorder(endpoint, robot, tmp_path / "senders.mcap") as (router, proc):
-        pub = router.declare_publisher(key)
+        pub = router.declare_publisher(key, congestion_control=BLOCK)
         live = 0
         for i in range(3 * Service.SENDERS):
             pub.put(msgpack.packb(decision(0, source=f"forged/{i}"), use_bin_type=True))
