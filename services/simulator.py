@@ -139,8 +139,17 @@ def main(argv=None) -> int:
         pub_ev.put({"event": name, "text": text, "data": data}, core.stamp, core.run_tick, max(core.k, 0))
         svc.rerun.text(f"{svc.robot}/events", text, "WARN" if name in ("cmd_timeout", "crash") else "INFO")
 
+    rendered = {"tick": None}
+
     def publish_frame():
-        img, cam_pose, pose = core.frame()
+        # One render per tick: a lockstep retry re-sends the same frame. Rendering draws the
+        # camera noise from the episode's generator, so a second render would change every
+        # later frame, and a run over the bus would part from the same run in-process
+        # whenever a command is late (a busy machine, a viewer warming up).
+        key = (core.k, core.run_tick)
+        if rendered["tick"] != key:
+            rendered["tick"], rendered["frame"] = key, core.frame()
+        img, cam_pose, pose = rendered["frame"]
         h, w = img.shape[:2]
         t, k, ep = core.stamp, core.run_tick, core.k
         if has_head:

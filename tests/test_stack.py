@@ -130,3 +130,32 @@ def test_a_stack_of_peer_sessions_runs_the_same_episode(tmp_path):
     assert [(r["outcome"], r["ticks"]) for r in results] == [(local.outcome, local.ticks)]
     with pytest.raises(Exception, match="session_mode must be 'client' or 'peer'"):
         Stack("pioneer", session_mode="p2p")
+
+
+def test_late_commands_and_resent_frames_keep_the_run_identical_to_in_process(tmp_path, endpoint):
+    """A command that misses its deadline makes the lockstep simulator send the frame again;
+    the re-sent frame is the same frame (one render per tick: the camera noise comes from the
+    episode's generator), so the run stays the in-process run, however late commands come."""
+    scen = write_scenarios(tmp_path / "one.json", ["approach-5"])
+    st = Stack("pioneer", endpoint=endpoint, rerun="off", run_dir=tmp_path / "run", quiet=True,
+               params={"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "behaviour": "approach",
+                       "policy": "defined"},
+               # a deadline shorter than the stack's hop: most ticks are sent two or more times
+               extra_args={"simulator": ["--cmd-timeout", "0.002", "--retries", "2000"]})
+    try:
+        st.start()
+        results = st.run_episodes(timeout=120)
+    finally:
+        paths = st.stop()
+    frames, poses = {}, {}
+    with open(paths["mcap"], "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(topics=["rg/pioneer/camera", "rg/pioneer/pose"]):
+            d = msgpack.unpackb(m.data)
+            if ch.topic.endswith("camera"):
+                frames[d["tick"]] = frames.get(d["tick"], 0) + 1
+            elif d["episode"] == 0:
+                poses[d["tick"]] = (d["x"], d["y"])
+    assert sum(n > 1 for n in frames.values()) > 0, "no frame was re-sent: the test did not test"
+    local = Pipeline("pioneer", "defined", "approach").run(scenario_mod.load(str(scen))[0], 0)
+    assert results[0]["outcome"] == local.outcome and results[0]["ticks"] == local.ticks
+    assert [poses[t] for t in sorted(poses)] == [tuple(p) for p in local.path]
