@@ -173,17 +173,20 @@ def write_report(r: dict, docs_dir: Path) -> Path:
       "turn -> turn.\n")
     w("| mapper | d=(0,0) | (0.5,0) | (1,0) | (0.3,-1) | (0.3,1) |\n|---|---|---|---|---|---|")
     for meth in ("model", "euclid", "product", "effect"):
-        b = m[meth]["sizes"][str(m[meth]["chosen"])]["behaviour"]
+        size = r["per_method"][meth]["size"]
+        b = m[meth]["sizes"][str(size)]["behaviour"]
         cells = {tuple(x[:2]): x[2:] for x in b["forward"] + b["turn"]}
         pick = [(0.0, 0.0), (0.5, 0.0), (1.0, 0.0), (0.3, -1.0), (0.3, 1.0)]
-        w(f"| {METHOD_NAMES[meth]}, {m[meth]['chosen']}h | " + " | ".join(
+        w(f"| {METHOD_NAMES[meth]}, {size}h | " + " | ".join(
             "(" + ", ".join(f"{v:+.2f}" for v in cells[p]) + ")" if p in cells else "-" for p in pick) + " |")
     w("\n## Choosing mapper-best (validation starts, never reported)\n")
     ctrls = cfg["controllers"]
-    w("| method | model | " + " | ".join(f"`{c}`" for c in ctrls) + " | mean |\n|---|---|" + "---|" * (len(ctrls) + 1))
-    for meth, v in r["validation"].items():
-        w(f"| {METHOD_NAMES[meth]} | `{Path(v['model']).name}` | " + " | ".join(_pct(v[c]) for c in ctrls)
-          + f" | {100 * v['mean_rate']:.0f} % |")
+    w("Every size of every method, each with each controller; within a method the size with the highest "
+      "mean success is the method's mapper in table 5.4.\n")
+    w("| mapper | " + " | ".join(f"`{c}`" for c in ctrls) + " | mean |\n|---|" + "---|" * (len(ctrls) + 1))
+    for name, v in r["validation"].items():
+        mark = " **(chosen)**" if any(r["candidates"][m] == v["model"] for m in r["candidates"]) else ""
+        w(f"| `{name}`{mark} | " + " | ".join(_pct(v[c]) for c in ctrls) + f" | {100 * v['mean_rate']:.0f} % |")
     w(f"\n`models/mapper-best` = {r['best']['method']} (`{Path(r['candidates'][r['best']['method']]).name}`).\n")
     w("## Table 5.4: the migration in closed loop\n")
     w(f"`{cfg['report_scenarios']}`, {next(iter(t.values()))['episodes']} seeded episodes a row, 95 % Wilson intervals; "

@@ -54,6 +54,9 @@ class MapperConfig:
     """batch gradient descent on standardised data"""
     effect_epochs: int = 300
     """Adam epochs of the change models and of the effect converter"""
+    effort: float = 0.05
+    """effect matching: weight of the squared command (the least-effort command among those
+    with the same predicted change; the change error is in units of its spread)"""
     effect_horizon: int = 10
     """ticks over which the effect of a held action is measured (1 s: two Nao steps; one
     tick of a walking robot's view is mostly its gait)"""
@@ -425,8 +428,13 @@ def effect_converter(pioneer, nao, cfg: MapperConfig) -> dict:
     def pioneer_change(o, d):
         return P["net"](T(Pn.x(np.hstack([o, d])))) * T(Pn.y_std) + T(Pn.y_mean)
 
+    # An action's effect is the change it adds to what happens without it: standing, the Nao's
+    # adapted view still drifts as its head follows the target (thesis 5.4.1, first factor).
+    def pioneer_effect(o, d):
+        return pioneer_change(o, d) - pioneer_change(o, np.zeros_like(d))
+
     sets = {"train": tr, "val": va, "test": te}
-    target = {k: pioneer_change(pioneer.o[v], D[v]) for k, v in sets.items()}
+    target = {k: pioneer_effect(pioneer.o[v], D[v]) for k, v in sets.items()}
     O = {k: T(pioneer.o[v]) for k, v in sets.items()}
     Dn = {k: T(dnorm.x(D[v])) for k, v in sets.items()}
     nxm, nxs = T(Nn.x_mean), T(Nn.x_std)
@@ -435,10 +443,16 @@ def effect_converter(pioneer, nao, cfg: MapperConfig) -> dict:
         conv = _torch_ffnn(2, h, 3, cfg.seed)
         opt = torch.optim.Adam(conv.parameters(), lr=0.01)
 
+        def nao_change(o, c):
+            return N["net"]((torch.cat([o, c], 1) - nxm) / nxs) * T(Nn.y_std) + T(Nn.y_mean)
+
         def loss(k):
             c = torch.clamp(conv(Dn[k]), -1, 1)
-            pred = N["net"]((torch.cat([O[k], c], 1) - nxm) / nxs) * T(Nn.y_std) + T(Nn.y_mean)
-            return (((pred - target[k]) * w) ** 2).mean()
+            pred = nao_change(O[k], c) - nao_change(O[k], torch.zeros_like(c))
+            # Many commands give nearly the same change (strafe and turn both move the target
+            # sideways): of those, the least effort. So no change wanted is no command, and
+            # the robot stands still when the controller stops it.
+            return (((pred - target[k]) * w) ** 2).mean() + cfg.effort * (c ** 2).mean()
         best, hh = (np.inf, 0, _state_np(conv)), {k: [] for k in sets}
         for ep in range(cfg.effect_epochs * 3 + 1):
             if ep:

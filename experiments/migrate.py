@@ -41,7 +41,7 @@ class MigrateConfig:
     chosen on their mean validation success"""
     adapter: str = "models/adapter-best"
     val_scenarios: str = "combined_val"
-    val_indices: tuple = (0, 1, 2)
+    val_indices: tuple = (0,)
     report_scenarios: str = "combined_report"
     report_indices: tuple = (0, 1, 2, 3, 4)
     scenario_limit: int | None = None
@@ -158,9 +158,17 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     sources = {r: ex[r]["path"] for r in ex}
     trained = mapper_mod.train_all(P, N, cfg.mapper, models_dir, sources, progress)
     stages["train_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
-    candidates = {m: trained[m]["sizes"][str(trained[m]["chosen"])]["model"] for m in mapper_mod.METHODS}
-    val = validate(cfg, adapter, candidates, progress)
-    best_method = max(val, key=lambda m: (val[m]["mean_rate"], m == "effect"))
+    # Every size of every method in closed loop on the validation starts: within a method the
+    # size that carries the controller best (ties: the lower validation error), then the best
+    # method. An error on held-out transitions says little about stopping in the band.
+    every = {f"{m}-{h}": v["model"] for m in mapper_mod.METHODS for h, v in trained[m]["sizes"].items()}
+    val = validate(cfg, adapter, every, progress)
+    candidates, per_method = {}, {}
+    for m in mapper_mod.METHODS:
+        sizes = trained[m]["sizes"]
+        h = max(sizes, key=lambda h: (val[f"{m}-{h}"]["mean_rate"], -(sizes[h].get("val") or 0.0)))
+        candidates[m], per_method[m] = sizes[h]["model"], {"size": int(h), **val[f"{m}-{h}"]}
+    best_method = max(per_method, key=lambda m: (per_method[m]["mean_rate"], m == "effect"))
     best = str(models_dir / "mapper-best")
     for suf in (".pt", ".json"):
         shutil.copyfile(Path(candidates[best_method]).with_suffix(suf), Path(best).with_suffix(suf))
@@ -170,8 +178,9 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
                            "scenarios": cfg.val_scenarios, "episode_indices": list(cfg.val_indices),
                            "controllers": list(cfg.controllers), "adapter": adapter,
                            "rates": {m: round(v["mean_rate"], 4) for m, v in val.items()},
+                           "size_within_method": "the size with the highest validation success",
                            "chosen": best_method, "copied_from": candidates[best_method],
-                           "size_within_method": "lowest error on the exploration's validation episodes",
+                           "epoch_within_size": "lowest error on the exploration's validation episodes",
                            "never_used_for": f"reported rates ({cfg.report_scenarios})"}
     js.write_text(json.dumps(meta, indent=1) + "\n")
     stages["validate_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
@@ -187,7 +196,8 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
                "exploration": {r: {k: ex[r].get(k) for k in ("total", "transitions", "rounds", "wall_s", "per_position",
                                                              "path", "reused")} for r in ex},
                "used": {"pioneer": len(P), "nao": len(N)},
-               "mappers": trained, "candidates": candidates, "validation": val, "best": {"method": best_method,
+               "mappers": trained, "candidates": candidates, "validation": val, "per_method": per_method,
+               "best": {"method": best_method,
                                                                                         "model": best},
                "table_5_4": table, "stages": stages, "wall_s": round(time.monotonic() - t0, 1),
                "created": time.strftime("%Y-%m-%d %H:%M:%S")}
