@@ -211,20 +211,25 @@ def cmd_demo(args) -> int:
     ns = argparse.Namespace(stack_name="pioneer", episodes=1, scenarios="combined", mode="lockstep",
                             rerun="save", listen=args.listen, behaviour="combined", policy="defined", run_dir=None)
     rc = cmd_up(ns)
-    print(f"\nrobograft demo, part 2: the migration — the Pioneer's controller ({policy}) on the Nao, through\n"
-          "the Nao's input adapter (its view turned into what the Pioneer would see), the gaze moving\n"
-          "its head, and the modelled action mapper, on the approach set.\n")
+    print(f"\nrobograft demo, part 2: the migration of chapter 4 — the Pioneer's controller ({policy}) on the Nao,\n"
+          "through the Nao's input adapter (its view turned into what the Pioneer would see), the gaze moving\n"
+          "its head, and the modelled action mapper (forward -> forward, turn -> turn), on the approach set.\n")
     ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="approach", mode="lockstep", rerun="save",
-                            listen=args.listen, behaviour="approach", policy=policy, run_dir=None, adapter=None)
+                            listen=args.listen, behaviour="approach", policy=policy, run_dir=None, adapter=None,
+                            mapper="modelled")
     rc = cmd_up(ns) or rc
     learned = Path("models/controller-best")
     if learned.with_suffix(".json").exists() and learned.with_suffix(".pt").exists():
-        print(f"\nrobograft demo, part 3: the whole migration — the controller learned from demonstration on the\n"
-              f"Pioneer ({learned}, approach + avoid) on the Nao through the same adapter, on the combined set\n"
-              "(the ball between the Nao and the notebook).\n")
+        mapper = Path("models/mapper-best")
+        has_mapper = mapper.with_suffix(".json").exists() and mapper.with_suffix(".pt").exists()
+        print(f"\nrobograft demo, part 3: the learned migration — the controller learned from demonstration on the\n"
+              f"Pioneer ({learned}, approach + avoid, chapter 3) on the Nao through the learned adapter (chapter 4)\n"
+              + (f"and the action mapper learned from both robots' exploration ({mapper}, chapter 5),\n"
+                 if has_mapper else "and the modelled action mapper (no models/mapper-best: `robograft migrate` makes one),\n")
+              + "on the combined set (the ball between the Nao and the notebook). docs/chapter5.md measures it.\n")
         ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
                                 listen=args.listen, behaviour="combined", policy=str(learned), run_dir=None,
-                                adapter=None)
+                                adapter=None, mapper=None)
         rc = cmd_up(ns) or rc
     print("\nopen a timeline with:  .venv/bin/rerun <one of the .rrd files above>")
     return rc
