@@ -33,7 +33,6 @@ import platform
 import select
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -190,16 +189,10 @@ def wait_exit(p: subprocess.Popen, timeout: float, what: str) -> int:
         raise BenchError(f"{what}: still running after {timeout:.0f} s\n{tail(p.log_path)}") from None
 
 
-def free_endpoint(start: int = 17447) -> str:
-    """A free loopback TCP port from 17447 up, so the bench runs beside a stack on 7447."""
-    for port in range(start, start + 500):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return f"tcp/127.0.0.1:{port}"
-    raise BenchError("no free port in 17447..17946")
+
+def _free_endpoint() -> str:
+    from robograft.launcher import free_endpoint
+    return free_endpoint()
 
 
 def _proc_times() -> dict:
@@ -784,7 +777,7 @@ def _stack(ctx: Ctx, mode: str, session_mode: str, episodes: int, tag: str):
     from robograft.launcher import Stack
     extra = {s: list(PEER_ARGS) for s in SERVICES} if session_mode == "peer" else {}
     run_dir = ctx.tmp / f"stack-{tag}-{len(list(ctx.tmp.glob('stack-*')))}"
-    return Stack("pioneer", endpoint=free_endpoint(17500), rerun="off", run_dir=run_dir, quiet=True,
+    return Stack("pioneer", endpoint=_free_endpoint(), rerun="off", run_dir=run_dir, quiet=True,
                  params={"scenarios": "approach", "episodes": episodes, "mode": mode, "behaviour": "combined",
                          "policy": "defined"}, extra_args=extra)
 
@@ -1627,7 +1620,7 @@ def run(cfg: BenchConfig, out_path: Path = DOCS, json_path: Path | None = None) 
     try:
         ctx.templates = make_templates(tmp)
         if "zenoh" not in cfg.skip or "dora" not in cfg.skip:
-            ctx.endpoint = free_endpoint()
+            ctx.endpoint = _free_endpoint()
             router = open_router(ctx.endpoint)
             log(f"router on {ctx.endpoint}")
         if "zenoh" not in cfg.skip:

@@ -19,7 +19,6 @@ swap       a Nao stack in realtime mode (10 ticks/s) with the geometric adapter;
 from __future__ import annotations
 
 import json
-import socket
 import tempfile
 import threading
 import time
@@ -81,12 +80,6 @@ def bench_inference(model: str, steps: int = 5000) -> dict:
     return out
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def bench_swaps(model: str, swaps: int = 4, tmp: Path | None = None) -> dict:
     import msgpack
     import zenoh
@@ -99,7 +92,8 @@ def bench_swaps(model: str, swaps: int = 4, tmp: Path | None = None) -> dict:
     s["timeout_s"] = 600.0
     scen = tmp / "scen.json"
     scen.write_text(json.dumps({"scenarios": [s]}))
-    port = _free_port()
+    from robograft.launcher import free_port
+    port = free_port()
     st = Stack("nao", endpoint=f"tcp/127.0.0.1:{port}", rerun="off", run_dir=tmp / "run", quiet=True,
                params={"scenarios": str(scen), "episodes": 1, "mode": "realtime", "behaviour": "approach",
                        "policy": "defined"})

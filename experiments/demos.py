@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import socket
 import sys
 import time
 from pathlib import Path
@@ -71,13 +70,6 @@ SETS: dict[str, tuple[DemoSet, ...]] = {
 DEFAULT_RUNS = 5
 
 
-def free_endpoint() -> str:
-    """A free local TCP port for the stack's own router (never a shared default port)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
-
-
 def _scenario_entries(name: str) -> list[dict]:
     return json.loads((scenario_mod.SCENARIO_DIR / f"{name}.json").read_text())["scenarios"]
 
@@ -105,7 +97,7 @@ def presenter_stack(run_dir: Path) -> Path:
 def record_set(ds: DemoSet, out: Path, runs: int = DEFAULT_RUNS, quick: bool = False,
                listen: str | None = None, progress: bool = True) -> dict:
     """Run one demonstration set over the bus (lockstep) and return its manifest entry."""
-    from robograft.launcher import Stack
+    from robograft.launcher import Stack, free_endpoint
     run_dir = out / ds.name
     run_dir.mkdir(parents=True, exist_ok=True)
     entries = _scenario_entries(ds.scenarios)

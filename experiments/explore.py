@@ -193,7 +193,7 @@ def read_transitions(mcap: str | Path, robot: str, episode_offset: int = 0) -> T
 def explore(robot: str, out_dir: str | Path, cfg: ExploreConfig = ExploreConfig(), adapter: str = "models/adapter-best",
             progress: bool = True, listen: str | None = None) -> dict:
     """Explore one robot over the bus; writes and returns ``<out_dir>/<robot>/explore.json``."""
-    from experiments.demos import free_endpoint
+    from robograft.launcher import free_endpoint
     from robograft.launcher import Stack
     if robot not in ROBOTS:
         raise ValueError(f"unknown robot {robot!r}; known: {', '.join(ROBOTS)}")

@@ -631,7 +631,7 @@ def ship_models(approach: list, avoid: list, combined: list, models_dir: Path) -
 def bus_check(stem: str, b: Budget, listen: str | None, work: Path) -> dict:
     """The first episodes of the combined evaluation, re-run over the bus (Pioneer stack,
     lockstep, the model in the controller service) against the in-process result."""
-    from experiments.demos import free_endpoint
+    from robograft.launcher import free_endpoint
     from robograft.launcher import Stack
     from sim import scenario as scenario_mod
     plan = _plan("combined", [0], b.eval_timeout, index_major=True)[:b.bus_check]

@@ -317,6 +317,24 @@ def rollout(state, norm, o0, c, steps: int) -> np.ndarray:
     return np.array(out)
 
 
+def _fit(net, opt, loss, sets: dict, epochs: int) -> tuple[dict, dict]:
+    """Full-batch training of a converter on `loss(set name)`; keeps the epoch of lowest
+    validation loss. Returns ({state, epoch, train, val, test}, history per set)."""
+    import torch
+    best, hh = (np.inf, 0, _state_np(net)), {k: [] for k in sets}
+    for ep in range(epochs + 1):
+        if ep:
+            opt.zero_grad()
+            loss("train").backward()
+            opt.step()
+        with torch.no_grad():
+            for k in sets:
+                hh[k].append(float(loss(k)) if len(sets[k]) else np.nan)
+        if hh["val"][-1] < best[0]:
+            best = (hh["val"][-1], ep, _state_np(net))
+    return {"state": best[2], "epoch": best[1], **{k: hh[k][best[1]] for k in sets}}, hh
+
+
 def converter_through_model(pioneer, fm: dict, cfg: MapperConfig, tag: str = "model") -> dict:
     """Figure 5.1: d -> c trained through the frozen Nao model against the Pioneer's o_t+1."""
     import torch
@@ -345,18 +363,7 @@ def converter_through_model(pioneer, fm: dict, cfg: MapperConfig, tag: str = "mo
             x = (torch.cat([O[k], c], 1) - xm) / xs
             # x, y and size: every transition kept sees the target, so `visible` is always 1
             return ((model(x) - O2n[k])[:, :3] ** 2).mean()
-        best, hh = (np.inf, 0, _state_np(conv)), {k: [] for k in sets}
-        for ep in range(cfg.mapper_epochs + 1):
-            if ep:
-                opt.zero_grad()
-                loss("train").backward()
-                opt.step()
-            with torch.no_grad():
-                for k in sets:
-                    hh[k].append(float(loss(k)) if len(sets[k]) else np.nan)
-            if hh["val"][-1] < best[0]:
-                best = (hh["val"][-1], ep, _state_np(conv))
-        out[h] = {"state": best[2], "epoch": best[1], **{k: hh[k][best[1]] for k in sets}}
+        out[h], hh = _fit(conv, opt, loss, sets, cfg.mapper_epochs)
         hist.update({f"{h}/{k}": hh[k] for k in sets})
     return {"results": out, "history": hist, "dnorm": dnorm,
             "chosen": min(out, key=lambda h: out[h]["val"]), "forward_model": s}
@@ -453,18 +460,7 @@ def effect_converter(pioneer, nao, cfg: MapperConfig) -> dict:
             # sideways): of those, the least effort. So no change wanted is no command, and
             # the robot stands still when the controller stops it.
             return (((pred - target[k]) * w) ** 2).mean() + cfg.effort * (c ** 2).mean()
-        best, hh = (np.inf, 0, _state_np(conv)), {k: [] for k in sets}
-        for ep in range(cfg.effect_epochs * 3 + 1):
-            if ep:
-                opt.zero_grad()
-                loss("train").backward()
-                opt.step()
-            with torch.no_grad():
-                for k in sets:
-                    hh[k].append(float(loss(k)) if len(sets[k]) else np.nan)
-            if hh["val"][-1] < best[0]:
-                best = (hh["val"][-1], ep, _state_np(conv))
-        out[h] = {"state": best[2], "epoch": best[1], **{k: hh[k][best[1]] for k in sets}}
+        out[h], hh = _fit(conv, opt, loss, sets, cfg.effect_epochs * 3)
         hist.update({f"{h}/{k}": hh[k] for k in sets})
     return {"results": out, "history": hist, "dnorm": dnorm, "chosen": min(out, key=lambda h: out[h]["val"]),
             "change_models": {"pioneer": {k: P[k] for k in ("epoch", "r2_test", "hidden")},

@@ -56,33 +56,29 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     return results, paths
 
 
-def _nao_adapter(choice: str | None) -> str:
-    """The Nao's input adapter: the one asked for, else the learned models/adapter-best, else
-    the geometric one, saying how to make a learned one."""
+def _nao_part(choice: str | None, what: str, flag: str, fallback: str, fallback_is: str, make: str) -> str:
+    """A learned part of the Nao's stack: the one asked for, else models/<what>-best when it
+    exists, else the hand-written `fallback`; says on stderr which it uses and how to make one."""
     if choice:
         return choice
-    best = Path("models/adapter-best")
+    best = Path(f"models/{what}-best")
+    label = {"adapter": "input adapter", "mapper": "action mapper"}[what]
     if best.with_suffix(".json").exists() and best.with_suffix(".pt").exists():
-        print(f"nao: input adapter {best} (learned; `--adapter geometric` for the hand-modelled one)", file=sys.stderr)
+        print(f"nao: {label} {best} (learned; `{flag} {fallback}` for {fallback_is})", file=sys.stderr)
         return str(best)
-    print("nao: no learned input adapter (models/adapter-best): using the geometric one. Make a learned one with\n"
-          "     robograft calibrate && robograft adapt     (or `robograft adapt --quick` for a rough one)",
+    print(f"nao: no learned {label} ({best}): using the {fallback} one. Make a learned one with\n     {make}",
           file=sys.stderr)
-    return "geometric"
+    return fallback
+
+
+def _nao_adapter(choice: str | None) -> str:
+    return _nao_part(choice, "adapter", "--adapter", "geometric", "the hand-modelled one",
+                     "robograft calibrate && robograft adapt     (or `robograft adapt --quick` for a rough one)")
 
 
 def _nao_mapper(choice: str | None) -> str:
-    """The Nao's action mapper: the one asked for, else the learned models/mapper-best, else
-    the modelled baseline, saying which."""
-    if choice:
-        return choice
-    best = Path("models/mapper-best")
-    if best.with_suffix(".json").exists() and best.with_suffix(".pt").exists():
-        print(f"nao: action mapper {best} (learned; `--mapper modelled` for the hand-written baseline)", file=sys.stderr)
-        return str(best)
-    print("nao: no learned action mapper (models/mapper-best): using the modelled one (forward -> forward, turn ->\n"
-          "     turn). Make a learned one from exploration with  robograft migrate  (thesis chapter 5)", file=sys.stderr)
-    return "modelled"
+    return _nao_part(choice, "mapper", "--mapper", "modelled", "the hand-written baseline (forward -> forward, turn -> turn)",
+                     "robograft migrate     (thesis chapter 5: exploration of both robots, then the mappers)")
 
 
 def _no_mapper(cmd: str, robot: str) -> int:

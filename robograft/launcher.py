@@ -15,6 +15,7 @@ import math
 import os
 import queue
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -34,6 +35,19 @@ from services.runtime import query_status, zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
 STACK_DIR = ROOT / "stacks"
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port the OS has free on `host` right now (tests, demos and benches each take
+    their own, so several can run side by side, never on a shared default)."""
+    with socket.socket() as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def free_endpoint(host: str = "127.0.0.1") -> str:
+    """`tcp/<host>:<free port>`: the endpoint for a router of one's own."""
+    return f"tcp/{host}:{free_port(host)}"
 
 
 class StackError(RuntimeError):

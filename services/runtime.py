@@ -17,7 +17,6 @@ import os
 import signal
 import sys
 import threading
-import time
 from collections import Counter, deque
 from pathlib import Path
 

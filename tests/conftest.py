@@ -1,5 +1,4 @@
 import json
-import socket
 import sys
 from pathlib import Path
 
@@ -18,10 +17,9 @@ _CURRENT = []  # the test being run
 
 
 def free_port() -> int:
+    from robograft.launcher import free_port as free
     _BUS_USED.update(_CURRENT)
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return free()
 
 
 @pytest.fixture

@@ -244,8 +244,9 @@ def test_eval_takes_the_nao_adapter_and_refuses_one_for_the_pioneer(tmp_path, ca
     scen = write_scenarios(tmp_path / "s.json", ["approach-5"])
     out = tmp_path / "e.json"
     for adapter, outcome in (("geometric", "success"), ("identity", "timeout")):
-        assert main(["eval", "--robot", "nao", "--adapter", adapter, "--behaviour", "approach", "--scenarios",
-                     str(scen), "--in-process", "--json", str(out)]) == 0
+        # the modelled mapper: this test is about the adapter, whatever models/mapper-best holds
+        assert main(["eval", "--robot", "nao", "--adapter", adapter, "--mapper", "modelled", "--behaviour", "approach",
+                     "--scenarios", str(scen), "--in-process", "--json", str(out)]) == 0
         got = json.loads(out.read_text())
         assert got["adapter"] == adapter and [e["outcome"] for e in got["episodes"]] == [outcome]
         assert f"nao via adapter {adapter}" in capsys.readouterr().out
