@@ -129,7 +129,7 @@ def main(argv=None) -> int:
     p.add_argument("--model", default=None,
                    help="nao: 'modelled' (hand-written baseline, the default) or models/mapper-NAME (learned)")
     args = p.parse_args(argv)
-    kind = args.kind or args.robot.rstrip("0123456789")
+    kind = runtime.robot_kind(args)
     if args.model is not None and kind != "nao":
         p.error(f"--model {args.model!r}: the {kind}'s action mapper is its fixed original conversion and "
                 "takes no model (learned mappers are the Nao's)")
@@ -147,12 +147,10 @@ def main(argv=None) -> int:
     svc = runtime.Service("action_mapper", args, config)
     svc.model = str(args.model) if learned else None
     out = svc.publisher("cmd")
-    state = {"episode": None, "stops": 0}
+    svc.on_episode(lambda d: core.reset())
+    state = {"stops": 0}
 
     def on_decision(d):
-        if d["episode"] != state["episode"]:
-            core.reset()
-            state["episode"] = d["episode"]
         cmd = core.step(d)
         if learned and core.stops != state["stops"]:
             state["stops"] = core.stops
@@ -163,7 +161,6 @@ def main(argv=None) -> int:
             runtime.log.warning(msg)
         out.put(cmd, d["stamp"], d["tick"], d["episode"])
         if svc.rerun.on:
-            svc.rerun.time(d["tick"], d["stamp"])
             svc.rerun.scalars(f"{svc.robot}/cmd", {k: v for k, v in cmd.items() if k != "kind"})
 
     svc.subscribe("decision", on_decision)

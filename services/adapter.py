@@ -430,12 +430,14 @@ def main(argv=None) -> int:
     svc = runtime.Service("adapter", args, {"model": args.model, "input": "obs", "output": "obs_as/pioneer"})
     svc.model = args.model
     out = svc.publisher("obs_as", "pioneer")
+    # The learned adapter's hold (and a recurrent net's state) is per episode, as in
+    # robograft/pipeline.py, which resets every core at each episode's start.
+    svc.on_episode(lambda d: core.reset())
 
     def on_obs(d):
         adapted = core.step(d)
         out.put(adapted, d["stamp"], d["tick"], d["episode"])
         if svc.rerun.on:
-            svc.rerun.time(d["tick"], d["stamp"])
             for obj in OBJECTS:
                 svc.rerun.scalars(f"{svc.robot}/obs_as/pioneer/{obj}", adapted[obj])
 

@@ -124,17 +124,14 @@ def main(argv=None) -> int:
     svc = runtime.Service("controller", args, {"behaviour": args.behaviour, "policy": args.policy, "input": args.input})
     svc.model = None if args.policy == "defined" else args.policy
     out = svc.publisher("decision")
-    state = {"episode": None, "last_wall": None, "last": None}
+    svc.on_episode(lambda d: core.reset())
+    state = {"last_wall": None, "last": None}
 
     def on_obs(d):
-        if d["episode"] != state["episode"]:
-            core.reset()
-            state["episode"] = d["episode"]
         dec = core.step(d)
         out.put(dec, d["stamp"], d["tick"], d["episode"])
         state["last_wall"], state["last"] = time.monotonic(), d
         if svc.rerun.on:
-            svc.rerun.time(d["tick"], d["stamp"])
             svc.rerun.scalars(f"{svc.robot}/decision", dec)
 
     def watchdog():

@@ -19,8 +19,8 @@ import numpy as np
 from bus_schema import OBS_FIELDS
 
 TIME_CAP = 60.0  # s: 'never seen' and 'seen long ago' look alike to every controller
-# Nao: joints and frames waiting for their other half (the pair's window is 20 ticks; a frame
-# is a whole image, so fewer of those).
+# Nao: joints and frames waiting for their other half (within runtime.JOIN_WINDOW ticks; a
+# frame is a whole image, so fewer of those).
 PENDING_JOINTS, PENDING_FRAMES = 64, 8
 
 
@@ -140,47 +140,17 @@ def main(argv=None) -> int:
     runtime.add_common_args(p)
     p.add_argument("--kind", default=None, help="robot kind whose camera this is (default: the robot name without digits)")
     args = p.parse_args(argv)
-    kind = args.kind or args.robot.rstrip("0123456789")
-    core = Detector(kind)
-    svc = runtime.Service("detector", args, {"kind": kind, "profile": core.profile.name})
+    core = Detector(runtime.robot_kind(args))
+    svc = runtime.Service("detector", args, {"kind": core.kind, "profile": core.profile.name})
     out = svc.publisher("obs")
-    # A Nao frame is taken at the head angles of the joints sample of the same tick. The two
-    # come on different keys and their callbacks race: whichever arrives second completes the
-    # pair, so an observation never carries the angles of another tick.
-    # Bounded, least recently set dropped first: forged samples of thousands of made-up ticks
-    # cannot grow them, and the pair being completed is always among the most recent.
-    state = {"episode": None, "joints": runtime.RecentMap(PENDING_JOINTS), "frames": runtime.RecentMap(PENDING_FRAMES)}
+    svc.on_episode(lambda d: core.reset())
 
-    def on_joints(d):
-        tick = (d["episode"], d["tick"])
-        state["joints"].put(tick, {"yaw": d["yaw"], "pitch": d["pitch"]})
-        # Ticks count through the whole run, so age is by tick alone: the next episode's first
-        # joints can overtake the last frame of this one (a 230 KB frame against a few bytes),
-        # and that frame still needs its joints.
-        for old in [k for k in state["joints"] if k[1] < d["tick"] - 20]:
-            del state["joints"][old]
-        frame = state["frames"].pop(tick, None)
-        if frame is not None:
-            on_camera(frame)
-
-    def on_camera(d):
-        joints = None
-        if kind == "nao":
-            joints = state["joints"].get((d["episode"], d["tick"]))
-            if joints is None:
-                state["frames"].put((d["episode"], d["tick"]), d)
-                for old in [k for k in state["frames"] if k[1] < d["tick"] - 20]:
-                    del state["frames"][old]
-                return
-        if d["episode"] != state["episode"]:
-            core.reset()
-            state["episode"] = d["episode"]
+    def observe(d, joints=None):
         img = np.frombuffer(d["data"], np.uint8).reshape(d["height"], d["width"], 3)
         obs = core.step(img, d["stamp"], joints)
         out.put(obs, d["stamp"], d["tick"], d["episode"])
         rr = svc.rerun
         if rr.on:
-            rr.time(d["tick"], d["stamp"])
             rr.log(f"{svc.robot}/camera", rr.rr.Image(img, color_model="BGR"))
             boxes = [(obj, b[3]) for obj, b in core.last_blobs.items() if b is not None]
             if boxes:
@@ -191,10 +161,21 @@ def main(argv=None) -> int:
                 rr.log(f"{svc.robot}/camera/blobs", rr.rr.Clear(recursive=False))
             for obj in ("target", "obstacle"):
                 rr.scalars(f"{svc.robot}/obs/{obj}", obs[obj])
+        return obs
 
-    if kind == "nao":
-        svc.subscribe("joints", on_joints)
-    svc.subscribe("camera", on_camera)
+    def again(topic, d, obs):
+        # A re-sent frame is the same image at the same time: the same observation.
+        if topic == "camera":
+            out.put(obs, d["stamp"], d["tick"], d["episode"])
+
+    if svc.kind == "nao":
+        # A Nao frame is taken at the head angles of the joints sample of the same tick. The
+        # two come on different keys and their callbacks race: the join completes the pair,
+        # so an observation never carries the angles of another tick.
+        svc.join({"joints": PENDING_JOINTS, "camera": PENDING_FRAMES},
+                 lambda s: observe(s["camera"], s["joints"]), again=again)
+    else:
+        svc.subscribe("camera", observe)
     return svc.run()
 
 

@@ -76,23 +76,25 @@ def main(argv=None) -> int:
     p.add_argument("--hold-s", type=float, default=ExplorerConfig.hold_s, help="seconds per phase")
     p.add_argument("--seed", type=int, default=ExplorerConfig.seed, help="exploration seed")
     args = p.parse_args(argv)
-    kind = args.kind or args.robot.rstrip("0123456789")
+    kind = runtime.robot_kind(args)
     core = Explorer(kind, ExplorerConfig(hold_s=args.hold_s, seed=args.seed))
     topic, _, obs_kind = (args.input or ("obs" if kind == "pioneer" else "obs_as/pioneer")).partition("/")
     svc = runtime.Service("explorer", args, {"kind": kind, "hold_s": args.hold_s, "seed": args.seed,
                                              "input": args.input})
     out = svc.publisher("decision" if kind == "pioneer" else "cmd")
-    state = {"episode": None, "tick0": 0}
+    state = {"tick0": 0}
+
+    def new_episode(d):
+        # Header ticks count through the whole run; the phases count from the episode's start.
+        core.reset(d["episode"])
+        state["tick0"] = d["tick"]
+
+    svc.on_episode(new_episode)
 
     def on_obs(d):
-        # Header ticks count through the whole run; the phases count from the episode's start.
-        if d["episode"] != state["episode"]:
-            core.reset(d["episode"])
-            state["episode"], state["tick0"] = d["episode"], d["tick"]
         a = core.step(max(0, d["tick"] - state["tick0"]))
         out.put(a, d["stamp"], d["tick"], d["episode"])
         if svc.rerun.on:
-            svc.rerun.time(d["tick"], d["stamp"])
             svc.rerun.scalars(f"{svc.robot}/explore", {k: v for k, v in a.items() if k != "kind"})
 
     svc.subscribe(topic, on_obs, kind=obs_kind or None)

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from sim.nao import NAO_CAMERA, NaoConfig
 
 LOST_MODES = ("hold", "centre", "scan")
-PENDING = 64  # ticks kept per buffer waiting for their pair (the window is 20)
+PENDING = 64  # samples per key waiting for their pair (within runtime.JOIN_WINDOW ticks)
 
 
 @dataclass(frozen=True)
@@ -142,63 +142,27 @@ def main(argv=None) -> int:
     core = Gaze(GazeConfig(gain=args.gain, track=args.track, lost=args.lost, lost_after_s=args.lost_after))
     svc = runtime.Service("gaze", args, {"track": args.track, "gain": args.gain, "lost": args.lost})
     out = svc.publisher("head_cmd")
-    # The head angles an observation was taken at are those of the joints sample of the
-    # same tick; the two arrive on different keys, so whichever comes second completes the
-    # pair. Answers are kept per tick, so a frame the simulator re-sends gets the same one.
-    # Bounded, least recently set dropped first: forged samples of thousands of made-up ticks
-    # cannot grow them, and the tick being paired is always among the most recent.
-    def buffer():
-        return runtime.RecentMap(PENDING)
-
-    state = {"episode": None, "joints": buffer(), "obs": buffer(), "answered": buffer()}
-
-    def answer(tick):
-        d, j = state["obs"].pop(tick), state["joints"].pop(tick)
-        head = core.step(d, j, d["stamp"])
-        state["answered"].put(tick, head)
-        for pending in (state["answered"], state["joints"], state["obs"]):
-            for old in [k for k in pending if k < tick - 20]:
-                del pending[old]
-        publish(head, d)
+    svc.on_episode(lambda d: core.reset())
 
     def publish(head, d):
         out.put(head, d["stamp"], d["tick"], d["episode"])
         if svc.rerun.on:
-            svc.rerun.time(d["tick"], d["stamp"])
             svc.rerun.scalars(f"{svc.robot}/head_cmd", head)
 
-    def current(ep) -> bool:
-        """False for a late sample of an episode that is over."""
-        if state["episode"] is not None and ep < state["episode"]:
-            return False
-        if ep != state["episode"]:
-            core.reset()
-            state.update(episode=ep, joints=buffer(), obs=buffer(), answered=buffer())
-        return True
+    def answer(s):
+        d = s["obs"]
+        head = core.step(d, s["joints"], d["stamp"])
+        publish(head, d)
+        return head
 
-    def on_joints(d):
-        if not current(d["episode"]):
-            return
-        tick = d["tick"]
-        if tick in state["answered"]:
-            return
-        state["joints"].put(tick, {"yaw": d["yaw"], "pitch": d["pitch"]})
-        if tick in state["obs"]:
-            answer(tick)
+    def again(topic, d, head):
+        if topic == "obs":
+            publish(head, d)
 
-    def on_obs(d):
-        if not current(d["episode"]):
-            return
-        tick = d["tick"]
-        if tick in state["answered"]:
-            publish(state["answered"][tick], d)
-            return
-        state["obs"].put(tick, d)
-        if tick in state["joints"]:
-            answer(tick)
-
-    svc.subscribe("joints", on_joints)
-    svc.subscribe("obs", on_obs)
+    # The head angles an observation was taken at are those of the joints sample of the
+    # same tick; the two arrive on different keys, so the join completes the pair. Answers
+    # are kept per tick, so a frame the simulator re-sends gets the same one.
+    svc.join({"joints": PENDING, "obs": PENDING}, answer, again=again)
     return svc.run()
 
 

@@ -85,19 +85,25 @@ def main(argv=None) -> int:
     p.add_argument("--scenarios", required=True, help="the simulator's scenario set (holds the scripts)")
     p.add_argument("--episodes", type=int, default=1, help="the simulator's episodes per scenario")
     args = p.parse_args(argv)
-    kind = args.kind or args.robot.rstrip("0123456789")
+    kind = runtime.robot_kind(args)
     core = Presenter(kind)
     plan = scripts(args.scenarios, args.episodes)
     # It stands in for the action mapper (same role, same name), so stacks need no change.
     svc = runtime.Service("action_mapper", args, {"kind": kind, "mapper": "PioneerMapper+Presenter",
                                                   "scenarios": args.scenarios})
     out = svc.publisher("cmd")
-    first_tick: dict[int, int] = {}
+    state = {"tick0": 0}
+
+    def new_episode(d):
+        # The script's windows count from the episode's first tick.
+        core.reset()
+        state["tick0"] = d["tick"]
+
+    svc.on_episode(new_episode)
 
     def on_decision(d):
         ep = d["episode"]
-        n = d["tick"] - first_tick.setdefault(ep, d["tick"])
-        cmd = core.step(d, n, plan[ep] if 0 <= ep < len(plan) else [])
+        cmd = core.step(d, d["tick"] - state["tick0"], plan[ep] if 0 <= ep < len(plan) else [])
         out.put(cmd, d["stamp"], d["tick"], ep)
 
     svc.subscribe("decision", on_decision)

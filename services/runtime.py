@@ -6,7 +6,11 @@ token, the `@status` queryable, Rerun logging, active/standby for hot swap, and 
 shutdown on SIGINT/SIGTERM with the service's `on_stop` (actuators) run in `finally`.
 
 Handlers run on zenoh's callback threads, serialised by one lock per service: a core is
-never entered twice at once, and no extra thread hop is paid on the hot path.
+never entered twice at once, and no extra thread hop is paid on the hot path. Before a
+sample reaches a handler the shell sets the Rerun time to its tick and, when it is the
+first of a new episode, runs the service's `on_episode` callbacks (the cores' resets).
+`join` pairs samples of several keys by (episode, tick). services/README.md has the
+skeleton of a service.
 """
 from __future__ import annotations
 
@@ -18,6 +22,7 @@ import signal
 import sys
 import threading
 from collections import Counter, deque
+from functools import partial
 from pathlib import Path
 
 import msgpack
@@ -44,6 +49,12 @@ def add_common_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     r.add_argument("--recording-id", default=None, help="shared by every service of a run: one timeline")
     p.add_argument("--log-level", default="INFO")
     return p
+
+
+def robot_kind(args) -> str:
+    """The robot kind: the service's `--kind` when it has one and it is given, else the robot
+    instance name without its trailing digits (rg/nao2/... is a nao)."""
+    return getattr(args, "kind", None) or args.robot.rstrip("0123456789")
 
 
 def zenoh_config(mode: str = "client", connect=None, listen=None, extra=()) -> zenoh.Config:
@@ -136,6 +147,50 @@ class RecentMap(dict):
                 self.dropped += 1
 
 
+JOIN_WINDOW = 20
+"""Ticks a sample waits in a join for the other keys of its tick: entries of ticks more than
+this before the newest sample's are dropped. Ticks count through the whole run, so age is by
+tick, not by episode: the next episode's first joints (a few bytes) can overtake this one's
+last frame (a whole image), and that frame still meets its joints. Two seconds of sim time
+at dt = 0.1 s: far more than keys of one tick drift apart on a live stack, and a sample
+whose partner never comes does not wait for ever."""
+
+
+class TickJoin:
+    """Samples of several keys paired by (episode, tick); no I/O (the shell runs it under the
+    service lock). `pending` gives each key's bound on samples waiting for their partners (a
+    frame is a whole image, so fewer of those): bounded, least recently set dropped first, so
+    forged samples of thousands of made-up ticks cannot grow it, and the tick being paired is
+    always among the most recent. The answer to each paired tick is kept (as long as pending
+    entries), so a sample the simulator re-sends gets the same one."""
+
+    def __init__(self, pending: dict, window: int = JOIN_WINDOW):
+        if len(pending) < 2:
+            raise ValueError(f"a join pairs two keys or more, got {list(pending)}")
+        self.topics = tuple(pending)
+        self.window = int(window)
+        self.pending = {t: RecentMap(int(cap)) for t, cap in pending.items()}
+        self.answered = RecentMap(max(int(cap) for cap in pending.values()))
+
+    def offer(self, topic: str, d: dict):
+        """-> ("pair", {topic: sample}) when `d` completes its tick, ("again", answer) when its
+        tick is already answered, (None, None) while it waits for the other keys."""
+        k = (d["episode"], d["tick"])
+        oldest = d["tick"] - self.window
+        for m in (*self.pending.values(), self.answered):
+            for old in [e for e in m if e[1] < oldest]:
+                del m[old]
+        if k in self.answered:
+            return "again", self.answered[k]
+        self.pending[topic].put(k, d)
+        if all(k in self.pending[t] for t in self.topics):
+            return "pair", {t: self.pending[t].pop(k) for t in self.topics}
+        return None, None
+
+    def answer(self, d: dict, value) -> None:
+        self.answered.put((d["episode"], d["tick"]), value)
+
+
 class Publisher:
     """Typed publisher: adds the header, counts, and obeys the service's active window."""
 
@@ -190,6 +245,7 @@ class Service:
                             format=f"%(asctime)s {name} %(levelname)s %(message)s")
         self.name = name
         self.robot = args.robot
+        self.kind = robot_kind(args)
         self.instance = args.instance or f"{name}-{os.getpid()}"
         self.source = f"{name}/{self.instance}"
         self.config = dict(config or {})
@@ -208,6 +264,8 @@ class Service:
         self.last_tick = -1
         self.first_tick = None  # the first tick this instance heard: a swap hands over no earlier
         self.processed = 0
+        self.episode = None  # of the last sample handed to a handler
+        self._on_episode = []
         self.fatal = None  # why this instance cannot serve (e.g. a model that does not fit)
         self.ready = False
         self.model = None
@@ -234,8 +292,45 @@ class Service:
             self._pubs[k] = Publisher(self, k)
         return self._pubs[k]
 
+    def on_episode(self, fn) -> None:
+        """fn(first_sample) runs under the service lock before the first sample of a new
+        episode (the header's `episode` differs from the last handled one) reaches any
+        handler: once per episode, whichever key brings it. The cores' resets go here."""
+        self._on_episode.append(fn)
+
+    def _begin(self, d: dict) -> None:
+        if d["episode"] != self.episode:
+            for fn in self._on_episode:
+                fn(d)
+            self.episode = d["episode"]
+        self.rerun.time(d["tick"], d["stamp"])
+
     def subscribe(self, topic: str, handler, kind: str | None = None, robot: str | None = None) -> None:
         """handler(sample: dict) runs under the service lock for every valid sample."""
+        def run(d):
+            self._begin(d)
+            handler(d)
+        self._subscribe(topic, run, kind, robot)
+
+    def join(self, pending: dict, handler, window: int = JOIN_WINDOW, again=None, kind: str | None = None) -> TickJoin:
+        """handler({topic: sample}) runs under the service lock once every key of `pending`
+        (topic -> how many of its samples may wait) has a sample of one (episode, tick);
+        whichever comes last completes the pair. Its return value is the tick's answer:
+        again(topic, sample, answer), when given, gets a later sample of an answered tick."""
+        j = TickJoin(pending, window)
+
+        def arrive(topic, d):
+            what, got = j.offer(topic, d)
+            if what == "pair":
+                self._begin(d)
+                j.answer(d, handler(got))
+            elif what == "again" and again is not None:
+                again(topic, d, got)
+        for t in j.topics:
+            self._subscribe(t, partial(arrive, t), kind)
+        return j
+
+    def _subscribe(self, topic: str, handler, kind: str | None = None, robot: str | None = None) -> None:
         k = key(robot or self.robot, topic, kind)
 
         def on_sample(s):
@@ -307,10 +402,11 @@ class Service:
                 and (self.active_until is None or tick <= self.active_until))
 
     def status(self) -> dict:
-        return {"service": self.name, "instance": self.instance, "robot": self.robot, "pid": os.getpid(),
+        return {"service": self.name, "instance": self.instance, "robot": self.robot, "kind": self.kind,
+                "pid": os.getpid(),
                 "session": self.session_mode,
                 "active": self.active, "ready": self.ready and self.processed > 0 and self.fatal is None,
-                "processed": self.processed, "last_tick": self.last_tick, "first_tick": self.first_tick,
+                "processed": self.processed, "episode": self.episode, "last_tick": self.last_tick, "first_tick": self.first_tick,
                 "fatal": self.fatal,
                 "active_from": self.active_from, "active_until": self.active_until,
                 "model": self.model, "config": self.config,
@@ -411,4 +507,4 @@ def query_status(session, pattern: str, timeout: float = 2.0) -> list[dict]:
     return out
 
 
-__all__ = ["Service", "add_common_args", "zenoh_config", "query_status", "DEFAULT_ENDPOINT", "active_key"]
+__all__ = ["Service", "TickJoin", "JOIN_WINDOW", "robot_kind", "add_common_args", "zenoh_config", "query_status", "DEFAULT_ENDPOINT", "active_key"]

@@ -96,7 +96,7 @@ def main(argv=None) -> int:
     p.add_argument("--await", dest="await_", default="", metavar="TOPICS",
                    help="lockstep: comma-separated inputs to wait for each tick besides cmd (head_cmd)")
     args = p.parse_args(argv)
-    kind = args.kind or args.robot.rstrip("0123456789")
+    kind = runtime.robot_kind(args)
     scenarios = scenario_mod.load(args.scenarios)
     core = SimulatorCore(kind, scenarios, args.episodes)
     has_head = core.joints() is not None
