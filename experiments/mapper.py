@@ -268,8 +268,10 @@ def matched_pairs(nao, pioneer, metric: str) -> dict:
 
 # ---- saving ------------------------------------------------------------------------------------
 def save_mapper(stem: Path, state: dict, h: int, norm: Normalization, meta: dict) -> Path:
+    """An FFNN with `h` hidden units, or (h = 0) a linear map."""
     from learning.policy import make_policy, save_policy
-    pol = make_policy("ffnn", {"n_in": 2, "n_hidden": h, "n_out": 3}, state, list(DEC), list(API), norm, meta)
+    family, arch = ("linear", {"n_in": 2, "n_out": 3}) if h == 0 else ("ffnn", {"n_in": 2, "n_hidden": h, "n_out": 3})
+    pol = make_policy(family, arch, state, list(DEC), list(API), norm, meta)
     save_policy(pol, stem)
     return stem
 
@@ -467,6 +469,54 @@ def effect_converter(pioneer, nao, cfg: MapperConfig) -> dict:
                               "nao": {k: N[k] for k in ("epoch", "r2_test", "hidden")}}}
 
 
+def linear_effects(tr, h: int) -> dict:
+    """Least squares of the change over `h` ticks of a held action on (action, observation, 1):
+    B (3 x n_a) is what the action adds to the change (x, y, size) whatever the state; the
+    observation terms take the drift that happens without any action (the Nao's head)."""
+    w = tr.horizon(h)
+    d = (w.o2 - w.o)[:, :3]
+    X = np.hstack([w.a, w.o[:, :3], np.ones((len(w), 1))])
+    coef, *_ = np.linalg.lstsq(X, d, rcond=None)
+    pred = X @ coef
+    r2 = [float(1 - np.mean((pred[:, i] - d[:, i]) ** 2) / max(np.var(d[:, i]), 1e-12)) for i in range(3)]
+    return {"B": coef[:w.a.shape[1]].T, "n": len(w), "r2": r2, "spread": d.std(0), "windows": w}
+
+
+def linear_effect(pioneer, nao, cfg: MapperConfig) -> dict:
+    """Linear effect matching (ours): c = A d with A the least-effort solution of
+    B_nao A = B_pioneer (weighted, see below), from each robot's linear effect
+    model (`linear_effects`, fitted on the training episodes only). Zero decision, zero
+    command; a decision component drives the Nao's actuators in proportion to how much each
+    reproduces its effect."""
+    tr_p, va_p, te_p = split_by_episode(pioneer.episode, cfg.split, cfg.seed)
+    tr_n, _, _ = split_by_episode(nao.episode, cfg.split, cfg.seed)
+    P = linear_effects(pioneer.take(tr_p), cfg.effect_horizon)
+    N = linear_effects(nao.take(tr_n), cfg.effect_horizon)
+    # Each component in units of its spread on the Pioneer, and weighted by how much of its
+    # change the Nao's own actions explain (R^2): where the Nao's view moves for other reasons
+    # (y: its head pitches to follow the target), an effect there cannot be matched by acting.
+    Wt = np.diag(np.sqrt(np.clip(N["r2"], 0.0, 1.0)) / np.maximum(P["spread"], 1e-6))
+    BN, BP = Wt @ N["B"], Wt @ P["B"]
+    G = BN.T @ BN
+    lam = cfg.effort * np.trace(G) / len(G)
+    A = np.linalg.solve(G + lam * np.eye(len(G)), BN.T @ BP)  # (3 x 2)
+
+    def err(idx):  # the Nao's linear effect under A d against the Pioneer's observed change
+        if len(idx) == 0:
+            return float("nan")
+        w = pioneer.take(idx).horizon(cfg.effect_horizon)
+        obs = (w.o2 - w.o)[:, :3]
+        pred = (N["B"] @ np.clip(A @ w.a.T, -1, 1)).T
+        return float(np.mean(((pred - obs) @ Wt) ** 2))
+    res = {"state": {"out.weight": A, "out.bias": np.zeros(3)}, "epoch": 0,
+           "train": err(tr_p), "val": err(va_p), "test": err(te_p)}
+    return {"results": {0: res}, "history": {}, "chosen": 0,
+            "dnorm": Normalization(np.zeros(2), np.ones(2), np.zeros(3), np.ones(3), 1e-2),
+            "change_models": {"pioneer": {"r2_train": P["r2"], "windows": P["n"], "B": P["B"].tolist()},
+                              "nao": {"r2_train": N["r2"], "windows": N["n"], "B": N["B"].tolist()}},
+            "A": A.tolist()}
+
+
 def describe(stem: str | Path) -> dict:
     """What a saved mapper does on a grid of decisions: its mean API command per decision."""
     from learning.policy import load_policy
@@ -480,7 +530,7 @@ def config_dict(cfg: MapperConfig) -> dict:
 
 
 # ---- all of chapter 5's mappers from one pair of explorations -----------------------------------
-METHODS = ("model", "euclid", "product", "effect")
+METHODS = ("model", "euclid", "product", "effect", "linear")
 
 
 def train_all(pioneer, nao, cfg: MapperConfig, models_dir: Path, sources: dict, progress: bool = True) -> dict:
@@ -508,6 +558,7 @@ def train_all(pioneer, nao, cfg: MapperConfig, models_dir: Path, sources: dict, 
         runs[metric] = model_free(nao, pioneer, metric, cfg)
         bar.update(1)
     runs["effect"] = effect_converter(pioneer, nao, cfg)
+    runs["linear"] = linear_effect(pioneer, nao, cfg)
     bar.update(1)
     bar.close()
     for method, r in runs.items():
@@ -516,7 +567,8 @@ def train_all(pioneer, nao, cfg: MapperConfig, models_dir: Path, sources: dict, 
             stem = models_dir / f"mapper-{method}-{h}"
             norm = r.get("norm") or r["dnorm"]
             meta = {"mapper": {"method": method, "hidden": h, "thesis": {"model": "5.3.1", "euclid": "5.3.2 (a)",
-                                                                          "product": "5.3.2 (b)", "effect": "beyond"}[method],
+                                                                          "product": "5.3.2 (b)", "effect": "beyond",
+                                                                          "linear": "beyond"}[method],
                                "epoch_selected_on": "validation episodes of the exploration (15 %)",
                                "errors": {k: res.get(k) for k in ("train", "val", "test", "train_raw", "val_raw", "test_raw")},
                                "exploration": sources, "config": config_dict(cfg)}}

@@ -44,6 +44,9 @@ class MigrateConfig:
     val_indices: tuple = (0,)
     report_scenarios: str = "combined_report"
     report_indices: tuple = (0, 1, 2, 3, 4)
+    validate_all_sizes: bool = False
+    """closed-loop validation of every size of every method (True), or of the size each
+    method's validation error chose (False: what the thesis's tables 5.2 and 5.3 pick by)"""
     scenario_limit: int | None = None
     """the first N scenarios of each set only (--quick); None: all"""
     jobs: int = 2
@@ -53,7 +56,7 @@ class MigrateConfig:
 
 def quick_config(controllers) -> MigrateConfig:
     return MigrateConfig(controllers=tuple(controllers), val_scenarios="combined_val", val_indices=(0,),
-                         report_scenarios="combined_report", report_indices=(0,), scenario_limit=2,
+                         report_scenarios="combined_report", report_indices=(0,), scenario_limit=1,
                          explore=explore_mod.QUICK, mapper=mapper_mod.QUICK)
 
 
@@ -124,6 +127,22 @@ def validate(cfg: MigrateConfig, adapter: str, candidates: dict, progress: bool)
     return out
 
 
+def _cached_row(cache: Path, row: Row, tasks: list, cfg: MigrateConfig, progress: bool, name: str) -> list:
+    """The episodes of one row, kept on disk by (row, model file hashes, tasks): an interrupted
+    migrate resumes where it stopped, and a changed model is measured again."""
+    import hashlib
+    h = hashlib.sha256(json.dumps([asdict(row), tasks], sort_keys=True, default=str).encode())
+    for stem in (row.controller, row.adapter, row.mapper):
+        if stem and _exists(str(stem)):
+            h.update(Path(stem).with_suffix(".pt").read_bytes())
+    path = cache / f"{name}-{h.hexdigest()[:16]}.json"
+    if path.exists():
+        return json.loads(path.read_text())
+    eps = run_row(row, tasks, cfg.jobs, progress, name)
+    path.write_text(json.dumps(eps))
+    return eps
+
+
 def report_rows(cfg: MigrateConfig, adapter: str, best: str, candidates: dict) -> list[tuple[str, Row]]:
     primary = cfg.controllers[0]
     rows = [("pioneer_defined", Row("pioneer", "defined"))]
@@ -161,11 +180,12 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     # Every size of every method in closed loop on the validation starts: within a method the
     # size that carries the controller best (ties: the lower validation error), then the best
     # method. An error on held-out transitions says little about stopping in the band.
-    every = {f"{m}-{h}": v["model"] for m in mapper_mod.METHODS for h, v in trained[m]["sizes"].items()}
+    every = {f"{m}-{h}": v["model"] for m in mapper_mod.METHODS for h, v in trained[m]["sizes"].items()
+             if cfg.validate_all_sizes or int(h) == int(trained[m]["chosen"])}
     val = validate(cfg, adapter, every, progress)
     candidates, per_method = {}, {}
     for m in mapper_mod.METHODS:
-        sizes = trained[m]["sizes"]
+        sizes = {h: v for h, v in trained[m]["sizes"].items() if f"{m}-{h}" in val}
         h = max(sizes, key=lambda h: (val[f"{m}-{h}"]["mean_rate"], -(sizes[h].get("val") or 0.0)))
         candidates[m], per_method[m] = sizes[h]["model"], {"size": int(h), **val[f"{m}-{h}"]}
     best_method = max(per_method, key=lambda m: (per_method[m]["mean_rate"], m == "effect"))
@@ -186,8 +206,10 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     stages["validate_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
     tasks = plan(cfg.report_scenarios, cfg.report_indices, cfg.scenario_limit)
     table = {}
+    cache = rec_dir / "rows"
+    cache.mkdir(parents=True, exist_ok=True)
     for name, row in report_rows(cfg, adapter, best, candidates):
-        eps = run_row(row, tasks, cfg.jobs, progress, name)
+        eps = _cached_row(cache, row, tasks, cfg, progress, name)
         table[name] = {"row": asdict(row), "label": row.label(), **_rate(eps)}
         print(f"migrate: {name:<28} {table[name]['successes']:>4}/{table[name]['episodes']} "
               f"({100 * table[name]['rate']:.0f} %)", file=sys.stderr)

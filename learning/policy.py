@@ -35,7 +35,7 @@ from learning.data import Normalization
 from learning.ptfile import read_state_dict
 
 FORMAT_VERSION = 1
-FAMILIES = ("ffnn", "mffnn", "rnn", "esn")
+FAMILIES = ("ffnn", "mffnn", "rnn", "esn", "linear")
 COMPOSITES = ("sum", "concat")
 
 
@@ -83,6 +83,8 @@ def _expected_keys(family: str, arch: dict[str, int]) -> set[str]:
                 "out.weight", "out.bias"}
     if family == "esn":
         return {"w_in", "w", "w_out"}
+    if family == "linear":
+        return {"out.weight", "out.bias"}
     raise ValueError(f"unknown net family {family!r}; known: {FAMILIES}")
 
 
@@ -246,7 +248,19 @@ class EchoStatePolicy(Policy):
         return self._r @ self._Wr + x @ self._Wx + self._bo
 
 
-_CLASSES = {"ffnn": FeedforwardPolicy, "mffnn": FeedforwardPolicy, "rnn": RecurrentPolicy,
+class LinearPolicy(Policy):
+    """y = W x + b (no hidden layer): a map fitted in closed form (e.g. chapter 5's linear
+    effect matching), saved and loaded like any net."""
+
+    def _fold(self) -> None:
+        A, c = self._fold_in(self.state["out.weight"], self.state["out.bias"])
+        self._W, self._b = A * self.norm.y_std, c * self.norm.y_std + self.norm.y_mean
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        return self._check_x(x) @ self._W + self._b
+
+
+_CLASSES = {"linear": LinearPolicy, "ffnn": FeedforwardPolicy, "mffnn": FeedforwardPolicy, "rnn": RecurrentPolicy,
             "esn": EchoStatePolicy}
 
 

@@ -4,6 +4,12 @@
   robograft eval ...          seeded episodes -> success rates with 95 % intervals
   robograft ps                the live services of a running stack
   robograft demo              the main job as it stands, recorded to .mcap and .rrd
+  robograft swap SERVICE      hot-swap a service of a running stack (adapter, controller, action_mapper)
+
+The thesis's procedures (experiments/, found through entry points):
+  demos, lfd                  chapter 3: demonstrations, learning from demonstration
+  calibrate, adapt            chapter 4: calibration, learned input adapters
+  explore, migrate            chapter 5: exploration, learned action mappers, the whole migration
 """
 from __future__ import annotations
 

@@ -25,7 +25,7 @@ import numpy as np
 # The wiring of a learned Nao mapper: the decision sample's fields in, the Nao API out.
 MAPPER_INPUTS = ["decision.forward", "decision.turn"]
 NAO_API = ["forward", "strafe", "turn"]
-FEEDFORWARD = ("ffnn", "mffnn")
+FEEDFORWARD = ("ffnn", "mffnn", "linear")
 
 
 @dataclass(frozen=True)

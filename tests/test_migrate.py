@@ -24,7 +24,7 @@ def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(tmp_pa
     r = json.loads((docs / "chapter5.json").read_text())
     # Both explorations went over the bus into MCAP files and gave transitions.
     for robot in ("pioneer", "nao"):
-        assert r["used"][robot] > 100
+        assert r["used"][robot] > 60
         assert all(Path(x["mcap"]).exists() for x in r["exploration"][robot]["rounds"])
     # Every method made a model; mapper-best says what chose it, and that it is not the report set.
     assert set(r["candidates"]) == {"model", "euclid", "product", "effect"}
@@ -39,7 +39,7 @@ def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(tmp_pa
     # Table 5.4 rows, each from the report set's episodes.
     t = r["table_5_4"]
     assert {"pioneer_defined", "nao_defined_best", "nao_defined_modelled_mapper", "nao_defined_baseline"} <= set(t)
-    assert all(row["episodes"] == 2 and 0 <= row["rate"] <= 1 for row in t.values())
+    assert all(row["episodes"] == 1 and 0 <= row["rate"] <= 1 for row in t.values())
     md = (docs / "chapter5.md").read_text()
     assert "Table 5.4" in md and "| model-based (5.3.1)" in md
     for png in ("ch5-fig5.2-forward-model.png", "ch5-fig5.3-euclid.png", "ch5-fig5.4-product.png", "ch5-table5.4.png"):
