@@ -15,7 +15,8 @@ THESIS_5_2 = {"2": 0.1417, "5": 0.1412, "7": 0.1404}
 THESIS_5_3 = {"2": 0.2615, "5": 0.2600, "7": 0.2602}
 THESIS_5_4 = {"pioneer_defined": ("81 %", 30), "pioneer_learned": ("87 %", 30), "nao_learned_best": ("78 %", 23)}
 METHOD_NAMES = {"model": "model-based (5.3.1)", "euclid": "Euclidean matching (5.3.2 a)",
-                "product": "product matching (5.3.2 b)", "effect": "effect matching (ours)"}
+                "product": "product matching (5.3.2 b)", "effect": "effect matching (ours)",
+                "linear": "linear effect matching (ours)"}
 
 
 def _save(fig: Figure, path: Path) -> Path:
@@ -56,7 +57,8 @@ def figures(r: dict, fig_dir: Path) -> dict:
         out[key] = _save(fig, fig_dir / f"ch5-fig{key}-{metric}.png")
     fig = Figure(figsize=(11, 3.4))
     panels = [("forward model (5.3.1)", r["mappers"]["forward_model"]["history"])] + \
-        [(METHOD_NAMES[m], r["mappers"][m]["history"]) for m in ("model", "euclid", "product", "effect")]
+        [(METHOD_NAMES[m], r["mappers"][m]["history"]) for m in ("model", "euclid", "product", "effect")
+         if r["mappers"][m].get("history")]
     for i, (title, h) in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), i + 1)
         for k, v in h.items():
@@ -80,7 +82,7 @@ def figures(r: dict, fig_dir: Path) -> dict:
     ax.set_yticks(np.arange(len(names)), [t[n]["label"] for n in names], fontsize=7)
     ax.invert_yaxis()
     ax.set_xlabel("success % (95 % Wilson interval)")
-    out["5.4"] = _save(fig, fig_dir / "ch5-table5.4.png")
+    out["t5.4"] = _save(fig, fig_dir / "ch5-table5.4.png")
     return out
 
 
@@ -95,12 +97,11 @@ def _f(x, nd=4) -> str:
     return f"{x:.{nd}g}" if abs(x) < 1e-3 else f"{x:.{nd}f}"
 
 
-def _gap(a: dict, b: dict) -> str:
+def _gap(a: dict, b: dict, target: bool = True) -> str:
     d = 100 * (b["rate"] - a["rate"])
     overlap = not (a["ci95"][1] < b["ci95"][0] or b["ci95"][1] < a["ci95"][0])
-    where = "within" if abs(d) <= 5 else "outside"
-    return (f"{d:+.0f} points ({where} the 5-point target; the intervals "
-            f"{'overlap' if overlap else 'do not overlap'})")
+    where = f"{'within' if abs(d) <= 5 else 'outside'} the 5-point target; " if target else ""
+    return f"{d:+.0f} points ({where}the intervals {'overlap' if overlap else 'do not overlap'})"
 
 
 def write_report(r: dict, docs_dir: Path) -> Path:
@@ -167,27 +168,53 @@ def write_report(r: dict, docs_dir: Path) -> Path:
     w("| hidden | test loss (weighted change error) | validation | epoch kept |\n|---|---|---|---|")
     for h, v in ef["sizes"].items():
         w(f"| {h} | {_f(v.get('test'))} | {_f(v.get('val'))} | {v['epoch']} |")
+    lin = m.get("linear")
+    if lin:
+        cmL = lin.get("change_models", {})
+        w("\n### Linear effect matching (ours)\n")
+        w("Each robot's change over 1 s of a held action, least squares on (action, observation, 1): the action "
+          "columns are what an action adds whatever the state. The mapper is the least-effort solution of "
+          "B_nao A = B_pioneer, each component in units of its spread on the Pioneer and weighted by the share of "
+          "its change the Nao's actions explain (R^2 below: where the Nao's view moves for other reasons, as y does "
+          "while its head follows the target, an effect cannot be matched by acting).\n")
+        w("| | windows | R^2 x | R^2 y | R^2 size |\n|---|---|---|---|---|")
+        for robot in ("pioneer", "nao"):
+            c = cmL.get(robot, {})
+            w(f"| {robot} | {c.get('windows', '-')} | " + " | ".join(f"{v:.2f}" for v in c.get("r2_train", [])) + " |")
+        A = lin["sizes"]["0"]
+        w(f"\nTest error (weighted change error, test episodes): {_f(A.get('test'))}.\n")
     w(f"\nTraining curves: ![training]({rel['curves']})\n")
     w("## What each chosen mapper does\n")
     w("API command (forward, strafe, turn) for a few decisions; the modelled mapper is forward -> forward, "
       "turn -> turn.\n")
     w("| mapper | d=(0,0) | (0.5,0) | (1,0) | (0.3,-1) | (0.3,1) |\n|---|---|---|---|---|---|")
-    for meth in ("model", "euclid", "product", "effect"):
+    w("| modelled (forward -> forward, turn -> turn) | (+0.00, +0.00, +0.00) | (+0.50, +0.00, +0.00) | "
+      "(+1.00, +0.00, +0.00) | (+0.30, +0.00, -1.00) | (+0.30, +0.00, +1.00) |")
+    for meth in r["per_method"]:
         size = r["per_method"][meth]["size"]
         b = m[meth]["sizes"][str(size)]["behaviour"]
         cells = {tuple(x[:2]): x[2:] for x in b["forward"] + b["turn"]}
         pick = [(0.0, 0.0), (0.5, 0.0), (1.0, 0.0), (0.3, -1.0), (0.3, 1.0)]
-        w(f"| {METHOD_NAMES[meth]}, {size}h | " + " | ".join(
+        w(f"| {METHOD_NAMES[meth]}, {f'{size}h' if size else 'linear'} | " + " | ".join(
             "(" + ", ".join(f"{v:+.2f}" for v in cells[p]) + ")" if p in cells else "-" for p in pick) + " |")
     w("\n## Choosing mapper-best (validation starts, never reported)\n")
     ctrls = cfg["controllers"]
-    w("Every size of every method, each with each controller; within a method the size with the highest "
-      "mean success is the method's mapper in table 5.4.\n")
+    w(("Every size of every method" if cfg.get("validate_all_sizes") else
+       "Each method's size chosen by its validation error") + ", with each controller, beside the modelled "
+      "mapper; the best learned mapper is the method's with the highest mean success.\n")
     w("| mapper | " + " | ".join(f"`{c}`" for c in ctrls) + " | mean |\n|---|" + "---|" * (len(ctrls) + 1))
     for name, v in r["validation"].items():
         mark = " **(chosen)**" if any(r["candidates"][m] == v["model"] for m in r["candidates"]) else ""
         w(f"| `{name}`{mark} | " + " | ".join(_pct(v[c]) for c in ctrls) + f" | {100 * v['mean_rate']:.0f} % |")
-    w(f"\n`models/mapper-best` = {r['best']['method']} (`{Path(r['candidates'][r['best']['method']]).name}`).\n")
+    b = r["best"]
+    if b.get("ships", True):
+        w(f"\n`models/mapper-best` = {b['method']} (`{Path(b['model']).name}`): it carried the controllers at least "
+          "as well as the modelled mapper on these episodes.\n")
+    else:
+        w(f"\nThe best learned mapper, {b['method']} (`{Path(b['model']).name}`, {100 * r['per_method'][b['method']]['mean_rate']:.0f} %), "
+          f"carried the controllers worse than the modelled mapper ({100 * b['modelled_val']:.0f} %) on these episodes, so "
+          "**no learned mapper ships**: `models/mapper-best` is not written and `robograft up nao` / `eval` keep the "
+          "modelled mapper by default. Table 5.4 still measures every learned mapper.\n")
     w("## Table 5.4: the migration in closed loop\n")
     w(f"`{cfg['report_scenarios']}`, {next(iter(t.values()))['episodes']} seeded episodes a row, 95 % Wilson intervals; "
       "ball side counted over the successful episodes.\n")
@@ -198,7 +225,7 @@ def write_report(r: dict, docs_dir: Path) -> Path:
         k = row["kinds"]
         w(f"| {row['label']} | {_pct(row)} | {f'{th[0]} ({th[1]} runs)' if th else '-'} | {k['crash: ball']} | "
           f"{k['crash: notebook']} | {k['lost']} | {k['timeout']} | {row['passed_right']} / {row['passed_left']} |")
-    w(f"\n![table 5.4]({rel['5.4']})\n")
+    w(f"\n![table 5.4]({rel['t5.4']})\n")
     w("### The target: the same controller within 5 points on the Nao as on the Pioneer\n")
     pairs = [("pioneer_learned", "nao_learned_best"), ("pioneer_defined", "nao_defined_best")]
     for a, b in pairs:
@@ -206,7 +233,7 @@ def write_report(r: dict, docs_dir: Path) -> Path:
             w(f"- {t[b]['label']}: {_pct(t[b])} against {_pct(t[a])} on the Pioneer: {_gap(t[a], t[b])}.")
     for a, b in (("nao_learned_modelled_mapper", "nao_learned_best"), ("nao_defined_modelled_mapper", "nao_defined_best")):
         if a in t and b in t:
-            w(f"- the learned mapper against the modelled one, same adapter and controller: {_gap(t[a], t[b])}.")
+            w(f"- the learned mapper against the modelled one, same adapter and controller: {_gap(t[a], t[b], False)}.")
     w("")
     w("## Time\n")
     w(f"`robograft migrate` took {r['wall_s'] / 60:.1f} min: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in r["stages"].items())

@@ -25,9 +25,10 @@ class Row:
     behaviour: str = "combined"
 
     def label(self) -> str:
+        name = lambda spec: str(spec).rsplit("/", 1)[-1]  # noqa: E731 - models/NAME -> NAME
         if self.robot == "pioneer":
-            return f"Pioneer, {self.controller}"
-        return f"Nao, {self.controller}, adapter {self.adapter}, mapper {self.mapper}"
+            return f"Pioneer, {name(self.controller)}"
+        return f"Nao, {name(self.controller)}, adapter {name(self.adapter)}, mapper {name(self.mapper)}"
 
 
 def _init(row: dict) -> None:

@@ -143,6 +143,33 @@ def _cached_row(cache: Path, row: Row, tasks: list, cfg: MigrateConfig, progress
     return eps
 
 
+def ship_best(val: dict, per_method: dict, best_method: str, candidates: dict, best: str, cfg: MigrateConfig,
+              adapter: str) -> bool:
+    """Copy the best learned mapper to `best` (models/mapper-best, the default of `up` and
+    `eval`) with what chose it, if it beats the modelled mapper on the validation episodes
+    (ties go to the learned one); otherwise remove an older `best`, so the default stays the
+    modelled mapper. Returns whether a learned mapper ships."""
+    ships = per_method[best_method]["mean_rate"] >= val["modelled"]["mean_rate"]
+    for suf in (".pt", ".json"):
+        Path(best).with_suffix(suf).unlink(missing_ok=True)
+    if not ships:
+        return False
+    for suf in (".pt", ".json"):
+        shutil.copyfile(Path(candidates[best_method]).with_suffix(suf), Path(best).with_suffix(suf))
+    js = Path(best).with_suffix(".json")
+    meta = json.loads(js.read_text())
+    meta["selected_on"] = {"what": "closed-loop success on validation starts and seeds, mean over the controllers",
+                           "scenarios": cfg.val_scenarios, "episode_indices": list(cfg.val_indices),
+                           "controllers": list(cfg.controllers), "adapter": adapter,
+                           "rates": {m: round(v["mean_rate"], 4) for m, v in val.items()},
+                           "size_within_method": "the size with the highest validation success",
+                           "chosen": best_method, "copied_from": candidates[best_method],
+                           "epoch_within_size": "lowest error on the exploration's validation episodes",
+                           "never_used_for": f"reported rates ({cfg.report_scenarios})"}
+    js.write_text(json.dumps(meta, indent=1) + "\n")
+    return True
+
+
 def report_rows(cfg: MigrateConfig, adapter: str, best: str, candidates: dict) -> list[tuple[str, Row]]:
     primary = cfg.controllers[0]
     rows = [("pioneer_defined", Row("pioneer", "defined"))]
@@ -189,26 +216,17 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
         h = max(sizes, key=lambda h: (val[f"{m}-{h}"]["mean_rate"], -(sizes[h].get("val") or 0.0)))
         candidates[m], per_method[m] = sizes[h]["model"], {"size": int(h), **val[f"{m}-{h}"]}
     best_method = max(per_method, key=lambda m: (per_method[m]["mean_rate"], m == "effect"))
+    # The modelled mapper on the same validation episodes: a learned mapper becomes the
+    # default (models/mapper-best) only if it carries the controllers at least as well.
+    val.update(validate(cfg, adapter, {"modelled": "modelled"}, progress))
     best = str(models_dir / "mapper-best")
-    for suf in (".pt", ".json"):
-        shutil.copyfile(Path(candidates[best_method]).with_suffix(suf), Path(best).with_suffix(suf))
-    js = Path(best).with_suffix(".json")
-    meta = json.loads(js.read_text())
-    meta["selected_on"] = {"what": "closed-loop success on validation starts and seeds, mean over the controllers",
-                           "scenarios": cfg.val_scenarios, "episode_indices": list(cfg.val_indices),
-                           "controllers": list(cfg.controllers), "adapter": adapter,
-                           "rates": {m: round(v["mean_rate"], 4) for m, v in val.items()},
-                           "size_within_method": "the size with the highest validation success",
-                           "chosen": best_method, "copied_from": candidates[best_method],
-                           "epoch_within_size": "lowest error on the exploration's validation episodes",
-                           "never_used_for": f"reported rates ({cfg.report_scenarios})"}
-    js.write_text(json.dumps(meta, indent=1) + "\n")
+    ships = ship_best(val, per_method, best_method, candidates, best, cfg, adapter)
     stages["validate_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
     tasks = plan(cfg.report_scenarios, cfg.report_indices, cfg.scenario_limit)
     table = {}
     cache = rec_dir / "rows"
     cache.mkdir(parents=True, exist_ok=True)
-    for name, row in report_rows(cfg, adapter, best, candidates):
+    for name, row in report_rows(cfg, adapter, candidates[best_method], candidates):
         eps = _cached_row(cache, row, tasks, cfg, progress, name)
         table[name] = {"row": asdict(row), "label": row.label(), **_rate(eps)}
         print(f"migrate: {name:<28} {table[name]['successes']:>4}/{table[name]['episodes']} "
@@ -219,8 +237,8 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
                                                              "path", "reused")} for r in ex},
                "used": {"pioneer": len(P), "nao": len(N)},
                "mappers": trained, "candidates": candidates, "validation": val, "per_method": per_method,
-               "best": {"method": best_method,
-                                                                                        "model": best},
+               "best": {"method": best_method, "model": candidates[best_method],
+                        "ships": ships, "modelled_val": val["modelled"]["mean_rate"]},
                "table_5_4": table, "stages": stages, "wall_s": round(time.monotonic() - t0, 1),
                "created": time.strftime("%Y-%m-%d %H:%M:%S")}
     docs_dir.mkdir(parents=True, exist_ok=True)
@@ -246,8 +264,11 @@ def cmd_migrate(args) -> int:
     cfg = replace(cfg, adapter=args.adapter, jobs=args.jobs)
     r = run(cfg, Path(docs), Path(models), Path(rec), quick=args.quick, fresh=args.fresh, progress=not args.no_progress)
     t = r["table_5_4"]
-    print(f"\nmapper-best: {r['best']['method']} (validation: "
-          + ", ".join(f"{m} {100 * v['mean_rate']:.0f} %" for m, v in r["validation"].items()) + ")")
+    b = r["best"]
+    print(f"\nbest learned mapper: {b['method']} ({b['model']}); "
+          + ("it ships as models/mapper-best" if b["ships"] else
+             "the modelled mapper did better on validation, so no learned mapper ships (no models/mapper-best)")
+          + "\nvalidation: " + ", ".join(f"{m} {100 * v['mean_rate']:.0f} %" for m, v in r["validation"].items()))
     for name, row in t.items():
         lo, hi = row["ci95"]
         print(f"  {row['label']:<70} {100 * row['rate']:5.1f} % [{100 * lo:.0f}, {100 * hi:.0f}]  n={row['episodes']}")

@@ -27,18 +27,24 @@ def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(tmp_pa
         assert r["used"][robot] > 60
         assert all(Path(x["mcap"]).exists() for x in r["exploration"][robot]["rounds"])
     # Every method made a model; mapper-best says what chose it, and that it is not the report set.
-    assert set(r["candidates"]) == {"model", "euclid", "product", "effect"}
-    meta = json.loads((models / "mapper-best.json").read_text())
-    sel = meta["selected_on"]
-    assert sel["scenarios"] == "combined_val" and sel["never_used_for"].endswith("(combined_report)")
-    assert sel["chosen"] == r["best"]["method"]
+    assert set(r["candidates"]) == {"model", "euclid", "product", "effect", "linear"}
+    assert "modelled" in r["validation"], "the modelled mapper is validated beside the learned ones"
+    best = r["best"]
+    assert best["ships"] == ((models / "mapper-best.json").exists() and (models / "mapper-best.pt").exists())
+    if best["ships"]:
+        sel = json.loads((models / "mapper-best.json").read_text())["selected_on"]
+        assert sel["scenarios"] == "combined_val" and sel["never_used_for"].endswith("(combined_report)")
+        assert sel["chosen"] == best["method"]
+    else:  # the modelled mapper carried the controller better on validation: nothing learned ships
+        assert r["per_method"][best["method"]]["mean_rate"] < r["validation"]["modelled"]["mean_rate"]
     assert r["config"]["val_scenarios"] != r["config"]["report_scenarios"]
-    core = NaoLearnedMapper(models / "mapper-best")
+    core = NaoLearnedMapper(best["model"])
     cmd = core.step({"forward": 0.5, "turn": 0.0})
     assert set(cmd) == {"kind", "forward", "strafe", "turn"} and all(-1 <= cmd[k] <= 1 for k in ("forward", "strafe", "turn"))
     # Table 5.4 rows, each from the report set's episodes.
     t = r["table_5_4"]
     assert {"pioneer_defined", "nao_defined_best", "nao_defined_modelled_mapper", "nao_defined_baseline"} <= set(t)
+    assert t["nao_defined_best"]["row"]["mapper"] == best["model"]
     assert all(row["episodes"] == 1 and 0 <= row["rate"] <= 1 for row in t.values())
     md = (docs / "chapter5.md").read_text()
     assert "Table 5.4" in md and "| model-based (5.3.1)" in md
