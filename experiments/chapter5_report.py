@@ -225,6 +225,9 @@ def write_report(r: dict, docs_dir: Path) -> Path:
         k = row["kinds"]
         w(f"| {row['label']} | {_pct(row)} | {f'{th[0]} ({th[1]} runs)' if th else '-'} | {k['crash: ball']} | "
           f"{k['crash: notebook']} | {k['lost']} | {k['timeout']} | {row['passed_right']} / {row['passed_left']} |")
+    missing = [n for n in r.get("rows_planned", []) if n not in t]
+    if missing:
+        w(f"\n**Not measured yet** (the run was stopped; `robograft migrate` again resumes): {', '.join(missing)}.\n")
     w(f"\n![table 5.4]({rel['t5.4']})\n")
     w("### The target: the same controller within 5 points on the Nao as on the Pioneer\n")
     pairs = [("pioneer_learned", "nao_learned_best"), ("pioneer_defined", "nao_defined_best")]

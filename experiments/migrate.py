@@ -226,12 +226,9 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     table = {}
     cache = rec_dir / "rows"
     cache.mkdir(parents=True, exist_ok=True)
-    for name, row in report_rows(cfg, adapter, candidates[best_method], candidates):
-        eps = _cached_row(cache, row, tasks, cfg, progress, name)
-        table[name] = {"row": asdict(row), "label": row.label(), **_rate(eps)}
-        print(f"migrate: {name:<28} {table[name]['successes']:>4}/{table[name]['episodes']} "
-              f"({100 * table[name]['rate']:.0f} %)", file=sys.stderr)
-    stages["report_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
+    docs_dir.mkdir(parents=True, exist_ok=True)
+    rpath = docs_dir / "chapter5.json"
+    rows = report_rows(cfg, adapter, candidates[best_method], candidates)
     results = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "quick": quick, "adapter": ad,
                "exploration": {r: {k: ex[r].get(k) for k in ("total", "transitions", "rounds", "wall_s", "per_position",
                                                              "path", "reused")} for r in ex},
@@ -239,13 +236,19 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
                "mappers": trained, "candidates": candidates, "validation": val, "per_method": per_method,
                "best": {"method": best_method, "model": candidates[best_method],
                         "ships": ships, "modelled_val": val["modelled"]["mean_rate"]},
-               "table_5_4": table, "stages": stages, "wall_s": round(time.monotonic() - t0, 1),
-               "created": time.strftime("%Y-%m-%d %H:%M:%S")}
-    docs_dir.mkdir(parents=True, exist_ok=True)
-    rpath = docs_dir / "chapter5.json"
-    rpath.write_text(json.dumps(results, indent=1, default=float) + "\n")
+               "table_5_4": table, "rows_planned": [name for name, _ in rows], "stages": stages}
     from experiments.chapter5_report import write_report
-    results["report"] = str(write_report(results, docs_dir))
+    for name, row in rows:
+        eps = _cached_row(cache, row, tasks, cfg, progress, name)
+        table[name] = {"row": asdict(row), "label": row.label(), **_rate(eps)}
+        print(f"migrate: {name:<28} {table[name]['successes']:>4}/{table[name]['episodes']} "
+              f"({100 * table[name]['rate']:.0f} %)", file=sys.stderr)
+        # The results and the report after every row: an interrupted run leaves both, with the
+        # rows measured so far (and a rerun resumes from the rows kept on disk).
+        stages["report_s"] = round(time.monotonic() - t0 - sum(v for k, v in stages.items() if k != "report_s"), 1)
+        results.update(wall_s=round(time.monotonic() - t0, 1), created=time.strftime("%Y-%m-%d %H:%M:%S"))
+        rpath.write_text(json.dumps(results, indent=1, default=float) + "\n")
+        results["report"] = str(write_report(results, docs_dir))
     results["results_path"] = str(rpath)
     return results
 
