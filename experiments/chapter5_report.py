@@ -234,9 +234,14 @@ def write_report(r: dict, docs_dir: Path) -> Path:
     for a, b in pairs:
         if a in t and b in t:
             w(f"- {t[b]['label']}: {_pct(t[b])} against {_pct(t[a])} on the Pioneer: {_gap(t[a], t[b])}.")
+    if not r["best"].get("ships", True):
+        for a, b in (("pioneer_learned", "nao_learned_modelled_mapper"), ("pioneer_defined", "nao_defined_modelled_mapper")):
+            if a in t and b in t:
+                w(f"- as it ships (no learned mapper shipped: the modelled one), {t[b]['label']}: {_pct(t[b])} "
+                  f"against {_pct(t[a])} on the Pioneer: {_gap(t[a], t[b])}.")
     for a, b in (("nao_learned_modelled_mapper", "nao_learned_best"), ("nao_defined_modelled_mapper", "nao_defined_best")):
         if a in t and b in t:
-            w(f"- the learned mapper against the modelled one, same adapter and controller: {_gap(t[a], t[b], False)}.")
+            w(f"- {t[b]['label']} against the modelled mapper, same adapter and controller: {_gap(t[a], t[b], False)}.")
     w("")
     w("## Time\n")
     w(f"`robograft migrate` took {r['wall_s'] / 60:.1f} min: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in r["stages"].items())
