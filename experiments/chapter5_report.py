@@ -183,6 +183,17 @@ def write_report(r: dict, docs_dir: Path) -> Path:
             w(f"| {robot} | {c.get('windows', '-')} | " + " | ".join(f"{v:.2f}" for v in c.get("r2_train", [])) + " |")
         A = lin["sizes"]["0"]
         w(f"\nTest error (weighted change error, test episodes): {_f(A.get('test'))}.\n")
+        BP, BN = cmL.get("pioneer", {}).get("B"), cmL.get("nao", {}).get("B")
+        if BP and BN:
+            w(f"What one unit of each action adds over 1 s (linear effect models, x / y / size): the Pioneer's "
+              f"forward {' / '.join(f'{row[0]:+.4f}' for row in BP)}, turn {' / '.join(f'{row[1]:+.4f}' for row in BP)}; "
+              f"the Nao's forward {' / '.join(f'{row[0]:+.4f}' for row in BN)}, strafe "
+              f"{' / '.join(f'{row[1]:+.4f}' for row in BN)}, turn {' / '.join(f'{row[2]:+.4f}' for row in BN)}. "
+              f"The Nao's forward changes the adapted size {abs(BP[2][0] / BN[2][0]) if BN[2][0] else float('inf'):.0f} "
+              "times less than the Pioneer's forward does (its walk is three times slower), and its turn "
+              f"moves x {abs(BN[0][2] / BP[0][1]):.2f} times as much as the Pioneer's turn"
+              + (": a mapper learned from these changes can find turning, but hardly forward.\n"
+                 if BN[2][0] == 0 or abs(BP[2][0] / BN[2][0]) > 10 else ".\n"))
     w(f"\nTraining curves: ![training]({rel['curves']})\n")
     w("## What each chosen mapper does\n")
     w("API command (forward, strafe, turn) for a few decisions; the modelled mapper is forward -> forward, "
