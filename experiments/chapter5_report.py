@@ -256,7 +256,8 @@ def write_report(r: dict, docs_dir: Path) -> Path:
     w("")
     w("## Time\n")
     w(f"`robograft migrate` took {r['wall_s'] / 60:.1f} min: " + ", ".join(f"{k[:-2]} {v:.0f} s" for k, v in r["stages"].items())
-      + f" (exploration {'reused' if any(ex[x].get('reused') for x in ex) else 'recorded in this run'}).\n")
+      + f" (exploration {'reused' if any(ex[x].get('reused') for x in ex) else 'recorded in this run'}; "
+      + "recording it took " + ", ".join(f"{x} {ex[x].get('wall_s', 0):.0f} s" for x in ex) + ").\n")
     path = docs_dir / "chapter5.md"
     path.write_text("\n".join(L) + "\n")
     return path
