@@ -190,11 +190,6 @@ def wait_exit(p: subprocess.Popen, timeout: float, what: str) -> int:
 
 
 
-def _free_endpoint() -> str:
-    from robograft.launcher import free_endpoint
-    return free_endpoint()
-
-
 def _proc_times() -> dict:
     """pid -> (utime + stime in ticks, command name) for every process."""
     out = {}
@@ -774,10 +769,10 @@ SERVICES = ("recorder", "detector", "controller", "action_mapper", "simulator")
 
 
 def _stack(ctx: Ctx, mode: str, session_mode: str, episodes: int, tag: str):
-    from robograft.launcher import Stack
+    from robograft.launcher import Stack, free_endpoint
     extra = {s: list(PEER_ARGS) for s in SERVICES} if session_mode == "peer" else {}
     run_dir = ctx.tmp / f"stack-{tag}-{len(list(ctx.tmp.glob('stack-*')))}"
-    return Stack("pioneer", endpoint=_free_endpoint(), rerun="off", run_dir=run_dir, quiet=True,
+    return Stack("pioneer", endpoint=free_endpoint(), rerun="off", run_dir=run_dir, quiet=True,
                  params={"scenarios": "approach", "episodes": episodes, "mode": mode, "behaviour": "combined",
                          "policy": "defined"}, extra_args=extra)
 
@@ -1620,7 +1615,8 @@ def run(cfg: BenchConfig, out_path: Path = DOCS, json_path: Path | None = None) 
     try:
         ctx.templates = make_templates(tmp)
         if "zenoh" not in cfg.skip or "dora" not in cfg.skip:
-            ctx.endpoint = _free_endpoint()
+            from robograft.launcher import free_endpoint
+            ctx.endpoint = free_endpoint()
             router = open_router(ctx.endpoint)
             log(f"router on {ctx.endpoint}")
         if "zenoh" not in cfg.skip:

@@ -7,6 +7,7 @@ row is a fixed set of episodes whatever the number of processes.
 """
 from __future__ import annotations
 
+import concurrent.futures as cf
 import multiprocessing as mp
 import sys
 from dataclasses import asdict, dataclass
@@ -33,7 +34,10 @@ class Row:
 
 def _init(row: dict) -> None:
     global _PIPE
+    import cv2
+
     from robograft.pipeline import Pipeline
+    cv2.setNumThreads(1)  # one process a core: a thread pool per process only oversubscribes
     r = Row(**row)
     kw = {"adapter": r.adapter} if r.robot == "nao" else {}
     _PIPE = Pipeline(r.robot, r.controller, r.behaviour, mapper=r.mapper, **kw)
@@ -77,9 +81,12 @@ def run_row(row: Row, tasks: list, jobs: int = 2, progress: bool = True, desc: s
             out.append(_episode(t))
             bar.update(1)
     else:
-        with mp.get_context("spawn").Pool(jobs, initializer=_init, initargs=(asdict(row),)) as pool:
+        # A process pool that fails, rather than waits, if a worker dies (multiprocessing.Pool
+        # would wait for that worker's results for ever).
+        with cf.ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_init,
+                                    initargs=(asdict(row),)) as pool:
             out = []
-            for d in pool.imap(_episode, tasks, chunksize=2):
+            for d in pool.map(_episode, tasks, chunksize=2):
                 out.append(d)
                 bar.update(1)
     bar.close()

@@ -25,7 +25,6 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import msgpack
 import numpy as np
 from tqdm import tqdm
 
@@ -123,37 +122,17 @@ class Transitions:
         return cls(r, cat("o"), cat("a"), cat("o2"), cat("position"), cat("episode"), cat("held"), cat("tick"))
 
 
-def _messages(mcap: str | Path, topics: tuple):
-    """(key, raw bytes) of the given topics only: the frames, most of the file, are never
-    unpacked. A file without a summary (its recorder was killed) is streamed instead."""
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-    with open(mcap, "rb") as f:
-        try:
-            reader = make_reader(f)
-            if reader.get_summary() is None:
-                raise McapError("no summary")
-            for _s, ch, m in reader.iter_messages(topics=list(topics)):
-                yield ch.topic, m.data
-            return
-        except (McapError, ValueError, EOFError):
-            pass
-    from services.recorder import read_messages
-    for k, d, _t in read_messages(mcap):
-        if k in topics:
-            yield k, msgpack.packb(d)
-
-
 def read_transitions(mcap: str | Path, robot: str, episode_offset: int = 0) -> Transitions:
     """The transitions of one exploration recording, matched by (episode, tick)."""
-    from bus_schema import DecodeError, decode
+    from bus_schema import DecodeError, validate
     obs_key = key(robot, "obs") if robot == "pioneer" else key(robot, "obs_as", "pioneer")
     act_key = key(robot, "decision") if robot == "pioneer" else key(robot, "cmd")
     ev_key = key(robot, "events")
+    from services.recorder import read_messages
     obs, act, position = {}, {}, {}
-    for k, raw in _messages(mcap, (obs_key, act_key, ev_key)):
+    for k, d, _t in read_messages(mcap, topics=(obs_key, act_key, ev_key)):
         try:
-            d = decode(k, raw)
+            validate(k, d)
         except DecodeError:
             continue  # a recording holds what was sent; the dataset keeps what validates
         if k == obs_key:

@@ -277,8 +277,17 @@ def save_mapper(stem: Path, state: dict, h: int, norm: Normalization, meta: dict
 
 
 def _norm(X, Y, idx, floor=1e-2) -> Normalization:
-    return Normalization(X[idx].mean(0), np.maximum(X[idx].std(0), floor), Y[idx].mean(0),
-                         np.maximum(Y[idx].std(0), floor), floor)
+    """The training rows' normalisation (learning.data.Normalization, as every net of ours)."""
+    return Normalization.fit([{"X": X[idx], "Y": Y[idx]}], std_floor=floor)
+
+
+def _policy(state: dict, norm: Normalization):
+    """A trained FFNN's state as the run-time policy (learning.policy), to evaluate it in raw units."""
+    from learning.policy import make_policy
+    n_hidden, n_in = state["hidden.weight"].shape
+    n_out = state["out.weight"].shape[0]
+    return make_policy("ffnn", {"n_in": n_in, "n_hidden": n_hidden, "n_out": n_out}, state,
+                       [f"x{i}" for i in range(n_in)], [f"y{i}" for i in range(n_out)], norm)
 
 
 # ---- model-based (5.3.1) -----------------------------------------------------------------------
@@ -303,18 +312,15 @@ def forward_models(nao, cfg: MapperConfig, progress=None) -> dict:
 def _raw_mse(state, norm, X, Y, idx) -> float:
     if len(idx) == 0:
         return float("nan")
-    W1, b1, W2, b2 = state["hidden.weight"], state["hidden.bias"], state["out.weight"], state["out.bias"]
-    P = norm.y_inverse(np.tanh(norm.x(X[idx]) @ W1.T + b1) @ W2.T + b2)
-    return float(((P - Y[idx]) ** 2).mean())
+    return float(((_policy(state, norm).run(X[idx]) - Y[idx]) ** 2).mean())
 
 
 def rollout(state, norm, o0, c, steps: int) -> np.ndarray:
     """The forward model run on its own predictions under a held command (figure 5.2)."""
-    W1, b1, W2, b2 = state["hidden.weight"], state["hidden.bias"], state["out.weight"], state["out.bias"]
+    pol = _policy(state, norm)
     o, out = np.array(o0, float), [np.array(o0, float)]
     for _ in range(steps):
-        x = norm.x(np.concatenate([o, c])[None])
-        o = norm.y_inverse(np.tanh(x @ W1.T + b1) @ W2.T + b2)[0]
+        o = pol.step(np.concatenate([o, c]))
         out.append(o)
     return np.array(out)
 

@@ -61,8 +61,8 @@ def quick_config(controllers) -> MigrateConfig:
 
 
 def _exists(stem: str) -> bool:
-    p = Path(stem)
-    return p.with_suffix(".pt").exists() and p.with_suffix(".json").exists()
+    from services.learned import model_exists
+    return model_exists(stem)
 
 
 def ensure_adapter(cfg: MigrateConfig, quick: bool, work: Path) -> dict:
@@ -100,18 +100,18 @@ def explore_both(cfg: MigrateConfig, adapter: str, rec_dir: Path, fresh: bool, p
 
 
 def _rate(eps: list[dict]) -> dict:
-    from robograft.evaluation import wilson
-    n = len(eps)
-    k = sum(e["outcome"] == "success" for e in eps)
-    lo, hi = wilson(k, n)
-    kinds = {"success": k, "crash: ball": sum(e["outcome"] == "crash" and e.get("crash_with") == "obstacle" for e in eps),
-             "crash: notebook": sum(e["outcome"] == "crash" and e.get("crash_with") == "target" for e in eps),
-             "crash: other": sum(e["outcome"] == "crash" and e.get("crash_with") not in ("obstacle", "target") for e in eps),
-             "lost": sum(e["outcome"] == "lost" for e in eps), "timeout": sum(e["outcome"] == "timeout" for e in eps)}
+    """robograft.evaluation's summary of a row, with the crash kinds and the ball side."""
+    from robograft.evaluation import summarise
+    allr = summarise(eps)["all"] if eps else {"episodes": 0, "successes": 0, "rate": 0.0, "ci95": [0.0, 1.0],
+                                              "mean_time_s": None, "outcomes": {}}
+    crash = [e.get("crash_with") for e in eps if e["outcome"] == "crash"]
+    o = allr["outcomes"]
+    kinds = {"success": allr["successes"], "crash: ball": crash.count("obstacle"), "crash: notebook": crash.count("target"),
+             "crash: other": sum(c not in ("obstacle", "target") for c in crash),
+             "lost": o.get("lost", 0), "timeout": o.get("timeout", 0)}
     sides = [e.get("ball_side") for e in eps if e["outcome"] == "success" and e.get("ball_side")]
-    return {"episodes": n, "successes": k, "rate": k / n if n else 0.0, "ci95": [lo, hi], "kinds": kinds,
-            "passed_right": sum(s == "right" for s in sides), "passed_left": sum(s == "left" for s in sides),
-            "mean_time_s": (sum(e["time_s"] for e in eps if e["outcome"] == "success") / k) if k else None}
+    return {k: allr[k] for k in ("episodes", "successes", "rate", "ci95", "mean_time_s")} | {
+        "kinds": kinds, "passed_right": sides.count("right"), "passed_left": sides.count("left")}
 
 
 def validate(cfg: MigrateConfig, adapter: str, candidates: dict, progress: bool) -> dict:

@@ -67,9 +67,10 @@ def _nao_part(choice: str | None, what: str, flag: str, fallback: str, fallback_
     exists, else the hand-written `fallback`; says on stderr which it uses and how to make one."""
     if choice:
         return choice
+    from services.learned import model_exists
     best = Path(f"models/{what}-best")
     label = {"adapter": "input adapter", "mapper": "action mapper"}[what]
-    if best.with_suffix(".json").exists() and best.with_suffix(".pt").exists():
+    if model_exists(best):
         print(f"nao: {label} {best} (learned; `{flag} {fallback}` for {fallback_is})", file=sys.stderr)
         return str(best)
     print(f"nao: no learned {label} ({best}): using the {fallback} one. Make a learned one with\n     {make}",

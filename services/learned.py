@@ -27,6 +27,15 @@ def resolve_model(stem: str | Path, what: str = "model", make_with: str = "`robo
     return p
 
 
+def model_exists(stem: str | Path) -> bool:
+    """Whether `stem` names a whole .pt/.json model pair (what resolve_model accepts)."""
+    try:
+        resolve_model(stem)
+    except FileNotFoundError:
+        return False
+    return True
+
+
 class LearnedController:
     def __init__(self, stem: str | Path, obs_kind: str = "pioneer"):
         self.stem = resolve_model(stem)

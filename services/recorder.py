@@ -252,10 +252,11 @@ class McapRecorder:
             self.closed = True
 
 
-def read_messages(path: str | Path):
+def read_messages(path: str | Path, topics=None):
     """(key, decoded dict, log_time_ns) for every message of a robograft MCAP file that is a
     msgpack map (a recording keeps what was sent, garbage too: that is skipped, and counted
-    in a warning).
+    in a warning). `topics` (keys) keeps those channels only, and the others (the camera
+    frames are most of a file) are never unpacked.
 
     A file whose recorder was killed before it could finalise it has no summary: it is
     then streamed record by record, and every message written before the cut is returned.
@@ -284,7 +285,7 @@ def read_messages(path: str | Path):
         except (McapError, ValueError, EOFError):
             summary = None
         if summary is not None:
-            for _schema, channel, message in reader.iter_messages():
+            for _schema, channel, message in reader.iter_messages(topics=None if topics is None else list(topics)):
                 d = unpack(message.data)
                 if d is not None:
                     yield channel.topic, d, message.log_time
@@ -293,7 +294,7 @@ def read_messages(path: str | Path):
             channels = {}
             try:
                 for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
-                    if isinstance(rec, Channel):
+                    if isinstance(rec, Channel) and (topics is None or rec.topic in topics):
                         channels[rec.id] = rec.topic
                     elif isinstance(rec, Message) and rec.channel_id in channels:
                         d = unpack(rec.data)
