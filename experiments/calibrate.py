@@ -354,5 +354,5 @@ def add_parser(sub) -> None:
     p.add_argument("--quick", action="store_true", help="8.7 deg head steps (91 a position), 5 Pioneer observations")
     p.add_argument("--out", default=None, help="where calibration-<object>.mcap go (default recordings/calibration; "
                    "--quick recordings/calibration-quick, where `robograft adapt --quick` reads it)")
-    p.add_argument("--objects", default="target,obstacle")
+    p.add_argument("--objects", default="target,obstacle", help="comma-separated objects to calibrate")
     p.set_defaults(fn=cmd_calibrate)

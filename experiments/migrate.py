@@ -296,5 +296,5 @@ def add_parser(sub) -> None:
     p.add_argument("--recordings", default=None,
                    help="where the explorations (and a calibration, if one is made) go (default recordings/migrate, "
                         "quick: recordings/quick/migrate)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(fn=cmd_migrate)

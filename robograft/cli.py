@@ -5,6 +5,8 @@
   robograft ps                the live services of a running stack
   robograft demo              the main job as it stands, recorded to .mcap and .rrd
   robograft swap SERVICE      hot-swap a service of a running stack (adapter, controller, action_mapper)
+  robograft models, scenarios what ships: trained models, scenario sets
+  robograft runs              past runs' recordings with their sizes (--clean removes them)
 
 The thesis's procedures (experiments/, found through entry points):
   demos, lfd                  chapter 3: demonstrations, learning from demonstration
@@ -22,7 +24,12 @@ from pathlib import Path
 from tqdm import tqdm
 
 from bus_schema import DEFAULT_ENDPOINT
+from robograft import catalog, control, runs
+from robograft.errors import check_listen, check_model, check_scenarios, check_stack, explain
 from robograft.evaluation import format_table, summarise
+from robograft.options import positive_int, show_defaults
+
+INTERRUPTED = 130  # the shell's code for a command stopped by Ctrl-C (128 + SIGINT)
 
 
 def _progress(total: int, desc: str):
@@ -43,23 +50,46 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
                session_mode=getattr(args, "session", "client"))
     total = _scenario_count(args.scenarios) * args.episodes
     paths = {}
+    results = []
+    run_file = bar = None
     try:
+        run_file = runs.register(st, command=getattr(args, "cmd", None) or "up")
         st.start()
         bar = _progress(total, f"{st.robot} {args.mode}")
 
         def each(d):
+            results.append(d)
             bar.update(1)
             if on_episode:
                 on_episode(d, bar)
-        results = st.run_episodes(each)
+        st.run_episodes(each)
         bar.close()
     except KeyboardInterrupt:
-        print("\ninterrupted: stopping the stack", file=sys.stderr)
-        results = []
+        # The run's last event (and so its recording) says it was cut short.
+        st.interrupted = f"run interrupted: {len(results)} of {total} episode(s)"
+        if bar is not None:
+            bar.close()
+        print(f"\n{st.interrupted}; stopping the stack", file=sys.stderr)
     finally:
-        paths = st.stop()
+        try:
+            paths = st.stop()
+        finally:
+            runs.unregister(run_file)
     paths["run_dir"] = str(st.run_dir)
+    paths["interrupted"] = st.interrupted
     return results, paths
+
+
+def check_run_args(args, robot: str, controller: str) -> None:
+    """Everything `up` and `eval` are given, checked before a process starts."""
+    check_stack(robot, "robot" if getattr(args, "cmd", "") == "eval" else "stack")
+    check_scenarios(args.scenarios)
+    check_model(controller, "--controller" if getattr(args, "cmd", "") == "eval" else "--policy", "controller",
+                ("defined",))
+    check_model(getattr(args, "adapter", None), "--adapter", "input adapter", ("geometric", "identity"))
+    check_model(getattr(args, "mapper", None), "--mapper", "action mapper", ("modelled",))
+    if not getattr(args, "in_process", False):
+        check_listen(args.listen)
 
 
 def _nao_part(choice: str | None, what: str, flag: str, fallback: str, fallback_is: str, make: str) -> str:
@@ -99,31 +129,33 @@ def cmd_up(args) -> int:
         extra = f" ({d['crash_with']})" if d.get("crash_with") else ""
         bar.write(f"{d['scenario']:<14} #{d['index']}  {d['outcome']}{extra}  {d['time_s']:.1f} s")
     args.stack = args.stack_name
+    if Path(args.stack).stem != "nao" and getattr(args, "mapper", None):
+        return _no_mapper("up", Path(args.stack).stem)
+    check_run_args(args, args.stack, args.policy)
     if Path(args.stack).stem == "nao":
         args.extra_args = {"adapter": ["--model", _nao_adapter(getattr(args, "adapter", None))],
                            "action_mapper": ["--model", _nao_mapper(getattr(args, "mapper", None))]}
-    elif getattr(args, "mapper", None):
-        return _no_mapper("up", Path(args.stack).stem)
     results, paths = run_stack(args, show)
     if results:
-        print(format_table(summarise(results)))
+        print(format_table(summarise(results), paths["interrupted"] or ""))
     for k in ("mcap", "rrd"):
         if paths.get(k):
             print(f"{k}: {paths[k]}")
     print(f"logs: {paths['run_dir']}/logs")
-    return 0
+    return INTERRUPTED if paths["interrupted"] else 0
 
 
 def cmd_eval(args) -> int:
     adapter = mapper = None
+    if Path(args.robot).stem != "nao" and args.adapter:
+        print(f"robograft eval: --adapter maps a Nao's observation; robot {args.robot!r} takes none", file=sys.stderr)
+        return 2
+    if Path(args.robot).stem != "nao" and args.mapper:
+        return _no_mapper("eval", args.robot)
+    check_run_args(args, args.robot, args.controller)
     if Path(args.robot).stem == "nao":
         adapter, mapper = _nao_adapter(args.adapter), _nao_mapper(args.mapper)
         args.extra_args = {"adapter": ["--model", adapter], "action_mapper": ["--model", mapper]}
-    elif args.adapter:
-        print(f"robograft eval: --adapter maps a Nao's observation; robot {args.robot!r} takes none", file=sys.stderr)
-        return 2
-    elif args.mapper:
-        return _no_mapper("eval", args.robot)
     if args.in_process:
         from robograft.pipeline import Pipeline
         from sim import scenario
@@ -133,72 +165,36 @@ def cmd_eval(args) -> int:
             print(f"robograft: error: {e}", file=sys.stderr)
             return 2
         plan = [(s, i) for s in scenario.load(args.scenarios) for i in range(args.episodes)]
-        results = []
-        for s, i in tqdm(plan, desc="in-process", unit="ep", file=sys.stderr, leave=False):
-            results.append(pipe.run(s, i).to_dict())
+        results, interrupted = [], None
+        try:
+            for s, i in tqdm(plan, desc="in-process", unit="ep", file=sys.stderr, leave=False):
+                results.append(pipe.run(s, i).to_dict())
+        except KeyboardInterrupt:
+            interrupted = f"run interrupted: {len(results)} of {len(plan)} episode(s)"
+            print(f"\n{interrupted}", file=sys.stderr)
+        paths = {}
     else:
         args.stack, args.policy = args.robot, args.controller
-        results, _ = run_stack(args)
+        results, paths = run_stack(args)
+        interrupted = paths["interrupted"]
     summary = summarise(results)
     where = "in-process" if args.in_process else f"over the bus ({args.mode})"
     via = f" via adapter {adapter}, mapper {mapper}" if adapter else ""
-    print(format_table(summary, f"{args.robot}{via} / {args.controller} {args.behaviour} / {args.scenarios} / {where}"))
+    print(format_table(summary, f"{args.robot}{via} / {args.controller} {args.behaviour} / {args.scenarios} / {where}"
+                                + (f" / {interrupted}" if interrupted else "")))
+    for k in ("mcap", "rrd"):
+        if paths.get(k):
+            print(f"{k}: {paths[k]}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"robot": args.robot, "adapter": adapter, "mapper": mapper,
                                                "controller": args.controller,
                                                "behaviour": args.behaviour, "scenarios": args.scenarios,
                                                "episodes_per_scenario": args.episodes, "where": where,
+                                               "interrupted": interrupted,
                                                "summary": summary, "episodes": results}, indent=1))
         print(f"json: {args.json}")
-    return 0
-
-
-def cmd_ps(args) -> int:
-    import zenoh
-
-    from bus_schema import alive_pattern, parse_key_or_none, status_pattern
-    from services.runtime import query_status, zenoh_config
-    with zenoh.open(zenoh_config("client", connect=[args.connect])) as s:
-        tokens = [parse_key_or_none(str(r.ok.key_expr))
-                  for r in s.liveliness().get(alive_pattern(args.robot), timeout=2.0) if r.ok]
-        alive = sorted((t["robot"], t["service"], t["instance"]) for t in tokens if t)
-        status = {(st.get("robot"), st.get("service"), st.get("instance")): st
-                  for st in query_status(s, status_pattern(args.robot))}
-    if not alive:
-        print(f"no live services ({alive_pattern(args.robot)}) at {args.connect}")
-        return 1
-    print(f"{'robot':<10} {'service':<14} {'instance':<22} {'state':<8} {'pid':>7} {'in':>8} {'rej':>5} {'out':>8}  model")
-    for robot, service, instance in alive:
-        st = status.get((robot, service, instance), {})
-        state = "active" if st.get("active", True) else "standby"
-        print(f"{robot:<10} {service:<14} {instance:<22} {state:<8} {st.get('pid', '?'):>7} "
-              f"{sum(st.get('received', {}).values()):>8} {sum(st.get('rejected', {}).values()):>5} "
-              f"{sum(st.get('published', {}).values()):>8}  {st.get('model') or '-'}")
-    return 0
-
-
-def cmd_swap(args) -> int:
-    import msgpack
-    import zenoh
-
-    from bus_schema import ctl_key
-    from services.runtime import zenoh_config
-    req = {"service": args.service, "model": args.model, "args": args.arg or [], "timeout": args.timeout}
-    with zenoh.open(zenoh_config("client", connect=[args.connect])) as s:
-        replies = list(s.get(ctl_key(args.robot, "swap"), payload=msgpack.packb(req), timeout=args.timeout + 10))
-    oks = [msgpack.unpackb(r.ok.payload.to_bytes(), raw=False) for r in replies if r.ok is not None]
-    if not oks:
-        print(f"robograft: error: no stack answers {ctl_key(args.robot, 'swap')} at {args.connect} (is `robograft up` running?)",
-              file=sys.stderr)
-        return 2
-    res = oks[0]
-    if not res["ok"]:
-        print(f"robograft: {res['error']}\nthe running {args.service} stays active", file=sys.stderr)
-        return 1
-    print(f"{res['service']}: {res['old']} -> {res['new']}, active from tick {res['from_tick']} "
-          f"(ready in {res['ready_s']:.2f} s, swapped in {res['swap_s']:.2f} s)")
-    return 0
+    return INTERRUPTED if interrupted else 0
 
 
 def cmd_demo(args) -> int:
@@ -214,6 +210,8 @@ def cmd_demo(args) -> int:
     ns = argparse.Namespace(stack_name="pioneer", episodes=1, scenarios="combined", mode="lockstep",
                             rerun="save", listen=args.listen, behaviour="combined", policy="defined", run_dir=None)
     rc = cmd_up(ns)
+    if rc == INTERRUPTED:
+        return rc
     print(f"\nrobograft demo, part 2: the migration of chapter 4 — the Pioneer's controller ({policy}) on the Nao,\n"
           "through the Nao's input adapter (its view turned into what the Pioneer would see), the gaze moving\n"
           "its head, and the modelled action mapper (forward -> forward, turn -> turn), on the approach set.\n")
@@ -221,6 +219,8 @@ def cmd_demo(args) -> int:
                             listen=args.listen, behaviour="approach", policy=policy, run_dir=None, adapter=None,
                             mapper="modelled")
     rc = cmd_up(ns) or rc
+    if rc == INTERRUPTED:
+        return rc
     learned = Path("models/controller-best")
     if learned.with_suffix(".json").exists() and learned.with_suffix(".pt").exists():
         mapper = Path("models/mapper-best")
@@ -239,22 +239,29 @@ def cmd_demo(args) -> int:
 
 
 def add_run_args(p, mode_default="lockstep"):
-    p.add_argument("--episodes", type=int, default=1, help="seeded episodes per scenario")
-    p.add_argument("--mode", choices=("lockstep", "realtime"), default=mode_default)
-    p.add_argument("--scenarios", default="approach", help="shipped set (approach, avoid, combined) or a JSON file")
-    p.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router")
+    p.add_argument("--episodes", type=positive_int, default=1, help="seeded episodes per scenario (>= 1)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default=mode_default,
+                   help="lockstep: deterministic, as fast as the stack goes; realtime: 10 Hz wall clock")
+    p.add_argument("--scenarios", default="approach",
+                   help="a shipped set (`robograft scenarios` lists them) or a JSON file")
+    p.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router, tcp/HOST:PORT")
     p.add_argument("--session", choices=("client", "peer"), default="client",
                    help="services' zenoh sessions: through the router (client) or linked directly (peer)")
-    p.add_argument("--behaviour", choices=("approach", "avoid", "combined"), default="combined")
+    p.add_argument("--behaviour", choices=("approach", "avoid", "combined"), default="combined",
+                   help="which of the controller's behaviours run")
+
+
+RERUN_HELP = "Rerun sink: off, save to recordings/<run>/<robot>.rrd, or connect to a running viewer"
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="robograft", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"robograft {catalog.version()}")
     sub = p.add_subparsers(dest="cmd", required=True)
     up = sub.add_parser("up", help="start a stack and run its episodes")
     up.add_argument("stack_name", help="stack name (stacks/<name>.yaml) or file")
     add_run_args(up)
-    up.add_argument("--rerun", choices=("off", "save", "connect"), default="save")
+    up.add_argument("--rerun", choices=("off", "save", "connect"), default="save", help=RERUN_HELP)
     up.add_argument("--policy", default="defined", help="controller: 'defined' or models/NAME")
     up.add_argument("--run-dir", default=None, help="where recordings and logs go (default recordings/<run>)")
     up.add_argument("--adapter", default=None,
@@ -263,7 +270,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="nao: action mapper, 'modelled' or models/NAME (default models/mapper-best if it exists)")
     up.set_defaults(fn=cmd_up)
     ev = sub.add_parser("eval", help="seeded episodes -> success rate table")
-    ev.add_argument("--robot", default="pioneer")
+    ev.add_argument("--robot", default="pioneer", help="the robot's stack (stacks/<robot>.yaml)")
     ev.add_argument("--controller", default="defined", help="'defined' or models/NAME")
     ev.add_argument("--adapter", default=None,
                     help="nao: input adapter, 'geometric', 'identity' or models/NAME (default models/adapter-best if it exists)")
@@ -271,28 +278,20 @@ def build_parser() -> argparse.ArgumentParser:
                     help="nao: action mapper, 'modelled' or models/NAME (default models/mapper-best if it exists)")
     add_run_args(ev)
     ev.add_argument("--in-process", action="store_true", help="run the cores without a bus (same trajectories)")
-    ev.add_argument("--json", default=None, help="write the numbers to this file")
-    ev.add_argument("--rerun", choices=("off", "save", "connect"), default="off")
+    ev.add_argument("--json", default=None, help="write the numbers to this file (default: none)")
+    ev.add_argument("--rerun", choices=("off", "save", "connect"), default="off", help=RERUN_HELP)
     ev.set_defaults(fn=cmd_eval)
-    ps = sub.add_parser("ps", help="list the live services of a running stack")
-    ps.add_argument("--connect", default=DEFAULT_ENDPOINT)
-    ps.add_argument("--robot", default="*")
-    ps.set_defaults(fn=cmd_ps)
-    sw = sub.add_parser("swap", help="hot-swap a service of a running stack (adapter, controller, ...)")
-    sw.add_argument("service", help="service role, e.g. adapter or controller")
-    sw.add_argument("--robot", default="pioneer")
-    sw.add_argument("--model", default=None, help="models/NAME for the new instance")
-    sw.add_argument("--arg", action="append", help="extra argument for the new instance (repeatable)")
-    sw.add_argument("--connect", default=DEFAULT_ENDPOINT, help="the running stack's router")
-    sw.add_argument("--timeout", type=float, default=30.0, help="seconds the new instance has to prove ready")
-    sw.set_defaults(fn=cmd_swap)
+    control.add_parsers(sub, argparse.HelpFormatter)
     de = sub.add_parser("demo", help="the main job as it stands")
-    de.add_argument("--listen", default=DEFAULT_ENDPOINT)
+    de.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router, tcp/HOST:PORT")
     de.set_defaults(fn=cmd_demo)
+    catalog.add_parsers(sub, argparse.HelpFormatter)
+    runs.add_parser(sub, argparse.HelpFormatter)
     from robograft import drive
     drive.add_parser(sub)
     for ep in procedure_commands():
         ep.load()(sub)
+    show_defaults(p)
     return p
 
 
@@ -318,13 +317,21 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args) or 0
+    except KeyboardInterrupt:  # outside a run (which stops its stack itself)
+        print("\ninterrupted", file=sys.stderr)
+        return INTERRUPTED
     except BrokenPipeError:
         # Whoever read our output went away (`robograft ps | head`): not an error of ours.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    except (ValueError, RuntimeError) as e:
-        print(f"robograft: error: {e}", file=sys.stderr)
-        return 2
+    except Exception as e:  # noqa: BLE001 - a user's mistake gets words; a bug keeps its traceback
+        said = explain(e)
+        if said is None:
+            if not isinstance(e, (ValueError, RuntimeError)):
+                raise
+            said = (str(e), 2)
+        print(f"robograft: error: {said[0]}", file=sys.stderr)
+        return said[1]
 
 
 if __name__ == "__main__":

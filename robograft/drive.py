@@ -24,6 +24,16 @@ from pathlib import Path
 CMD_FIELDS = {"pioneer": ("v", "w"), "nao": ("forward", "strafe", "turn")}
 
 
+def cmd_limits(kind: str) -> dict[str, float]:
+    """The largest magnitude of each command field the robot takes: the Nao's API is in
+    [-1, 1]; the Pioneer's are its top speeds (m/s, rad/s), beyond which it clips."""
+    if kind == "pioneer":
+        from sim.pioneer import PioneerConfig
+        c = PioneerConfig()
+        return {"v": c.max_v, "w": c.max_w}
+    return {f: 1.0 for f in CMD_FIELDS[kind]}
+
+
 @dataclass(frozen=True)
 class DriveStep:
     cmd: dict
@@ -45,6 +55,11 @@ def parse_cmd(kind: str, values, where: str) -> dict:
     if (not isinstance(values, (list, tuple)) or len(values) != len(fields)
             or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values)):
         raise DriveError(f"{where}: a {kind} command is [{', '.join(fields)}], got {values!r}")
+    limits = cmd_limits(kind)
+    over = [f"{f} = {v:g} (in [-{limits[f]:g}, {limits[f]:g}])" for f, v in zip(fields, values) if abs(v) > limits[f]]
+    if over:
+        raise DriveError(f"{where}: out of range: {', '.join(over)}; a {kind} command is "
+                         + ", ".join(f"{f} in [-{limits[f]:g}, {limits[f]:g}]" for f in fields))
     return {"kind": kind, **{f: float(v) for f, v in zip(fields, values)}}
 
 
@@ -80,6 +95,8 @@ def _scenario(name: str | None, start):
             found = scenario_mod.load(name)[:1]
         s = found[0]
     if start is not None:
+        from sim.scenario import START_MARGIN, check_inside
+        check_inside("--start", start, START_MARGIN)
         s = Scenario(s.name, tuple(start), s.target, s.obstacle, s.seed, s.timeout_s)
     return Scenario(s.name, s.start, s.target, s.obstacle, s.seed, 3599.0)
 
@@ -198,7 +215,7 @@ class RerunLog:
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("drive", help="move a robot by API commands in the simulation",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--robot", choices=tuple(CMD_FIELDS), default="nao")
+    p.add_argument("--robot", choices=tuple(CMD_FIELDS), default="nao", help="the robot to drive")
     what = p.add_mutually_exclusive_group(required=True)
     what.add_argument("--cmd", help="one command: F,S,T for the Nao, V,W for the Pioneer")
     what.add_argument("--script", help="JSON list of {\"cmd\": [...], \"seconds\": s} steps")
@@ -211,7 +228,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--gaze", choices=("hold", "centre", "scan"), default=None,
                    help="Nao: the head follows the target; the argument is what it does when it is lost")
     p.add_argument("--seed", type=int, default=0, help="episode index: seeds the camera noise and the gait")
-    p.add_argument("--rerun", choices=("off", "save"), default="off")
+    p.add_argument("--rerun", choices=("off", "save"), default="off", help="save the drive to a .rrd file, or not")
     p.add_argument("--rerun-out", default=None, help="the .rrd file (default recordings/drive-<robot>-<time>.rrd)")
     p.set_defaults(fn=cmd_drive)
 

@@ -148,6 +148,9 @@ class Stack:
     """zenoh session of every service: 'client' (through the embedded router) or 'peer'
     (direct links between services, loopback only, the router still their gossip point;
     the faster frame path in docs/benchmarks.md)"""
+    interrupted: str | None = None
+    """Set by a caller whose run was cut short (Ctrl-C): `stop` makes it the text of the run's
+    last event, `run_interrupted`, after the simulator's own run_end."""
 
     def __post_init__(self):
         if self.session_mode not in ("client", "peer"):
@@ -166,6 +169,7 @@ class Stack:
         self._swap_lock = threading.Lock()
         self._swap_n = 0
         self._ev_seq = 0
+        self._run_ended = threading.Event()
 
     # ---- start ------------------------------------------------------------------------
     def _fill(self, a: str) -> str:
@@ -266,6 +270,8 @@ class Stack:
             return
         if ev["event"] == "episode_end":
             self._last_episode_end = ev["data"]["episode"]
+        elif ev["event"] == "run_end":
+            self._run_ended.set()
         try:
             self.events.put_nowait(ev)
         except queue.Full:
@@ -517,6 +523,11 @@ class Stack:
         names = {p.instance for p in sources}
         stopped = self._last_sent([st for st in self.status() if st.get("instance") in names])
         self._terminate(sources)
+        if self.interrupted:
+            # Once the simulator's run_end has come through this router, every subscriber
+            # (the recorder) hears this event after it: the run's last word.
+            self._run_ended.wait(2.0 if sources else 0.0)
+            self._event("run_interrupted", self.interrupted, episodes=self._last_episode_end + 1)
         if not self.drain(stopped=stopped):
             print(f"[launcher] stack {self.robot} did not drain within 5 s; stopping anyway "
                   f"({self.drain_report})", file=sys.stderr)
@@ -525,6 +536,8 @@ class Stack:
             if st.get("service") != "recorder":
                 for k, n in st.get("published", {}).items():
                     published[k] = published.get(k, 0) + n
+        ev_key = key(self.robot, "events")  # and the launcher's own events (swaps, the interruption)
+        published[ev_key] = published.get(ev_key, 0) + self._ev_seq
         self._terminate(others)
         incomplete = []
         if recorders:

@@ -19,6 +19,8 @@ SCENARIO_DIR = Path(__file__).parent / "scenarios"
 
 
 TASKS = ("approach", "explore")
+ARENA = (-2.5, -2.0, 2.5, 2.0)  # the walls: x0, y0, x1, y1 (m); sim.world builds them here
+START_MARGIN = 0.25  # m: a robot's centre this far inside the walls (the Pioneer's footprint is 0.22)
 
 
 class ScenarioError(ValueError):
@@ -55,6 +57,16 @@ def _vec(where: str, v, n: int) -> tuple:
     return tuple(float(a) for a in v)
 
 
+def check_inside(where: str, xy, margin: float = 0.0, arena: tuple = ARENA) -> None:
+    """`xy` lies inside the arena's walls, `margin` metres in; else a ScenarioError saying where they are."""
+    x0, y0, x1, y1 = arena
+    x, y = xy[0], xy[1]
+    if not (x0 + margin <= x <= x1 - margin and y0 + margin <= y <= y1 - margin):
+        room = f"x in [{x0 + margin:g}, {x1 - margin:g}], y in [{y0 + margin:g}, {y1 - margin:g}]"
+        raise ScenarioError(f"{where}: ({x:g}, {y:g}) is outside the arena: {room} m"
+                            + (f" (a robot's centre {margin:g} m inside the walls)" if margin else ""))
+
+
 def parse(d: dict, source: str = "<dict>") -> list[Scenario]:
     if not isinstance(d, dict) or not isinstance(d.get("scenarios"), list) or not d["scenarios"]:
         raise ScenarioError(f"{source}: expected {{\"scenarios\": [...]}} with at least one scenario")
@@ -85,9 +97,13 @@ def parse(d: dict, source: str = "<dict>") -> list[Scenario]:
         task = s.get("task", "approach")
         if task not in TASKS:
             raise ScenarioError(f"{where}.task: expected one of {', '.join(TASKS)}, got {task!r}")
-        out.append(Scenario(name, _vec(f"{where}.start", s["start"], 3), _vec(f"{where}.target", s["target"], 3),
-                            None if obstacle is None else _vec(f"{where}.obstacle", obstacle, 2), seed, float(t),
-                            jitter, task))
+        start, target = _vec(f"{where}.start", s["start"], 3), _vec(f"{where}.target", s["target"], 3)
+        obstacle = None if obstacle is None else _vec(f"{where}.obstacle", obstacle, 2)
+        check_inside(f"{where}.start", start, START_MARGIN)
+        check_inside(f"{where}.target", target)
+        if obstacle is not None:
+            check_inside(f"{where}.obstacle", obstacle)
+        out.append(Scenario(name, start, target, obstacle, seed, float(t), jitter, task))
     return out
 
 

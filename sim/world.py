@@ -15,6 +15,7 @@ import numpy as np
 import pymunk
 
 from sim.camera import Primitive
+from sim.scenario import ARENA
 
 ROBOT, WALL, TARGET, OBSTACLE = 1, 2, 3, 4
 CONTACT_NAMES = {WALL: "wall", TARGET: "target", OBSTACLE: "obstacle"}
@@ -31,7 +32,7 @@ PAGES = (228, 228, 225)
 
 @dataclass(frozen=True)
 class WorldConfig:
-    arena: tuple = (-2.5, -2.0, 2.5, 2.0)  # x0, y0, x1, y1 (m)
+    arena: tuple = ARENA  # x0, y0, x1, y1 (m): where scenario files are checked against
     wall_height: float = 1.6
     notebook_w: float = 0.46
     notebook_h: float = 0.38

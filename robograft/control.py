@@ -1,0 +1,194 @@
+"""`robograft ps` and `robograft swap`: a running stack, found without flags.
+
+Without `--connect` both look at the run files of the stacks running now
+(:mod:`robograft.runs`); `--connect EP` asks the router at EP instead (a stack started on
+another host, or by a program of its own). `swap SERVICE` without `--robot` picks the only
+running robot whose stack has that service. When the robot asked for is not up, the
+message lists the ones that are.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+from robograft.errors import NotRunning, UsageError, check_connect, parse_endpoint
+from robograft.runs import LiveRun, human, live_runs
+
+
+@dataclass
+class Target:
+    connect: str
+    robot: str | None  # None: every robot at that router
+    run: LiveRun | None = None
+
+
+def _none_running(what: str = "") -> NotRunning:
+    return NotRunning(f"no stack is running{what}. Start one with `robograft up pioneer` (or `robograft up nao`); "
+                      "a stack started elsewhere is reached with --connect tcp/HOST:PORT")
+
+
+def _up_list(runs: list[LiveRun]) -> str:
+    return "; ".join(r.describe() for r in runs)
+
+
+def find_targets(connect: str | None, robot: str | None, service: str | None = None) -> list[Target]:
+    """Where to ask: the router given, else the running stacks (for `robot`, with `service`)."""
+    if connect is not None:
+        parse_endpoint(connect, "--connect")
+        check_connect(connect)
+        return [Target(connect, robot)]
+    runs = live_runs()
+    if not runs:
+        raise _none_running()
+    if robot is not None:
+        mine = [r for r in runs if r.robot == robot]
+        if not mine:
+            raise NotRunning(f"no stack for robot {robot!r} is running; up: {_up_list(runs)}")
+        runs = mine
+    if service is not None:
+        having = [r for r in runs if service in r.services]
+        if not having:
+            raise NotRunning(f"no running stack has the service {service}; up: "
+                             + "; ".join(f"{r.robot} ({', '.join(r.services)})" for r in runs))
+        runs = having
+    return [Target(r.connect, r.robot, r) for r in runs]
+
+
+def _open(connect: str):
+    import zenoh
+
+    from services.runtime import zenoh_config
+    return zenoh.open(zenoh_config("client", connect=[connect]))
+
+
+def _services(session, robot: str | None) -> tuple[list[tuple], dict]:
+    from bus_schema import alive_pattern, parse_key_or_none, status_pattern
+    from services.runtime import query_status
+    pattern = alive_pattern(robot or "*")
+    tokens = [parse_key_or_none(str(r.ok.key_expr)) for r in session.liveliness().get(pattern, timeout=2.0) if r.ok]
+    alive = sorted({(t["robot"], t["service"], t["instance"]) for t in tokens if t})
+    status = {(st.get("robot"), st.get("service"), st.get("instance")): st
+              for st in query_status(session, status_pattern(robot or "*"))}
+    return alive, status
+
+
+def _details(st: dict) -> list[str]:
+    """`ps -v`: what a service's @status says beyond the counters."""
+    out = [f"session {st.get('session', '?')}, episode {st.get('episode', '?')}, last tick {st.get('last_tick', '?')}, "
+           f"processed {st.get('processed', 0)}, ready {st.get('ready')}"]
+    if st.get("fatal"):
+        out.append(f"FATAL: {st['fatal']}")
+    cfg = st.get("config") or {}
+    counters = cfg.get("counters")
+    if counters:
+        out.append("counters: " + ", ".join(f"{k} {v}" for k, v in counters.items()))
+    rec = cfg.get("recording")
+    if isinstance(rec, dict):
+        out.append(f"recording {rec.get('path')}: {rec.get('records', 0)} records, {human(rec.get('bytes', 0))}"
+                   + (f", FAULT {rec['fault']}" if rec.get("fault") else ""))
+    rej = {k: n for k, n in (st.get("rejected") or {}).items() if n}
+    if rej:
+        out.append("rejected: " + ", ".join(f"{k} {n}" for k, n in rej.items()))
+    sup = {k: n for k, n in (st.get("suppressed") or {}).items() if n}
+    if sup:
+        out.append("suppressed (standby): " + ", ".join(f"{k} {n}" for k, n in sup.items()))
+    for e in (st.get("errors") or [])[-5:]:
+        out.append(f"error: {e}")
+    if st.get("active_from") not in (None, -1) or st.get("active_until") is not None:  # a swap's instance
+        out.append(f"active from tick {st.get('active_from')} until {st.get('active_until')}")
+    return out
+
+
+def cmd_ps(args) -> int:
+    targets = find_targets(args.connect, None if args.robot in (None, "*") else args.robot)
+    header = (f"{'robot':<10} {'service':<14} {'instance':<22} {'state':<8} {'pid':>7} {'in':>8} {'rej':>5} "
+              f"{'out':>8}  model")
+    found = 0
+    for t in targets:
+        with _open(t.connect) as s:
+            alive, status = _services(s, t.robot)
+        where = t.run.describe() if t.run else t.connect
+        if not alive:
+            print(f"{where}: no live services")
+            continue
+        print(f"{where}:")
+        print(header)
+        for robot, service, instance in alive:
+            found += 1
+            st = status.get((robot, service, instance), {})
+            state = "active" if st.get("active", True) else "standby"
+            print(f"{robot:<10} {service:<14} {instance:<22} {state:<8} {st.get('pid', '?'):>7} "
+                  f"{sum(st.get('received', {}).values()):>8} {sum(st.get('rejected', {}).values()):>5} "
+                  f"{sum(st.get('published', {}).values()):>8}  {st.get('model') or '-'}")
+            if args.verbose:
+                for line in _details(st):
+                    print(f"{'':<12}{line}")
+    if not found:
+        return 1
+    return 0
+
+
+def _robots_with(session, service: str) -> list[str]:
+    from bus_schema import alive_pattern, parse_key_or_none
+    tokens = [parse_key_or_none(str(r.ok.key_expr))
+              for r in session.liveliness().get(alive_pattern("*", service), timeout=2.0) if r.ok]
+    return sorted({t["robot"] for t in tokens if t})
+
+
+def cmd_swap(args) -> int:
+    import msgpack
+
+    from bus_schema import ctl_key
+    if args.model is not None:
+        from robograft.errors import check_model
+        check_model(args.model, "--model", args.service,
+                    {"action_mapper": ("modelled",), "adapter": ("geometric", "identity"), "controller": ("defined",)}.get(args.service, ()))
+    targets = find_targets(args.connect, args.robot, service=None if args.connect else args.service)
+    if len(targets) > 1:
+        raise UsageError(f"{len(targets)} running stacks have a {args.service}: {_up_list([t.run for t in targets])}; "
+                         "say which with --robot NAME")
+    t = targets[0]
+    req = {"service": args.service, "model": args.model, "args": args.arg or [], "timeout": args.timeout}
+    with _open(t.connect) as s:
+        robot = t.robot
+        if robot is None:  # --connect without --robot: the only robot there with that service
+            robots = _robots_with(s, args.service)
+            if len(robots) != 1:
+                raise (UsageError(f"robots with a {args.service} at {t.connect}: {', '.join(robots)}; say which with "
+                                  "--robot NAME") if robots else
+                       NotRunning(f"no live {args.service} at {t.connect}"))
+            robot = robots[0]
+        replies = list(s.get(ctl_key(robot, "swap"), payload=msgpack.packb(req), timeout=args.timeout + 10))
+    oks = [msgpack.unpackb(r.ok.payload.to_bytes(), raw=False) for r in replies if r.ok is not None]
+    if not oks:
+        raise NotRunning(f"no stack answers {ctl_key(robot, 'swap')} at {t.connect} (is `robograft up {robot}` "
+                         "running? `robograft ps` lists what is)")
+    res = oks[0]
+    if not res["ok"]:
+        print(f"robograft: {res['error']}\nthe running {args.service} stays active", file=sys.stderr)
+        return 1
+    print(f"{robot} {res['service']}: {res['old']} -> {res['new']}, active from tick {res['from_tick']} "
+          f"(ready in {res['ready_s']:.2f} s, swapped in {res['swap_s']:.2f} s)")
+    return 0
+
+
+def add_parsers(subparsers, formatter) -> None:
+    ps = subparsers.add_parser("ps", help="list the live services of the running stack(s)", formatter_class=formatter)
+    ps.add_argument("--connect", default=None,
+                    help="a router to ask (tcp/HOST:PORT); default: every stack `robograft up` runs on this machine")
+    ps.add_argument("--robot", default=None, help="only this robot's services; default: every robot")
+    ps.add_argument("-v", "--verbose", action="store_true",
+                    help="each service's @status details: session, ticks, timeouts, rejections, last errors")
+    ps.set_defaults(fn=cmd_ps)
+    sw = subparsers.add_parser("swap", help="hot-swap a service of a running stack (adapter, controller, ...)",
+                               formatter_class=formatter)
+    sw.add_argument("service", help="service role, e.g. adapter, controller or action_mapper")
+    sw.add_argument("--robot", default=None,
+                    help="the robot whose service to swap; default: the only running robot whose stack has it")
+    sw.add_argument("--model", default=None, help="models/NAME (or a built-in: modelled, geometric) for the new instance")
+    sw.add_argument("--arg", action="append", help="extra argument for the new instance (repeatable)")
+    sw.add_argument("--connect", default=None,
+                    help="the running stack's router (tcp/HOST:PORT); default: found from the running stacks")
+    from robograft.options import positive_float
+    sw.add_argument("--timeout", type=positive_float, default=30.0, help="seconds the new instance has to prove ready")
+    sw.set_defaults(fn=cmd_swap)

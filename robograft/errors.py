@@ -1,0 +1,158 @@
+"""What the CLI checks before it starts anything, and the words for what goes wrong.
+
+Every check raises :class:`UsageError` (exit 2: an argument is wrong) or :class:`NotRunning`
+(exit 1: nothing answers where the command looked) with a message that says what was wrong
+and what to do. `robograft.cli.main` prints them as one line, never as a traceback, and
+turns the errors of the libraries below us (zenoh's, a missing file) into the same words
+with :func:`explain`.
+"""
+from __future__ import annotations
+
+import difflib
+import errno
+import re
+import socket
+from pathlib import Path
+
+ENDPOINT_FORM = "tcp/HOST:PORT"
+_ENDPOINT = re.compile(r"^(?P<proto>tcp|udp|tls|quic)/(?P<host>\[[0-9a-fA-F:.]+\]|[^/:\[\]]+):(?P<port>\d{1,5})$")
+
+
+class UsageError(ValueError):
+    """An argument the command cannot take: exit code 2."""
+    exit_code = 2
+
+
+class NotRunning(RuntimeError):
+    """Nothing answers where the command looked (no stack, no router): exit code 1."""
+    exit_code = 1
+
+
+# ---- endpoints ---------------------------------------------------------------------------
+def parse_endpoint(ep: str, flag: str) -> tuple[str, str, int]:
+    """(protocol, host, port) of a zenoh endpoint such as tcp/127.0.0.1:7447."""
+    m = _ENDPOINT.match(ep or "")
+    port = int(m["port"]) if m else 0
+    if not m or not 0 < port < 65536:
+        hint = f"tcp/127.0.0.1:{ep}" if (ep or "").isdigit() else "tcp/127.0.0.1:7447"
+        raise UsageError(f"{flag} {ep!r} is not an endpoint: the form is {ENDPOINT_FORM}, e.g. {hint}")
+    return m["proto"], m["host"].strip("[]"), port
+
+
+def reachable_host(host: str) -> str:
+    """Where to connect to a router listening on `host` (a wildcard listens on loopback too)."""
+    return {"0.0.0.0": "127.0.0.1", "::": "::1", "": "127.0.0.1"}.get(host, host)
+
+
+def connect_endpoint(listen: str) -> str:
+    """The endpoint a client on this machine connects to for a router listening at `listen`."""
+    proto, host, port = parse_endpoint(listen, "endpoint")
+    h = reachable_host(host)
+    return f"{proto}/{'[' + h + ']' if ':' in h else h}:{port}"
+
+
+def _family(host: str) -> int:
+    return socket.AF_INET6 if ":" in host else socket.AF_INET
+
+
+def check_listen(ep: str, flag: str = "--listen") -> None:
+    """The embedded router can listen at `ep`: a well-formed endpoint whose TCP port is free."""
+    proto, host, port = parse_endpoint(ep, flag)
+    if proto != "tcp":
+        return
+    with socket.socket(_family(host), socket.SOCK_STREAM) as s:
+        # As the router will: a port held only by connections in TIME_WAIT is free.
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise UsageError(f"{flag} {ep}: port {port} is in use (another stack? `robograft ps` lists the "
+                                 f"running ones); pick another port, e.g. {flag} {proto}/{host}:{port + 1}") from None
+            if e.errno in (errno.EADDRNOTAVAIL, errno.EAFNOSUPPORT) or isinstance(e, socket.gaierror):
+                raise UsageError(f"{flag} {ep}: {host} is not an address of this machine; listen on one of its "
+                                 "own (127.0.0.1, 0.0.0.0 for every interface)") from None
+            if e.errno == errno.EACCES:
+                raise UsageError(f"{flag} {ep}: port {port} needs privileges; take one above 1023") from None
+            raise UsageError(f"{flag} {ep}: cannot listen there ({e.strerror or e})") from None
+
+
+def check_connect(ep: str, flag: str = "--connect", timeout: float = 2.0) -> None:
+    """Something listens at `ep` (a TCP connect answers)."""
+    proto, host, port = parse_endpoint(ep, flag)
+    if proto != "tcp":
+        return
+    try:
+        with socket.create_connection((host, port), timeout=timeout):
+            pass
+    except OSError as e:
+        why = "connection refused" if e.errno == errno.ECONNREFUSED else (e.strerror or str(e) or "no answer")
+        raise NotRunning(f"nothing listens at {ep} ({why}): no stack runs there. Start one with "
+                         "`robograft up pioneer`, or give the --connect of a running one") from None
+
+
+# ---- names -------------------------------------------------------------------------------
+def check_model(value: str | None, flag: str, what: str, builtins: tuple[str, ...], models_dir: str = "models") -> None:
+    """`value` is one of `builtins` or names a .pt/.json model pair; else says which exist."""
+    if value is None or value in builtins:
+        return
+    if "," in value:  # an adapter of two nets, one per object
+        for part in value.split(","):
+            check_model(part, flag, what, (), models_dir)
+        return
+    p = Path(value)
+    if p.suffix in (".pt", ".json"):
+        p = p.with_suffix("")
+    if p.with_suffix(".json").exists() and p.with_suffix(".pt").exists():
+        return
+    hints = []
+    local = Path(models_dir) / p.name
+    if local.with_suffix(".json").exists() and local.with_suffix(".pt").exists():
+        hints.append(f"did you mean {flag} {local}?")
+    else:
+        names = sorted(q.stem for q in Path(models_dir).glob("*.json") if q.with_suffix(".pt").exists())
+        close = difflib.get_close_matches(p.name, names, n=3, cutoff=0.5)
+        if close:
+            hints.append("close: " + ", ".join(f"{models_dir}/{c}" for c in close))
+    choices = " or ".join(repr(b) for b in builtins)
+    hints.append(f"{flag} takes {choices} or {models_dir}/NAME; `robograft models` lists them")
+    raise UsageError(f"{flag} {value!r}: no {what} model there (expected {p}.pt and {p}.json); " + "; ".join(hints))
+
+
+def check_stack(name: str, flag: str = "robot") -> dict:
+    """The stack file for `name` (stacks/<name>.yaml or a path), or the known names."""
+    from robograft.launcher import StackError, load_stack
+    try:
+        return load_stack(name)
+    except StackError as e:
+        raise UsageError(f"{flag} {name!r}: {e}") from None
+
+
+def check_scenarios(name: str, flag: str = "--scenarios") -> int:
+    """How many scenarios `name` holds; a shipped set's name or a valid file, else why not."""
+    from sim.scenario import ScenarioError, load
+    try:
+        return len(load(name))
+    except ScenarioError as e:
+        raise UsageError(f"{flag}: {e}; `robograft scenarios` lists the shipped sets") from None
+
+
+# ---- errors of the libraries below us ----------------------------------------------------
+def explain(e: BaseException) -> tuple[str, int] | None:
+    """(message, exit code) for an error a user can cause and fix; None for a real bug."""
+    text = str(e)
+    name = type(e).__name__
+    if name == "ZError" or type(e).__module__.startswith("zenoh"):
+        if "Address already in use" in text or "EADDRINUSE" in text:
+            return f"the router cannot listen: {text.strip()}. Pick a free port with --listen {ENDPOINT_FORM}", 2
+        if "Unable to connect" in text or "connect" in text.lower():
+            return (f"cannot reach the router ({text.strip()}): no stack runs there; `robograft ps` lists the "
+                    "running ones"), 1
+        if "json5" in text.lower() or "endpoint" in text.lower() or "locator" in text.lower():
+            return f"zenoh refused the configuration ({text.strip()}): endpoints have the form {ENDPOINT_FORM}", 2
+        return f"zenoh: {text.strip()}", 1
+    if isinstance(e, FileNotFoundError):
+        return f"{text}", 2
+    if isinstance(e, (UsageError, NotRunning)):
+        return text, e.exit_code
+    return None
