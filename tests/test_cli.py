@@ -1,12 +1,13 @@
 """The everyday CLI: errors instead of tracebacks, the run files, models/scenarios/runs, help.
 
-Every case here is checked before a process starts (argument and validation level), in
-this process; two run the real console script in a subprocess to show the user sees one
-line and no traceback.
+Every error case here is checked before a process starts (argument and validation level),
+in this process; one runs the real console script in a subprocess to show the user sees one
+line and no traceback, and one real run is found by `ps` without flags and stopped by Ctrl-C.
 """
 import argparse
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -59,10 +60,12 @@ def test_ps_and_swap_with_no_stack_running_say_so(cli):
 def test_the_real_console_script_prints_no_traceback(tmp_path):
     env = dict(os.environ, **{runs.RUNTIME_ENV: str(tmp_path)})
     exe = Path(sys.executable).parent / "robograft"
-    for argv, rc, words in ((["ps"], 1, "no stack is running"),
-                            (["up", "pioneer", "--listen", "17555"], 2, "tcp/HOST:PORT")):
-        r = subprocess.run([str(exe), *argv], capture_output=True, text=True, env=env, cwd=ROOT, timeout=60)
-        assert r.returncode == rc and words in r.stderr and "Traceback" not in r.stderr, r.stderr
+    # (was a JSON5 error from deep inside zenoh)
+    r = subprocess.run([str(exe), "up", "pioneer", "--listen", "17555"], capture_output=True, text=True, env=env,
+                       cwd=ROOT, timeout=60)
+    assert r.returncode == 2 and r.stderr.startswith("robograft: error: --listen '17555' is not an endpoint: the form "
+                                                     "is tcp/HOST:PORT"), r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.splitlines()) == 1
 
 
 def test_a_bad_endpoint_names_the_form(cli):
@@ -274,3 +277,58 @@ def test_ps_verbose_shows_timeouts_and_errors():
     text = "\n".join(lines)
     assert "cmd_timeouts 2" in text and "rejected: rg/pioneer/cmd 1" in text and "error: dropped sample" in text
     assert "active from" not in text  # only a swapped instance says from when
+
+
+# ---- one real run: found without flags, then Ctrl-C -------------------------------------------------
+@pytest.mark.bus
+def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, tmp_path, monkeypatch):
+    import queue
+    import threading
+
+    from services.recorder import read_messages
+    from tests.conftest import free_port
+    rt = tmp_path / "rt"
+    monkeypatch.setenv(runs.RUNTIME_ENV, str(rt))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    run_dir = tmp_path / "run"
+    err = open(tmp_path / "stderr.txt", "w")
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "robograft"), "up", "pioneer", "--scenarios", "combined",
+                             "--episodes", "3", "--rerun", "off", "--listen", ep, "--run-dir", str(run_dir)],
+                            stdout=subprocess.PIPE, stderr=err, text=True, cwd=ROOT,
+                            env=dict(os.environ, **{runs.RUNTIME_ENV: str(rt)}))
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
+    out = []
+    try:
+        t_end = time.monotonic() + 90
+        while not any(" #0 " in x for x in out):  # the first episode_end
+            assert proc.poll() is None and time.monotonic() < t_end, open(tmp_path / "stderr.txt").read()[-2000:]
+            try:
+                out.append(lines.get(timeout=1.0))
+            except queue.Empty:
+                pass
+        # found without flags, through the run file `up` wrote
+        (live,) = runs.live_runs()
+        assert (live.robot, live.connect, live.pid) == ("pioneer", ep, proc.pid)
+        rc, ps_out, _ = cli("ps", "-v")
+        assert rc == 0 and f"at {ep}" in ps_out and "simulator" in ps_out and "cmd_timeouts" in ps_out
+        rc, _, err_text = cli("ps", "--robot", "nao")
+        assert rc == 1 and "no stack for robot 'nao' is running; up: pioneer" in err_text
+        proc.send_signal(signal.SIGINT)
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        err.close()
+    while not lines.empty():
+        out.append(lines.get())
+    text = "".join(out) + (rest or "")
+    assert proc.returncode == 130, text
+    n = sum(1 for x in text.splitlines() if x.startswith("combined-") and " #" in x)
+    assert 1 <= n < 27
+    assert f"run interrupted: {n} of 27 episode(s)" in text
+    assert re.search(rf"^all +{n} ", text, re.M)  # the partial table
+    assert not list(rt.glob("*.json"))  # the run file is gone with the run
+    events = [d for k, d, _ in read_messages(run_dir / "pioneer.mcap") if k == "rg/pioneer/events"]
+    assert events[-1]["event"] == "run_interrupted" and events[-1]["text"] == f"run interrupted: {n} of 27 episode(s)"
+    assert sum(e["event"] == "episode_end" for e in events) == n
