@@ -177,14 +177,13 @@ def cmd_scenarios(args) -> int:
     return 0
 
 
-def add_parsers(subparsers, formatter) -> None:
+def add_parsers(subparsers) -> None:
     m = subparsers.add_parser("models", help="list the trained models: kind, fields, what each was trained and "
-                                             "selected on", formatter_class=formatter)
+                                             "selected on")
     m.add_argument("name", nargs="?", default=None, help="one model's details (its fields)")
     m.add_argument("--kind", choices=("controller", "adapter", "mapper"), default=None,
                    help="only models of this kind; default: all")
     m.add_argument("--dir", default="models", help="where the models are")
     m.set_defaults(fn=cmd_models)
-    s = subparsers.add_parser("scenarios", help="list the shipped scenario sets with their counts and tasks",
-                              formatter_class=formatter)
+    s = subparsers.add_parser("scenarios", help="list the shipped scenario sets with their counts and tasks")
     s.set_defaults(fn=cmd_scenarios)

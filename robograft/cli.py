@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from bus_schema import DEFAULT_ENDPOINT
 from robograft import catalog, control, runs
-from robograft.errors import check_listen, check_model, check_scenarios, check_stack, explain
+from robograft.errors import check_run_args, explain
 from robograft.evaluation import format_table, summarise
 from robograft.options import positive_int, show_defaults
 
@@ -71,25 +71,14 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
             bar.close()
         print(f"\n{st.interrupted}; stopping the stack", file=sys.stderr)
     finally:
-        try:
-            paths = st.stop()
-        finally:
-            runs.unregister(run_file)
+        with runs.stopping():
+            try:
+                paths = st.stop()
+            finally:
+                runs.unregister(run_file)
     paths["run_dir"] = str(st.run_dir)
     paths["interrupted"] = st.interrupted
     return results, paths
-
-
-def check_run_args(args, robot: str, controller: str) -> None:
-    """Everything `up` and `eval` are given, checked before a process starts."""
-    check_stack(robot, "robot" if getattr(args, "cmd", "") == "eval" else "stack")
-    check_scenarios(args.scenarios)
-    check_model(controller, "--controller" if getattr(args, "cmd", "") == "eval" else "--policy", "controller",
-                ("defined",))
-    check_model(getattr(args, "adapter", None), "--adapter", "input adapter", ("geometric", "identity"))
-    check_model(getattr(args, "mapper", None), "--mapper", "action mapper", ("modelled",))
-    if not getattr(args, "in_process", False):
-        check_listen(args.listen)
 
 
 def _nao_part(choice: str | None, what: str, flag: str, fallback: str, fallback_is: str, make: str) -> str:
@@ -281,12 +270,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", default=None, help="write the numbers to this file (default: none)")
     ev.add_argument("--rerun", choices=("off", "save", "connect"), default="off", help=RERUN_HELP)
     ev.set_defaults(fn=cmd_eval)
-    control.add_parsers(sub, argparse.HelpFormatter)
+    control.add_parsers(sub)
     de = sub.add_parser("demo", help="the main job as it stands")
     de.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router, tcp/HOST:PORT")
     de.set_defaults(fn=cmd_demo)
-    catalog.add_parsers(sub, argparse.HelpFormatter)
-    runs.add_parser(sub, argparse.HelpFormatter)
+    catalog.add_parsers(sub)
+    runs.add_parser(sub)
     from robograft import drive
     drive.add_parser(sub)
     for ep in procedure_commands():

@@ -172,16 +172,15 @@ def cmd_swap(args) -> int:
     return 0
 
 
-def add_parsers(subparsers, formatter) -> None:
-    ps = subparsers.add_parser("ps", help="list the live services of the running stack(s)", formatter_class=formatter)
+def add_parsers(subparsers) -> None:
+    ps = subparsers.add_parser("ps", help="list the live services of the running stack(s)")
     ps.add_argument("--connect", default=None,
                     help="a router to ask (tcp/HOST:PORT); default: every stack `robograft up` runs on this machine")
     ps.add_argument("--robot", default=None, help="only this robot's services; default: every robot")
     ps.add_argument("-v", "--verbose", action="store_true",
                     help="each service's @status details: session, ticks, timeouts, rejections, last errors")
     ps.set_defaults(fn=cmd_ps)
-    sw = subparsers.add_parser("swap", help="hot-swap a service of a running stack (adapter, controller, ...)",
-                               formatter_class=formatter)
+    sw = subparsers.add_parser("swap", help="hot-swap a service of a running stack (adapter, controller, ...)")
     sw.add_argument("service", help="service role, e.g. adapter, controller or action_mapper")
     sw.add_argument("--robot", default=None,
                     help="the robot whose service to swap; default: the only running robot whose stack has it")

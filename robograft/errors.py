@@ -91,6 +91,19 @@ def check_connect(ep: str, flag: str = "--connect", timeout: float = 2.0) -> Non
                          "`robograft up pioneer`, or give the --connect of a running one") from None
 
 
+def check_viewer(url: str, flag: str = "--rerun connect") -> None:
+    """A Rerun viewer listens at `url` (rerun+http://HOST:PORT/proxy): else the services
+    would stream into nothing."""
+    from urllib.parse import urlparse
+    u = urlparse(url.removeprefix("rerun+"))
+    try:
+        with socket.create_connection((u.hostname or "127.0.0.1", u.port or 9876), timeout=2.0):
+            return
+    except OSError:
+        raise UsageError(f"{flag}: no Rerun viewer listens at {u.hostname}:{u.port}; start one first "
+                         "(`.venv/bin/rerun` in another terminal), or record with --rerun save") from None
+
+
 # ---- names -------------------------------------------------------------------------------
 def check_model(value: str | None, flag: str, what: str, builtins: tuple[str, ...], models_dir: str = "models") -> None:
     """`value` is one of `builtins` or names a .pt/.json model pair; else says which exist."""
@@ -137,6 +150,21 @@ def check_scenarios(name: str, flag: str = "--scenarios") -> int:
         raise UsageError(f"{flag}: {e}; `robograft scenarios` lists the shipped sets") from None
 
 
+def check_run_args(args, robot: str, controller: str) -> None:
+    """Everything `up` and `eval` are given, checked before a process starts."""
+    check_stack(robot, "robot" if getattr(args, "cmd", "") == "eval" else "stack")
+    check_scenarios(args.scenarios)
+    check_model(controller, "--controller" if getattr(args, "cmd", "") == "eval" else "--policy", "controller",
+                ("defined",))
+    check_model(getattr(args, "adapter", None), "--adapter", "input adapter", ("geometric", "identity"))
+    check_model(getattr(args, "mapper", None), "--mapper", "action mapper", ("modelled",))
+    if not getattr(args, "in_process", False):
+        check_listen(args.listen)
+        if getattr(args, "rerun", "off") == "connect":
+            from robograft.launcher import Stack
+            check_viewer(Stack.rerun_url)
+
+
 # ---- errors of the libraries below us ----------------------------------------------------
 def explain(e: BaseException) -> tuple[str, int] | None:
     """(message, exit code) for an error a user can cause and fix; None for a real bug."""
@@ -151,8 +179,10 @@ def explain(e: BaseException) -> tuple[str, int] | None:
         if "json5" in text.lower() or "endpoint" in text.lower() or "locator" in text.lower():
             return f"zenoh refused the configuration ({text.strip()}): endpoints have the form {ENDPOINT_FORM}", 2
         return f"zenoh: {text.strip()}", 1
-    if isinstance(e, FileNotFoundError):
-        return f"{text}", 2
+    if isinstance(e, OSError) and e.filename is not None:  # a path that is not there, not ours, a full disk
+        return f"{e.filename}: {(e.strerror or text).lower()}", 2 if isinstance(e, FileNotFoundError) else 1
+    if isinstance(e, FileNotFoundError):  # ours, with its words (services.learned.resolve_model)
+        return text, 2
     if isinstance(e, (UsageError, NotRunning)):
         return text, e.exit_code
     return None

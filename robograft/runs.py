@@ -11,11 +11,14 @@ file whose pid is gone (a launcher killed by SIGKILL) is stale, and is removed w
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -106,6 +109,30 @@ def live_runs() -> list[LiveRun]:
             continue
         out.append(run)
     return sorted(out, key=lambda r: r.started)
+
+
+@contextlib.contextmanager
+def stopping():
+    """While a stack stops, another Ctrl-C (or SIGTERM) says so instead of leaving its
+    services running and its recording unfinished; a third one gives up waiting."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    asked = []
+
+    def say(signum, frame):
+        asked.append(signum)
+        if len(asked) >= 3:
+            raise KeyboardInterrupt
+        print("\nstill stopping the stack (finishing its recording); Ctrl-C twice more leaves it unfinished",
+              file=sys.stderr)
+    old = {sig: signal.signal(sig, say) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 # ---- recordings ----------------------------------------------------------------------------
@@ -199,9 +226,8 @@ def cmd_runs(args) -> int:
     return 0
 
 
-def add_parser(subparsers, formatter) -> None:
-    p = subparsers.add_parser("runs", help="list the recordings of past runs with their sizes; --clean removes them",
-                              formatter_class=formatter)
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("runs", help="list the recordings of past runs with their sizes; --clean removes them")
     p.add_argument("--dir", default="recordings", help="the recordings directory")
     p.add_argument("--clean", action="store_true",
                    help="remove the finished runs (not the running ones, not the procedures' data), after asking")

@@ -1,8 +1,8 @@
 """The everyday CLI: errors instead of tracebacks, the run files, models/scenarios/runs, help.
 
 Every error case here is checked before a process starts (argument and validation level),
-in this process; one runs the real console script in a subprocess to show the user sees one
-line and no traceback, and one real run is found by `ps` without flags and stopped by Ctrl-C.
+in this process, through `main` (the console script's entry point and its error handling);
+one real run of the console script is found by `ps` without flags and stopped by Ctrl-C.
 """
 import argparse
 import json
@@ -57,23 +57,14 @@ def test_ps_and_swap_with_no_stack_running_say_so(cli):
         assert "no stack is running" in _one_line(err) and "robograft up pioneer" in err
 
 
-def test_the_real_console_script_prints_no_traceback(tmp_path):
-    env = dict(os.environ, **{runs.RUNTIME_ENV: str(tmp_path)})
-    exe = Path(sys.executable).parent / "robograft"
-    # (was a JSON5 error from deep inside zenoh)
-    r = subprocess.run([str(exe), "up", "pioneer", "--listen", "17555"], capture_output=True, text=True, env=env,
-                       cwd=ROOT, timeout=60)
-    assert r.returncode == 2 and r.stderr.startswith("robograft: error: --listen '17555' is not an endpoint: the form "
-                                                     "is tcp/HOST:PORT"), r.stderr
-    assert "Traceback" not in r.stderr and len(r.stderr.splitlines()) == 1
-
-
 def test_a_bad_endpoint_names_the_form(cli):
     for argv in (["up", "pioneer", "--listen", "17555"], ["eval", "--listen", "localhost"],
                  ["ps", "--connect", "tcp/127.0.0.1"], ["swap", "adapter", "--connect", "tcp/h:99999"]):
         rc, _, err = cli(*argv)
         assert rc == 2 and "the form is tcp/HOST:PORT" in _one_line(err), (argv, err)
-    assert "e.g. tcp/127.0.0.1:17555" in cli("up", "pioneer", "--listen", "17555")[2]
+    rc, _, err = cli("up", "pioneer", "--listen", "17555")  # was a JSON5 error from deep inside zenoh
+    assert err == "robograft: error: --listen '17555' is not an endpoint: the form is tcp/HOST:PORT, e.g. " \
+                  "tcp/127.0.0.1:17555\n"
 
 
 @pytest.mark.bus
@@ -95,6 +86,15 @@ def test_nothing_listening_at_connect(cli):
     for argv in (["ps", "--connect", f"tcp/127.0.0.1:{port}"], ["swap", "adapter", "--connect", f"tcp/127.0.0.1:{port}"]):
         rc, _, err = cli(*argv)
         assert rc == 1 and f"nothing listens at tcp/127.0.0.1:{port}" in _one_line(err)
+
+
+@pytest.mark.bus
+def test_rerun_connect_without_a_viewer_says_start_one():
+    from robograft.errors import UsageError, check_viewer
+    from tests.conftest import free_port
+    port = free_port()  # nobody listens there
+    with pytest.raises(UsageError, match=f"no Rerun viewer listens at 127.0.0.1:{port}; start one first"):
+        check_viewer(f"rerun+http://127.0.0.1:{port}/proxy")
 
 
 def test_zenoh_errors_are_put_in_words():
@@ -286,14 +286,17 @@ def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, 
     import threading
 
     from services.recorder import read_messages
-    from tests.conftest import free_port
+    from tests.conftest import free_port, write_scenarios
+    # Starts whose episodes end soon (a crash into the ball, 3-4 s of sim time): the first
+    # episode_end comes early, and 30 of them outlast what the test does before its Ctrl-C.
+    scen = write_scenarios(tmp_path / "s.json", ["combined-8", "combined-9", "combined-6"], "combined")
     rt = tmp_path / "rt"
     monkeypatch.setenv(runs.RUNTIME_ENV, str(rt))
     ep = f"tcp/127.0.0.1:{free_port()}"
     run_dir = tmp_path / "run"
     err = open(tmp_path / "stderr.txt", "w")
-    proc = subprocess.Popen([str(Path(sys.executable).parent / "robograft"), "up", "pioneer", "--scenarios", "combined",
-                             "--episodes", "3", "--rerun", "off", "--listen", ep, "--run-dir", str(run_dir)],
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "robograft"), "up", "pioneer", "--scenarios", str(scen),
+                             "--episodes", "10", "--rerun", "off", "--listen", ep, "--run-dir", str(run_dir)],
                             stdout=subprocess.PIPE, stderr=err, text=True, cwd=ROOT,
                             env=dict(os.environ, **{runs.RUNTIME_ENV: str(rt)}))
     lines: queue.Queue = queue.Queue()
@@ -324,11 +327,12 @@ def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, 
         out.append(lines.get())
     text = "".join(out) + (rest or "")
     assert proc.returncode == 130, text
+    assert "Traceback" not in (tmp_path / "stderr.txt").read_text()
     n = sum(1 for x in text.splitlines() if x.startswith("combined-") and " #" in x)
-    assert 1 <= n < 27
-    assert f"run interrupted: {n} of 27 episode(s)" in text
+    assert 1 <= n < 30
+    assert f"run interrupted: {n} of 30 episode(s)" in text
     assert re.search(rf"^all +{n} ", text, re.M)  # the partial table
     assert not list(rt.glob("*.json"))  # the run file is gone with the run
     events = [d for k, d, _ in read_messages(run_dir / "pioneer.mcap") if k == "rg/pioneer/events"]
-    assert events[-1]["event"] == "run_interrupted" and events[-1]["text"] == f"run interrupted: {n} of 27 episode(s)"
+    assert events[-1]["event"] == "run_interrupted" and events[-1]["text"] == f"run interrupted: {n} of 30 episode(s)"
     assert sum(e["event"] == "episode_end" for e in events) == n
