@@ -901,6 +901,7 @@ def cmd_adapt(args) -> int:
 
 
 def add_parser(sub) -> None:
+    from robograft.options import positive_int
     p = sub.add_parser("adapt", help="thesis chapter 4: train the adapters, measure tables 4.1-4.3 and figure 4.3",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="quick calibration and 60 epochs (minutes, not the thesis's budget)")
@@ -911,8 +912,8 @@ def add_parser(sub) -> None:
     p.add_argument("--models", default=None,
                    help="where adapter-* are saved and learned controllers looked for (default models; "
                         "--quick recordings/quick/models, where `robograft lfd --quick` puts its controllers)")
-    p.add_argument("--epochs", type=int, default=None, help="adapter epochs (default 1000, quick 60)")
-    p.add_argument("--workers", type=int, default=None, help="training processes (default 2)")
+    p.add_argument("--epochs", type=positive_int, default=None, help="adapter epochs (default 1000, quick 60)")
+    p.add_argument("--workers", type=positive_int, default=None, help="training processes (default 2)")
     p.add_argument("--thesis", default=None, help="thesis.txt to read tables 4.1-4.3 from")
     p.add_argument("--evaluate-only", action="store_true",
                    help="use the nets an earlier run saved (models/adapter-*, <calibration>/nets/) instead of training")

@@ -176,10 +176,11 @@ def cmd_demos(args) -> int:
 
 
 def add_parser(sub) -> None:
+    from robograft.options import positive_int
     p = sub.add_parser("demos", help="record demonstrations of the defined controller over the bus (MCAP)")
     p.add_argument("--behaviour", choices=BEHAVIOURS + ("all",), default="approach",
                    help="which behaviour the defined controller demonstrates")
-    p.add_argument("--runs", type=int, default=DEFAULT_RUNS,
+    p.add_argument("--runs", type=positive_int, default=DEFAULT_RUNS,
                    help="runs per start position of the approach grid (the other sets: one per presentation)")
     p.add_argument("--out", default="recordings/demos", help="where the recordings and the manifest go")
     p.add_argument("--quick", action="store_true", help="a few scenarios of each set (tests)")

@@ -256,10 +256,11 @@ def cmd_explore(args) -> int:
 
 
 def add_parser(sub) -> None:
+    from robograft.options import positive_int
     p = sub.add_parser("explore", help="random exploration of a robot over the bus, to MCAP (thesis 5.3.3)")
     p.add_argument("--robot", choices=ROBOTS, required=True, help="the robot that explores")
     p.add_argument("--quick", action="store_true", help="240 transitions, under recordings/quick/explore")
-    p.add_argument("--pairs", type=int, default=None, help="transitions to collect (default: the thesis's count)")
+    p.add_argument("--pairs", type=positive_int, default=None, help="transitions to collect (default: the thesis's count)")
     p.add_argument("--out", default=None, help="where <robot>/round-N/<robot>.mcap go (default recordings/explore)")
     p.add_argument("--adapter", default="models/adapter-best", help="nao: the chapter 4 adapter its observations go through")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

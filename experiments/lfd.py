@@ -1127,10 +1127,11 @@ def cmd_lfd(args) -> int:
 
 
 def add_parser(sub) -> None:
+    from robograft.options import positive_int
     p = sub.add_parser("lfd", help="thesis chapter 3: demonstrations -> training -> evaluation -> docs/chapter3.md")
     p.add_argument("--quick", action="store_true", help="tiny budget (1 run per position, 5 epochs, 10 eval episodes)")
-    p.add_argument("--seeds", type=int, default=None, help="seeds per net (default 3; --quick 1)")
-    p.add_argument("--jobs", type=int, default=2, help="worker processes for training and evaluation")
+    p.add_argument("--seeds", type=positive_int, default=None, help="seeds per net (default 3; --quick 1)")
+    p.add_argument("--jobs", type=positive_int, default=2, help="worker processes for training and evaluation")
     p.add_argument("--out-dir", "--docs", dest="out_dir", default=None,
                    help=f"where chapter3.md and figures/ go (default docs; --quick {QUICK_DIR}/docs)")
     p.add_argument("--models-dir", default=None,

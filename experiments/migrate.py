@@ -281,6 +281,7 @@ def cmd_migrate(args) -> int:
 
 
 def add_parser(sub) -> None:
+    from robograft.options import positive_int
     p = sub.add_parser("migrate", help="the whole migration onto the Nao: adapters, exploration, mappers, table 5.4")
     p.add_argument("--controller", default="models/controller-best",
                    help="the Pioneer controller to migrate: 'defined' or models/NAME")
@@ -290,7 +291,7 @@ def add_parser(sub) -> None:
                    help="the Nao's input adapter (made first by calibrate + adapt if it does not exist)")
     p.add_argument("--quick", action="store_true", help="minutes: small exploration and budgets, under recordings/quick/")
     p.add_argument("--fresh", action="store_true", help="explore again even if a matching exploration exists")
-    p.add_argument("--jobs", type=int, default=2, help="processes for the closed-loop episodes")
+    p.add_argument("--jobs", type=positive_int, default=2, help="processes for the closed-loop episodes")
     p.add_argument("--out-dir", default=None, help="where chapter5.md goes (default docs/, quick: recordings/quick/docs)")
     p.add_argument("--models-dir", default=None, help="where mapper-* go (default models/, quick: recordings/quick/models)")
     p.add_argument("--recordings", default=None,

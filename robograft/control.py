@@ -105,9 +105,15 @@ def cmd_ps(args) -> int:
               f"{'out':>8}  model")
     found = 0
     for t in targets:
+        where = t.run.describe() if t.run else t.connect
+        if t.run is not None:  # a run file: its launcher lives, but its router may not answer (starting, stuck)
+            try:
+                check_connect(t.connect)
+            except NotRunning:
+                print(f"{where}: its router does not answer at {t.connect}")
+                continue
         with _open(t.connect) as s:
             alive, status = _services(s, t.robot)
-        where = t.run.describe() if t.run else t.connect
         if not alive:
             print(f"{where}: no live services")
             continue
