@@ -166,19 +166,29 @@ def check_run_args(args, robot: str, controller: str) -> None:
 
 
 # ---- errors of the libraries below us ----------------------------------------------------
+def _zenoh_words(text: str) -> str:
+    """A zenoh error without the Rust source locations and wrappers it carries."""
+    text = re.sub(r"\s*at /\S+?\.rs:\d+\.?", "", text)
+    m = re.search(r'msg: "([^"]*)"', text)
+    if m:
+        text = m.group(1)
+    return re.sub(r"Single\(([^()]*)\)", r"\1", text).strip().rstrip(".!").strip()
+
+
 def explain(e: BaseException) -> tuple[str, int] | None:
     """(message, exit code) for an error a user can cause and fix; None for a real bug."""
     text = str(e)
     name = type(e).__name__
     if name == "ZError" or type(e).__module__.startswith("zenoh"):
+        text = _zenoh_words(text)
         if "Address already in use" in text or "EADDRINUSE" in text:
-            return f"the router cannot listen: {text.strip()}. Pick a free port with --listen {ENDPOINT_FORM}", 2
+            return f"the router cannot listen: {text}. Pick a free port with --listen {ENDPOINT_FORM}", 2
         if "Unable to connect" in text or "connect" in text.lower():
-            return (f"cannot reach the router ({text.strip()}): no stack runs there; `robograft ps` lists the "
+            return (f"cannot reach the router ({text}): no stack runs there; `robograft ps` lists the "
                     "running ones"), 1
         if "json5" in text.lower() or "endpoint" in text.lower() or "locator" in text.lower():
-            return f"zenoh refused the configuration ({text.strip()}): endpoints have the form {ENDPOINT_FORM}", 2
-        return f"zenoh: {text.strip()}", 1
+            return f"zenoh refused the configuration ({text}): endpoints have the form {ENDPOINT_FORM}", 2
+        return f"zenoh: {text}", 1
     if isinstance(e, OSError) and e.filename is not None:  # a path that is not there, not ours, a full disk
         return f"{e.filename}: {(e.strerror or text).lower()}", 2 if isinstance(e, FileNotFoundError) else 1
     if isinstance(e, FileNotFoundError):  # ours, with its words (services.learned.resolve_model)

@@ -101,11 +101,19 @@ def test_zenoh_errors_are_put_in_words():
     import zenoh
 
     from robograft.errors import explain
-    msg, rc = explain(zenoh.ZError("Unable to connect to any of [tcp/127.0.0.1:7447]! "))
-    assert rc == 1 and "no stack runs there" in msg
-    msg, rc = explain(zenoh.ZError("Can not create a new TCP listener bound to tcp/127.0.0.1:7447: "
-                                   "Address already in use (os error 98)"))
-    assert rc == 2 and "--listen tcp/HOST:PORT" in msg
+    # as zenoh 1.x words them, Rust source locations and all
+    msg, rc = explain(zenoh.ZError("Unable to connect to any of [Single(tcp/127.0.0.1:7447)]!  at "
+                                   "/root/.cargo/git/checkouts/zenoh-9c5/cc8/zenoh/src/net/runtime/orchestrator.rs:447."))
+    assert rc == 1 and msg == ("cannot reach the router (Unable to connect to any of [tcp/127.0.0.1:7447]): no stack "
+                               "runs there; `robograft ps` lists the running ones")
+    msg, rc = explain(zenoh.ZError("Can not create a new TCP listener bound to tcp/127.0.0.1:7447: [127.0.0.1:7447: "
+                                   "Address already in use (os error 98) at /root/.cargo/x/io/tcp.rs:61.] at "
+                                   "/root/.cargo/x/unicast.rs:338."))
+    assert rc == 2 and "Address already in use (os error 98)]" in msg and "--listen tcp/HOST:PORT" in msg
+    assert ".rs" not in msg
+    msg, rc = explain(zenoh.ZError('Json5Err(Message { msg: "Endpoints must be of the form <protocol>/<address>: 17555 '
+                                   'at /root/.cargo/x/endpoint.rs:615.", location: None }) at /root/x/config.rs:86.'))
+    assert rc == 2 and msg.startswith("zenoh refused the configuration (Endpoints must be of the form")
     assert explain(KeyError("a bug")) is None
 
 
