@@ -53,7 +53,7 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     results = []
     run_file = bar = None
     try:
-        run_file = runs.register(st, command=getattr(args, "cmd", None) or "up")
+        run_file = runs.register_or_warn(st, command=getattr(args, "cmd", None) or "up")
         st.start()
         bar = _progress(total, f"{st.robot} {args.mode}")
 

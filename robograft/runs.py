@@ -87,6 +87,17 @@ def register(stack, command: str = "up") -> Path:
     return path
 
 
+def register_or_warn(stack, command: str = "up") -> Path | None:
+    """`register`, or a warning if the runtime directory cannot be written (the run goes on;
+    `ps` and `swap` then need --connect)."""
+    try:
+        return register(stack, command)
+    except OSError as e:
+        print(f"[launcher] warning: no run file in {runtime_dir()} ({e.strerror or e}): `robograft ps` and "
+              f"`swap` will need --connect {stack.endpoint}", file=sys.stderr)
+        return None
+
+
 def unregister(path: Path | None) -> None:
     if path is not None:
         try:
