@@ -279,7 +279,11 @@ def main(argv=None) -> int:
             event("fault", f"required services not alive after {args.start_timeout} s: {args.require}")
             return 2
         (run_lockstep if args.sim_mode == "lockstep" else run_realtime)()
-        event("run_end", f"run finished: {core.k} episode(s)", episodes=max(0, min(core.k, len(core.plan))))
+        done = max(0, min(core.k, len(core.plan)))
+        if done < len(core.plan):  # told to stop (Ctrl-C at the launcher): say so, not "finished"
+            event("run_end", f"run stopped: {done} of {len(core.plan)} episode(s)", episodes=done)
+        else:
+            event("run_end", f"run finished: {done} episode(s)", episodes=done)
         # Stay up until told to stop, so late status queries still find the counters.
         svc.stop_event.wait()
         return 0

@@ -344,3 +344,5 @@ def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, 
     events = [d for k, d, _ in read_messages(run_dir / "pioneer.mcap") if k == "rg/pioneer/events"]
     assert events[-1]["event"] == "run_interrupted" and events[-1]["text"] == f"run interrupted: {n} of 30 episode(s)"
     assert sum(e["event"] == "episode_end" for e in events) == n
+    (end,) = [e for e in events if e["event"] == "run_end"]  # the simulator's, before it: not "finished"
+    assert end["text"].startswith("run stopped: ") and end["text"].endswith(" of 30 episode(s)")
