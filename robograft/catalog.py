@@ -112,11 +112,12 @@ def cmd_models(args) -> int:
     if not found:
         print(f"no models in {args.dir}/" + (f" of kind {args.kind}" if args.kind else ""))
         return 0
-    print(f"{'model':<26} {'kind':<10} {'net':<10} {'behaviour':<9} {'in':>3} {'out':>3} {'test err':>9}  "
+    w = max(len(f"{args.dir}/{name}") for name in found)
+    print(f"{'model':<{w}} {'kind':<10} {'net':<10} {'behaviour':<9} {'in':>3} {'out':>3} {'test err':>9}  "
           f"trained on / selected on")
     for name, d in found.items():
         err = "-" if d["test_error"] is None else f"{d['test_error']:.4g}"
-        print(f"{args.dir + '/' + name:<26} {d['kind']:<10} {d['net']:<10} {d['behaviour']:<9} {len(d['inputs']):>3} "
+        print(f"{args.dir + '/' + name:<{w}} {d['kind']:<10} {d['net']:<10} {d['behaviour']:<9} {len(d['inputs']):>3} "
               f"{len(d['outputs']):>3} {err:>9}  {d['trained_on']} / {d['selected_on']}")
     print(f"{len(found)} models; `robograft models NAME` shows one's fields. Use one with --policy, --controller, "
           "--adapter or --mapper models/NAME")
@@ -148,6 +149,10 @@ def set_descriptions() -> dict[str, str]:
     return {k: v.split(". ")[0].rstrip(".") for k, v in out.items() if v}
 
 
+def _clip(text: str, n: int) -> str:
+    return text if len(text) <= n else text[:n - 3].rsplit(" ", 1)[0] + "..."
+
+
 def target_behind(s) -> bool:
     """The target lies more than 90 deg off the start heading: it is out of every camera's view."""
     x, y, h = s.start
@@ -170,9 +175,10 @@ def cmd_scenarios(args) -> int:
         touts = sorted({s.timeout_s for s in ss})
         tout = f"{touts[0]:.0f} s" if len(touts) == 1 else f"{touts[0]:.0f}-{touts[-1]:.0f} s"
         print(f"{p.stem:<20} {len(ss):>3} {tasks:<9} {sum(s.obstacle is not None for s in ss):>4} {seen:>7} {tout:>8}  "
-              f"{desc.get(p.stem, '-')}")
+              f"{_clip(desc.get(p.stem, '-'), 90)}")
     print("n: scenarios; ball: how many have the obstacle; target: ahead of the start (in view) or behind it "
-          "(out of view: such an episode cannot succeed, it ends lost or crashed). "
+          "(out of view at the start: the defined controller never turns to look for it, so such an episode ends lost "
+          "or crashed). "
           "Use a set with --scenarios NAME; any file of the same form with --scenarios PATH.json")
     return 0
 
