@@ -22,8 +22,8 @@ class Target:
     run: LiveRun | None = None
 
 
-def _none_running(what: str = "") -> NotRunning:
-    return NotRunning(f"no stack is running{what}. Start one with `robograft up pioneer` (or `robograft up nao`); "
+def _none_running() -> NotRunning:
+    return NotRunning("no stack is running. Start one with `robograft up pioneer` (or `robograft up nao`); "
                       "a stack started elsewhere is reached with --connect tcp/HOST:PORT")
 
 
