@@ -150,6 +150,29 @@ def check_scenarios(name: str, flag: str = "--scenarios") -> int:
         raise UsageError(f"{flag}: {e}; `robograft scenarios` lists the shipped sets") from None
 
 
+def check_writable(path: str | Path, flag: str) -> None:
+    """`path` can be made and written: the nearest directory of it that exists is writable
+    (a run must not end, after an hour, unable to write what it measured)."""
+    import os
+    p = Path(path).resolve()
+    here = p if p.is_dir() else p.parent
+    while not here.exists():
+        here = here.parent
+    if not here.is_dir() or not os.access(here, os.W_OK | os.X_OK):
+        raise UsageError(f"{flag} {path}: cannot write under {here}; pick a place you can write")
+
+
+def check_run_dir_free(run_dir, flag: str = "--run-dir") -> None:
+    """No running stack writes `run_dir` (two recorders in one directory would overwrite each other)."""
+    from robograft.runs import live_runs
+    if run_dir is None:
+        return
+    mine = Path(run_dir).resolve()
+    for r in live_runs():
+        if Path(r.run_dir) == mine:
+            raise UsageError(f"{flag} {run_dir}: the running stack {r.describe()} writes there; pick another")
+
+
 def check_run_args(args, robot: str, controller: str) -> None:
     """Everything `up` and `eval` are given, checked before a process starts."""
     check_stack(robot, "robot" if getattr(args, "cmd", "") == "eval" else "stack")
@@ -158,7 +181,12 @@ def check_run_args(args, robot: str, controller: str) -> None:
                 ("defined",))
     check_model(getattr(args, "adapter", None), "--adapter", "input adapter", ("geometric", "identity"))
     check_model(getattr(args, "mapper", None), "--mapper", "action mapper", ("modelled",))
+    if getattr(args, "json", None):
+        check_writable(args.json, "--json")
     if not getattr(args, "in_process", False):
+        if getattr(args, "run_dir", None):
+            check_writable(args.run_dir, "--run-dir")
+            check_run_dir_free(args.run_dir)
         check_listen(args.listen)
         if getattr(args, "rerun", "off") == "connect":
             from robograft.launcher import Stack

@@ -97,6 +97,20 @@ def test_rerun_connect_without_a_viewer_says_start_one():
         check_viewer(f"rerun+http://127.0.0.1:{port}/proxy")
 
 
+def test_places_a_run_cannot_write_are_refused_before_it_starts(cli, tmp_path, monkeypatch):
+    afile = tmp_path / "afile"
+    afile.write_text("")  # a file where a directory should be: not writable as one, even for root
+    rc, _, err = cli("eval", "--in-process", "--json", afile / "e.json")
+    assert rc == 2 and f"--json {afile / 'e.json'}: cannot write under {afile}" in _one_line(err)
+    rc, _, err = cli("up", "pioneer", "--run-dir", afile / "run")
+    assert rc == 2 and f"--run-dir {afile / 'run'}: cannot write under" in err
+    # a run directory a running stack writes
+    monkeypatch.setenv(runs.RUNTIME_ENV, str(tmp_path / "rt"))
+    runs.register(_fake_stack(tmp_path))
+    rc, _, err = cli("up", "pioneer", "--run-dir", tmp_path / "pioneer-x")
+    assert rc == 2 and "the running stack pioneer (stack pioneer" in err and "writes there" in err
+
+
 def test_zenoh_errors_are_put_in_words():
     import zenoh
 
