@@ -350,6 +350,8 @@ def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, 
     text = "".join(out) + (rest or "")
     assert proc.returncode == 130, text
     assert "Traceback" not in (tmp_path / "stderr.txt").read_text()
+    pids = [int(x.split()[4]) for x in ps_out.splitlines() if x.startswith("pioneer ") and x.split()[4].isdigit()]
+    assert len(pids) == 5 and not [p for p in pids if runs._pid_alive(p)]  # the services stopped with it
     n = sum(1 for x in text.splitlines() if x.startswith("combined-") and " #" in x)
     assert 1 <= n < 30
     assert f"run interrupted: {n} of 30 episode(s)" in text
