@@ -134,10 +134,12 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(prog="robograft-gaze", description=__doc__.split("\n")[0])
     runtime.add_common_args(p)
-    p.add_argument("--track", default="target", choices=("target", "obstacle"))
-    p.add_argument("--gain", type=float, default=GazeConfig.gain)
-    p.add_argument("--lost", choices=LOST_MODES, default="hold")
-    p.add_argument("--lost-after", type=float, default=GazeConfig.lost_after_s)
+    p.add_argument("--track", default="target", choices=("target", "obstacle"), help="the object the head follows")
+    p.add_argument("--gain", type=float, default=GazeConfig.gain,
+                   help="the share of the object's angular offset the head target moves each observation (default %(default)s)")
+    p.add_argument("--lost", choices=LOST_MODES, default="hold", help="what the head does once the object is lost")
+    p.add_argument("--lost-after", type=float, default=GazeConfig.lost_after_s,
+                   help="seconds out of view before the object counts as lost (default %(default)s)")
     args = p.parse_args(argv)
     core = Gaze(GazeConfig(gain=args.gain, track=args.track, lost=args.lost, lost_after_s=args.lost_after))
     svc = runtime.Service("gaze", args, {"track": args.track, "gain": args.gain, "lost": args.lost})

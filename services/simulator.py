@@ -86,13 +86,15 @@ def main(argv=None) -> int:
     p.add_argument("--kind", default=None, help="robot kind (default: the robot name without digits)")
     p.add_argument("--scenarios", default="approach", help="shipped set name or JSON file")
     p.add_argument("--episodes", type=int, default=1, help="seeded episodes per scenario")
-    p.add_argument("--sim-mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--sim-mode", choices=("lockstep", "realtime"), default="lockstep",
+                   help="lockstep: wait for the command of every tick; realtime: fixed rate, latest command")
     p.add_argument("--rate", type=float, default=None, help="realtime ticks per second (default 1/dt = 10)")
     p.add_argument("--cmd-timeout", type=float, default=1.0, help="lockstep: wall seconds to wait for a command")
     p.add_argument("--retries", type=int, default=3, help="lockstep: frame re-sends before a cmd_timeout")
     p.add_argument("--deadline", type=float, default=0.5, help="realtime: a command older than this (wall s) stops the robot")
     p.add_argument("--require", default="", help="comma-separated services to wait for (liveliness) before starting")
-    p.add_argument("--start-timeout", type=float, default=30.0)
+    p.add_argument("--start-timeout", type=float, default=30.0,
+                   help="wall seconds to wait for the --require services before giving up")
     p.add_argument("--await", dest="await_", default="", metavar="TOPICS",
                    help="lockstep: comma-separated inputs to wait for each tick besides cmd (head_cmd)")
     args = p.parse_args(argv)
