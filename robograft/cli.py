@@ -5,6 +5,9 @@
   robograft ps                the live services of a running stack
   robograft demo              the main job as it stands, recorded to .mcap and .rrd
   robograft swap SERVICE      hot-swap a service of a running stack (adapter, controller, action_mapper)
+  robograft router            a standalone router; `up ROBOT --connect EP --only ...` runs part of a stack against it
+  robograft compose ROBOT     docker-compose.yml for a stack (one container per service plus a router)
+  robograft replay FILE.mcap  republish a recording, timed or tick by tick
 
 The thesis's procedures (experiments/, found through entry points):
   demos, lfd                  chapter 3: demonstrations, learning from demonstration
@@ -38,21 +41,28 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     from robograft.launcher import Stack
     params = {"episodes": args.episodes, "scenarios": args.scenarios, "mode": args.mode,
               "behaviour": getattr(args, "behaviour", "combined"), "policy": getattr(args, "policy", "defined")}
-    st = Stack(args.stack, endpoint=args.listen, params=params, rerun=args.rerun,
+    connect = getattr(args, "connect", None)
+    st = Stack(args.stack, endpoint=DEFAULT_ENDPOINT if connect else args.listen or DEFAULT_ENDPOINT, params=params, rerun=args.rerun,
                run_dir=getattr(args, "run_dir", None), extra_args=getattr(args, "extra_args", None) or {},
-               session_mode=getattr(args, "session", "client"))
+               session_mode=getattr(args, "session", "client"), connect=connect, only=getattr(args, "only", None),
+               peer_listen=args.listen if connect else None)
     total = _scenario_count(args.scenarios) * args.episodes
     paths = {}
     try:
         st.start()
-        bar = _progress(total, f"{st.robot} {args.mode}")
+        if "simulator" in st.only:
+            bar = _progress(total, f"{st.robot} {args.mode}")
 
-        def each(d):
-            bar.update(1)
-            if on_episode:
-                on_episode(d, bar)
-        results = st.run_episodes(each)
-        bar.close()
+            def each(d):
+                bar.update(1)
+                if on_episode:
+                    on_episode(d, bar)
+            results = st.run_episodes(each)
+            bar.close()
+        else:  # the part of the stack on another host runs the episodes
+            from robograft import hosts
+            print(hosts.describe_end(st, hosts.serve_until_run_end(st)), file=sys.stderr)
+            results = []
     except KeyboardInterrupt:
         print("\ninterrupted: stopping the stack", file=sys.stderr)
         results = []
@@ -242,7 +252,9 @@ def add_run_args(p, mode_default="lockstep"):
     p.add_argument("--episodes", type=int, default=1, help="seeded episodes per scenario")
     p.add_argument("--mode", choices=("lockstep", "realtime"), default=mode_default)
     p.add_argument("--scenarios", default="approach", help="shipped set (approach, avoid, combined) or a JSON file")
-    p.add_argument("--listen", default=DEFAULT_ENDPOINT, help="endpoint of the embedded router")
+    p.add_argument("--listen", default=None,
+                   help=f"endpoint of the embedded router (default {DEFAULT_ENDPOINT}); with --connect, where "
+                        "peer sessions listen (e.g. tcp/192.0.2.3:0)")
     p.add_argument("--session", choices=("client", "peer"), default="client",
                    help="services' zenoh sessions: through the router (client) or linked directly (peer)")
     p.add_argument("--behaviour", choices=("approach", "avoid", "combined"), default="combined")
@@ -254,6 +266,10 @@ def build_parser() -> argparse.ArgumentParser:
     up = sub.add_parser("up", help="start a stack and run its episodes")
     up.add_argument("stack_name", help="stack name (stacks/<name>.yaml) or file")
     add_run_args(up)
+    up.add_argument("--connect", default=None, metavar="EP",
+                    help="run against a router elsewhere (`robograft router`) instead of an embedded one")
+    up.add_argument("--only", default=None, metavar="SVC,SVC",
+                    help="start only these services of the stack (the rest run on other hosts)")
     up.add_argument("--rerun", choices=("off", "save", "connect"), default="save")
     up.add_argument("--policy", default="defined", help="controller: 'defined' or models/NAME")
     up.add_argument("--run-dir", default=None, help="where recordings and logs go (default recordings/<run>)")
@@ -289,8 +305,10 @@ def build_parser() -> argparse.ArgumentParser:
     de = sub.add_parser("demo", help="the main job as it stands")
     de.add_argument("--listen", default=DEFAULT_ENDPOINT)
     de.set_defaults(fn=cmd_demo)
-    from robograft import drive
+    from robograft import compose, drive, replay, router
     drive.add_parser(sub)
+    for m in (router, compose, replay):  # multi-host runs, docker-compose.yml, replays
+        m.add_parser(sub)
     for ep in procedure_commands():
         ep.load()(sub)
     return p

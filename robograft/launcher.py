@@ -146,13 +146,23 @@ class Stack:
     quiet: bool = False
     session_mode: str = "client"
     """zenoh session of every service: 'client' (through the embedded router) or 'peer'
-    (direct links between services, loopback only, the router still their gossip point;
-    the faster frame path in docs/benchmarks.md)"""
+    (direct links between services, the router still their gossip point; the faster frame
+    path in docs/benchmarks.md)"""
+    connect: str | None = None
+    """a router elsewhere (`robograft router`) to run against, instead of the embedded one:
+    the stack, or the part of it in `only`, spans hosts (robograft/hosts.py)"""
+    only: list[str] | None = None
+    """the services of the stack this launcher starts (None: all of them)"""
+    peer_listen: str | None = None
+    """where peer sessions listen (`tcp/<addr>:0`); default the host of the router endpoint,
+    loopback unless asked: other hosts' peers link to this address"""
 
     def __post_init__(self):
         if self.session_mode not in ("client", "peer"):
             raise StackError(f"session_mode must be 'client' or 'peer', not {self.session_mode!r}")
         self.spec = load_stack(self.stack)
+        from robograft import hosts
+        self.only = hosts.check_only(self.spec, self.only)
         self.robot = self.robot or self.spec.get("robot", "pioneer")
         self.run_id = f"{self.robot}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
         self.run_dir = Path(self.run_dir or (Path("recordings") / self.run_id))
@@ -180,12 +190,13 @@ class Stack:
 
     def command(self, svc: dict, instance: str, standby: bool = False, extra=()) -> list[str]:
         cmd = [sys.executable, "-m", svc["module"], "--robot", self.robot, "--instance", instance,
-               "--connect", self.endpoint, "--rerun", self.rerun, "--rerun-dir", str(self.run_dir / "rrd"),
+               "--connect", self.connect or self.endpoint, "--rerun", self.rerun, "--rerun-dir", str(self.run_dir / "rrd"),
                "--rerun-url", self.rerun_url, "--recording-id", self.run_id]
         if standby:
             cmd.append("--standby")
         if self.session_mode != "client":
-            cmd += ["--mode", self.session_mode]
+            from robograft.hosts import peer_listen
+            cmd += ["--mode", self.session_mode, "--listen", peer_listen(self)]
         cmd += [self._fill(str(a)) for a in svc.get("args", [])]
         cmd += list(self.extra_args.get(svc["name"], [])) + list(extra)
         return cmd
@@ -196,8 +207,11 @@ class Stack:
         log_path = self.run_dir / "logs" / f"{instance}.log"
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+        cmd = self.command(svc, instance, standby, extra)
+        from robograft.hosts import check_model_here
+        check_model_here(svc, cmd)
         with open(log_path, "ab") as logf:
-            p = subprocess.Popen(self.command(svc, instance, standby, extra), stdout=logf, stderr=subprocess.STDOUT,
+            p = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
                                  env=env, cwd=os.getcwd(), start_new_session=True)
         proc = Proc(svc["name"], instance, p, log_path)
         self.procs[instance] = proc
@@ -207,11 +221,15 @@ class Stack:
         """`before_simulator()` runs once the others are up and the simulator is not yet
         started: the moment to attach outside clients that must see tick 0."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.session = zenoh.open(zenoh_config("router", listen=[self.endpoint]))
+        if self.connect:
+            from robograft.hosts import open_client
+            self.session = open_client(self.connect, wait_timeout, self.quiet)
+        else:
+            self.session = zenoh.open(zenoh_config("router", listen=[self.endpoint]))
         self._ev_sub = self.session.declare_subscriber(key(self.robot, "events"), self._on_event)
         self._active_q = self.session.declare_queryable(active_pattern(self.robot), self._on_active)
         self._swap_q = self.session.declare_queryable(ctl_key(self.robot, "swap"), self._on_swap)
-        services = self.spec["services"]
+        services = [s for s in self.spec["services"] if s["name"] in self.only]
         # Everything but the simulator first: it waits for the others anyway, and starting
         # it last keeps tick 0 from racing the subscribers' declarations.
         first = [s for s in services if s["name"] != "simulator"]
@@ -275,6 +293,8 @@ class Stack:
     def simulator_source(self) -> str | None:
         """`source` of the run's active simulator instance: the only one whose episode events count."""
         inst = self.active.get("simulator")
+        if inst is None and "simulator" not in self.only:
+            inst = "simulator"  # another host's part runs it, under the launcher's instance name
         return None if inst is None else f"simulator/{inst}"
 
     def _event_problem(self, ev: dict) -> tuple[str, str] | None:
@@ -292,6 +312,7 @@ class Stack:
                                     f"{self._last_episode_end} has already ended")
             return None
         ours = {"launcher/launcher"} | {f"{p.name}/{p.instance}" for p in list(self.procs.values())}
+        ours |= {f"{s['name']}/{s['name']}" for s in self.spec["services"] if s["name"] not in self.only}
         if src not in ours:
             return "stranger", f"{name} from {src!r} ignored: not a process of this stack"
         return None
@@ -314,6 +335,16 @@ class Stack:
     def _on_swap(self, q) -> None:
         # A swap takes seconds (a process starts): answer from a worker thread, not
         # from zenoh's callback thread.
+        req_service = None
+        try:
+            req_service = msgpack.unpackb(q.payload.to_bytes(), raw=False).get("service")
+        except Exception:  # noqa: BLE001 - judged (and answered) below
+            pass
+        if req_service is not None and req_service not in self.only and req_service in {
+                s["name"] for s in self.spec["services"]}:
+            with q:  # finalised unanswered: the part of the stack on another host that runs it answers
+                return
+
         def work():
             with q:
                 try:

@@ -1,0 +1,126 @@
+"""One stack across hosts: each host runs a part of it against a standalone router.
+
+    host R:  robograft router --listen tcp/0.0.0.0:7447
+    host A:  robograft up pioneer --connect tcp/R:7447 --only recorder,simulator
+    host B:  robograft up pioneer --connect tcp/R:7447 --only detector,controller,action_mapper
+
+Each part's launcher starts and stops only its own services; they find the others through
+the router. The part holding the simulator runs the episodes, prints the table and stops the
+run as a whole stack does: simulator first, then a drain that waits for every live service,
+on any host, to have handled what it was sent. A part without the simulator serves until
+the run has ended: it has seen the simulator's `run_end` (or the simulator, once seen, is
+gone), and no simulator or recorder of another part is alive any more, so its services'
+last outputs are in the other part's recording before they stop.
+
+Every part names its services' instances after the service, as one launcher does; so the
+events of another part's simulator (instance `simulator`) are believed here too.
+"""
+from __future__ import annotations
+
+import socket
+import sys
+from pathlib import Path
+
+from bus_schema import alive_pattern, parse_key_or_none
+
+# Values of a model argument that are built into a service (no file): `--policy defined`,
+# `--model geometric|identity|modelled`. Anything else is a models/NAME pair on disk.
+BUILT_IN_MODELS = {"defined", "geometric", "identity", "modelled"}
+
+
+class PartError(RuntimeError):
+    pass
+
+
+def check_only(spec: dict, only) -> list[str]:
+    """The services of the part, in the stack file's order; every name must be in the stack."""
+    names = [s["name"] for s in spec["services"]]
+    if only is None:
+        return names
+    wanted = [o for o in (only.split(",") if isinstance(only, str) else only) if o]
+    unknown = [o for o in wanted if o not in names]
+    if unknown or not wanted:
+        raise PartError(f"--only {','.join(wanted) or '(nothing)'}: the stack {spec.get('robot', '?')} has no service "
+                        f"{', '.join(unknown) or '(none given)'} (its services: {', '.join(names)})")
+    return [n for n in names if n in wanted]
+
+
+def open_client(connect: str, timeout: float, quiet: bool = False):
+    """A client session of the router at `connect`, waiting up to `timeout` s for the router
+    to come up: a part (a container) may well start before the router does."""
+    import time
+
+    import zenoh
+
+    from services.runtime import zenoh_config
+    t_end = time.monotonic() + timeout
+    told = quiet
+    while True:
+        try:
+            return zenoh.open(zenoh_config("client", connect=[connect]))
+        except zenoh.ZError as e:
+            if time.monotonic() > t_end:
+                raise PartError(f"no router at {connect} after {timeout:.0f} s (start one with `robograft router "
+                                f"--listen EP`): {e}") from None
+        if not told:
+            print(f"waiting for the router at {connect}", file=sys.stderr)
+            told = True
+        time.sleep(0.1)  # the router is not up yet: try again
+
+
+def peer_listen(stack) -> str:
+    """Where a peer session of `stack` listens: `stack.peer_listen` when given, else port 0 on
+    the host of the router endpoint (loopback by default), so a peer is reachable from where
+    the router is."""
+    if stack.peer_listen:
+        return stack.peer_listen
+    ep = stack.connect or stack.endpoint
+    proto, _, addr = ep.partition("/")
+    host = addr.rpartition(":")[0] or "127.0.0.1"
+    return f"{proto}/{host}:0"
+
+
+def model_value(svc: dict, cmd: list[str]) -> str | None:
+    """The model a service is started with: the last value of its `model_arg` in `cmd`."""
+    flag = svc.get("model_arg")
+    if not flag or flag not in cmd:
+        return None
+    i = len(cmd) - 1 - cmd[::-1].index(flag)
+    return cmd[i + 1] if i + 1 < len(cmd) else None
+
+
+def check_model_here(svc: dict, cmd: list[str]) -> None:
+    """A model a service is to load must be on this host: a part started on a host without it
+    (or a swap asked of it) fails here, saying so, instead of as a service that dies at load."""
+    from services.learned import model_exists
+    m = model_value(svc, cmd)
+    if m is None or m in BUILT_IN_MODELS or model_exists(m):
+        return
+    raise PartError(f"{svc['name']}: model {m!r} is not on this host ({socket.gethostname()}, in {Path.cwd()}): "
+                    f"expected {Path(m).with_suffix('')}.pt and .json there. Copy the pair to this host, or run "
+                    f"{svc['name']} (--only) on the host that has it")
+
+
+def serve_until_run_end(stack, poll: float = 0.5, quiet: bool = False) -> str:
+    """Keep a part without the simulator running until the run has ended; returns how it ended."""
+    own = set(stack.only)
+    watch = {"simulator", "recorder"} - own  # the parts that end the run, and record it
+    ended, seen = None, set()
+    if not quiet:
+        print(f"[{stack.robot}] serving {', '.join(stack.only)}; waiting for the run's end", file=sys.stderr)
+    while True:
+        ev = stack.next_event(poll)
+        if ev is not None and ev["event"] == "run_end":
+            ended = ended or "run_end"
+        stack.check_processes()
+        alive = {t["service"] for t in (parse_key_or_none(str(r.ok.key_expr)) for r in
+                 stack.session.liveliness().get(alive_pattern(stack.robot), timeout=2.0) if r.ok) if t}
+        seen |= alive & watch
+        if ended is None and "simulator" in seen and "simulator" not in alive:
+            ended = "simulator gone"
+        if ended is not None and not (alive & watch):
+            return ended
+
+
+def describe_end(stack, how: str) -> str:
+    return f"{stack.robot}: {', '.join(stack.only)} served until the run ended ({how})"
