@@ -46,7 +46,7 @@ class Sample:
 @dataclass
 class Replayed:
     published: int = 0
-    ticks: int = 0
+    ticks: int = 0  # ticks that ask for an answer (hold more than events, poses, joints)
     answered: int = 0
     resent: int = 0
     timeouts: list = field(default_factory=list)  # (episode, tick) never answered
@@ -190,9 +190,9 @@ class Replayer:
             for k, group in ticks(samples):
                 for s in group:
                     self.put(s)
-                self.stats.ticks += 1
                 if all(s.topic in NO_ANSWER for s in group):
                     continue
+                self.stats.ticks += 1
                 for attempt in range(1 + retries):
                     if attempt:
                         self.stats.resent += 1

@@ -158,3 +158,28 @@ def test_one_stack_over_three_hosts_runs_a_lockstep_episode_to_success(tmp_path)
     assert outcome == "success"
     local = Pipeline("pioneer", "defined", "approach").run(scenario_mod.load(scen)[0], 0)
     assert [poses[t] for t in sorted(poses)] == [tuple(p) for p in local.path]
+
+
+def test_a_part_names_services_of_its_stack_only():
+    from robograft.hosts import PartError, check_only
+    from robograft.launcher import load_stack
+    spec = load_stack("pioneer")
+    assert check_only(spec, "simulator,recorder") == ["recorder", "simulator"]  # the stack file's order
+    with pytest.raises(PartError, match="has no service gaze"):
+        check_only(spec, "detector,gaze")
+
+
+def test_a_model_that_is_not_on_this_host_is_refused_by_name(tmp_path, monkeypatch):
+    from robograft.hosts import PartError, check_model_here
+    from robograft.launcher import Stack
+    st = Stack("pioneer", only=["controller"], run_dir=tmp_path, params={"behaviour": "approach", "mode": "lockstep",
+                                                                         "policy": "models/controller-elsewhere"})
+    svc = next(s for s in st.spec["services"] if s["name"] == "controller")
+    with pytest.raises(PartError, match="model 'models/controller-elsewhere' is not on this host .* run controller "
+                                        r"\(--only\) on the host that has it"):
+        st.spawn(svc)
+    assert st.procs == {}  # refused before a process started
+    check_model_here(svc, ["--policy", "defined"])  # built in: nothing to look for
+    monkeypatch.chdir(tmp_path)  # a host without models/
+    with pytest.raises(PartError, match="models/controller-best"):
+        check_model_here(svc, ["--policy", "models/controller-best"])
