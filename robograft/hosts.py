@@ -101,6 +101,17 @@ def check_model_here(svc: dict, cmd: list[str]) -> None:
                     f"{svc['name']} (--only) on the host that has it")
 
 
+def missing_model_note(spec: dict, proc) -> str:
+    """For a swap's new instance that died: a line saying its model is not on this host, if so."""
+    svc = next((s for s in spec["services"] if s["name"] == proc.name), None)
+    try:
+        if svc is not None:
+            check_model_here(svc, [str(a) for a in proc.popen.args])
+    except PartError as e:
+        return f"\n{e}"
+    return ""
+
+
 def serve_until_run_end(stack, poll: float = 0.5, quiet: bool = False) -> str:
     """Keep a part without the simulator running until the run has ended; returns how it ended."""
     own = set(stack.only)

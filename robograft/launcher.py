@@ -208,8 +208,9 @@ class Stack:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
         cmd = self.command(svc, instance, standby, extra)
-        from robograft.hosts import check_model_here
-        check_model_here(svc, cmd)
+        if not standby:  # a swap's standby that cannot load its model says so itself (_wait_ready)
+            from robograft.hosts import check_model_here
+            check_model_here(svc, cmd)
         with open(log_path, "ab") as logf:
             p = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
                                  env=env, cwd=os.getcwd(), start_new_session=True)
@@ -410,8 +411,9 @@ class Stack:
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             if proc.popen.poll() is not None:
+                from robograft.hosts import missing_model_note
                 raise StackError(f"swap refused: new {proc.name} exited (code {proc.popen.returncode}) before it was ready:\n"
-                                 f"{proc.tail(8)}")
+                                 f"{proc.tail(8)}{missing_model_note(self.spec, proc)}")
             st = query_status(self.session, status_key(self.robot, proc.name, proc.instance), timeout=1.0)
             if st:
                 if st[0].get("fatal"):

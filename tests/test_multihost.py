@@ -180,6 +180,11 @@ def test_a_model_that_is_not_on_this_host_is_refused_by_name(tmp_path, monkeypat
         st.spawn(svc)
     assert st.procs == {}  # refused before a process started
     check_model_here(svc, ["--policy", "defined"])  # built in: nothing to look for
+    # A swap's new instance that died of it: the refusal says where the model is missing.
+    from types import SimpleNamespace
+    from robograft.hosts import missing_model_note
+    dead = SimpleNamespace(name="controller", popen=SimpleNamespace(args=st.command(svc, "controller-1", True)))
+    assert "'models/controller-elsewhere' is not on this host" in missing_model_note(st.spec, dead)
     monkeypatch.chdir(tmp_path)  # a host without models/
     with pytest.raises(PartError, match="models/controller-best"):
         check_model_here(svc, ["--policy", "models/controller-best"])
