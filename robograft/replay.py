@@ -221,6 +221,8 @@ def cmd_replay(args) -> int:
         samples = load(args.file, keys, args.robot_as, args.start)
     except (OSError, ValueError) as e:
         raise ReplayError(f"cannot read {args.file}: {e}") from None
+    if not args.lockstep:
+        timed_plan(samples[:1], args.speed)  # a bad --speed before any connection
     rp = Replayer(args.connect)
     try:
         robot = samples[0].key.split("/")[1]

@@ -76,9 +76,8 @@ class Hosts:
         _ip("-n", self.switch, "link", "set", "br0", "up")
         for h, n in HOSTS.items():
             ns, inner, outer = self.ns[h], f"{tag}h{n}", f"{tag}s{n}"
-            _ip("link", "add", inner, "type", "veth", "peer", "name", outer)
-            _ip("link", "set", inner, "netns", ns)
-            _ip("link", "set", outer, "netns", self.switch)
+            # made inside the namespaces: nothing of the test's ever sits in the machine's own
+            _ip("link", "add", inner, "netns", ns, "type", "veth", "peer", "name", outer, "netns", self.switch)
             _ip("-n", self.switch, "link", "set", outer, "master", "br0")
             _ip("-n", self.switch, "link", "set", outer, "up")
             _ip("-n", ns, "addr", "add", f"{NET}.{n}/24", "dev", inner)
