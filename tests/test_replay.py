@@ -93,6 +93,8 @@ def _shorten(scen, seconds):
 
 @pytest.mark.bus
 def test_a_recorded_nao_run_replayed_through_the_geometric_adapter_gives_its_decisions(tmp_path, endpoint):
+    from bus_schema import ctl_key
+    from robograft.hosts import serve_until_run_end
     from robograft.launcher import Stack
     from robograft.router import open_router
     from services.adapter import Adapter
@@ -114,11 +116,17 @@ def test_a_recorded_nao_run_replayed_through_the_geometric_adapter_gives_its_dec
     subs = [router.declare_subscriber(key("nao", t), tap) for t in ("obs", "decision")]
     try:
         st.start()
+        # A part of a stack answers swaps of its own services only: the other host's launcher
+        # runs the action mapper and answers for it.
+        req = msgpack.packb({"service": "action_mapper", "model": "modelled", "timeout": 5})
+        assert list(router.get(ctl_key("nao", "swap"), payload=req, timeout=5)) == []
         rp = Replayer(endpoint, quiet=True)
         try:
             stats = rp.lockstep(load(tmp_path / "nao.mcap"), "decision")
         finally:
             rp.close()
+        # The recorded run_end ends the part, as a live simulator's would.
+        assert serve_until_run_end(st, quiet=True) == "run_end"
     finally:
         st.stop()
         for s in subs:
