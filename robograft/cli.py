@@ -42,10 +42,11 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     params = {"episodes": args.episodes, "scenarios": args.scenarios, "mode": args.mode,
               "behaviour": getattr(args, "behaviour", "combined"), "policy": getattr(args, "policy", "defined")}
     connect = getattr(args, "connect", None)
-    st = Stack(args.stack, endpoint=DEFAULT_ENDPOINT if connect else args.listen or DEFAULT_ENDPOINT, params=params, rerun=args.rerun,
-               run_dir=getattr(args, "run_dir", None), extra_args=getattr(args, "extra_args", None) or {},
-               session_mode=getattr(args, "session", "client"), connect=connect, only=getattr(args, "only", None),
-               peer_listen=args.listen if connect else None)
+    # With --connect there is no embedded router: --listen is where the part's peers listen.
+    st = Stack(args.stack, endpoint=(None if connect else args.listen) or DEFAULT_ENDPOINT, params=params,
+               rerun=args.rerun, run_dir=getattr(args, "run_dir", None),
+               extra_args=getattr(args, "extra_args", None) or {}, session_mode=getattr(args, "session", "client"),
+               connect=connect, only=getattr(args, "only", None), peer_listen=args.listen if connect else None)
     total = _scenario_count(args.scenarios) * args.episodes
     paths = {}
     try:

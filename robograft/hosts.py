@@ -101,6 +101,16 @@ def check_model_here(svc: dict, cmd: list[str]) -> None:
                     f"{svc['name']} (--only) on the host that has it")
 
 
+def swap_is_elsewhere(stack, q) -> bool:
+    """Whether a swap query asks for a service of the stack that another host's part runs."""
+    try:
+        import msgpack
+        service = msgpack.unpackb(q.payload.to_bytes(), raw=False).get("service")
+    except Exception:  # noqa: BLE001 - a bad request: this launcher answers it with the error
+        return False
+    return service not in stack.only and service in {s["name"] for s in stack.spec["services"]}
+
+
 def missing_model_note(spec: dict, proc) -> str:
     """For a swap's new instance that died: a line saying its model is not on this host, if so."""
     svc = next((s for s in spec["services"] if s["name"] == proc.name), None)

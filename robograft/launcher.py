@@ -31,6 +31,7 @@ import zenoh
 
 from bus_schema import (DEFAULT_ENDPOINT, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
                         key, parse_key_or_none, status_key, status_pattern)
+from robograft import hosts
 from services.runtime import query_status, zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -161,7 +162,6 @@ class Stack:
         if self.session_mode not in ("client", "peer"):
             raise StackError(f"session_mode must be 'client' or 'peer', not {self.session_mode!r}")
         self.spec = load_stack(self.stack)
-        from robograft import hosts
         self.only = hosts.check_only(self.spec, self.only)
         self.robot = self.robot or self.spec.get("robot", "pioneer")
         self.run_id = f"{self.robot}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
@@ -195,8 +195,7 @@ class Stack:
         if standby:
             cmd.append("--standby")
         if self.session_mode != "client":
-            from robograft.hosts import peer_listen
-            cmd += ["--mode", self.session_mode, "--listen", peer_listen(self)]
+            cmd += ["--mode", self.session_mode, "--listen", hosts.peer_listen(self)]
         cmd += [self._fill(str(a)) for a in svc.get("args", [])]
         cmd += list(self.extra_args.get(svc["name"], [])) + list(extra)
         return cmd
@@ -209,8 +208,7 @@ class Stack:
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
         cmd = self.command(svc, instance, standby, extra)
         if not standby:  # a swap's standby that cannot load its model says so itself (_wait_ready)
-            from robograft.hosts import check_model_here
-            check_model_here(svc, cmd)
+            hosts.check_model_here(svc, cmd)
         with open(log_path, "ab") as logf:
             p = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
                                  env=env, cwd=os.getcwd(), start_new_session=True)
@@ -223,8 +221,7 @@ class Stack:
         started: the moment to attach outside clients that must see tick 0."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if self.connect:
-            from robograft.hosts import open_client
-            self.session = open_client(self.connect, wait_timeout, self.quiet)
+            self.session = hosts.open_client(self.connect, wait_timeout, self.quiet)
         else:
             self.session = zenoh.open(zenoh_config("router", listen=[self.endpoint]))
         self._ev_sub = self.session.declare_subscriber(key(self.robot, "events"), self._on_event)
@@ -336,13 +333,7 @@ class Stack:
     def _on_swap(self, q) -> None:
         # A swap takes seconds (a process starts): answer from a worker thread, not
         # from zenoh's callback thread.
-        req_service = None
-        try:
-            req_service = msgpack.unpackb(q.payload.to_bytes(), raw=False).get("service")
-        except Exception:  # noqa: BLE001 - judged (and answered) below
-            pass
-        if req_service is not None and req_service not in self.only and req_service in {
-                s["name"] for s in self.spec["services"]}:
+        if hosts.swap_is_elsewhere(self, q):
             with q:  # finalised unanswered: the part of the stack on another host that runs it answers
                 return
 
@@ -411,9 +402,8 @@ class Stack:
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             if proc.popen.poll() is not None:
-                from robograft.hosts import missing_model_note
                 raise StackError(f"swap refused: new {proc.name} exited (code {proc.popen.returncode}) before it was ready:\n"
-                                 f"{proc.tail(8)}{missing_model_note(self.spec, proc)}")
+                                 f"{proc.tail(8)}{hosts.missing_model_note(self.spec, proc)}")
             st = query_status(self.session, status_key(self.robot, proc.name, proc.instance), timeout=1.0)
             if st:
                 if st[0].get("fatal"):
