@@ -104,8 +104,12 @@ def cmd_ps(args) -> int:
     header = (f"{'robot':<10} {'service':<14} {'instance':<22} {'state':<8} {'pid':>7} {'in':>8} {'rej':>5} "
               f"{'out':>8}  model")
     found = 0
+    parts: dict[tuple, list[Target]] = {}  # the parts of one stack over hosts share a router: list it once
     for t in targets:
-        where = t.run.describe() if t.run else t.connect
+        parts.setdefault((t.connect, t.robot), []).append(t)
+    for ts in parts.values():
+        t = ts[0]
+        where = " + ".join(x.run.describe() for x in ts) if t.run else t.connect
         if t.run is not None:  # a run file: its launcher lives, but its router may not answer (starting, stuck)
             try:
                 check_connect(t.connect)

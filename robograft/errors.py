@@ -29,11 +29,12 @@ class NotRunning(RuntimeError):
 
 
 # ---- endpoints ---------------------------------------------------------------------------
-def parse_endpoint(ep: str, flag: str) -> tuple[str, str, int]:
-    """(protocol, host, port) of a zenoh endpoint such as tcp/127.0.0.1:7447."""
+def parse_endpoint(ep: str, flag: str, any_port: bool = False) -> tuple[str, str, int]:
+    """(protocol, host, port) of a zenoh endpoint such as tcp/127.0.0.1:7447; port 0 (the
+    system picks one) only with `any_port`."""
     m = _ENDPOINT.match(ep or "")
-    port = int(m["port"]) if m else 0
-    if not m or not 0 < port < 65536:
+    port = int(m["port"]) if m else -1
+    if not m or not (0 if any_port else 1) <= port < 65536:
         hint = f"tcp/127.0.0.1:{ep}" if (ep or "").isdigit() else "tcp/127.0.0.1:7447"
         raise UsageError(f"{flag} {ep!r} is not an endpoint: the form is {ENDPOINT_FORM}, e.g. {hint}")
     return m["proto"], m["host"].strip("[]"), port
@@ -77,8 +78,9 @@ def check_listen(ep: str, flag: str = "--listen") -> None:
             raise UsageError(f"{flag} {ep}: cannot listen there ({e.strerror or e})") from None
 
 
-def check_connect(ep: str, flag: str = "--connect", timeout: float = 2.0) -> None:
-    """Something listens at `ep` (a TCP connect answers)."""
+def check_connect(ep: str, flag: str = "--connect", timeout: float = 2.0,
+                  hint: str = "Start one with `robograft up pioneer`, or give the --connect of a running one") -> None:
+    """Something listens at `ep` (a TCP connect answers); else says so, and `hint`."""
     proto, host, port = parse_endpoint(ep, flag)
     if proto != "tcp":
         return
@@ -87,8 +89,7 @@ def check_connect(ep: str, flag: str = "--connect", timeout: float = 2.0) -> Non
             pass
     except OSError as e:
         why = "connection refused" if e.errno == errno.ECONNREFUSED else (e.strerror or str(e) or "no answer")
-        raise NotRunning(f"nothing listens at {ep} ({why}): no stack runs there. Start one with "
-                         "`robograft up pioneer`, or give the --connect of a running one") from None
+        raise NotRunning(f"nothing listens at {ep} ({why}): no router runs there. {hint}") from None
 
 
 def check_viewer(url: str, flag: str = "--rerun connect") -> None:
@@ -162,15 +163,17 @@ def check_writable(path: str | Path, flag: str) -> None:
         raise UsageError(f"{flag} {path}: cannot write under {here}; pick a place you can write")
 
 
-def check_run_dir_free(run_dir, flag: str = "--run-dir") -> None:
-    """No running stack writes `run_dir` (two recorders in one directory would overwrite each other)."""
+def check_run_dir_free(run_dir, services: list[str], flag: str = "--run-dir") -> None:
+    """No running stack writes the recordings or logs of any of `services` into `run_dir` (two
+    recorders in one directory overwrite each other). Parts of one stack on several hosts
+    (`up --only`) may share one: their services differ."""
     from robograft.runs import live_runs
-    if run_dir is None:
-        return
     mine = Path(run_dir).resolve()
     for r in live_runs():
-        if Path(r.run_dir) == mine:
-            raise UsageError(f"{flag} {run_dir}: the running stack {r.describe()} writes there; pick another")
+        both = sorted(set(r.services) & set(services))
+        if Path(r.run_dir) == mine and both:
+            raise UsageError(f"{flag} {run_dir}: the running stack {r.describe()} writes there ({', '.join(both)}); "
+                             "pick another")
 
 
 def check_run_args(args, robot: str, controller: str) -> None:
@@ -186,8 +189,17 @@ def check_run_args(args, robot: str, controller: str) -> None:
     if not getattr(args, "in_process", False):
         if getattr(args, "run_dir", None):
             check_writable(args.run_dir, "--run-dir")
-            check_run_dir_free(args.run_dir)
-        check_listen(args.listen)
+            from robograft.hosts import check_only
+            check_run_dir_free(args.run_dir, check_only(check_stack(robot), getattr(args, "only", None)))
+        if getattr(args, "connect", None):
+            # A router elsewhere, which this part waits for (it may start after it, as containers
+            # do); --listen is where this part's peers listen.
+            parse_endpoint(args.connect, "--connect")
+            if args.listen:
+                parse_endpoint(args.listen, "--listen", any_port=True)
+        else:
+            from bus_schema import DEFAULT_ENDPOINT
+            check_listen(args.listen or DEFAULT_ENDPOINT)
         if getattr(args, "rerun", "off") == "connect":
             from robograft.launcher import Stack
             check_viewer(Stack.rerun_url)

@@ -39,7 +39,7 @@ class LiveRun:
     run_id: str
     robot: str
     stack: str
-    endpoint: str  # where the embedded router listens
+    endpoint: str  # where its router listens: the embedded one, or the one elsewhere it connects to
     pid: int
     started: float  # unix time
     run_dir: str
@@ -77,9 +77,12 @@ def register(stack, command: str = "up") -> Path:
     """Write the run file of a started (or starting) `robograft.launcher.Stack`."""
     d = runtime_dir()
     d.mkdir(parents=True, exist_ok=True, mode=0o700)
-    run = LiveRun(run_id=stack.run_id, robot=stack.robot, stack=str(stack.stack), endpoint=stack.endpoint,
+    only = getattr(stack, "only", None)  # the part of a stack spanning hosts that this launcher runs
+    run = LiveRun(run_id=stack.run_id, robot=stack.robot, stack=str(stack.stack),
+                  endpoint=getattr(stack, "connect", None) or stack.endpoint,
                   pid=os.getpid(), started=time.time(), run_dir=str(Path(stack.run_dir).resolve()),
-                  services=[s["name"] for s in stack.spec["services"]], command=command)
+                  services=[s["name"] for s in stack.spec["services"] if only is None or s["name"] in only],
+                  command=command)
     path = d / f"{stack.run_id}.json"
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(asdict(run), indent=1))

@@ -109,6 +109,9 @@ def test_places_a_run_cannot_write_are_refused_before_it_starts(cli, tmp_path, m
     runs.register(_fake_stack(tmp_path))
     rc, _, err = cli("up", "pioneer", "--run-dir", tmp_path / "pioneer-x")
     assert rc == 2 and "the running stack pioneer (stack pioneer" in err and "writes there" in err
+    # the parts of one stack on several hosts (`up --only`) share one: their services differ
+    from robograft.errors import check_run_dir_free
+    check_run_dir_free(tmp_path / "pioneer-x", ["recorder", "detector"])
 
 
 def test_zenoh_errors_are_put_in_words():
