@@ -178,19 +178,25 @@ def check_run_dir_free(run_dir, services: list[str], flag: str = "--run-dir") ->
 
 def check_run_args(args, robot: str, controller: str) -> None:
     """Everything `up` and `eval` are given, checked before a process starts."""
-    check_stack(robot, "robot" if getattr(args, "cmd", "") == "eval" else "stack")
+    from robograft.hosts import check_only
+    spec = check_stack(robot, "robot" if getattr(args, "cmd", "") == "eval" else "stack")
+    # the services this launcher starts (`up --only`: a part of a stack; the rest, and their
+    # models, are on other hosts)
+    part = set(check_only(spec, None if getattr(args, "in_process", False) else getattr(args, "only", None)))
     check_scenarios(args.scenarios)
-    check_model(controller, "--controller" if getattr(args, "cmd", "") == "eval" else "--policy", "controller",
-                ("defined",))
-    check_model(getattr(args, "adapter", None), "--adapter", "input adapter", ("geometric", "identity"))
-    check_model(getattr(args, "mapper", None), "--mapper", "action mapper", ("modelled",))
+    if "controller" in part:
+        check_model(controller, "--controller" if getattr(args, "cmd", "") == "eval" else "--policy", "controller",
+                    ("defined",))
+    if "adapter" in part:
+        check_model(getattr(args, "adapter", None), "--adapter", "input adapter", ("geometric", "identity"))
+    if "action_mapper" in part:
+        check_model(getattr(args, "mapper", None), "--mapper", "action mapper", ("modelled",))
     if getattr(args, "json", None):
         check_writable(args.json, "--json")
     if not getattr(args, "in_process", False):
         if getattr(args, "run_dir", None):
             check_writable(args.run_dir, "--run-dir")
-            from robograft.hosts import check_only
-            check_run_dir_free(args.run_dir, check_only(check_stack(robot), getattr(args, "only", None)))
+            check_run_dir_free(args.run_dir, sorted(part))
         if getattr(args, "connect", None):
             # A router elsewhere, which this part waits for (it may start after it, as containers
             # do); --listen is where this part's peers listen.
