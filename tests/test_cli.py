@@ -142,6 +142,9 @@ def test_a_model_that_is_not_there_is_named_with_the_fix(cli):
     assert rc == 2 and "no controller model" in err and "models/controller-best" in err
     rc, _, err = cli("eval", "--robot", "nao", "--adapter", "models/nope", "--in-process")
     assert rc == 2 and "--adapter 'models/nope'" in err and "`robograft models` lists them" in err
+    # a part of a stack (`up --only`) checks only its own services' models: the controller's is elsewhere
+    rc, _, err = cli("up", "pioneer", "--only", "recorder,simulator", "--policy", "models/nope", "--listen", "17555")
+    assert rc == 2 and "--listen '17555'" in err and "models/nope" not in err
     rc, _, err = cli("swap", "action_mapper", "--model", "models/mapper-nope")
     assert rc == 2 and "--model 'models/mapper-nope': no action_mapper model there" in err
 
