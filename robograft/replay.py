@@ -257,5 +257,5 @@ def add_parser(sub) -> None:
     p.add_argument("--retries", type=int, default=3, help="lockstep: re-sends of a tick before it counts as unanswered")
     p.add_argument("--as", dest="robot_as", default=None, metavar="ROBOT", help="publish under rg/ROBOT/ instead")
     p.add_argument("--require", default=None, metavar="SVC,...", help="wait for these services' liveliness first")
-    p.add_argument("--start-timeout", type=float, default=30.0)
+    p.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the --require services")
     p.set_defaults(fn=cmd_replay)
