@@ -47,3 +47,46 @@ def online_epoch(W1, b1, W2, b2, lo, hi, X, Y, order, lr):  # pragma: no cover -
             for k in range(n_in):
                 W1[j, k] -= lr * dh[j] * X[i, k]
             b1[j] -= lr * dh[j]
+
+
+@njit(cache=True, fastmath=False)
+def online_epoch_momentum(W1, b1, W2, b2, V1, c1, V2, c2, lo, hi, X, Y, order, lr, mu):  # pragma: no cover
+    """One epoch of per-sample SGD with momentum in `order`, as torch.optim.SGD(lr, momentum)
+    with batches of one: v = mu * v + grad; w -= lr * v, for every parameter, the gradients
+    taken before any update. (V1, c1, V2, c2) are the velocities of (W1, b1, W2, b2), kept
+    between epochs. Output o sees hidden units lo[o]..hi[o]-1 only (block-diagonal mFFNN):
+    the rest of its row has zero gradient, so zero velocity, and stays as it is."""
+    H, n_in = W1.shape
+    n_out = W2.shape[0]
+    h = np.empty(H, W1.dtype)
+    e = np.empty(n_out, W1.dtype)
+    dh = np.empty(H, W1.dtype)
+    for i in order:
+        for j in range(H):
+            a = b1[j]
+            for k in range(n_in):
+                a += W1[j, k] * X[i, k]
+            h[j] = np.tanh(a)
+        for o in range(n_out):
+            a = b2[o]
+            for j in range(lo[o], hi[o]):
+                a += W2[o, j] * h[j]
+            e[o] = a - Y[i, o]
+        dh[:] = 0.0
+        for o in range(n_out):
+            for j in range(lo[o], hi[o]):
+                dh[j] += W2[o, j] * e[o]
+        for j in range(H):
+            dh[j] *= 1.0 - h[j] * h[j]
+        for j in range(H):
+            for k in range(n_in):
+                V1[j, k] = mu * V1[j, k] + dh[j] * X[i, k]
+                W1[j, k] -= lr * V1[j, k]
+            c1[j] = mu * c1[j] + dh[j]
+            b1[j] -= lr * c1[j]
+        for o in range(n_out):
+            for j in range(lo[o], hi[o]):
+                V2[o, j] = mu * V2[o, j] + e[o] * h[j]
+                W2[o, j] -= lr * V2[o, j]
+            c2[o] = mu * c2[o] + e[o]
+            b2[o] -= lr * c2[o]

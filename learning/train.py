@@ -19,8 +19,8 @@ update per sample, in shuffled order, with the per-sample error 0.5 * sum over o
 (target - output)^2. Thesis mode does the same (``batch_size`` None -> 1), with the same loss
 scale, so lr 0.05 / momentum 0.8 mean the same step sizes as there. Online updates through
 torch autograd cost ~0.2 ms each (2.5 min for the thesis's 6891 samples x 100 epochs), so for
-FFNN/mFFNN they run in a numpy loop with the same arithmetic (:class:`_OnlineSGD`, ~12 s for the
-same run). Modern mode defaults to mini-batches of 32, the usual companion of Adam.
+FFNN/mFFNN they run in a compiled loop with the same arithmetic (:class:`_OnlineSGD`, about a second for
+the same run). Modern mode defaults to mini-batches of 32, the usual companion of Adam.
 
 RNN: back-propagation through time over each demonstration, the hidden state reset to zero at
 its start. pybrain makes one update per whole sequence with the gradient summed over its time
@@ -276,16 +276,19 @@ class _OnlineSGD:
     """Per-sample SGD with momentum for FFNN/mFFNN, in numpy.
 
     The same arithmetic as ``torch.optim.SGD(lr, momentum)`` on :func:`_loss` with batches of
-    one (v = momentum * v + grad; w -= lr * v), in float32 like the torch path, but ~17 us per
-    update instead of ~210 us of autograd and optimizer overhead: the thesis's online training
-    of 6891 samples x 100 epochs takes ~15 s instead of ~2.5 min. A test holds it to torch.
+    one (v = momentum * v + grad; w -= lr * v), in float32 like the torch path. Compiled
+    (learning/fastsgd.py, numba) an update takes about a microsecond, against ~17 us in the numpy
+    loop kept below as the reference and ~210 us through autograd: the adapters' 1,000 epochs of
+    9,139 samples take seconds, not minutes. Tests hold the compiled kernel to the numpy loop and
+    both to torch.
 
     An mFFNN is trained as one FFNN with its hidden layers side by side and a block-diagonal
     output matrix whose off-block gradient is masked to zero, which is exactly the sub-nets
     trained independently.
     """
 
-    def __init__(self, net, lr: float, momentum: float):
+    def __init__(self, net, lr: float, momentum: float, compiled: bool = True):
+        self.compiled = compiled
         sd = {k: v.detach().numpy().copy() for k, v in net.state_dict().items()}
         if isinstance(net, MultiFFNN):
             k_out, h = len(net.nets), net.nets[0].hidden.out_features
@@ -307,6 +310,21 @@ class _OnlineSGD:
         self.lr, self.momentum = np.float32(lr), np.float32(momentum)
 
     def epoch(self, X: np.ndarray, Y: np.ndarray, order: np.ndarray) -> None:
+        """One epoch; compiled (learning/fastsgd.py, ~1 us an update) unless `compiled` is off,
+        then the numpy loop below (the reference a test holds the compiled one to)."""
+        if self.compiled:
+            from learning.fastsgd import online_epoch_momentum
+            H = self.W1.shape[0]
+            n_out = self.W2.shape[0]
+            if self.mask is None:
+                lo, hi = np.zeros(n_out, np.int64), np.full(n_out, H, np.int64)
+            else:
+                lo = np.argmax(self.mask > 0, axis=1).astype(np.int64)
+                hi = lo + (self.mask > 0).sum(1).astype(np.int64)
+            online_epoch_momentum(*self.params, *self.velocity, lo, hi,
+                                  np.ascontiguousarray(X, np.float32), np.ascontiguousarray(Y, np.float32),
+                                  np.asarray(order, np.int64), np.float32(self.lr), np.float32(self.momentum))
+            return
         W1, b1, W2, b2 = self.params
         lr, mu, mask = self.lr, self.momentum, self.mask
         for i in order:

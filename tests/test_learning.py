@@ -149,11 +149,36 @@ def test_same_seed_gives_identical_weights(trained, family):
     assert torch.equal(torch.get_rng_state(), rng_before), "training must not reseed the caller"
 
 
-def test_online_numpy_sgd_is_torch_sgd():
-    fast = train("mffnn", epochs=3).policy.state
-    ref = train("mffnn", epochs=3, engine="torch").policy.state
+@pytest.mark.parametrize("family", ["ffnn", "mffnn"])
+def test_online_compiled_sgd_is_torch_sgd(family):
+    fast = train(family, epochs=3).policy.state
+    ref = train(family, epochs=3, engine="torch").policy.state
     for k in ref:
         np.testing.assert_allclose(fast[k], ref[k], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("family", ["ffnn", "mffnn"])
+def test_online_compiled_sgd_is_the_numpy_loop(family):
+    """The compiled momentum kernel (learning/fastsgd.py) against the numpy loop it replaced:
+    same weights and velocities after 3 epochs (float32 sums in another order: equal to
+    rounding on a smooth target; random targets at this step size amplify rounding), and an
+    mFFNN's off-block output weights still exactly zero."""
+    from learning.train import MODULES, _OnlineSGD
+    torch.manual_seed(3)
+    net = MODULES[family](4, 6, 3)
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(200, 4)).astype(np.float32)
+    Y = np.tanh(X @ rng.normal(size=(4, 3))).astype(np.float32)  # smooth: rounding is not amplified
+    a, b = _OnlineSGD(net, 0.05, 0.8, compiled=True), _OnlineSGD(net, 0.05, 0.8, compiled=False)
+    for e in range(3):
+        order = rng.permutation(len(X))
+        a.epoch(X, Y, order)
+        b.epoch(X, Y, order)
+    for p, q in zip(a.params + a.velocity, b.params + b.velocity):
+        np.testing.assert_allclose(p, q, rtol=1e-4, atol=1e-6)
+    assert not np.allclose(a.params[0], _OnlineSGD(net, 0.05, 0.8).params[0])  # it trained
+    if a.mask is not None:
+        assert np.all(a.params[2][a.mask == 0] == 0)
 
 
 def test_split_is_by_demonstration():
