@@ -137,6 +137,11 @@ def test_late_commands_and_resent_frames_keep_the_run_identical_to_in_process(tm
     the re-sent frame is the same frame (one render per tick: the camera noise comes from the
     episode's generator), so the run stays the in-process run, however late commands come."""
     scen = write_scenarios(tmp_path / "one.json", ["approach-5"])
+    # The first 4 s of the episode (40 ticks, every one of them late): the property is per tick,
+    # and each re-sent frame costs the detector a frame, so a whole episode is minutes on a busy machine.
+    d = json.loads(scen.read_text())
+    d["scenarios"][0]["timeout_s"] = 4.0
+    scen.write_text(json.dumps(d))
     st = Stack("pioneer", endpoint=endpoint, rerun="off", run_dir=tmp_path / "run", quiet=True,
                params={"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "behaviour": "approach",
                        "policy": "defined"},
