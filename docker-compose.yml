@@ -9,7 +9,7 @@ services:
     image: robograft
     working_dir: /app
     init: true
-    command: [robograft, router, --listen, 'tcp/0.0.0.0:7447']
+    command: [robograft, router, --listen, 'tcp/0.0.0.0:7447', --insecure]
     ports:
     - ${RG_ROUTER_PORT:-7447}:7447
   recorder:

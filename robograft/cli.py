@@ -53,7 +53,8 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     st = Stack(args.stack, endpoint=(None if connect else args.listen) or DEFAULT_ENDPOINT, params=params,
                rerun=args.rerun, run_dir=getattr(args, "run_dir", None),
                extra_args=getattr(args, "extra_args", None) or {}, session_mode=getattr(args, "session", "client"),
-               connect=connect, only=getattr(args, "only", None), peer_listen=args.listen if connect else None)
+               connect=connect, only=getattr(args, "only", None), peer_listen=args.listen if connect else None,
+               secure=getattr(args, "secure", False), insecure=getattr(args, "insecure", False))
     total = _scenario_count(args.scenarios) * args.episodes
     paths = {}
     results = []
@@ -248,6 +249,12 @@ def add_run_args(p, mode_default="lockstep"):
                         "where peer sessions listen (e.g. tcp/192.0.2.3:0)")
     p.add_argument("--session", choices=("client", "peer"), default="client",
                    help="services' zenoh sessions: through the router (client) or linked directly (peer)")
+    p.add_argument("--secure", action="store_true",
+                   help="user/password and ACL on the embedded router: only the simulator puts sensors, only the "
+                        "action mapper cmd, only the launcher @ctl; observers read with <run>/access/observer.json5 "
+                        "(client sessions; needed to --listen beyond loopback)")
+    p.add_argument("--insecure", action="store_true",
+                   help="listen beyond loopback without access control (a private network you trust)")
     p.add_argument("--behaviour", choices=("approach", "avoid", "combined"), default="combined",
                    help="which of the controller's behaviours run")
 

@@ -36,8 +36,11 @@ RUN_DIR = ("RG_RUN_DIR", "recordings/compose")
 
 
 def router_command(listen: str) -> list[str]:
-    """The command of a standalone router listening on `listen`."""
-    return ["robograft", "router", "--listen", listen]
+    """The command of a standalone router listening on `listen`: open (`--insecure`) where that is
+    beyond loopback, as on compose's private network or the test's namespaces; a standalone
+    router has no user/password mode yet (robograft/access.py)."""
+    from robograft.access import is_loopback
+    return ["robograft", "router", "--listen", listen] + ([] if is_loopback(listen) else ["--insecure"])
 
 
 def up_command(stack: str, connect: str, only, run: dict, run_dir: str, listen: str | None = None,
@@ -56,7 +59,8 @@ def up_command(stack: str, connect: str, only, run: dict, run_dir: str, listen: 
     if session:
         cmd += ["--session", session]
     if listen:
-        cmd += ["--listen", listen]
+        from robograft.access import is_loopback
+        cmd += ["--listen", listen] + ([] if is_loopback(listen) else ["--insecure"])
     return cmd
 
 

@@ -8,8 +8,10 @@ message lists the ones that are.
 """
 from __future__ import annotations
 
+import os
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 from robograft.errors import NotRunning, UsageError, check_connect, parse_endpoint
 from robograft.runs import LiveRun, human, live_runs
@@ -54,10 +56,24 @@ def find_targets(connect: str | None, robot: str | None, service: str | None = N
     return [Target(r.connect, r.robot, r) for r in runs]
 
 
-def _open(connect: str):
+def _open(connect: str, run=None):
+    """A client session to a stack; to a `--secure` one with its launcher's credentials (the
+    run's access directory, readable by whoever started it: robograft/access.py)."""
     import zenoh
 
+    from robograft import access
     from services.runtime import zenoh_config
+    creds = Path(run.run_dir) / "access" / f"{access.LAUNCHER}.json" if run is not None else None
+    if creds is not None and creds.exists():
+        old = os.environ.get(access.ENV)
+        os.environ[access.ENV] = str(creds)
+        try:
+            return zenoh.open(zenoh_config("client", connect=[connect]))
+        finally:
+            if old is None:
+                os.environ.pop(access.ENV, None)
+            else:
+                os.environ[access.ENV] = old
     return zenoh.open(zenoh_config("client", connect=[connect]))
 
 
@@ -116,7 +132,7 @@ def cmd_ps(args) -> int:
             except NotRunning:
                 print(f"{where}: its router does not answer at {t.connect}")
                 continue
-        with _open(t.connect) as s:
+        with _open(t.connect, t.run) as s:
             alive, status = _services(s, t.robot)
         if not alive:
             print(f"{where}: no live services")
@@ -159,7 +175,7 @@ def cmd_swap(args) -> int:
                          "say which with --robot NAME")
     t = targets[0]
     req = {"service": args.service, "model": args.model, "args": args.arg or [], "timeout": args.timeout}
-    with _open(t.connect) as s:
+    with _open(t.connect, t.run) as s:
         robot = t.robot
         if robot is None:  # --connect without --robot: the only robot there with that service
             robots = _robots_with(s, args.service)

@@ -31,7 +31,7 @@ import zenoh
 
 from bus_schema import (DEFAULT_ENDPOINT, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
                         key, parse_key_or_none, status_key, status_pattern)
-from robograft import hosts
+from robograft import access, hosts
 from services.runtime import query_status, zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -160,10 +160,25 @@ class Stack:
     interrupted: str | None = None
     """Set by a caller whose run was cut short (Ctrl-C): `stop` makes it the text of the run's
     last event, `run_interrupted`, after the simulator's own run_end."""
+    secure: bool = False
+    """user/password authentication and ACL on the embedded router (robograft/access.py)"""
+    insecure: bool = False
+    """listen beyond loopback without access control (a private network the user trusts)"""
 
     def __post_init__(self):
         if self.session_mode not in ("client", "peer"):
             raise StackError(f"session_mode must be 'client' or 'peer', not {self.session_mode!r}")
+        if self.secure and (self.session_mode == "peer" or self.connect):
+            raise StackError("--secure protects the embedded router; peer sessions link past it and a router "
+                             "elsewhere has its own access (run client sessions on the embedded router)")
+        try:
+            if not self.connect:
+                access.check_listen(self.endpoint, self.secure, self.insecure)
+            if self.session_mode == "peer" and self.peer_listen:
+                access.check_listen(self.peer_listen, self.secure, self.insecure, flag="peers' --listen")
+        except access.AccessError as e:
+            raise StackError(str(e)) from None
+        self.access_dir: Path | None = None
         self.spec = load_stack(self.stack)
         self.only = hosts.check_only(self.spec, self.only)
         self.robot = self.robot or self.spec.get("robot", "pioneer")
@@ -210,6 +225,8 @@ class Stack:
         log_path = self.run_dir / "logs" / f"{instance}.log"
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+        env.pop(access.ENV, None)
+        env.update(access.env_for(self.access_dir, svc["name"]))
         cmd = self.command(svc, instance, standby, extra)
         if not standby:  # a swap's standby that cannot load its model says so itself (_wait_ready)
             hosts.check_model_here(svc, cmd)
@@ -227,7 +244,15 @@ class Stack:
         if self.connect:
             self.session = hosts.open_client(self.connect, wait_timeout, self.quiet)
         else:
-            self.session = zenoh.open(zenoh_config("router", listen=[self.endpoint]))
+            extra = ()
+            if self.secure:
+                self.access_dir = access.create(self.run_dir, self.robot, [sv["name"] for sv in self.spec["services"]],
+                                                self.endpoint)
+                extra = access.router_entries(self.access_dir)
+            conf = zenoh_config("router", listen=[self.endpoint])
+            for k, v in extra:
+                conf.insert_json5(k, v)
+            self.session = zenoh.open(conf)
         self._ev_sub = self.session.declare_subscriber(key(self.robot, "events"), self._on_event)
         self._active_q = self.session.declare_queryable(active_pattern(self.robot), self._on_active)
         self._swap_q = self.session.declare_queryable(ctl_key(self.robot, "swap"), self._on_swap)

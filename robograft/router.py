@@ -33,6 +33,14 @@ def cmd_router(args) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    from robograft.access import AccessError, check_listen
+    try:
+        for ep in args.listen:
+            check_listen(ep, secure=False, insecure=args.insecure)
+    except AccessError as e:
+        print(f"robograft router: {e} (a standalone router has no --secure yet: parts on other hosts would "
+              "need the run's credentials)", file=sys.stderr)
+        return 2
     session = open_router(args.listen, args.cfg)
     try:
         # The line a test or an orchestrator waits for before starting the parts.
@@ -49,4 +57,7 @@ def add_parser(sub) -> None:
     p.add_argument("--listen", action="append", required=True, metavar="EP",
                    help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     p.add_argument("--cfg", action="append", default=[], metavar="KEY:VALUE", help="zenoh config entry, VALUE as JSON5")
+    p.add_argument("--insecure", action="store_true",
+                   help="listen beyond loopback without access control (a private network you trust; "
+                        "refused otherwise)")
     p.set_defaults(fn=cmd_router)

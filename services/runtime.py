@@ -57,9 +57,30 @@ def robot_kind(args) -> str:
     return getattr(args, "kind", None) or args.robot.rstrip("0123456789")
 
 
+AUTH_ENV = "RG_ZENOH_AUTH"
+"""names a file {"user", "password"}: the session authenticates with it (robograft/access.py)"""
+
+
+def session_credentials() -> dict | None:
+    """The credentials RG_ZENOH_AUTH names (a secure stack's launcher sets it), or None."""
+    path = os.environ.get(AUTH_ENV)
+    if not path:
+        return None
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{AUTH_ENV}={path}: cannot read the credentials ({e})") from None
+    if not (isinstance(d, dict) and isinstance(d.get("user"), str) and isinstance(d.get("password"), str)):
+        raise ValueError(f"{AUTH_ENV}={path}: expected {{\"user\": ..., \"password\": ...}}")
+    return {"user": d["user"], "password": d["password"]}
+
+
 def zenoh_config(mode: str = "client", connect=None, listen=None, extra=()) -> zenoh.Config:
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
+    creds = session_credentials() if mode != "router" else None
+    if creds:
+        c.insert_json5("transport/auth/usrpwd", json.dumps(creds))
     # No multicast scouting: stacks find each other through the router they are given,
     # never a stranger's on the same LAN.
     c.insert_json5("scouting/multicast/enabled", "false")

@@ -1,0 +1,141 @@
+"""Access control (robograft/access.py): open listeners beyond loopback refused, and a `--secure`
+stack whose router lets no stranger in and no service do another's job."""
+from __future__ import annotations
+
+import json
+import os
+import stat
+import threading
+import time
+
+import msgpack
+import pytest
+import zenoh
+
+from bus_schema import ctl_key, header, status_key
+from robograft import access
+from robograft.launcher import Stack, StackError
+from robograft.pipeline import Pipeline
+from sim import scenario as scenario_mod
+from tests.conftest import write_scenarios
+
+
+# ---- refusals (no bus) ---------------------------------------------------------------------------
+@pytest.mark.parametrize("ep", ["tcp/0.0.0.0:7447", "tcp/192.0.2.4:7447", "tcp/[::]:7447"])
+def test_listening_beyond_loopback_is_refused_without_secure_or_insecure(ep):
+    with pytest.raises(access.AccessError, match=r"--secure .*--insecure"):
+        access.check_listen(ep, secure=False, insecure=False)
+    access.check_listen(ep, secure=True, insecure=False)
+    access.check_listen(ep, secure=False, insecure=True)
+    with pytest.raises(StackError, match="beyond loopback"):
+        Stack("pioneer", endpoint=ep)
+
+
+@pytest.mark.parametrize("ep", ["tcp/127.0.0.1:7447", "tcp/localhost:7447", "tcp/[::1]:7447"])
+def test_loopback_stays_open(ep):
+    access.check_listen(ep, secure=False, insecure=False)
+
+
+def test_router_beyond_loopback_is_refused_with_words(capsys):
+    from robograft.cli import main
+    assert main(["router", "--listen", "tcp/0.0.0.0:7"]) == 2
+    err = capsys.readouterr().err
+    assert "beyond loopback" in err and "--insecure" in err and "Traceback" not in err
+
+
+def test_secure_needs_client_sessions_on_the_embedded_router():
+    with pytest.raises(StackError, match="peer sessions"):
+        Stack("pioneer", secure=True, session_mode="peer")
+    with pytest.raises(StackError, match="embedded router"):
+        Stack("pioneer", secure=True, connect="tcp/127.0.0.1:7447")
+
+
+def test_acl_gives_each_right_to_its_owner_only():
+    a = access.acl("nao", ["simulator", "detector", "gaze", "adapter", "controller", "action_mapper", "recorder"])
+    who = {p["rules"][0]: next(s["usernames"] for s in a["subjects"] if s["id"] == p["subjects"][0])
+           for p in a["policies"]}
+    assert "simulator" not in who["sensors"] and "detector" in who["sensors"] and "observer" in who["sensors"]
+    assert "action_mapper" not in who["cmd"] and "controller" in who["cmd"]
+    assert "launcher" not in who["control"] and "recorder" in who["control"]
+    assert who["read-only"] == ["observer"]
+    keys = {r["id"]: r["key_exprs"] for r in a["rules"]}
+    assert keys["cmd"] == ["rg/nao/cmd"] and "rg/nao/@ctl/**" in keys["control"]
+
+
+# ---- a secure stack (bus) ------------------------------------------------------------------------
+def _client(endpoint, creds=None):
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("connect/timeout_ms", "2000")
+    if creds is not None:
+        c.insert_json5("transport/auth/usrpwd", json.dumps(creds))
+    return zenoh.open(c)
+
+
+@pytest.mark.bus
+def test_secure_stack_keeps_strangers_out_and_each_service_to_its_job(endpoint, tmp_path):
+    scen = write_scenarios(tmp_path / "one.json", ["approach-5"])
+    d = json.loads(scen.read_text())
+    d["scenarios"][0]["timeout_s"] = 6.0  # 60 ticks are enough to forge into
+    scen.write_text(json.dumps(d))
+    st = Stack("pioneer", endpoint=endpoint, rerun="off", run_dir=tmp_path / "run", quiet=True, secure=True,
+               params={"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "behaviour": "approach",
+                       "policy": "defined"})
+    sessions, seen, forged, stop = {}, {"cmd": [], "observer_put": []}, {"n": 0}, threading.Event()
+
+    def attach():
+        acc = st.access_dir
+        creds = lambda role: json.loads((acc / f"{role}.json").read_text())  # noqa: E731
+        # A stranger (no credentials) and a wrong password: no session at all.
+        for bad in (None, {"user": "controller", "password": "guess"}):
+            with pytest.raises(zenoh.ZError):
+                _client(endpoint, bad)
+        sessions["forger"] = _client(endpoint, creds("detector"))  # a real service's name, the wrong role
+        sessions["observer"] = zenoh.open(zenoh.Config.from_file(str(acc / "observer.json5")))
+        sessions["witness"] = _client(endpoint, creds("recorder"))
+
+        def on_cmd(s):
+            seen["cmd"].append(msgpack.unpackb(s.payload.to_bytes())["source"])
+        sessions["observer"].declare_subscriber("rg/pioneer/cmd", on_cmd)
+        sessions["witness"].declare_subscriber("rg/pioneer/observed",
+                                               lambda s: seen["observer_put"].append(s.payload.to_bytes()))
+
+        def on_frame(s):  # a command for every tick, reversing at full speed, as the mapper would sign it
+            if stop.is_set():
+                return
+            tick = msgpack.unpackb(s.payload.to_bytes())["tick"]
+            h = header(forged["n"], 0.0, tick, 0, "action_mapper/action_mapper")
+            sessions["forger"].put("rg/pioneer/cmd", msgpack.packb({**h, "kind": "pioneer", "v": -0.75, "w": 2.0}))
+            forged["n"] += 1
+        sessions["forger"].declare_subscriber("rg/pioneer/camera", on_frame)
+        time.sleep(0.3)  # subscriptions declared at the router before tick 0 (no event to wait on)
+
+    try:
+        st.start(before_simulator=attach)
+        # The observer reads and cannot write; the forger cannot swap nor stop a service.
+        sessions["observer"].put("rg/pioneer/observed", b"x")
+        swaps = list(sessions["forger"].get(f"{ctl_key('pioneer', 'swap')}?service=controller&model=defined",
+                                            timeout=2.0))
+        stops = list(sessions["forger"].get(f"{status_key('pioneer', 'controller', 'controller')}?cmd=stop",
+                                            timeout=2.0))
+        results = st.run_episodes(timeout=120)
+        stop.set()
+        alive = {p.name: p.popen.poll() is None for p in st.procs.values()}
+    finally:
+        stop.set()
+        for s in sessions.values():
+            s.close()
+        paths = st.stop()
+    assert forged["n"] > 10, "the forger never saw a frame: the test did not test"
+    local = Pipeline("pioneer", "defined", "approach").run(scenario_mod.load(str(scen))[0], 0)
+    assert (results[0]["outcome"], results[0]["ticks"]) == (local.outcome, local.ticks)  # no forged cmd taken
+    assert seen["cmd"] and set(seen["cmd"]) == {"action_mapper/action_mapper"}  # the observer reads, real ones only
+    assert len(seen["cmd"]) >= local.ticks - 1
+    assert seen["observer_put"] == []
+    assert swaps == [] and stops == [] and all(alive.values()), (swaps, stops, alive)
+    acc = tmp_path / "run" / "access"
+    for f in acc.iterdir():
+        assert stat.S_IMODE(os.stat(f).st_mode) == 0o600, f
+    assert paths["mcap"]
