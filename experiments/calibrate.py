@@ -271,11 +271,12 @@ def load_calibration(path: str | Path) -> dict[int, PositionData]:
     from services.recorder import read_messages
     pos: dict[int, PositionData] = {}
     joints_by_tick = {}
-    for k, d, _ in read_messages(path):
+    # frames=False: no camera frame is used here, so none is decoded from its JPEG.
+    for k, d, _ in read_messages(path, frames=False):
         if (parse_key_or_none(k) or {}).get("topic") == "events" and d.get("event") == "calibration_position":
             data = d["data"]
             pos.setdefault(data["position"], PositionData(data["position"], data["set"], tuple(data["pose"]), [], [], []))
-    for k, d, _ in read_messages(path):
+    for k, d, _ in read_messages(path, frames=False):
         p = pos.get(d.get("episode"))
         if p is None:
             continue

@@ -38,7 +38,7 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     from robograft.launcher import Stack
     params = {"episodes": args.episodes, "scenarios": args.scenarios, "mode": args.mode,
               "behaviour": getattr(args, "behaviour", "combined"), "policy": getattr(args, "policy", "defined")}
-    st = Stack(args.stack, endpoint=args.listen, params=params, rerun=args.rerun,
+    st = Stack(args.stack, endpoint=args.listen, params=params, rerun=args.rerun, record=getattr(args, "record", "all"),
                run_dir=getattr(args, "run_dir", None), extra_args=getattr(args, "extra_args", None) or {},
                session_mode=getattr(args, "session", "client"))
     total = _scenario_count(args.scenarios) * args.episodes
@@ -255,6 +255,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("stack_name", help="stack name (stacks/<name>.yaml) or file")
     add_run_args(up)
     up.add_argument("--rerun", choices=("off", "save", "connect"), default="save")
+    up.add_argument("--record", choices=("all", "no-camera", "none"), default="all",
+                    help="what the run's .mcap and .rrd keep: all (camera frames as JPEG), all but the camera "
+                         "frames, or nothing (default all)")
     up.add_argument("--policy", default="defined", help="controller: 'defined' or models/NAME")
     up.add_argument("--run-dir", default=None, help="where recordings and logs go (default recordings/<run>)")
     up.add_argument("--adapter", default=None,
@@ -273,6 +276,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--in-process", action="store_true", help="run the cores without a bus (same trajectories)")
     ev.add_argument("--json", default=None, help="write the numbers to this file")
     ev.add_argument("--rerun", choices=("off", "save", "connect"), default="off")
+    ev.add_argument("--record", choices=("all", "no-camera", "none"), default="all",
+                    help="what the run's .mcap and .rrd keep: all (camera frames as JPEG), all but the camera "
+                         "frames, or nothing (default all)")
     ev.set_defaults(fn=cmd_eval)
     ps = sub.add_parser("ps", help="list the live services of a running stack")
     ps.add_argument("--connect", default=DEFAULT_ENDPOINT)

@@ -152,19 +152,13 @@ class RerunLog:
     def __init__(self, driver: Driver, path: Path):
         import rerun as rr
         self.rr, self.d = rr, driver
+        from services import rerun_view
+        self.view = rerun_view
         rr.init("robograft", recording_id=f"drive-{driver.kind}-{time.strftime('%Y%m%d-%H%M%S')}", spawn=False)
         path.parent.mkdir(parents=True, exist_ok=True)
-        rr.save(str(path))
-        w = driver.episode.world
-        x0, y0, x1, y1 = w.cfg.arena
-        rr.log("world/walls", rr.LineStrips2D([[[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]],
-                                              colors=[(160, 160, 160)]), static=True)
-        f = w.target_face
-        rr.log("world/target", rr.LineStrips2D([[f[0][:2].tolist(), f[1][:2].tolist()]], colors=[(220, 30, 30)],
-                                               radii=0.02), static=True)
-        if w.obstacle_pos is not None:
-            rr.log("world/obstacle", rr.Points2D([list(w.obstacle_pos)], radii=w.cfg.ball_r, colors=[(30, 180, 30)]),
-                   static=True)
+        rr.save(str(path), default_blueprint=rerun_view.blueprint(driver.kind, services=("drive",)))
+        rr.set_time("tick", sequence=0)
+        rerun_view.log_scene(rr, rr.log, driver.episode.world)
         self.log(None)
 
     def log(self, applied) -> None:
@@ -173,11 +167,8 @@ class RerunLog:
         rr.set_time("tick", sequence=ep.tick)
         rr.set_time("sim_time", duration=ep.t)
         p = ep.robot.pose()
-        rr.log("world/robot", rr.Points2D([[p["x"], p["y"]]], radii=0.15, colors=[(80, 80, 220)], labels=[k]))
-        rr.log("world/robot/heading", rr.Arrows2D(origins=[[p["x"], p["y"]]],
-                                                  vectors=[[0.3 * math.cos(p["heading"]), 0.3 * math.sin(p["heading"])]]))
-        rr.log("world/path", rr.LineStrips2D([ep.path], colors=[(80, 80, 220)]))
-        rr.log(f"{k}/camera", rr.Image(ep.render(), color_model="BGR"))
+        self.view.log_pose(rr, rr.log, k, 0, p, ep.robot.camera_pose(), ep.camera.cfg.hfov_deg, ep.path)
+        rr.log(f"{k}/camera", rr.Image(ep.render(), color_model="BGR").compress(jpeg_quality=80))
         for f, v in p.items():
             rr.log(f"{k}/pose/{f}", rr.Scalars(float(v)))
         if applied is not None:

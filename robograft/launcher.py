@@ -141,6 +141,7 @@ class Stack:
     params: dict = field(default_factory=dict)
     rerun: str = "off"  # off | save | connect
     rerun_url: str = "rerun+http://127.0.0.1:9876/proxy"
+    record: str = "all"  # all | no-camera | none: what the MCAP and .rrd keep (services.runtime --record)
     run_dir: Path | None = None
     extra_args: dict = field(default_factory=dict)  # service name -> extra CLI args
     quiet: bool = False
@@ -181,7 +182,7 @@ class Stack:
     def command(self, svc: dict, instance: str, standby: bool = False, extra=()) -> list[str]:
         cmd = [sys.executable, "-m", svc["module"], "--robot", self.robot, "--instance", instance,
                "--connect", self.endpoint, "--rerun", self.rerun, "--rerun-dir", str(self.run_dir / "rrd"),
-               "--rerun-url", self.rerun_url, "--recording-id", self.run_id]
+               "--rerun-url", self.rerun_url, "--recording-id", self.run_id, "--record", self.record]
         if standby:
             cmd.append("--standby")
         if self.session_mode != "client":
@@ -207,6 +208,7 @@ class Stack:
         """`before_simulator()` runs once the others are up and the simulator is not yet
         started: the moment to attach outside clients that must see tick 0."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._send_blueprint()
         self.session = zenoh.open(zenoh_config("router", listen=[self.endpoint]))
         self._ev_sub = self.session.declare_subscriber(key(self.robot, "events"), self._on_event)
         self._active_q = self.session.declare_queryable(active_pattern(self.robot), self._on_active)
@@ -226,6 +228,16 @@ class Stack:
             self.spawn(s)
             self.active[s["name"]] = s["name"]
         self.wait_alive([s["name"] for s in last], wait_timeout)
+
+    def _send_blueprint(self) -> None:
+        """The run's Rerun layout (services.rerun_view): into the .rrd, or to the viewer."""
+        from services import rerun_view
+        names = [s["name"] for s in self.spec["services"]]
+        if self.rerun == "save" and self.record != "none":
+            (self.run_dir / "rrd").mkdir(parents=True, exist_ok=True)
+            rerun_view.save_blueprint(self.run_dir / "rrd" / "blueprint.rbl", self.robot, services=names)
+        elif self.rerun == "connect":
+            rerun_view.send_blueprint(self.rerun_url, self.run_id, self.robot, services=names)
 
     def alive(self) -> set[tuple[str, str]]:
         out = set()
@@ -581,10 +593,21 @@ def rerun_binary() -> str:
 
 
 def merge_rrd(src_dir: Path, out: Path) -> str | None:
-    files = sorted(str(p) for p in Path(src_dir).glob("*.rrd"))
+    """The per-service .rrd files (and the blueprint) of `src_dir` merged into one recording
+    in `out`; the sources are removed once it is written (kept if that fails)."""
+    src_dir = Path(src_dir)
+    files = sorted(str(p) for p in src_dir.glob("*.rrd"))
     if not files:
         return None
-    r = subprocess.run([rerun_binary(), "rrd", "merge", *files, "-o", str(out)], capture_output=True, text=True)
+    files += sorted(str(p) for p in src_dir.glob("*.rbl"))
+    # `optimize` merges and compacts the many small chunks the services flushed (half the bytes).
+    r = subprocess.run([rerun_binary(), "rrd", "optimize", *files, "-o", str(out)], capture_output=True, text=True)
     if r.returncode != 0:
-        raise StackError(f"rerun rrd merge failed: {r.stderr.strip()[-500:]}")
+        raise StackError(f"rerun rrd optimize failed (the sources are kept in {src_dir}): {r.stderr.strip()[-500:]}")
+    for f in files:
+        Path(f).unlink()
+    try:
+        src_dir.rmdir()
+    except OSError:  # something else in it: left alone
+        pass
     return str(out)

@@ -19,6 +19,7 @@ import numpy as np
 from bus_schema import OBS_FIELDS
 
 TIME_CAP = 60.0  # s: 'never seen' and 'seen long ago' look alike to every controller
+RERUN_JPEG_QUALITY = 80  # camera frames in the .rrd: the same picture for a person, ~20x smaller
 # Nao: joints and frames waiting for their other half (within runtime.JOIN_WINDOW ticks; a
 # frame is a whole image, so fewer of those).
 PENDING_JOINTS, PENDING_FRAMES = 64, 8
@@ -151,7 +152,8 @@ def main(argv=None) -> int:
         out.put(obs, d["stamp"], d["tick"], d["episode"])
         rr = svc.rerun
         if rr.on:
-            rr.log(f"{svc.robot}/camera", rr.rr.Image(img, color_model="BGR"))
+            if rr.camera:  # JPEG: a 230 KB frame is about 10 KB in the .rrd (services.rerun_view)
+                rr.log(f"{svc.robot}/camera", rr.rr.Image(img, color_model="BGR").compress(jpeg_quality=RERUN_JPEG_QUALITY))
             boxes = [(obj, b[3]) for obj, b in core.last_blobs.items() if b is not None]
             if boxes:
                 rr.log(f"{svc.robot}/camera/blobs", rr.rr.Boxes2D(

@@ -15,6 +15,15 @@ still reads up to its last complete message. fsync policy: the file is fsynced e
 `--fsync` seconds (default 1 s; 0 = after every record) and when it is closed, so a power
 loss can lose at most the last `--fsync` seconds of records (the file is readable up to the
 last record that reached the disk); a crash of the process alone loses nothing written.
+
+Camera frames. A valid `camera` sample is recorded with its image JPEG-encoded (`encoding`
+"jpeg", `data` the JPEG bytes, `jpeg_quality`; every other field as sent): a raw 320x240
+frame is 230 KB, its JPEG 13-17 KB at the default quality 80 (4:4:4), the same picture for
+a person, and for the detector the same blobs: centres within a pixel, areas within a tenth
+(tests/test_inspect.py; README, "Recording").
+`read_messages` decodes it back to a `bgr8` frame, so readers of a recording see the
+sample type of the bus. `--record no-camera` leaves the frames out, `--record none` writes
+no file at all (the recorder still runs, so a stack's `--require` and shutdown order hold).
 """
 from __future__ import annotations
 
@@ -33,7 +42,7 @@ from mcap.data_stream import RecordBuilder
 from mcap.records import DataEnd, Footer
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
-from bus_schema import DecodeError, data_pattern, decode
+from bus_schema import DecodeError, data_pattern, decode, parse_key_or_none
 
 log = logging.getLogger("robograft")
 
@@ -41,6 +50,42 @@ U64 = (1 << 64) - 1
 MAX_STAMP_S = 1e9  # a publish time beyond ~31 years of sim time is not a sim stamp (u64 ns end at 1.8e10 s)
 MAX_RECORD_BYTES = 64 << 20  # a camera frame is ~230 KB
 MAX_CHANNELS = 4096  # distinct keys; a stack uses about ten per robot
+RECORD_CHOICES = ("all", "no-camera", "none")  # what a run keeps: `--record`
+JPEG_QUALITY = 80  # of recorded camera frames (README, "Recording": the sizes it gives)
+
+
+def compress_frame(d: dict, quality: int = JPEG_QUALITY) -> bytes:
+    """A valid bgr8 camera sample (a decoded dict) as the msgpack bytes of the same sample
+    with its image JPEG-encoded: what the recording keeps of a frame."""
+    import cv2
+    import numpy as np
+    img = np.frombuffer(d["data"], np.uint8).reshape(d["height"], d["width"], 3)
+    # 4:4:4, no chroma subsampling: the colour blobs keep their edges (the Nao's ball loses a
+    # fifth of its pixels to the detector at 4:2:0, under a tenth at 4:4:4; 40 % more bytes).
+    ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(quality),
+                                         cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444])
+    if not ok:
+        raise ValueError(f"JPEG encoding of a {d['width']}x{d['height']} frame failed")
+    return msgpack.packb({**d, "encoding": "jpeg", "jpeg_quality": int(quality), "data": jpg.tobytes()},
+                         use_bin_type=True)
+
+
+def decompress_frame(d: dict) -> dict | None:
+    """A recorded camera sample back as the bus carried it (`bgr8`, raw rows; JPEG is lossy:
+    each pixel within a few levels of the original). None if it cannot be decoded."""
+    if d.get("encoding") != "jpeg":
+        return d
+    import cv2
+    import numpy as np
+    data = d.get("data")
+    if not isinstance(data, (bytes, bytearray)):
+        return None
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if img is None or img.shape[:2] != (d.get("height"), d.get("width")):
+        return None
+    out = {k: v for k, v in d.items() if k != "jpeg_quality"}
+    out.update(encoding="bgr8", data=img.tobytes())
+    return out
 
 
 class _Pending:
@@ -252,11 +297,12 @@ class McapRecorder:
             self.closed = True
 
 
-def read_messages(path: str | Path, topics=None):
+def read_messages(path: str | Path, topics=None, frames: bool = True):
     """(key, decoded dict, log_time_ns) for every message of a robograft MCAP file that is a
     msgpack map (a recording keeps what was sent, garbage too: that is skipped, and counted
     in a warning). `topics` (keys) keeps those channels only, and the others (the camera
-    frames are most of a file) are never unpacked.
+    frames are most of a file) are never unpacked. Camera frames recorded as JPEG come back
+    decoded, as `bgr8` samples (`frames=False`: as recorded, the JPEG bytes in `data`).
 
     A file whose recorder was killed before it could finalise it has no summary: it is
     then streamed record by record, and every message written before the cut is returned.
@@ -273,6 +319,8 @@ def read_messages(path: str | Path, topics=None):
             d = msgpack.unpackb(data, raw=False)
         except Exception:  # noqa: BLE001 - msgpack raises several unrelated types for garbage
             d = None
+        if isinstance(d, dict) and d.get("encoding") == "jpeg" and frames:
+            d = decompress_frame(d)
         if not isinstance(d, dict):
             skipped += 1
             return None
@@ -315,12 +363,24 @@ def main(argv=None) -> int:
     p.add_argument("--keys", default=None, help="key expression to record (default rg/<robot>/**)")
     p.add_argument("--fsync", type=float, default=1.0, metavar="S",
                    help="fsync the file every S seconds (0: after every record); a power loss loses at most S s")
+    p.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY, choices=range(1, 101), metavar="Q",
+                   help=f"JPEG quality of recorded camera frames, 1-100 (default {JPEG_QUALITY})")
     args = p.parse_args(argv)
     out = args.out or f"recordings/{args.robot}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
     pattern = args.keys or data_pattern(args.robot)
-    rec = McapRecorder(out, metadata={"robot": args.robot, "keys": pattern}, fsync_s=args.fsync)
-    svc = runtime.Service("recorder", args, {"out": out, "keys": pattern})
+    keep = args.record
+    svc = runtime.Service("recorder", args, {"out": out, "keys": pattern, "record": keep})
+    if keep == "none":
+        # Nothing is kept: no file, no subscription; the service still answers @status and
+        # holds its liveliness, so the stack starts and stops as it always does.
+        svc.config["recording"] = {"path": None, "records": 0, "record": "none", "complete": True}
+        return svc.run()
+    rec = McapRecorder(out, metadata={"robot": args.robot, "keys": pattern, "record": keep,
+                                      "camera": f"jpeg q{args.jpeg_quality}" if keep == "all" else "not recorded"},
+                       fsync_s=args.fsync)
     svc.config["recording"] = rec.stats
+    rec.stats["record"] = keep
+    rec.stats["frames_left_out"] = 0
     events = svc.publisher("events")
     last = {"stamp": 0.0, "tick": -1, "episode": -1}  # of the last valid sample: where a fault goes on the timeline
     noted = Counter()
@@ -357,12 +417,18 @@ def main(argv=None) -> int:
                 except DecodeError as e:
                     # Recorded all the same (a recording shows what was sent), but counted.
                     svc._reject(k, s, str(e))
-                faulted = rec.fault
-                if not rec.write(k, payload, head=d) and not faulted and not rec.closed:
-                    if rec.fault:
-                        report_fault()
-                    else:
-                        note(rec.last_refusal, k, s)
+                frame = (parse_key_or_none(k) or {}).get("topic") == "camera"
+                if frame and keep == "no-camera":
+                    rec.stats["frames_left_out"] += 1
+                else:
+                    if frame and d is not None:  # an invalid one is kept as it was sent
+                        payload = compress_frame(d, args.jpeg_quality)
+                    faulted = rec.fault
+                    if not rec.write(k, payload, head=d) and not faulted and not rec.closed:
+                        if rec.fault:
+                            report_fault()
+                        else:
+                            note(rec.last_refusal, k, s)
                 if d is not None:
                     last.update(stamp=d["stamp"], tick=d["tick"], episode=d["episode"])
                     svc.note_seen(k, d)

@@ -47,6 +47,9 @@ def add_common_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     r.add_argument("--rerun-dir", default="recordings/run", help="where --rerun save writes <service>-<instance>.rrd")
     r.add_argument("--rerun-url", default="rerun+http://127.0.0.1:9876/proxy", help="viewer for --rerun connect")
     r.add_argument("--recording-id", default=None, help="shared by every service of a run: one timeline")
+    r.add_argument("--record", choices=("all", "no-camera", "none"), default="all",
+                   help="what the recordings (MCAP and .rrd) keep: all, all but the camera frames, or nothing "
+                        "(default all)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -79,8 +82,12 @@ class Rerun:
     """Rerun logging of one service, or nothing when off. Entity paths mirror keys."""
 
     def __init__(self, service: str, instance: str, args):
-        self.on = getattr(args, "rerun", "off") != "off"
+        mode, record = getattr(args, "rerun", "off"), getattr(args, "record", "all")
+        # `--record none` keeps nothing on disk; a live viewer (connect) still gets everything.
+        self.on = mode == "connect" or (mode == "save" and record != "none")
+        self.camera = record != "no-camera"  # log camera frames at all
         self.rr = None
+        self._named = set()
         if not self.on:
             return
         import rerun as rr
@@ -95,10 +102,12 @@ class Rerun:
         else:
             rr.connect_grpc(args.rerun_url)
 
-    def time(self, tick: int, stamp: float) -> None:
+    def time(self, tick: int, stamp: float, episode: int | None = None) -> None:
         if self.on:
             self.rr.set_time("tick", sequence=int(tick))
             self.rr.set_time("sim_time", duration=float(stamp))
+            if episode is not None:
+                self.rr.set_time("episode", sequence=int(episode))
 
     def log(self, path: str, obj, static: bool = False) -> None:
         if self.on:
@@ -107,10 +116,14 @@ class Rerun:
     def scalars(self, prefix: str, values: dict) -> None:
         if self.on:
             for k, v in values.items():
-                if isinstance(v, (int, float)) and not isinstance(v, bool):
-                    self.rr.log(f"{prefix}/{k}", self.rr.Scalars(float(v)))
-                elif isinstance(v, bool):
-                    self.rr.log(f"{prefix}/{k}", self.rr.Scalars(float(v)))
+                if isinstance(v, (int, float)):  # bools too, as 0/1
+                    path = f"{prefix}/{k}"
+                    if path not in self._named:  # the line's name and colour, once (services.rerun_view)
+                        from services.rerun_view import series_colour, series_name
+                        self.rr.log(path, self.rr.SeriesLines(names=series_name(path), colors=[series_colour(path)]),
+                                    static=True)
+                        self._named.add(path)
+                    self.rr.log(path, self.rr.Scalars(float(v)))
 
     def text(self, path: str, msg: str, level: str = "INFO") -> None:
         if self.on:
@@ -303,7 +316,7 @@ class Service:
             for fn in self._on_episode:
                 fn(d)
             self.episode = d["episode"]
-        self.rerun.time(d["tick"], d["stamp"])
+        self.rerun.time(d["tick"], d["stamp"], d["episode"])
 
     def subscribe(self, topic: str, handler, kind: str | None = None, robot: str | None = None) -> None:
         """handler(sample: dict) runs under the service lock for every valid sample."""
@@ -442,7 +455,7 @@ class Service:
     def _swap_log(self, msg: str) -> None:
         log.info(msg)
         if self.rerun.on:
-            self.rerun.text(f"{self.robot}/events", f"swap: {msg}")
+            self.rerun.text(f"{self.robot}/events", f"swap: {msg}", "WARN")
 
     def every(self, period_s: float, fn) -> None:
         """Run fn() under the lock every period (wall clock) until stop."""

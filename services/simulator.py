@@ -19,11 +19,12 @@ stepping. Without it a head command is applied at the first step after it arrive
 from __future__ import annotations
 
 import argparse
-import math
 import threading
 import time
 
 from bus_schema import alive_pattern, parse_key_or_none
+from services import rerun_view
+from services.rerun_view import event_level
 from sim import scenario as scenario_mod
 from sim.episode import Episode
 from sim.robots import make_robot
@@ -137,7 +138,8 @@ def main(argv=None) -> int:
 
     def event(name: str, text: str, **data):
         pub_ev.put({"event": name, "text": text, "data": data}, core.stamp, core.run_tick, max(core.k, 0))
-        svc.rerun.text(f"{svc.robot}/events", text, "WARN" if name in ("cmd_timeout", "crash") else "INFO")
+        svc.rerun.time(core.run_tick, core.stamp, max(core.k, 0))
+        svc.rerun.text(f"{svc.robot}/events", text, event_level(name, data))
 
     rendered = {"tick": None}
 
@@ -160,12 +162,9 @@ def main(argv=None) -> int:
         pub_pose.put({k_: float(v) for k_, v in pose.items()}, t, k, ep)
         rr = svc.rerun
         if rr.on:
-            rr.time(k, t)
-            path = core.episode.path
-            rr.log("world/robot", rr.rr.Points2D([[pose["x"], pose["y"]]], radii=0.2, colors=[(80, 80, 220)], labels=[svc.robot]))
-            rr.log("world/robot/heading", rr.rr.Arrows2D(origins=[[pose["x"], pose["y"]]],
-                                                         vectors=[[0.35 * math.cos(pose["heading"]), 0.35 * math.sin(pose["heading"])]]))
-            rr.log("world/path", rr.rr.LineStrips2D([path], colors=[(80, 80, 220)]))
+            rr.time(k, t, ep)
+            rerun_view.log_pose(rr.rr, rr.log, svc.robot, ep, pose, cam_pose, core.episode.camera.cfg.hfov_deg,
+                                core.episode.path)
             rr.scalars(f"{svc.robot}/pose", pose)
             if has_head:
                 rr.scalars(f"{svc.robot}/joints", joints)
@@ -174,15 +173,9 @@ def main(argv=None) -> int:
         rr = svc.rerun
         if not rr.on:
             return
-        w = core.episode.world
-        x0, y0, x1, y1 = w.cfg.arena
-        rr.log("world/walls", rr.rr.LineStrips2D([[[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]], colors=[(160, 160, 160)]))
-        f = w.target_face
-        rr.log("world/target", rr.rr.LineStrips2D([[f[0][:2].tolist(), f[1][:2].tolist()]], colors=[(220, 30, 30)], radii=0.02))
-        if w.obstacle_pos is not None:
-            rr.log("world/obstacle", rr.rr.Points2D([list(w.obstacle_pos)], radii=w.cfg.ball_r, colors=[(30, 180, 30)]))
-        else:
-            rr.log("world/obstacle", rr.rr.Clear(recursive=False))
+        rr.time(core.run_tick, core.stamp, core.k)
+        rerun_view.log_scene(rr.rr, rr.log, core.episode.world)
+        rerun_view.start_path(rr.rr, rr.log)
 
     def wait_for_cmd(tick: int, episode: int):
         deadline = time.monotonic() + args.cmd_timeout
@@ -242,6 +235,8 @@ def main(argv=None) -> int:
         ep = core.episode
         s, i = core.plan[core.k]
         publish_frame()  # the final pose, so the path on the timeline ends where the robot did
+        if svc.rerun.on:
+            rerun_view.end_path(svc.rerun.rr, svc.rerun.log, core.k, ep.path)
         extra = {"crash_with": getattr(ep, "crash_with", None)} if ep.outcome == "crash" else {}
         event("episode_end", f"episode {core.k}: {s.name} #{i} -> {ep.outcome} after {ep.t:.1f} s",
               scenario=s.name, index=i, seed=ep.seed, episode=core.k, outcome=ep.outcome, time_s=ep.t,

@@ -363,7 +363,7 @@ def test_drive_command_prints_the_pose_and_logs_to_rerun(tmp_path, capsys):
     assert "nao after 3.5 s (35 ticks)" in out and "head yaw" in out
     from rerun.chunk import RrdReader
     store = RrdReader(str(rrd)).stream().collect()
-    for path in ("/nao/camera", "/nao/joints/yaw", "/nao/gait/roll", "/world/path", "/nao/cmd/strafe"):
+    for path in ("/nao/camera", "/nao/joints/yaw", "/nao/gait/roll", "/map/path/now/00", "/nao/cmd/strafe"):
         assert list(store.stream().filter(content=path)), path
     assert main(["drive", "--robot", "pioneer", "--cmd", "0.3,0", "--seconds", "1"]) == 0
     assert "pioneer after 1.0 s" in capsys.readouterr().out

@@ -56,19 +56,20 @@ def decision(n: int, source: str = "good/x", **over) -> dict:
 
 
 def camera(seq: int) -> dict:
-    img = np.full((80, 80, 3), seq % 250, np.uint8)
+    # Noise: the recorder keeps frames as JPEG, and noise is what JPEG cannot shrink (~10 KB each).
+    img = np.random.default_rng(seq).integers(0, 256, (80, 80, 3), dtype=np.uint8)
     return {**header(seq, 0.1 * seq, seq, 0, "sim/x"), "width": 80, "height": 80, "encoding": "bgr8",
             "data": img.tobytes(), "camera_pose": [0.0] * 6}
 
 
 @contextlib.contextmanager
-def recorder(endpoint: str, robot: str, out: Path, fsize: int | None = None):
+def recorder(endpoint: str, robot: str, out: Path, fsize: int | None = None, extra=()):
     """A recorder process against a router of the test's; yields (router, proc) once it is up."""
     router = zenoh.open(zenoh_config("router", listen=[endpoint]))
     cmd = [sys.executable, "-m", "tests.test_recorder_faults", "--fsize", str(fsize)] if fsize else \
         [sys.executable, "-m", "services.recorder"]
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.Popen(cmd + ["--robot", robot, "--instance", "x", "--connect", endpoint, "--out", str(out)],
+    proc = subprocess.Popen(cmd + ["--robot", robot, "--instance", "x", "--connect", endpoint, "--out", str(out), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT, env=env)
     up = threading.Event()
     try:
@@ -185,7 +186,7 @@ def test_a_full_disk_stops_the_recording_at_its_last_whole_record_and_says_so(en
     with recorder(endpoint, robot, out, fsize=150_000) as (router, proc):
         sub = router.declare_subscriber(f"rg/{robot}/events", on_event)  # noqa: F841
         pub = router.declare_publisher(f"rg/{robot}/camera", congestion_control=BLOCK)
-        for i in range(30):  # ~19 KB each: the limit is reached after a few
+        for i in range(30):  # ~10 KB each as recorded: the limit is reached after a few
             pub.put(msgpack.packb(camera(i), use_bin_type=True))
         st = status_when(router, robot, lambda st: st["handled"].get(f"rg/{robot}/camera", 0) >= 30)
         assert got_fault.wait(10), "no fault event"
@@ -217,7 +218,7 @@ def test_robograft_up_fails_naming_the_recording_that_ran_out_of_room(endpoint, 
     scen = write_scenarios(tmp_path / "one.json", ["approach-5"])
     stack = (ROOT / "stacks" / "pioneer.yaml").read_text().replace(
         'module: services.recorder\n    args: ["--out", "{run_dir}/{robot}.mcap"]',
-        'module: tests.test_recorder_faults\n    args: ["--out", "{run_dir}/{robot}.mcap", "--fsize", "600000"]')
+        'module: tests.test_recorder_faults\n    args: ["--out", "{run_dir}/{robot}.mcap", "--fsize", "200000"]')  # ~15 of its ticks (JPEG frames)
     assert "tests.test_recorder_faults" in stack
     (tmp_path / "small-disk.yaml").write_text(stack)
     run = tmp_path / "run"

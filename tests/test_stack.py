@@ -97,11 +97,34 @@ def test_rrd_holds_camera_observation_scalars_and_pose(run):
         return [ch for ch in store.stream().filter(content=path)]
     assert contents("/pioneer/camera"), "no camera images"
     for p in ("/pioneer/obs/target/x", "/pioneer/obs/target/size", "/pioneer/obs/obstacle/visible",
-              "/pioneer/decision/forward", "/pioneer/cmd/v", "/pioneer/pose/x", "/world/robot", "/world/path"):
+              "/pioneer/decision/forward", "/pioneer/cmd/v", "/pioneer/pose/x", "/map/robot", "/map/path/episode_0000"):
         assert contents(p), f"nothing logged at {p}"
     df = store.reader(index="tick", contents="/pioneer/pose/x").to_pandas()
     xs = [v[0] for v in df["/pioneer/pose/x:Scalars:scalars"].dropna()]
     assert len(xs) >= run["results"][0]["ticks"]
+
+
+def test_the_rrd_carries_its_blueprint_and_compressed_frames_and_nothing_is_left_beside_it(run):
+    from rerun.chunk import RrdReader
+
+    from services.recorder import read_messages
+    from tests.test_inspect import blueprint_views
+    rrd = Path(run["paths"]["rrd"])
+    origins = {(cls, origin) for cls, origin, _ in blueprint_views(rrd).values()}
+    assert {("2D", "/pioneer/camera"), ("2D", "/map"), ("TimeSeries", "/pioneer/obs/target"),
+            ("TimeSeries", "/pioneer/obs/obstacle"), ("TimeSeries", "/pioneer/decision"),
+            ("TimeSeries", "/pioneer/cmd"), ("TextLog", "/pioneer/events")} <= origins
+    assert not (rrd.parent / "rrd").exists(), "per-service .rrd files left beside the merged one"
+    store = RrdReader(str(rrd)).stream().collect()
+    cams = [ch.to_record_batch() for ch in store.stream().filter(content="/pioneer/camera")]
+    assert cams and all("EncodedImage:blob" in b.schema.names for b in cams)
+    assert all("episode" in b.schema.names for b in cams), "no episode timeline"
+    ends = store.reader(index="tick", contents="/pioneer/events").to_pandas()
+    levels = [v[0] for v in ends["/pioneer/events:TextLog:level"].dropna()]
+    assert "INFO" in levels and set(levels) <= {"DEBUG", "INFO", "WARN", "ERROR"}
+    frames = [d for k, d, _ in read_messages(run["paths"]["mcap"], topics=["rg/pioneer/camera"], frames=False)]
+    assert frames and {d["encoding"] for d in frames} == {"jpeg"}
+    assert max(len(d["data"]) for d in frames) * 10 < 320 * 240 * 3
 
 
 def test_every_service_counted_its_traffic(run):
