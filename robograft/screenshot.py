@@ -51,8 +51,10 @@ def _start_xvfb(size: tuple[int, int]) -> tuple[subprocess.Popen, str]:
     r, w = os.pipe()
     try:
         # -displayfd: Xvfb picks a free display number and writes it here once it is ready.
+        # -dpi 96: a screen with a size in mm, so the viewer takes 1 pixel per point (without it
+        # it guessed 2 on a large screen).
         x = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", f"{size[0]}x{size[1]}x24",
-                              "-extension", "Composite", "-nolisten", "tcp"], pass_fds=(w,),
+                              "-extension", "Composite", "-dpi", "96", "-nolisten", "tcp"], pass_fds=(w,),
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     finally:
         os.close(w)
@@ -93,8 +95,10 @@ def blank(img) -> bool:
     return a.std(axis=0).max() < 8 or len(np.unique(a[::37], axis=0)) < 16
 
 
-def screenshot(rrd: str | Path, out: str | Path, size: tuple[int, int] = (1600, 1000),
-               timeout: float = 120.0, settle: float = 4.0, log=None) -> Path:
+WINDOW = (1600, 1000)  # the viewer's window, in pixels (points, at the 96 dpi of the virtual screen)
+
+
+def screenshot(rrd: str | Path, out: str | Path, timeout: float = 120.0, settle: float = 4.0, log=None) -> Path:
     """Open `rrd` in the viewer on a virtual display and save what it shows to `out` (PNG)."""
     from PIL import ImageGrab
 
@@ -111,19 +115,20 @@ def screenshot(rrd: str | Path, out: str | Path, size: tuple[int, int] = (1600, 
         try:
             # No window manager: the window keeps its own size at the top left; the picture is
             # cropped to it.
-            # Twice the window: the pointer starts at the screen's centre, off the window (a
-            # tooltip would cover a plot).
-            xvfb, display = _start_xvfb((2 * size[0] + 64, 2 * size[1] + 64))
+            # Twice the window's width: the pointer starts at the screen's centre, off the window
+            # (over a plot it would open a tooltip).
+            xvfb, display = _start_xvfb((2 * WINDOW[0] + 64, WINDOW[1] + 64))
             env = {k: v for k, v in os.environ.items() if k not in ("WAYLAND_DISPLAY",)}
-            env.update(DISPLAY=display, XDG_RUNTIME_DIR=xdg)
+            # A home of its own: the viewer restores its window (size, layout) from its app
+            # state, and the user's must not change the picture nor be changed by it.
+            env.update(DISPLAY=display, XDG_RUNTIME_DIR=xdg, HOME=xdg, XDG_DATA_HOME=f"{xdg}/data",
+                       XDG_CONFIG_HOME=f"{xdg}/config", XDG_CACHE_HOME=f"{xdg}/cache")
             viewer_log = open(Path(xdg) / "viewer.log", "wb")
             # Its own server on a free loopback port: a viewer already running elsewhere is never
             # handed the file.
-            # No --window-size: with it the viewer of rerun-sdk 0.41 here failed to load the file
-            # (2 runs of 2); its default window is 1600x1000.
-            viewer = subprocess.Popen([rerun_binary(), str(rrd.resolve()), "--port", "auto", "--bind", "127.0.0.1",
-                                       "--hide-welcome-screen"], env=env, stdout=viewer_log, stderr=subprocess.STDOUT,
-                                      start_new_session=True)
+            viewer = subprocess.Popen([rerun_binary(), str(rrd.resolve()), "--window-size", f"{WINDOW[0]}x{WINDOW[1]}",
+                                       "--port", "auto", "--bind", "127.0.0.1", "--hide-welcome-screen"],
+                                      env=env, stdout=viewer_log, stderr=subprocess.STDOUT, start_new_session=True)
             t_end = time.monotonic() + timeout
             prev, still_since, shot = None, None, None
             while time.monotonic() < t_end:
@@ -169,16 +174,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m robograft.screenshot", description=__doc__.split("\n")[0])
     p.add_argument("rrd", help="a run's .rrd (recordings/<run>/<robot>.rrd)")
     p.add_argument("-o", "--out", required=True, help="the PNG to write")
-    p.add_argument("--size", default="1600x1000", help="the viewer window's size WxH in pixels (default 1600x1000, the "
-                                                       "viewer's own)")
     p.add_argument("--timeout", type=float, default=120.0, help="seconds to wait for the viewer (default 120)")
     a = p.parse_args(argv)
     try:
-        w, h = (int(v) for v in a.size.lower().split("x"))
-    except ValueError:
-        p.error(f"--size {a.size!r}: expected WxH, e.g. 1600x1000")
-    try:
-        path = screenshot(a.rrd, a.out, (w, h), a.timeout, log=lambda m: print(m, file=sys.stderr))
+        path = screenshot(a.rrd, a.out, a.timeout, log=lambda m: print(m, file=sys.stderr))
     except (Unavailable, FileNotFoundError) as e:
         print(f"screenshot: {e}", file=sys.stderr)
         return 2

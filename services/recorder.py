@@ -375,6 +375,10 @@ def main(argv=None) -> int:
         # holds its liveliness, so the stack starts and stops as it always does.
         svc.config["recording"] = {"path": None, "records": 0, "record": "none", "complete": True}
         return svc.run()
+    if keep == "all":
+        # OpenCV's import and first encode take a second on a busy machine: paid here, before
+        # the recorder is up, not on the first frame of the run (the recording would lag it).
+        compress_frame({"width": 8, "height": 8, "data": bytes(192)}, args.jpeg_quality)
     rec = McapRecorder(out, metadata={"robot": args.robot, "keys": pattern, "record": keep,
                                       "camera": f"jpeg q{args.jpeg_quality}" if keep == "all" else "not recorded"},
                        fsync_s=args.fsync)

@@ -190,7 +190,7 @@ def blueprint(robot: str, kind: str | None = None, services=()):
                                             "w / turn orange, strafe green)"))
     log_view = rrb.TextLogView(name="events: crashes and faults ERROR; timeouts, swaps WARN", origin=f"/{robot}/events")
     return rrb.Blueprint(
-        rrb.Vertical(scenes, rrb.Horizontal(*groups), log_view, row_shares=[3.5, 4.5, 1.6]),
+        rrb.Vertical(scenes, rrb.Horizontal(*groups), log_view, row_shares=[3.2, 4.6, 2.2]),
         # following: a live run shows its newest tick, a file opens at its end (scrub back from there)
         rrb.TimePanel(state="collapsed", timeline="tick", play_state="following"),
         rrb.SelectionPanel(state="collapsed"),

@@ -127,6 +127,23 @@ def test_the_rrd_carries_its_blueprint_and_compressed_frames_and_nothing_is_left
     assert max(len(d["data"]) for d in frames) * 10 < 320 * 240 * 3
 
 
+def test_the_headless_viewer_shows_the_run(run, tmp_path):
+    """robograft.screenshot opens the run's .rrd in the Rerun viewer on a virtual display; the
+    picture shows the blueprint's views with data in them, not an empty or a blank window."""
+    from robograft import screenshot
+    why = screenshot.missing()
+    if why:
+        pytest.skip(f"no headless viewer here ({why}): apt-get install xvfb mesa-vulkan-drivers")
+    from PIL import Image
+    png = screenshot.screenshot(run["paths"]["rrd"], tmp_path / "run.png", timeout=90, settle=1.0)
+    img = Image.open(png).convert("RGB")
+    assert img.size == screenshot.WINDOW and not screenshot.blank(img)
+    import numpy as np
+    a = np.asarray(img).astype(int)
+    camera = a[120:380, 40:780]  # the camera view, top left: the frame, not the viewer's dark background
+    assert (camera.max(axis=-1) > 80).mean() > 0.2, "the camera view is empty"
+
+
 def test_every_service_counted_its_traffic(run):
     by = {s["service"]: s for s in run["status"]}
     assert set(by) >= {"simulator", "detector", "controller", "action_mapper", "recorder"}
