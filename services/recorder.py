@@ -371,9 +371,16 @@ def main(argv=None) -> int:
     keep = args.record
     svc = runtime.Service("recorder", args, {"out": out, "keys": pattern, "record": keep})
     if keep == "none":
-        # Nothing is kept: no file, no subscription; the service still answers @status and
-        # holds its liveliness, so the stack starts and stops as it always does.
+        # Nothing is kept: no file. The service still counts what it hears, answers @status
+        # and holds its liveliness, so the stack starts, drains and stops as it always does.
         svc.config["recording"] = {"path": None, "records": 0, "record": "none", "complete": True}
+
+        def count(s):
+            k = str(s.key_expr)
+            with svc.lock:
+                svc.received[k] += 1
+                svc.handled[k] += 1
+        svc._subs.append(svc.session.declare_subscriber(pattern, count))
         return svc.run()
     if keep == "all":
         # OpenCV's import and first encode take a second on a busy machine: paid here, before

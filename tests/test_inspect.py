@@ -135,10 +135,7 @@ def test_record_choice_keeps_what_it_says(endpoint, tmp_path, record):
         router.declare_publisher("rg/t9/camera", congestion_control=BLOCK).put(msgpack.packb(d, use_bin_type=True))
         router.declare_publisher("rg/t9/decision", congestion_control=BLOCK).put(
             msgpack.packb({**header(0, 0.0, 0, 0, "c/x"), "forward": 1.0, "turn": 0.0}))
-        if record == "none":  # nothing subscribed: its status says so
-            st = status_when(router, "t9", lambda st: True)
-        else:
-            st = status_when(router, "t9", lambda st: sum(st["handled"].values()) >= 2)
+        st = status_when(router, "t9", lambda st: sum(st["handled"].values()) >= 2)
         proc.terminate()
         assert proc.wait(15) == 0
     assert st["config"]["record"] == record
