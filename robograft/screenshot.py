@@ -96,10 +96,13 @@ def blank(img) -> bool:
 
 
 WINDOW = (1600, 1000)  # the viewer's window, in pixels (points, at the 96 dpi of the virtual screen)
+NOTICES_S = 10.0  # the viewer's start-up notices (software renderer, container) stay this long
 
 
-def screenshot(rrd: str | Path, out: str | Path, timeout: float = 120.0, settle: float = 4.0, log=None) -> Path:
-    """Open `rrd` in the viewer on a virtual display and save what it shows to `out` (PNG)."""
+def screenshot(rrd: str | Path, out: str | Path, timeout: float = 120.0, settle: float = 2.0, log=None) -> Path:
+    """Open `rrd` in the viewer on a virtual display and save what it shows to `out` (PNG):
+    once the window has drawn something, its notices are gone (NOTICES_S) and nothing but
+    the FPS counter has changed for `settle` seconds."""
     from PIL import ImageGrab
 
     from robograft.launcher import rerun_binary
@@ -113,8 +116,7 @@ def screenshot(rrd: str | Path, out: str | Path, timeout: float = 120.0, settle:
     with tempfile.TemporaryDirectory(prefix="rg-xdg-") as xdg:
         os.chmod(xdg, 0o700)
         try:
-            # No window manager: the window keeps its own size at the top left; the picture is
-            # cropped to it.
+            # No window manager: the window keeps its own size at the top left; only it is grabbed.
             # Twice the window's width: the pointer starts at the screen's centre, off the window
             # (over a plot it would open a tooltip).
             xvfb, display = _start_xvfb((2 * WINDOW[0] + 64, WINDOW[1] + 64))
@@ -130,21 +132,23 @@ def screenshot(rrd: str | Path, out: str | Path, timeout: float = 120.0, settle:
                                        "--port", "auto", "--bind", "127.0.0.1", "--hide-welcome-screen"],
                                       env=env, stdout=viewer_log, stderr=subprocess.STDOUT, start_new_session=True)
             t_end = time.monotonic() + timeout
-            prev, still_since, shot = None, None, None
+            prev, still_since, shot, first = None, None, None, None
             while time.monotonic() < t_end:
-                time.sleep(1.0)
+                time.sleep(0.5)
                 if viewer.poll() is not None:
                     viewer_log.flush()
                     raise Unavailable(f"the viewer exited with code {viewer.returncode}: "
                                       f"{(Path(xdg) / 'viewer.log').read_text(errors='replace')[-800:]}")
-                img = ImageGrab.grab(xdisplay=display)
+                img = ImageGrab.grab(bbox=(0, 0, *WINDOW), xdisplay=display)
                 if blank(img):
                     prev, still_since = None, None
                     continue
-                # Settled: under 1 % of the pixels changed (a counter, a cursor) for `settle` s.
-                if prev is not None and _changed(prev, img) < 0.01:
+                first = first or time.monotonic()
+                # Settled: no more than 0.1 % of the pixels changed (the FPS counter) for `settle` s:
+                # loading indicators and the viewer's start-up notices are gone by then.
+                if prev is not None and _changed(prev, img) <= 0.001:
                     still_since = still_since or time.monotonic()
-                    if time.monotonic() - still_since >= settle:
+                    if time.monotonic() - still_since >= settle and time.monotonic() - first >= NOTICES_S:
                         shot = img
                         break
                 else:
@@ -156,18 +160,14 @@ def screenshot(rrd: str | Path, out: str | Path, timeout: float = 120.0, settle:
                 shot = prev  # still moving (a live counter): the newest grab
                 if log:
                     log(f"the viewer did not settle within {timeout:.0f} s; saving the last picture")
-            if os.environ.get("RG_SCREENSHOT_LOG"):
-                viewer_log.flush()
-                shutil.copy(Path(xdg) / "viewer.log", os.environ["RG_SCREENSHOT_LOG"])
-            box = shot.convert("L").point(lambda v: 255 if v > 0 else 0).getbbox()
-            if box:
-                shot = shot.crop(box)
             out.parent.mkdir(parents=True, exist_ok=True)
             shot.save(out)
             return out
         finally:
             _stop(viewer)
             _stop(xvfb)
+            if viewer is not None:
+                viewer_log.close()
 
 
 def main(argv=None) -> int:

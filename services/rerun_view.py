@@ -12,8 +12,9 @@ index: scrub it to step from episode to episode) and `sim_time`):
   <robot>/pose/<f>            the simulator's pose (x, y, heading, ...)
   <robot>/events              text log of the run: crashes and faults ERROR, timeouts, swaps WARN
   map/...                     the top-down map, in metres, its own 2D space (never the camera's):
-                              walls, target face, ball, robot with heading and field of view,
-                              one path per episode in the episode's colour
+                              walls, target face, ball, robot with heading and field of view;
+                              map/path/now/<block> the episode's path so far, and at its end
+                              map/path/episode_<k> its whole path, both in the episode's colour
 
 The map is drawn north up: Rerun's 2D views put +y down, so `map` entities are logged with
 y negated (`map_xy`); the numbers on the map are metres, with y's sign flipped.

@@ -135,7 +135,7 @@ def test_the_headless_viewer_shows_the_run(run, tmp_path):
     if why:
         pytest.skip(f"no headless viewer here ({why}): apt-get install xvfb mesa-vulkan-drivers")
     from PIL import Image
-    png = screenshot.screenshot(run["paths"]["rrd"], tmp_path / "run.png", timeout=90, settle=1.0)
+    png = screenshot.screenshot(run["paths"]["rrd"], tmp_path / "run.png", timeout=90)
     img = Image.open(png).convert("RGB")
     assert img.size == screenshot.WINDOW and not screenshot.blank(img)
     import numpy as np
