@@ -50,7 +50,6 @@ U64 = (1 << 64) - 1
 MAX_STAMP_S = 1e9  # a publish time beyond ~31 years of sim time is not a sim stamp (u64 ns end at 1.8e10 s)
 MAX_RECORD_BYTES = 64 << 20  # a camera frame is ~230 KB
 MAX_CHANNELS = 4096  # distinct keys; a stack uses about ten per robot
-RECORD_CHOICES = ("all", "no-camera", "none")  # what a run keeps: `--record`
 JPEG_QUALITY = 80  # of recorded camera frames (README, "Recording": the sizes it gives)
 
 
