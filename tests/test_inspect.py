@@ -144,3 +144,33 @@ def test_record_choice_keeps_what_it_says(endpoint, tmp_path, record):
     else:
         assert [k for k, _, _ in read_messages(out)] == ["rg/t9/decision"]
         assert st["config"]["recording"]["frames_left_out"] == 1
+
+
+@pytest.mark.bus
+def test_rerun_connect_sends_the_blueprint_to_the_viewer(tmp_path):
+    """What the launcher does for `--rerun connect`: the layout goes to the viewer (here a
+    rerun hub saving what it gets), and is read back from what the viewer received."""
+    import socket
+    import subprocess
+    import time
+
+    from robograft.launcher import rerun_binary
+    from tests.conftest import free_port
+    port, agg = free_port(), tmp_path / "agg.rrd"
+    hub = subprocess.Popen([rerun_binary(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port),
+                            "--save", str(agg)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t_end = time.monotonic() + 30
+        while True:  # the hub is up once its port takes a connection
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                assert time.monotonic() < t_end and hub.poll() is None, "the rerun hub did not come up"
+                time.sleep(0.1)
+        rerun_view.send_blueprint(f"rerun+http://127.0.0.1:{port}/proxy", "run-x", "nao")
+    finally:
+        hub.terminate()
+        hub.wait(15)
+    origins = {o for _, o, _ in blueprint_views(agg).values()}
+    assert {"/nao/camera", "/map", "/nao/obs/target", "/nao/obs_as/pioneer/target", "/nao/events"} <= origins
