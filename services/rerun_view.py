@@ -210,4 +210,9 @@ def send_blueprint(url: str, recording_id: str, robot: str, kind: str | None = N
     import rerun as rr
     rec = rr.RecordingStream("robograft", recording_id=recording_id)
     rec.connect_grpc(url, default_blueprint=blueprint(robot, kind, services))
+    try:
+        rec.flush(timeout_sec=10.0)  # on its way to the viewer before the stream closes
+    except Exception as e:  # noqa: BLE001 - no viewer: the run goes on without its layout
+        import logging
+        logging.getLogger("robograft").warning("the Rerun blueprint did not reach %s: %s", url, e)
     rec.disconnect()

@@ -147,6 +147,7 @@ def test_record_choice_keeps_what_it_says(endpoint, tmp_path, record):
 
 
 @pytest.mark.bus
+@pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the hub's saved stream: read whole, as it says
 def test_rerun_connect_sends_the_blueprint_to_the_viewer(tmp_path):
     """What the launcher does for `--rerun connect`: the layout goes to the viewer (here a
     rerun hub saving what it gets), and is read back from what the viewer received."""
