@@ -51,7 +51,7 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     connect = getattr(args, "connect", None)
     # With --connect there is no embedded router: --listen is where the part's peers listen.
     st = Stack(args.stack, endpoint=(None if connect else args.listen) or DEFAULT_ENDPOINT, params=params,
-               rerun=args.rerun, run_dir=getattr(args, "run_dir", None),
+               rerun=args.rerun, record=getattr(args, "record", "all"), run_dir=getattr(args, "run_dir", None),
                extra_args=getattr(args, "extra_args", None) or {}, session_mode=getattr(args, "session", "client"),
                connect=connect, only=getattr(args, "only", None), peer_listen=args.listen if connect else None,
                secure=getattr(args, "secure", False), insecure=getattr(args, "insecure", False))
@@ -274,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--only", default=None, metavar="SVC,SVC",
                     help="start only these services of the stack (the rest run on other hosts)")
     up.add_argument("--rerun", choices=("off", "save", "connect"), default="save", help=RERUN_HELP)
+    up.add_argument("--record", choices=("all", "no-camera", "none"), default="all",
+                    help="what the run's .mcap and .rrd keep: all (camera frames as JPEG), all but the camera "
+                         "frames, or nothing")
     up.add_argument("--policy", default="defined", help="controller: 'defined' or models/NAME")
     up.add_argument("--run-dir", default=None, help="where recordings and logs go (default recordings/<run>)")
     up.add_argument("--adapter", default=None,
@@ -292,6 +295,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--in-process", action="store_true", help="run the cores without a bus (same trajectories)")
     ev.add_argument("--json", default=None, help="write the numbers to this file (default: none)")
     ev.add_argument("--rerun", choices=("off", "save", "connect"), default="off", help=RERUN_HELP)
+    ev.add_argument("--record", choices=("all", "no-camera", "none"), default="all",
+                    help="what the run's .mcap and .rrd keep: all (camera frames as JPEG), all but the camera "
+                         "frames, or nothing")
     ev.set_defaults(fn=cmd_eval)
     control.add_parsers(sub)
     de = sub.add_parser("demo", help="the main job as it stands")
