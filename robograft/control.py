@@ -174,7 +174,7 @@ def cmd_swap(args) -> int:
         raise UsageError(f"{len(targets)} running stacks have a {args.service}: {_up_list([t.run for t in targets])}; "
                          "say which with --robot NAME")
     t = targets[0]
-    req = {"service": args.service, "model": args.model, "args": args.arg or [], "timeout": args.timeout}
+    req = {"service": args.service, "model": args.model, "timeout": args.timeout}
     with _open(t.connect, t.run) as s:
         robot = t.robot
         if robot is None:  # --connect without --robot: the only robot there with that service
@@ -211,7 +211,6 @@ def add_parsers(subparsers) -> None:
     sw.add_argument("--robot", default=None,
                     help="the robot whose service to swap; default: the only running robot whose stack has it")
     sw.add_argument("--model", default=None, help="models/NAME (or a built-in: modelled, geometric) for the new instance")
-    sw.add_argument("--arg", action="append", help="extra argument for the new instance (repeatable)")
     sw.add_argument("--connect", default=None,
                     help="the running stack's router (tcp/HOST:PORT); default: found from the running stacks")
     from robograft.options import positive_float

@@ -134,6 +134,39 @@ class Proc:
             return ""
 
 
+SWAP_FIELDS = {"service", "model", "timeout", "args"}
+
+
+def swap_request(spec: dict, payload: bytes) -> tuple[str, list[str], float]:
+    """A swap asked for over the bus (`@ctl/swap`) -> (service, the new instance's extra
+    arguments, timeout). It names a service of the stack and at most a model: never free-form
+    arguments (a recorder's `--out` could truncate any file), nor a model that reads as an option."""
+    try:
+        req = msgpack.unpackb(payload, raw=False) if payload else {}
+    except Exception as e:  # noqa: BLE001 - any undecodable payload is the caller's error
+        raise StackError(f"swap refused: the request is not msgpack ({e})") from None
+    if not isinstance(req, dict) or set(req) - SWAP_FIELDS:
+        extra = sorted(map(str, set(req) - SWAP_FIELDS)) if isinstance(req, dict) else type(req).__name__
+        raise StackError(f"swap refused: a request holds service, model and timeout only (got {extra})")
+    if req.get("args"):
+        raise StackError("swap refused: a swap takes a model, never free-form arguments")
+    names = [x["name"] for x in spec["services"]]
+    service = req.get("service")
+    if service not in names:
+        raise StackError(f"swap refused: {service!r} is not a service of this stack ({', '.join(names)})")
+    args = []
+    model = req.get("model")
+    if model is not None:
+        if not isinstance(model, str) or not 0 < len(model) <= 512 or model.startswith("-") or "\0" in model:
+            raise StackError(f"swap refused: model {str(model)[:80]!r} is not a model name (models/NAME or a built-in)")
+        svc = next(x for x in spec["services"] if x["name"] == service)
+        args = [svc.get("model_arg", "--model"), model]
+    timeout = req.get("timeout", 30.0)
+    if isinstance(timeout, bool) or not isinstance(timeout, (int, float)) or not 0 < timeout <= 600:
+        raise StackError(f"swap refused: timeout {timeout!r} is not a number of seconds in (0, 600]")
+    return service, args, float(timeout)
+
+
 @dataclass
 class Stack:
     stack: str = "pioneer"
@@ -383,12 +416,8 @@ class Stack:
         def work():
             with q:
                 try:
-                    req = msgpack.unpackb(q.payload.to_bytes(), raw=False) if q.payload is not None else {}
-                    args = list(req.get("args", []))
-                    if req.get("model"):
-                        spec = next((x for x in self.spec["services"] if x["name"] == req["service"]), {})
-                        args += [spec.get("model_arg", "--model"), str(req["model"])]
-                    res = self.swap(req["service"], args, float(req.get("timeout", 30.0)))
+                    service, args, timeout = swap_request(self.spec, q.payload.to_bytes() if q.payload is not None else b"")
+                    res = self.swap(service, args, timeout)
                     q.reply(q.key_expr, msgpack.packb({"ok": True, **res}))
                 except Exception as e:  # noqa: BLE001 - every failure goes back to the caller
                     q.reply(q.key_expr, msgpack.packb({"ok": False, "error": str(e)}))

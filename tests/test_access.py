@@ -139,3 +139,26 @@ def test_secure_stack_keeps_strangers_out_and_each_service_to_its_job(endpoint, 
     for f in acc.iterdir():
         assert stat.S_IMODE(os.stat(f).st_mode) == 0o600, f
     assert paths["mcap"]
+
+
+# ---- @ctl/swap takes a model, nothing else ----------------------------------------------------------
+def test_a_swap_request_names_a_service_and_a_model_and_nothing_else():
+    from robograft.launcher import load_stack, swap_request
+    spec = load_stack("nao")
+    pack = lambda d: msgpack.packb(d)  # noqa: E731
+    assert swap_request(spec, pack({"service": "adapter", "model": "geometric", "args": []})) == \
+        ("adapter", ["--model", "geometric"], 30.0)
+    assert swap_request(spec, pack({"service": "controller", "timeout": 5})) == ("controller", [], 5.0)
+    for bad, words in (({"service": "recorder", "args": ["--out", "/etc/passwd"]}, "never free-form"),
+                       ({"service": "adapter", "model": "--out=/tmp/x"}, "not a model name"),
+                       ({"service": "adapter", "model": "x" * 600}, "not a model name"),
+                       ({"service": "adapter", "model": 7}, "not a model name"),
+                       ({"service": "shell", "model": "geometric"}, "not a service of this stack"),
+                       ({"service": "adapter", "cmd": "rm"}, "service, model and timeout only"),
+                       ({"service": "adapter", "timeout": 1e9}, "timeout"),
+                       ({"service": "adapter", "timeout": True}, "timeout"),
+                       ([1, 2], "service, model and timeout only")):
+        with pytest.raises(StackError, match=words):
+            swap_request(spec, pack(bad))
+    with pytest.raises(StackError, match="not msgpack"):
+        swap_request(spec, b"\xc1")
