@@ -13,7 +13,7 @@ docs/benchmarks.md with the machine they were measured on:
   3. dora-rs 1.1 (in its own venv, `.bench-venv/`): a sender and a receiver node, same payloads;
   4. the Pioneer stack's frame-to-command latency in realtime mode, observed from here;
   5. lockstep ticks per second over the bus, and in-process, with where the tick goes;
-  6. hooks: bench.nao, bench.policy, bench.swap, bench.mapper, bench.recording.
+  6. hooks: bench.nao, bench.policy, bench.swap, bench.mapper, bench.recording, bench.load.
 
 Latency is one-way: the sender stamps `time.monotonic_ns()` into the sample just before it
 packs and publishes it, the receiver reads the clock once it has unpacked it (same machine,
@@ -1126,7 +1126,8 @@ def bench_inprocess(ctx: Ctx) -> dict:
 # ---- hooks ------------------------------------------------------------------------------------------
 HOOKS = (("bench_nao", "bench_nao", "Nao stack"), ("bench_policy", "bench_policy", "learned-policy inference"),
          ("bench_swap", "bench_swap", "hot swap"), ("bench_mapper", "bench_mapper", "learned action mapper inference"),
-         ("bench_recording", "bench_recording", "recording bytes per episode"))
+         ("bench_recording", "bench_recording", "recording bytes per episode"),
+         ("bench_load", "bench_load", "four robots at once in realtime (2 Pioneers, 2 Naos)"))
 
 
 def bench_hooks(ctx: Ctx) -> None:
