@@ -12,8 +12,9 @@ Jupyter and Redis refuse to listen openly by default.
   environment variable `RG_ZENOH_AUTH` (its path; never on a command line `ps` shows);
 * the embedded router accepts no session without a name and password of that run, and its ACL
   denies, on what it receives:
-    - `put`/`delete` on `rg/<robot>/{camera,pose,joints}` to all but the simulator;
-    - `put`/`delete` on `rg/<robot>/cmd` to all but the action mapper;
+    - `put`/`delete` on each data key to all but its producer (`OWNERS`): camera, pose and
+      joints the simulator's, obs the detector's, obs_as the adapter's, decision the
+      controller's, head_cmd the gaze's, cmd the action mapper's;
     - queries of `rg/<robot>/@ctl/**` and `@status/**` (a swap; `?cmd=stop`) and declaring a
       queryable on `@ctl/**` to all but the launcher;
     - to the observer every put, delete, query, queryable and liveliness token: it reads;
@@ -70,28 +71,36 @@ def _rule(rid: str, messages: list[str], keys: list[str]) -> dict:
     return {"id": rid, "permission": "deny", "flows": ["ingress"], "messages": messages, "key_exprs": keys}
 
 
+OWNERS = {"camera": ("simulator",), "pose": ("simulator",), "joints": ("simulator",), "obs": ("detector",),
+          "obs_as/**": ("adapter",), "decision": ("controller", "explorer"), "head_cmd": ("gaze",),
+          "cmd": ("action_mapper", "explorer")}
+"""who may put each data key of a robot (the explorer of `robograft explore` stands in for the
+controller, or for the controller and mapper); events stay open to the services (a fault is any
+service's), the launcher believing an episode's events from the active simulator only"""
+
+
 def acl(robot: str, services: list[str]) -> dict:
     """The router's access_control section for one robot's stack (deny rules over a default
     allow for authenticated sessions: anyone else cannot open a session at all)."""
     roles = sorted(set(services) | {LAUNCHER, OBSERVER})
-    others = lambda *owners: [r for r in roles if r not in owners]  # noqa: E731
+    others = lambda owners: [r for r in roles if r not in owners]  # noqa: E731
     r = f"rg/{robot}"
-    rules = [
-        _rule("sensors", ["put", "delete"], [f"{r}/{t}" for t in SENSORS]),
-        _rule("cmd", ["put", "delete"], [f"{r}/cmd"]),
-        _rule("control", ["query"], [f"{r}/@ctl/**", f"{r}/@status/**"]),
-        _rule("control-queryable", ["declare_queryable"], [f"{r}/@ctl/**"]),
-        _rule("read-only", ["put", "delete", "query", "declare_queryable", "liveliness_token"], ["**"]),
-    ]
+    rules, who = [], {}
+    for topic, owners in OWNERS.items():
+        rid = f"put-{topic.split('/')[0]}"
+        rules.append(_rule(rid, ["put", "delete"], [f"{r}/{topic}"]))
+        who[rid] = others(owners)
+    rules += [_rule("control", ["query"], [f"{r}/@ctl/**", f"{r}/@status/**"]),
+              _rule("control-queryable", ["declare_queryable"], [f"{r}/@ctl/**"]),
+              _rule("read-only", ["put", "delete", "query", "declare_queryable", "liveliness_token"], ["**"])]
+    who["control"] = who["control-queryable"] = others((LAUNCHER,))
+    who["read-only"] = [OBSERVER]
     subjects, policies = [], []
-    for rule, who in (("sensors", others("simulator")), ("cmd", others("action_mapper")),
-                      ("control", others(LAUNCHER)), ("control-queryable", others(LAUNCHER)),
-                      ("read-only", [OBSERVER])):
-        if not who:
+    for rid, users in who.items():
+        if not users:
             continue
-        sid = f"not-owner-of-{rule}" if rule != "read-only" else "observers"
-        subjects.append({"id": sid, "usernames": who})
-        policies.append({"rules": [rule], "subjects": [sid]})
+        subjects.append({"id": f"denied-{rid}", "usernames": users})
+        policies.append({"rules": [rid], "subjects": [f"denied-{rid}"]})
     return {"enabled": True, "default_permission": "allow", "rules": rules, "subjects": subjects,
             "policies": policies}
 

@@ -54,12 +54,15 @@ def test_acl_gives_each_right_to_its_owner_only():
     a = access.acl("nao", ["simulator", "detector", "gaze", "adapter", "controller", "action_mapper", "recorder"])
     who = {p["rules"][0]: next(s["usernames"] for s in a["subjects"] if s["id"] == p["subjects"][0])
            for p in a["policies"]}
-    assert "simulator" not in who["sensors"] and "detector" in who["sensors"] and "observer" in who["sensors"]
-    assert "action_mapper" not in who["cmd"] and "controller" in who["cmd"]
+    assert "simulator" not in who["put-camera"] and {"detector", "observer", "launcher"} <= set(who["put-camera"])
+    assert "action_mapper" not in who["put-cmd"] and "controller" in who["put-cmd"]
+    assert "detector" not in who["put-obs"] and "adapter" in who["put-obs"]
+    assert "adapter" not in who["put-obs_as"] and "controller" not in who["put-decision"]
     assert "launcher" not in who["control"] and "recorder" in who["control"]
     assert who["read-only"] == ["observer"]
     keys = {r["id"]: r["key_exprs"] for r in a["rules"]}
-    assert keys["cmd"] == ["rg/nao/cmd"] and "rg/nao/@ctl/**" in keys["control"]
+    assert keys["put-cmd"] == ["rg/nao/cmd"] and keys["put-obs_as"] == ["rg/nao/obs_as/**"]
+    assert "rg/nao/@ctl/**" in keys["control"]
 
 
 # ---- a secure stack (bus) ------------------------------------------------------------------------
