@@ -21,6 +21,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections import Counter, deque
 from functools import partial
 from pathlib import Path
@@ -233,7 +234,8 @@ class Publisher:
     def __init__(self, svc: "Service", k: str):
         self.svc, self.key = svc, k
         self.pub = svc.session.declare_publisher(k, encoding=zenoh.Encoding("application/msgpack"),
-                                                 congestion_control=zenoh.CongestionControl.BLOCK)
+                                                 congestion_control=zenoh.CongestionControl.BLOCK,
+                                                 priority=zenoh.Priority.DATA_HIGH)
         self.seq = 0
         self.standby_out = deque(maxlen=self.BUFFER)
 
@@ -273,6 +275,7 @@ class Service:
     """A running service: session, counters, liveliness, status, rerun, shutdown."""
 
     SENDERS = 1024  # (key, sender) pairs whose last seq is kept
+    LOG_DROPS = 20  # dropped samples logged one by one; then one line a second
 
     def __init__(self, name: str, args, config: dict | None = None):
         logging.basicConfig(level=getattr(args, "log_level", "INFO"), stream=sys.stderr,
@@ -289,8 +292,9 @@ class Service:
         # a stranger can make up thousands: the least recently heard are dropped first, so a
         # live sender (heard every tick) keeps its entry for the stop's drain.
         self.seen_seq = RecentMap(self.SENDERS)
+        self._drops, self._drop_logged = 0, 0.0  # samples dropped; when that was last logged
         self.session_mode = args.mode
-        self.errors: list[str] = []
+        self.errors: deque = deque(maxlen=50)  # the latest, not the first: a flood must not freeze them
         # Active window in ticks: this instance publishes outputs of ticks in
         # [active_from, active_until]. A standby instance has active_from None.
         self.active_from = None if getattr(args, "standby", False) else -1
@@ -369,14 +373,14 @@ class Service:
 
         def on_sample(s):
             ks = str(s.key_expr)
-            self.received[ks] += 1
+            self.received[self._counted(self.received, ks)] += 1
             d = None
             try:
                 d = handle(ks, s)
             finally:
                 if d is not None:
                     self.note_seen(ks, d)
-                self.handled[ks] += 1
+                self.handled[self._counted(self.handled, ks)] += 1
 
         def handle(ks, s):
             try:
@@ -403,22 +407,39 @@ class Service:
 
         self._subs.append(self.session.declare_subscriber(k, on_sample))
 
+    KEYS = 1024  # keys counted one by one in @status; beyond, under OTHER_KEYS
+    OTHER_KEYS = "<other keys>"
+
+    def _counted(self, counter: Counter, ks: str) -> str:
+        """The counter's entry for key `ks`: itself, or OTHER_KEYS once KEYS distinct keys are
+        counted (a flood over made-up keys must not grow the per-key counters without bound)."""
+        return ks if ks in counter or len(counter) < self.KEYS else self.OTHER_KEYS
+
     def note_seen(self, ks: str, d: dict) -> None:
         """The last seq handled from each (key, sender): a stop drains until every live
         sender's last sample is handled (a late joiner knows nothing of earlier ones)."""
         self.seen_seq.put(f"{ks}|{d['source']}", d["seq"])
 
     def _reject(self, ks: str, s, reason: str) -> None:
-        self.rejected[ks] += 1
+        self.rejected[self._counted(self.rejected, ks)] += 1
         sender = "?"
         try:
             sender = msgpack.unpackb(s.payload.to_bytes()).get("source", "?")
         except Exception:  # noqa: BLE001 - undecodable: the sender stays unknown
             pass
         msg = f"dropped sample on {ks} from {sender}: {reason}"
-        if len(self.errors) < 50:
-            self.errors.append(msg)
-        log.warning(msg)
+        self.errors.append(msg)
+        # Logged in words up to LOG_DROPS, then one line a second with the count: a flood of bad
+        # samples (on any number of keys) must not become a flood of log lines (CPU and disk),
+        # while @status still counts every one (`rejected`, per key).
+        self._drops += 1
+        if self._drops <= self.LOG_DROPS:
+            log.warning(msg)
+            return
+        now = time.monotonic()
+        if now - self._drop_logged >= 1.0:
+            self._drop_logged = now
+            log.warning("%d sample(s) dropped so far (%d keys); the latest: %s", self._drops, len(self.rejected), msg)
 
     def announce(self) -> None:
         """Declare the liveliness token: call once the core is loaded and subscriptions exist."""
@@ -448,7 +469,7 @@ class Service:
                 "published": dict(self.published), "suppressed": dict(self.suppressed),
                 "source": self.source, "next_seq": {k: p.seq for k, p in self._pubs.items()},
                 "seen_seq": dict(self.seen_seq),
-                "errors": self.errors[-10:]}
+                "errors": list(self.errors)[-10:]}
 
     def _on_status(self, q) -> None:
         with q:
