@@ -4,6 +4,7 @@ Data keys:    rg/<robot>/<topic>            (topic: camera, joints, pose, obs, o
                                              decision, cmd, head_cmd, events)
 Control keys: rg/<robot>/@alive/<service>/<instance>   liveliness token
               rg/<robot>/@status/<service>/<instance>  queryable
+              rg/<robot>/@health/<service>/<instance>  heartbeats from the service's own loop
               rg/<robot>/@active/<service>             which instance of a role publishes
               rg/<robot>/@ctl/<verb>                   launcher control (verb: swap)
 
@@ -61,6 +62,11 @@ def status_key(robot: str, service: str, instance: str) -> str:
     return f"{ROOT}/{_check_name('robot', robot)}/@status/{_check_name('service', service)}/{_check_name('instance', instance)}"
 
 
+def health_key(robot: str, service: str, instance: str) -> str:
+    """Where a service puts its heartbeats (`bus_schema.samples.Heartbeat`), for its supervisor."""
+    return f"{ROOT}/{_check_name('robot', robot)}/@health/{_check_name('service', service)}/{_check_name('instance', instance)}"
+
+
 def active_key(robot: str, service: str) -> str:
     return f"{ROOT}/{_check_name('robot', robot)}/@active/{_check_name('service', service)}"
 
@@ -86,6 +92,10 @@ def status_pattern(robot: str = ANY, service: str = ANY, instance: str = ANY) ->
     return f"{ROOT}/{_check_part('robot', robot)}/@status/{_check_part('service', service)}/{_check_part('instance', instance)}"
 
 
+def health_pattern(robot: str = ANY, service: str = ANY, instance: str = ANY) -> str:
+    return f"{ROOT}/{_check_part('robot', robot)}/@health/{_check_part('service', service)}/{_check_part('instance', instance)}"
+
+
 def active_pattern(robot: str = ANY, service: str = ANY) -> str:
     return f"{ROOT}/{_check_part('robot', robot)}/@active/{_check_part('service', service)}"
 
@@ -93,7 +103,7 @@ def active_pattern(robot: str = ANY, service: str = ANY) -> str:
 def parse_key(k: str) -> dict:
     """Split a key into its parts.
 
-    Data keys give {'robot', 'topic', 'kind'}; @alive/@status keys {'robot', 'plane',
+    Data keys give {'robot', 'topic', 'kind'}; @alive/@status/@health keys {'robot', 'plane',
     'service', 'instance'}; @active keys {'robot', 'plane', 'service'}; @ctl keys {'robot',
     'plane', 'verb'}. Anything else raises KeyError_.
     """
@@ -103,7 +113,7 @@ def parse_key(k: str) -> dict:
     robot = parts[1]
     _check_name("robot", robot)
     rest = parts[2:]
-    if rest[0] in ("@alive", "@status") and len(rest) == 3:
+    if rest[0] in ("@alive", "@status", "@health") and len(rest) == 3:
         return {"robot": robot, "plane": rest[0][1:], "service": _check_name("service", rest[1]),
                 "instance": _check_name("instance", rest[2])}
     if rest[0] == "@active" and len(rest) == 2:
@@ -115,7 +125,7 @@ def parse_key(k: str) -> dict:
     if len(rest) == 1 and rest[0] in TOPICS and rest[0] != "obs_as":
         return {"robot": robot, "topic": rest[0], "kind": None}
     raise KeyError_(f"key {k!r}: unknown topic {'/'.join(rest)!r}; known: {', '.join(TOPICS)}"
-                    f" (or @alive, @status, @active, @ctl/{'|'.join(CTL_VERBS)})")
+                    f" (or @alive, @status, @health, @active, @ctl/{'|'.join(CTL_VERBS)})")
 
 
 def parse_key_or_none(k: str) -> dict | None:

@@ -29,6 +29,15 @@ Bounds (DESIGN.md, "Bad input": a value outside them is rejected like malformed 
 | cmd | kind "pioneer": v in [-2, 2] m/s, w in [-5, 5] rad/s; kind "nao": forward, strafe, turn in [-1, 1] |
 | events | event str 1..64; text str <= 4096; data a map of <= 64 entries, keys str <= 64, values null, bool, int in [-2**53, 2**53], finite float, str <= 1024, or a list (<= 64) or map (<= 64) of those scalars: two levels deep at most |
 | whole sample | <= 64 KiB of msgpack; a camera frame <= 16 MiB + 64 KiB |
+| heartbeat (rg/<r>/@health/...) | source str 1..128; seq, pid, processed int >= 0; uptime_s in [0, 1e7]; last_tick in [-1, 10**9]; <= 1 KiB |
+
+Event kinds (`event`) and who sends them: `episode_start`, `episode_end` (with `outcome`,
+`cmd_timeouts` and `holds` of the episode), `run_end`, `cmd_timeout`, `hold` and `resume`
+(the lockstep tick held while a service is restarted) from the simulator; `swap`, and the
+supervisor's `restart` (a service back after it died or hung), `health` (a missed heartbeat
+deadline) and `failed` (a service that cannot come back: the run ends) from the launcher;
+`fault` from any service. The kinds that steer a run's results are believed only from the
+run's simulator (robograft/launcher.py, SIMULATOR_EVENTS).
 
 Unknown fields are ignored, not rejected: validation skips them, and the dict a handler
 gets carries them as they were sent (the bench's latency probe rides on them through a
@@ -214,6 +223,34 @@ class Event(Header):
     event: _str(1, 64)
     text: _str(0, MAX_TEXT_CHARS)
     data: Annotated[dict[_Name, _DataValue], Meta(max_length=MAX_DATA_ITEMS)]
+
+
+class Heartbeat(Struct, kw_only=True, forbid_unknown_fields=True):
+    """rg/<r>/@health/<service>/<instance>: a beat from the service's own loop (the shell
+    beats only while it can take the service lock, so a handler stuck in a loop stops it).
+    Not a data sample: the '@' plane is never recorded."""
+    source: _str(1, MAX_SOURCE_CHARS)
+    seq: _int(0, MAX_SEQ)
+    pid: _int(0, 2**31)
+    uptime_s: Seconds
+    processed: _int(0, MAX_SEQ)
+    last_tick: _int(-1, MAX_TICK)
+
+
+MAX_HEARTBEAT_BYTES = 1024
+_HEARTBEAT = msgspec.msgpack.Decoder(Heartbeat)
+
+
+def decode_heartbeat(payload) -> Heartbeat:
+    """A heartbeat from its bytes; raises DecodeError naming the field and the reason."""
+    if len(payload) > MAX_HEARTBEAT_BYTES:
+        raise DecodeError("@health", None, f"{len(payload)} bytes: over the {MAX_HEARTBEAT_BYTES}-byte limit of a heartbeat")
+    try:
+        return _HEARTBEAT.decode(payload)
+    except msgspec.ValidationError as e:
+        raise _error("@health", e) from None
+    except msgspec.DecodeError as e:
+        raise DecodeError("@health", None, f"not msgpack ({e})") from None
 
 
 # Field order of an observation vector per robot kind (thesis 2.2.1, 4.3): models name

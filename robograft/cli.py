@@ -22,7 +22,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from bus_schema import DEFAULT_ENDPOINT
-from robograft.evaluation import format_table, summarise
+from robograft.evaluation import disturbance_note, format_table, summarise
 
 
 def _progress(total: int, desc: str):
@@ -51,7 +51,7 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
             bar.update(1)
             if on_episode:
                 on_episode(d, bar)
-        results = st.run_episodes(each)
+        results = st.run_episodes(each, timeout=getattr(args, "run_timeout", None))
         bar.close()
     except KeyboardInterrupt:
         print("\ninterrupted: stopping the stack", file=sys.stderr)
@@ -106,7 +106,9 @@ def cmd_up(args) -> int:
         return _no_mapper("up", Path(args.stack).stem)
     results, paths = run_stack(args, show)
     if results:
-        print(format_table(summarise(results)))
+        summary = summarise(results)
+        print(format_table(summary))
+        print(disturbance_note(summary))
     for k in ("mcap", "rrd"):
         if paths.get(k):
             print(f"{k}: {paths[k]}")
@@ -143,6 +145,8 @@ def cmd_eval(args) -> int:
     where = "in-process" if args.in_process else f"over the bus ({args.mode})"
     via = f" via adapter {adapter}, mapper {mapper}" if adapter else ""
     print(format_table(summary, f"{args.robot}{via} / {args.controller} {args.behaviour} / {args.scenarios} / {where}"))
+    if not args.in_process:
+        print(disturbance_note(summary))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"robot": args.robot, "adapter": adapter, "mapper": mapper,
@@ -157,24 +161,15 @@ def cmd_eval(args) -> int:
 def cmd_ps(args) -> int:
     import zenoh
 
-    from bus_schema import alive_pattern, parse_key_or_none, status_pattern
-    from services.runtime import query_status, zenoh_config
+    from bus_schema import alive_pattern
+    from robograft.supervisor import format_ps, ps_rows
+    from services.runtime import zenoh_config
     with zenoh.open(zenoh_config("client", connect=[args.connect])) as s:
-        tokens = [parse_key_or_none(str(r.ok.key_expr))
-                  for r in s.liveliness().get(alive_pattern(args.robot), timeout=2.0) if r.ok]
-        alive = sorted((t["robot"], t["service"], t["instance"]) for t in tokens if t)
-        status = {(st.get("robot"), st.get("service"), st.get("instance")): st
-                  for st in query_status(s, status_pattern(args.robot))}
-    if not alive:
+        rows = ps_rows(s, args.robot)
+    if not rows:
         print(f"no live services ({alive_pattern(args.robot)}) at {args.connect}")
         return 1
-    print(f"{'robot':<10} {'service':<14} {'instance':<22} {'state':<8} {'pid':>7} {'in':>8} {'rej':>5} {'out':>8}  model")
-    for robot, service, instance in alive:
-        st = status.get((robot, service, instance), {})
-        state = "active" if st.get("active", True) else "standby"
-        print(f"{robot:<10} {service:<14} {instance:<22} {state:<8} {st.get('pid', '?'):>7} "
-              f"{sum(st.get('received', {}).values()):>8} {sum(st.get('rejected', {}).values()):>5} "
-              f"{sum(st.get('published', {}).values()):>8}  {st.get('model') or '-'}")
+    print(format_ps(rows))
     return 0
 
 
@@ -246,6 +241,8 @@ def add_run_args(p, mode_default="lockstep"):
     p.add_argument("--session", choices=("client", "peer"), default="client",
                    help="services' zenoh sessions: through the router (client) or linked directly (peer)")
     p.add_argument("--behaviour", choices=("approach", "avoid", "combined"), default="combined")
+    p.add_argument("--run-timeout", type=float, default=None, metavar="S",
+                   help="end the run with an error if it has not finished within S wall seconds")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -314,6 +311,7 @@ def main(argv=None) -> int:
     # SIGTERM stops a stack as Ctrl-C does (children stopped, recordings finalised); and a
     # shell's background job has SIGINT ignored, so take it back.
     signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGHUP, _interrupt)  # a closed terminal: the same clean stop
     signal.signal(signal.SIGINT, signal.default_int_handler)
     args = build_parser().parse_args(argv)
     try:

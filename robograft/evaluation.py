@@ -30,8 +30,25 @@ def summarise(results: list[dict]) -> OrderedDict:
         times = [r["time_s"] for r in ok]
         counts = {o: sum(1 for r in rs if r["outcome"] == o) for o in ("success", "crash", "lost", "timeout")}
         out[name] = {"episodes": n, "successes": len(ok), "rate": len(ok) / n if n else 0.0, "ci95": [lo, hi],
-                     "mean_time_s": (sum(times) / len(times)) if times else None, "outcomes": counts}
+                     "mean_time_s": (sum(times) / len(times)) if times else None, "outcomes": counts,
+                     # Episodes in which the robot stood for a missing command, or a service was
+                     # restarted: counted beside the rate, so that they are not silently in it.
+                     "with_cmd_timeouts": sum(1 for r in rs if r.get("cmd_timeouts", 0) > 0),
+                     "with_restarts": sum(1 for r in rs if r.get("holds", 0) > 0)}
     return out
+
+
+def disturbance_note(summary: dict) -> str:
+    """One line: how many episodes had a command timeout (lockstep over the bus) or a held tick
+    (a service restarted), and which scenarios, so a reader can tell them from the pipeline's own."""
+    a = summary["all"]
+    parts = []
+    for k, what in (("with_cmd_timeouts", "had a cmd_timeout (the robot stood for a missing command)"),
+                    ("with_restarts", "held a tick while a service restarted")):
+        n = a.get(k, 0)
+        where = [name for name, s in summary.items() if name != "all" and s.get(k, 0)]
+        parts.append(f"{n} of {a['episodes']} episode(s) {what}" + (f": {', '.join(where)}" if where else ""))
+    return "; ".join(parts)
 
 
 def format_table(summary: dict, title: str = "") -> str:

@@ -7,7 +7,8 @@ not survive it), waits for each one's liveliness token, and follows rg/<robot>/e
 `Stack.stop()` stops the simulator first, lets the rest drain (each service, the recorder
 among them, handles what it was sent), stops them, and the recorder last, then merges the
 per-service Rerun files into one; a recording that stopped short makes it raise
-`RecordingIncomplete`.
+`RecordingIncomplete`. While it runs, `robograft.supervisor` restarts what dies or hangs, by
+each service's restart policy, and ends the run naming a service that cannot come back.
 """
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ import msgpack
 import yaml
 import zenoh
 
+from robograft import supervisor
 from bus_schema import (DEFAULT_ENDPOINT, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
                         key, parse_key_or_none, status_key, status_pattern)
 from services.runtime import query_status, zenoh_config
@@ -100,6 +102,10 @@ def event_data_problem(name: str, data) -> str | None:
             return f"data {f!r} = {str(v)[:40]!r}, expected {expected}"
     if name == "episode_end" and data.get("crash_with") is not None and not isinstance(data["crash_with"], str):
         return "data 'crash_with' is not a string"
+    for f in ("cmd_timeouts", "holds") if name == "episode_end" else ():  # optional: a simulator before them
+        v = data.get(f, 0)
+        if type(v) is not int or v < 0:
+            return f"data {f!r} = {str(v)[:40]!r}, expected int >= 0"
     return None
 
 
@@ -116,6 +122,10 @@ def load_stack(name_or_path: str) -> dict:
     for s in d["services"]:
         if "name" not in s or "module" not in s:
             raise StackError(f"{p}: every service needs 'name' and 'module' (got {s!r})")
+    try:
+        supervisor.check_stack(d, str(p))
+    except ValueError as e:
+        raise StackError(str(e)) from None
     return d
 
 
@@ -125,6 +135,8 @@ class Proc:
     instance: str
     popen: subprocess.Popen
     log_path: Path
+    spec: dict = field(default_factory=dict)  # its stack entry and extra arguments: what a restart starts again
+    extra: tuple = ()
 
     def tail(self, n: int = 20) -> str:
         try:
@@ -166,6 +178,8 @@ class Stack:
         self._swap_lock = threading.Lock()
         self._swap_n = 0
         self._ev_seq = 0
+        self._ev_lock = threading.Lock()
+        self.supervisor = None
 
     # ---- start ------------------------------------------------------------------------
     def _fill(self, a: str) -> str:
@@ -181,7 +195,7 @@ class Stack:
     def command(self, svc: dict, instance: str, standby: bool = False, extra=()) -> list[str]:
         cmd = [sys.executable, "-m", svc["module"], "--robot", self.robot, "--instance", instance,
                "--connect", self.endpoint, "--rerun", self.rerun, "--rerun-dir", str(self.run_dir / "rrd"),
-               "--rerun-url", self.rerun_url, "--recording-id", self.run_id]
+               "--rerun-url", self.rerun_url, "--recording-id", self.run_id, "--parent-pid", str(os.getpid())]
         if standby:
             cmd.append("--standby")
         if self.session_mode != "client":
@@ -197,9 +211,9 @@ class Stack:
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
         with open(log_path, "ab") as logf:
-            p = subprocess.Popen(self.command(svc, instance, standby, extra), stdout=logf, stderr=subprocess.STDOUT,
+            p = supervisor.popen(self.command(svc, instance, standby, extra), stdout=logf, stderr=subprocess.STDOUT,
                                  env=env, cwd=os.getcwd(), start_new_session=True)
-        proc = Proc(svc["name"], instance, p, log_path)
+        proc = Proc(svc["name"], instance, p, log_path, svc, tuple(extra))
         self.procs[instance] = proc
         return proc
 
@@ -226,6 +240,7 @@ class Stack:
             self.spawn(s)
             self.active[s["name"]] = s["name"]
         self.wait_alive([s["name"] for s in last], wait_timeout)
+        self.supervisor = supervisor.Supervisor(self)
 
     def alive(self) -> set[tuple[str, str]]:
         out = set()
@@ -309,7 +324,8 @@ class Stack:
             for svc, inst in list(self.active.items()):
                 k = active_key(self.robot, svc)
                 if zenoh.KeyExpr(k).intersects(q.key_expr):
-                    q.reply(k, msgpack.packb({"service": svc, "instance": inst}))
+                    sup = self.supervisor.info(svc) if self.supervisor is not None else {}
+                    q.reply(k, msgpack.packb({"service": svc, "instance": inst, **sup}))
 
     def _on_swap(self, q) -> None:
         # A swap takes seconds (a process starts): answer from a worker thread, not
@@ -412,10 +428,11 @@ class Stack:
         return st[0]
 
     def _event(self, name: str, text: str, **data) -> None:
-        ev = header(self._ev_seq, 0.0, -1, -1, "launcher/launcher")
-        ev.update({"event": name, "text": text, "data": data})
-        self._ev_seq += 1
-        self.session.put(key(self.robot, "events"), encode(key(self.robot, "events"), ev))
+        with self._ev_lock:  # the supervisor's thread and a swap's put events too
+            ev = header(self._ev_seq, 0.0, -1, -1, "launcher/launcher")
+            ev.update({"event": name, "text": text, "data": data})
+            self._ev_seq += 1
+            self.session.put(key(self.robot, "events"), encode(key(self.robot, "events"), ev))
         if not self.quiet:
             print(f"[{name}] {text}", file=sys.stderr)
 
@@ -426,9 +443,10 @@ class Stack:
             return None
 
     def check_processes(self) -> None:
-        for inst, p in self.procs.items():
-            if p.popen.poll() is not None and p.popen.returncode not in (0, -signal.SIGTERM):
-                raise StackError(f"service {inst} died with code {p.popen.returncode}:\n{p.tail()}")
+        """Raise StackError naming the service that ended and cannot come back (the supervisor
+        restarts the others)."""
+        if self.supervisor is not None and self.supervisor.failure:
+            raise StackError(self.supervisor.failure)
 
     def run_episodes(self, on_episode=None, timeout: float | None = None) -> list[dict]:
         """Follow events until run_end; returns the episode_end data, in order."""
@@ -436,16 +454,16 @@ class Stack:
         t_end = None if timeout is None else time.monotonic() + timeout
         while True:
             ev = self.next_event(0.5)
+            self.check_processes()
+            if t_end is not None and time.monotonic() > t_end:
+                raise StackError(f"run did not finish within {timeout:g} s ({len(results)} episode(s) ended)")
             if ev is None:
-                self.check_processes()
-                if t_end is not None and time.monotonic() > t_end:
-                    raise StackError(f"run did not finish within {timeout} s")
                 continue
             if ev["event"] == "episode_end":
                 results.append(ev["data"])
                 if on_episode:
                     on_episode(ev["data"])
-            elif ev["event"] in ("cmd_timeout", "fault") and not self.quiet:
+            elif ev["event"] in ("cmd_timeout", "fault", "hold", "resume") and not self.quiet:
                 print(f"[{ev['event']}] {ev['text']}", file=sys.stderr)
             elif ev["event"] == "run_end":
                 return results
@@ -511,6 +529,8 @@ class Stack:
         out = {"mcap": None, "rrd": None}
         if self.session is None:
             return out
+        if self.supervisor is not None:
+            self.supervisor.stop()  # what stops now is not restarted
         recorders = [p for p in self.procs.values() if p.name == "recorder"]
         sources = [p for p in self.procs.values() if p.name == "simulator"]
         others = [p for p in self.procs.values() if p.name not in ("recorder", "simulator")]

@@ -18,9 +18,9 @@ import argparse
 import json
 import logging
 import os
-import signal
 import sys
 import threading
+import time
 from collections import Counter, deque
 from functools import partial
 from pathlib import Path
@@ -29,6 +29,7 @@ import msgpack
 import zenoh
 
 from bus_schema import DEFAULT_ENDPOINT, DecodeError, active_key, alive_key, decode, encode, header, key, status_key
+from services import health
 
 log = logging.getLogger("robograft")
 
@@ -47,6 +48,10 @@ def add_common_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     r.add_argument("--rerun-dir", default="recordings/run", help="where --rerun save writes <service>-<instance>.rrd")
     r.add_argument("--rerun-url", default="rerun+http://127.0.0.1:9876/proxy", help="viewer for --rerun connect")
     r.add_argument("--recording-id", default=None, help="shared by every service of a run: one timeline")
+    s = p.add_argument_group("supervision")
+    s.add_argument("--parent-pid", type=int, default=None, help="end when this process (the launcher) ends")
+    s.add_argument("--heartbeat", type=float, default=health.HEARTBEAT_S, metavar="S",
+                   help="seconds between heartbeats on rg/<robot>/@health/... (0: none)")
     p.add_argument("--log-level", default="INFO")
     return p
 
@@ -271,6 +276,9 @@ class Service:
         self.model = None
         self.lock = threading.RLock()
         self.stop_event = threading.Event()
+        self.started = time.monotonic()
+        health.die_with_parent(getattr(args, "parent_pid", None), self.stop_event)
+        self._heartbeat_s = getattr(args, "heartbeat", 0)
         self.on_stop = []
         self._subs, self._pubs = [], {}
         # A peer keeps the router as its gossip point (scouting is off) and listens on loopback
@@ -403,7 +411,7 @@ class Service:
 
     def status(self) -> dict:
         return {"service": self.name, "instance": self.instance, "robot": self.robot, "kind": self.kind,
-                "pid": os.getpid(),
+                "pid": os.getpid(), "uptime_s": time.monotonic() - self.started,
                 "session": self.session_mode,
                 "active": self.active, "ready": self.ready and self.processed > 0 and self.fatal is None,
                 "processed": self.processed, "episode": self.episode, "last_tick": self.last_tick, "first_tick": self.first_tick,
@@ -455,14 +463,13 @@ class Service:
     # ---- life -----------------------------------------------------------------------
     def run(self, body=None) -> int:
         """Block until SIGINT/SIGTERM (or `body()` returns), then shut down cleanly."""
-        def on_signal(signum, frame):
-            self.stop_event.set()
-        signal.signal(signal.SIGINT, on_signal)
-        signal.signal(signal.SIGTERM, on_signal)
+        health.stop_on_signals(self.stop_event)
         rc = 0
         try:
             if self._token is None:
                 self.announce()
+            if self._heartbeat_s and self._heartbeat_s > 0:
+                health.Heartbeat(self, self._heartbeat_s)
             if body is not None:
                 rc = body() or 0
             else:

@@ -3,11 +3,15 @@
 Modes (DESIGN.md, "Time and modes"):
   lockstep  publish tick k (camera, pose) and wait for the command of tick k; a missing
             command is asked for again (the frame re-sent) and, after the retries, reported
-            as a `cmd_timeout` event and the robot stopped — never silent;
+            as a `cmd_timeout` event and the robot stopped — never silent; while a service
+            of `--require` is down (no liveliness token: dead, or killed as hung, and being
+            restarted by the launcher) the tick is held, the frame re-sent once it is back,
+            so a restart costs no tick (`hold` / `resume` events);
   realtime  step at a fixed rate with the latest command; a command older than its
-            deadline stops the robot.
+            deadline stops the robot, and so does a service of `--require` being down.
 Runs `--episodes` seeded episodes of every scenario of `--scenarios`, publishing
-episode_start / episode_end (with the outcome) / run_end on rg/<robot>/events.
+episode_start / episode_end (with the outcome, and the episode's cmd_timeouts and holds) /
+run_end on rg/<robot>/events.
 
 A Nao also publishes its head angles on rg/<robot>/joints just before each camera frame
 (same tick, episode and stamp: the angles the frame was taken at) and takes head targets
@@ -23,7 +27,6 @@ import math
 import threading
 import time
 
-from bus_schema import alive_pattern, parse_key_or_none
 from sim import scenario as scenario_mod
 from sim.episode import Episode
 from sim.robots import make_robot
@@ -93,6 +96,8 @@ def main(argv=None) -> int:
     p.add_argument("--deadline", type=float, default=0.5, help="realtime: a command older than this (wall s) stops the robot")
     p.add_argument("--require", default="", help="comma-separated services to wait for (liveliness) before starting")
     p.add_argument("--start-timeout", type=float, default=30.0)
+    p.add_argument("--hold-s", type=float, default=120.0,
+                   help="lockstep: wall seconds a tick is held at most while a required service is down")
     p.add_argument("--await", dest="await_", default="", metavar="TOPICS",
                    help="lockstep: comma-separated inputs to wait for each tick besides cmd (head_cmd)")
     args = p.parse_args(argv)
@@ -111,7 +116,8 @@ def main(argv=None) -> int:
     pub_joints = svc.publisher("joints") if has_head else None
     cond = threading.Condition()
     latest = {"cmd": None, "wall": 0.0, "head_cmd": None}
-    counters = {"cmd_timeouts": 0, "stale_stops": 0}
+    counters = {"cmd_timeouts": 0, "stale_stops": 0, "holds": 0, "held_ticks": 0}
+    per_episode = {"cmd_timeouts": 0, "holds": 0}  # reset at each episode_start, sent in its episode_end
     svc.config["await"] = sorted(awaited)
     svc.config["counters"] = counters
 
@@ -184,7 +190,16 @@ def main(argv=None) -> int:
         else:
             rr.log("world/obstacle", rr.rr.Clear(recursive=False))
 
-    def wait_for_cmd(tick: int, episode: int):
+    def wake():
+        with cond:
+            cond.notify_all()
+
+    from services.health import Presence
+    presence = Presence(svc.session, svc.robot, args.require.split(","), on_change=wake)
+
+    def wait_for_cmd(tick: int, episode: int, early: bool = False):
+        """The command of `tick`, or None after the timeout (`early`: or as soon as a required
+        service is down)."""
         deadline = time.monotonic() + args.cmd_timeout
         with cond:
             while True:
@@ -192,40 +207,69 @@ def main(argv=None) -> int:
                 head_ok = "head_cmd" not in awaited or (h is not None and h["tick"] == tick and h["episode"] == episode)
                 if c is not None and c["tick"] == tick and c["episode"] == episode and head_ok:
                     return c
+                if early and presence.missing():
+                    return None
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return None
                 cond.wait(left)
 
-    def wait_required():
-        need = [s for s in args.require.split(",") if s]
-        t_end = time.monotonic() + args.start_timeout
-        while need and time.monotonic() < t_end and not svc.stop_event.is_set():
-            tokens = [parse_key_or_none(str(r.ok.key_expr))
-                      for r in svc.session.liveliness().get(alive_pattern(svc.robot), timeout=1.0) if r.ok]
-            alive = {t["service"] for t in tokens if t}
-            missing = [s for s in need if s not in alive]
-            if not missing:
-                return True
-            time.sleep(0.05)  # polling liveliness; each get already waits on the router
-        return not need
+    def wait_required(timeout: float) -> bool:
+        """Until every required service holds a liveliness token; False after `timeout` or on stop."""
+        t_end = time.monotonic() + timeout
+        with cond:
+            while presence.missing():
+                left = t_end - time.monotonic()
+                if left <= 0 or svc.stop_event.is_set():
+                    return False
+                cond.wait(min(left, 0.2))  # woken by the liveliness subscriber; the stop is checked too
+        return True
+
+    def hold(tick: int, until: float) -> None:
+        """Hold `tick` while a required service is down (the launcher restarts it), until
+        `until` at most: no frame is sent meanwhile, and none of the tick's tries is used up."""
+        down, t0 = presence.missing(), time.monotonic()
+        counters["holds"] += 1
+        per_episode["holds"] += 1
+        event("hold", f"tick {tick} held: {', '.join(down)} down", tick=tick, services=down)
+        back = wait_required(until - t0)
+        held = time.monotonic() - t0
+        if back:
+            event("resume", f"tick {tick} resumed: {', '.join(down)} back after {held:.2f} s", tick=tick,
+                  services=down, held_s=held)
+        elif not svc.stop_event.is_set():
+            event("fault", f"tick {tick}: {', '.join(presence.missing())} still down after {held:.0f} s: "
+                           "going on without", tick=tick, services=presence.missing())
 
     def run_lockstep():
         while not svc.stop_event.is_set() and core.next_episode():
             s, i = core.plan[core.k]
             log_scene()
+            per_episode.update(cmd_timeouts=0, holds=0)
             event("episode_start", f"episode {core.k}: {s.name} #{i} (seed {core.episode.seed})",
                   scenario=s.name, index=i, seed=core.episode.seed, episode=core.k)
             ep = core.episode
             while ep.outcome is None and not svc.stop_event.is_set():
-                cmd = None
-                for _ in range(1 + args.retries):
+                cmd, tries, hold_until = None, 0, None
+                while tries <= args.retries and not svc.stop_event.is_set():
+                    holding = hold_until is None or time.monotonic() < hold_until
+                    if holding and presence.missing():
+                        if hold_until is None:
+                            hold_until = time.monotonic() + args.hold_s
+                            counters["held_ticks"] += 1
+                        hold(core.run_tick, hold_until)
+                        continue  # then the frame again, to the service that is back
                     publish_frame()
-                    cmd = wait_for_cmd(core.run_tick, core.k)
-                    if cmd is not None or svc.stop_event.is_set():
+                    cmd = wait_for_cmd(core.run_tick, core.k, early=holding)
+                    if cmd is not None:
                         break
+                    if not (holding and presence.missing()):
+                        tries += 1  # a hold uses up none of the tick's tries
+                if svc.stop_event.is_set() and cmd is None:
+                    break
                 if cmd is None:
                     counters["cmd_timeouts"] += 1
+                    per_episode["cmd_timeouts"] += 1
                     what = "command" if not awaited else "command and head command"
                     event("cmd_timeout", f"no {what} for tick {core.run_tick} after {1 + args.retries} tries: robot stopped",
                           tick=core.run_tick)
@@ -245,13 +289,14 @@ def main(argv=None) -> int:
         extra = {"crash_with": getattr(ep, "crash_with", None)} if ep.outcome == "crash" else {}
         event("episode_end", f"episode {core.k}: {s.name} #{i} -> {ep.outcome} after {ep.t:.1f} s",
               scenario=s.name, index=i, seed=ep.seed, episode=core.k, outcome=ep.outcome, time_s=ep.t,
-              ticks=ep.tick, **extra)
+              ticks=ep.tick, **per_episode, **extra)
 
     def run_realtime():
         period = 1.0 / (args.rate or (1.0 / core.dt))
         while not svc.stop_event.is_set() and core.next_episode():
             s, i = core.plan[core.k]
             log_scene()
+            per_episode.update(cmd_timeouts=0, holds=0)
             event("episode_start", f"episode {core.k}: {s.name} #{i} (seed {core.episode.seed})",
                   scenario=s.name, index=i, seed=core.episode.seed, episode=core.k)
             ep = core.episode
@@ -262,7 +307,10 @@ def main(argv=None) -> int:
                 svc.stop_event.wait(max(0.0, t_next - time.monotonic()))
                 with cond:
                     c, age = latest["cmd"], time.monotonic() - latest["wall"]
-                if c is None or age > args.deadline or c["episode"] != core.k:
+                down = presence.missing()
+                if down:  # a service is being restarted: the robot stands still meanwhile
+                    counters["held_ticks"] += 1
+                if c is None or age > args.deadline or c["episode"] != core.k or down:
                     if c is not None and age > args.deadline:
                         counters["stale_stops"] += 1
                     c = {"v": 0.0, "w": 0.0, "forward": 0.0, "strafe": 0.0, "turn": 0.0}
@@ -273,7 +321,7 @@ def main(argv=None) -> int:
                 end_episode()
 
     def body():
-        if not wait_required():
+        if not wait_required(args.start_timeout):
             if svc.stop_event.is_set():
                 return 0
             event("fault", f"required services not alive after {args.start_timeout} s: {args.require}")

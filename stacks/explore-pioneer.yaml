@@ -8,6 +8,7 @@ services:
   - name: recorder
     module: services.recorder
     args: ["--out", "{run_dir}/{robot}.mcap"]
+    restart: never   # a new recorder would start the file over: a recorder that ends ends the run
   - name: detector
     module: services.detector
   - name: explorer
@@ -17,5 +18,6 @@ services:
     module: services.action_mapper
   - name: simulator
     module: services.simulator
+    restart: never   # it owns the episodes: a new one would start the run over
     args: ["--scenarios", "{scenarios}", "--episodes", "{episodes}", "--sim-mode", "{mode}",
            "--require", "recorder,detector,explorer,action_mapper"]

@@ -18,6 +18,7 @@ services:
   - name: recorder
     module: services.recorder
     args: ["--out", "{run_dir}/{robot}.mcap"]
+    restart: never   # a new recorder would start the file over: a recorder that ends ends the run
   - name: detector
     module: services.detector
   # Turns the head a tenth of the way to the target each observation (thesis 4.3.2).
@@ -47,5 +48,6 @@ services:
   # lockstep it waits for the gaze's head command of each tick as well as the command.
   - name: simulator
     module: services.simulator
+    restart: never   # it owns the episodes: a new one would start the run over
     args: ["--scenarios", "{scenarios}", "--episodes", "{episodes}", "--sim-mode", "{mode}",
            "--await", "head_cmd", "--require", "recorder,detector,gaze,adapter,controller,action_mapper"]

@@ -1,10 +1,15 @@
 # The Pioneer stack: what `robograft up pioneer` starts, one OS process per service.
 # {placeholders} are filled from the command line of `robograft up`.
+# Supervision (robograft/supervisor.py): a service without `restart` is restarted when it dies
+# or hangs (on-failure, 0.2 s backoff doubling, at most 3 restarts a minute), and is hung when
+# its heartbeat is silent for `deadline_s` (3 s); `restart: never | on-failure | always` or a
+# map {policy, backoff_s, limit, window_s} says otherwise.
 robot: pioneer
 services:
   - name: recorder
     module: services.recorder
     args: ["--out", "{run_dir}/{robot}.mcap"]
+    restart: never   # a new recorder would start the file over: a recorder that ends ends the run
   - name: detector
     module: services.detector
   - name: controller
@@ -16,5 +21,6 @@ services:
   # The simulator starts last and waits for the others' liveliness before tick 0.
   - name: simulator
     module: services.simulator
+    restart: never   # it owns the episodes: a new one would start the run over
     args: ["--scenarios", "{scenarios}", "--episodes", "{episodes}", "--sim-mode", "{mode}",
            "--require", "recorder,detector,controller,action_mapper"]
