@@ -1125,7 +1125,8 @@ def bench_inprocess(ctx: Ctx) -> dict:
 
 # ---- hooks ------------------------------------------------------------------------------------------
 HOOKS = (("bench_nao", "bench_nao", "Nao stack"), ("bench_policy", "bench_policy", "learned-policy inference"),
-         ("bench_swap", "bench_swap", "hot swap"), ("bench_mapper", "bench_mapper", "learned action mapper inference"))
+         ("bench_swap", "bench_swap", "hot swap"), ("bench_mapper", "bench_mapper", "learned action mapper inference"),
+         ("bench_supervise", "bench_supervise", "a SIGKILLed controller's restart in lockstep"))
 
 
 def bench_hooks(ctx: Ctx) -> None:

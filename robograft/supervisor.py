@@ -16,8 +16,9 @@ message naming it (`Stack.check_processes` raises it): a stack whose service is 
 go on, and must not stall.
 
 Health: every service beats on rg/<robot>/@health/<service>/<instance> from its own loop
-(services/health.py); a service whose beats stop for `deadline_s` is hung (zenoh still holds
-its liveliness token): it gets a `health` event, is killed and treated as dead.
+(services/health.py); a service whose beats stop for `deadline_s` gets a `health` event and
+has `PROBE_S` to answer its @status (which needs the same lock); if it does not, it is hung
+(zenoh still holds its liveliness token): it is killed and treated as dead.
 
 Events on rg/<robot>/events, from launcher/launcher: `health` (a missed deadline), `restart`
 (a service back: its reason, restart count and the seconds it was down) and `failed` (a
@@ -47,13 +48,14 @@ POLICIES = ("never", "on-failure", "always")
 MAX_BACKOFF_S = 10.0
 START_TIMEOUT_S = 60.0  # a restarted service must beat within this
 PERIOD_S = 0.05  # the supervisor's check period
+PROBE_S = 0.5  # how long a service that missed its heartbeat deadline has to answer its @status
 
 
 @dataclass(frozen=True)
 class RestartPolicy:
     policy: str = "on-failure"
     """never | on-failure | always"""
-    backoff_s: float = 0.2
+    backoff_s: float = 0.1
     """wait before the first restart (doubled for each restart in the window)"""
     limit: int = 3
     """restarts allowed within window_s; the next failure ends the run"""
@@ -232,15 +234,10 @@ class Supervisor:
                 if beat_pid == life.pid:
                     life.last_beat = max(life.last_beat, beat_t)
                 if rc is not None:
-                    self._down(life, exit_text(rc), rc)
+                    if self.stack.active.get(service) == inst:  # not an instance a swap has just retired
+                        self._down(life, exit_text(rc), rc)
                 elif now - life.last_beat > life.policy.deadline_s:
-                    silent = now - life.last_beat
-                    self.stack._event("health", f"{inst} missed its heartbeat deadline: silent {silent:.1f} s "
-                                      f"(deadline {life.policy.deadline_s:g} s): hung, killed", service=service,
-                                      instance=inst, silent_s=silent, deadline_s=life.policy.deadline_s, pid=life.pid)
-                    proc.popen.kill()
-                    proc.popen.wait(5)
-                    self._down(life, f"hung (no heartbeat for {silent:.1f} s)", None)
+                    self._missed(life, proc, now - life.last_beat)
             elif life.state == "backoff" and now >= life.since:
                 self._respawn(life, proc)
             elif life.state == "starting":
@@ -254,6 +251,25 @@ class Supervisor:
                     proc.popen.kill()
                     proc.popen.wait(5)
                     self._down(life, f"not up within {START_TIMEOUT_S:.0f} s of its restart", None)
+
+    def _missed(self, life: Life, proc, silent: float) -> None:
+        """A missed heartbeat deadline: a health event; then the instance's @status is asked
+        (its handler takes the same lock as the beat): no answer, it is hung, killed and treated
+        as dead; an answer, its beats were late or lost, and it goes on."""
+        from bus_schema import status_key
+        from services.runtime import query_status
+        st = self.stack
+        answered = bool(query_status(st.session, status_key(st.robot, life.service, life.instance), timeout=PROBE_S))
+        verdict = "answered its @status: late, not hung" if answered else "no answer to @status either: hung, killed"
+        st._event("health", f"{life.instance} missed its heartbeat deadline: silent {silent:.1f} s (deadline "
+                  f"{life.policy.deadline_s:g} s); {verdict}", service=life.service, instance=life.instance,
+                  silent_s=silent, deadline_s=life.policy.deadline_s, hung=not answered, pid=life.pid)
+        if answered:
+            life.last_beat = time.monotonic()
+            return
+        proc.popen.kill()
+        proc.popen.wait(5)
+        self._down(life, f"hung (no heartbeat for {silent:.1f} s)", None)
 
     def _down(self, life: Life, reason: str, rc: int | None) -> None:
         now = time.monotonic()

@@ -93,7 +93,11 @@ class Heartbeat:
         self.svc, self.period_s = svc, period_s
         self.seq = 0
         self.key = health_key(svc.robot, svc.name, svc.instance)
-        self.pub = svc.session.declare_publisher(self.key)
+        import zenoh
+        # Ahead of the camera frames, and never dropped for a full queue: a beat that does not
+        # arrive looks like a hang.
+        self.pub = svc.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                                 priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
         threading.Thread(target=self._loop, daemon=True, name=f"{svc.name}-heartbeat").start()
 
     def _loop(self) -> None:

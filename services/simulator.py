@@ -143,7 +143,7 @@ def main(argv=None) -> int:
 
     def event(name: str, text: str, **data):
         pub_ev.put({"event": name, "text": text, "data": data}, core.stamp, core.run_tick, max(core.k, 0))
-        svc.rerun.text(f"{svc.robot}/events", text, "WARN" if name in ("cmd_timeout", "crash") else "INFO")
+        svc.rerun.text(f"{svc.robot}/events", text, "WARN" if name in ("cmd_timeout", "crash", "hold", "fault") else "INFO")
 
     rendered = {"tick": None}
 

@@ -1,7 +1,7 @@
 # The Pioneer stack: what `robograft up pioneer` starts, one OS process per service.
 # {placeholders} are filled from the command line of `robograft up`.
 # Supervision (robograft/supervisor.py): a service without `restart` is restarted when it dies
-# or hangs (on-failure, 0.2 s backoff doubling, at most 3 restarts a minute), and is hung when
+# or hangs (on-failure, 0.1 s backoff doubling, at most 3 restarts a minute), and is hung when
 # its heartbeat is silent for `deadline_s` (3 s); `restart: never | on-failure | always` or a
 # map {policy, backoff_s, limit, window_s} says otherwise.
 robot: pioneer

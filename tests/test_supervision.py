@@ -119,7 +119,7 @@ def test_stopped_killed_and_hung_services_come_back_with_no_tick_lost_until_one_
     flag = tmp_path / "hung-once"
     stack = _stack_file(tmp_path / "stack.yaml",
                         controller={"restart": {"policy": "always", "limit": 2, "backoff_s": 0.1}},
-                        action_mapper={"module": "tests.hanging_mapper", "deadline_s": 1.5,
+                        action_mapper={"module": "tests.hanging_mapper", "deadline_s": 1.0,
                                        "args": ["--hang-at-tick", str(start[2] + local[2].ticks // 2),
                                                 "--hang-flag", str(flag)]})
     st = Stack(str(stack), endpoint=endpoint, rerun="off", run_dir=tmp_path / "run", quiet=True,
@@ -175,7 +175,7 @@ def test_stopped_killed_and_hung_services_come_back_with_no_tick_lost_until_one_
     restarts = [(e["data"]["service"], e["data"]["reason"]) for e in events if e["event"] == "restart"]
     assert ("controller", "exited with code 0") in restarts and ("controller", "killed by SIGKILL") in restarts
     assert any(s == "action_mapper" and r.startswith("hung (no heartbeat for") for s, r in restarts), restarts
-    assert any(e["event"] == "health" and e["data"]["service"] == "action_mapper" for e in events)
+    assert any(e["event"] == "health" and e["data"]["service"] == "action_mapper" and e["data"]["hung"] for e in events)
     assert [e["data"]["service"] for e in events if e["event"] == "failed"] == ["controller"]
     print("restarts, seconds down:", [(e["data"]["reason"], round(e["data"]["down_s"], 2))
                                       for e in events if e["event"] == "restart"])
@@ -227,5 +227,5 @@ def test_a_sigkilled_launcher_leaves_no_service_and_a_finished_recording(tmp_pat
         assert summary is not None, "the recording was not finished"
         topics = {ch.topic for _, ch, _ in reader.iter_messages()}
     assert {"rg/pioneer/camera", "rg/pioneer/cmd", "rg/pioneer/events"} <= topics
-    log = (run_dir / "logs" / "recorder.log").read_text()
-    assert "launcher (pid" in log and "is gone: stopping" in log
+    for svc in pids:  # each stopped cleanly (SIGTERM from the parent-death signal, or its parent watch)
+        assert f"{svc} {svc} stopped" in (run_dir / "logs" / f"{svc}.log").read_text(), svc
