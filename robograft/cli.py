@@ -316,6 +316,15 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args) or 0
+    except KeyboardInterrupt:
+        # A second Ctrl-C while the stack stops: the services end with this process (each has
+        # a parent-death signal and watches our pid), and the recorder finishes its file.
+        # Leave at once: a stop cut short leaves zenoh's callback threads, which a normal exit
+        # would wait for, and the services would wait for this process.
+        print("\ninterrupted again: leaving now; the services stop with the launcher", file=sys.stderr)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
     except BrokenPipeError:
         # Whoever read our output went away (`robograft ps | head`): not an error of ours.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
