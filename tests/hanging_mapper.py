@@ -2,7 +2,9 @@
 service for tests/test_supervision.py. Its process, its zenoh session and its liveliness token
 stay up; only its own loop (the handler, under the service lock) is stuck.
 
-    python -m tests.hanging_mapper --hang-at-tick N --hang-flag PATH [action mapper args]
+    python -m tests.hanging_mapper --hang-in-episode E --hang-after N --hang-flag PATH [mapper args]
+
+It hangs on the N-th decision of episode E.
 
 The flag file makes it hang once per run: the instance restarted after it is not stuck again
 at the tick the simulator holds.
@@ -17,13 +19,17 @@ from services import action_mapper
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
-    p.add_argument("--hang-at-tick", type=int, required=True)
+    p.add_argument("--hang-in-episode", type=int, required=True)
+    p.add_argument("--hang-after", type=int, required=True)
     p.add_argument("--hang-flag", required=True)
     ours, rest = p.parse_known_args(argv)
     step = action_mapper.PioneerMapper.step
+    seen = []
 
     def stuck_once(self, decision):
-        if decision.get("tick") == ours.hang_at_tick and not os.path.exists(ours.hang_flag):
+        if decision.get("episode") == ours.hang_in_episode:
+            seen.append(decision["tick"])
+        if len(seen) >= ours.hang_after and not os.path.exists(ours.hang_flag):
             open(ours.hang_flag, "w").close()
             while True:  # stuck in a loop, holding the service lock
                 time.sleep(0.01)

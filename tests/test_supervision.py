@@ -114,41 +114,56 @@ def test_stopped_killed_and_hung_services_come_back_with_no_tick_lost_until_one_
     seconds with an error naming it, not a stall. Every supervision event is in the MCAP."""
     names = ["combined-7", "combined-8", "combined-9", "combined-5"]
     scen = _scenarios(tmp_path / "s.json", names)
-    local = [Pipeline("pioneer", "defined", "combined").run(s, 0) for s in scenario_mod.load(str(scen))]
-    start = [sum(r.ticks + 1 for r in local[:k]) for k in range(len(local))]  # each episode's first run tick
-    flag = tmp_path / "hung-once"
+    # The same seeds in-process (the unkilled run: tests/test_stack.py holds the two equal),
+    # computed while the stack runs.
+    local = []
+
+    def reference():
+        pipe = Pipeline("pioneer", "defined", "combined")
+        local.extend(pipe.run(s, 0) for s in scenario_mod.load(str(scen)))
+    ref = threading.Thread(target=reference)
     stack = _stack_file(tmp_path / "stack.yaml",
                         controller={"restart": {"policy": "always", "limit": 2, "backoff_s": 0.1}},
                         action_mapper={"module": "tests.hanging_mapper", "deadline_s": 1.0,
-                                       "args": ["--hang-at-tick", str(start[2] + local[2].ticks // 2),
-                                                "--hang-flag", str(flag)]})
+                                       "args": ["--hang-in-episode", "2", "--hang-after", "15",
+                                                "--hang-flag", str(tmp_path / "hung-once")]})
     st = Stack(str(stack), endpoint=endpoint, rerun="off", run_dir=tmp_path / "run", quiet=True,
                params={"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "behaviour": "combined",
                        "policy": "defined"})
     ctl = status_key("pioneer", "controller", "controller")
     seen = {}
 
-    def controller_at(tick: int):
+    def controller(episode: int | None = None, ticks_in: int = 0, other_than: int | None = None):
+        """The controller's status once it has handled `ticks_in` ticks of `episode` (as far as
+        this poll saw it come in), and its pid is not `other_than`."""
         s = query_status(st.session, ctl, timeout=1.0)
-        return s[0] if s and s[0]["last_tick"] >= tick else None
+        if not s or s[0]["pid"] == other_than:
+            return None
+        s = s[0]
+        if episode is None:
+            return s
+        if s["episode"] == episode:
+            first = seen.setdefault(("first", episode), s["last_tick"])
+            return s if s["last_tick"] - first >= ticks_in else None
+        return None
 
     def drive():
         try:
-            pid0 = _wait(lambda: controller_at(-1), 30, "controller status")["pid"]
-            _wait(lambda: controller_at(start[0] + local[0].ticks // 2), 30, "controller in episode 0")
+            pid0 = _wait(controller, 30, "controller status")["pid"]
+            _wait(lambda: controller(0, 8), 30, "controller in episode 0")
             st._control("controller", "controller", "stop")
-            pid1 = _wait(lambda: (c := controller_at(start[1] + local[1].ticks // 2)) and c["pid"] != pid0 and c, 30,
-                         "restarted controller in episode 1")["pid"]
+            pid1 = _wait(lambda: controller(1, 8, other_than=pid0), 30, "restarted controller in episode 1")["pid"]
             os.kill(pid1, signal.SIGKILL)
-            _wait(lambda: controller_at(start[3] + 5), 30, "controller in episode 3")
+            pid3 = _wait(lambda: controller(3, 5, other_than=pid1), 30, "controller in episode 3")["pid"]
             seen["ps"] = ps_rows(st.session, "pioneer")
             seen["kill"] = time.monotonic()
-            os.kill(_wait(lambda: controller_at(-1), 30, "controller status")["pid"], signal.SIGKILL)
+            os.kill(pid3, signal.SIGKILL)
         except BaseException as e:  # noqa: BLE001 - the test thread reports it
             seen["error"] = e
 
     results, failed = [], None
     try:
+        ref.start()
         st.start()
         threading.Thread(target=drive, daemon=True).start()
         try:
@@ -158,6 +173,7 @@ def test_stopped_killed_and_hung_services_come_back_with_no_tick_lost_until_one_
             seen["ps_failed"] = ps_rows(st.session, "pioneer")
     finally:
         paths = st.stop()
+    ref.join()
     assert "error" not in seen, repr(seen.get("error"))
     assert failed is not None and failed.startswith("service controller killed by SIGKILL; it was restarted 2 time(s)"), failed
     assert "its limit (2): not restarted again" in failed
