@@ -360,6 +360,9 @@ class Stack:
             old = self.active.get(service)
             if old is None:
                 raise StackError(f"no active instance of {service}")
+            state = self.supervisor.info(service).get("state", "up") if self.supervisor is not None else "up"
+            if state != "up":
+                raise StackError(f"swap refused: {service} is not up (supervisor: {state}); try again once it is")
             self._swap_n += 1
             new = f"{service}-{self._swap_n}"
             t0 = time.monotonic()
@@ -376,7 +379,12 @@ class Stack:
             # already served; the new one takes the ticks after that.
             first = ready.get("first_tick")  # set once, by the first sample it heard
             until = {"until": int(first) - 1} if first is not None else {}
-            old_st = self._control(service, old, "deactivate", **until)
+            try:
+                old_st = self._control(service, old, "deactivate", **until)
+            except StackError:  # the old one died meanwhile (the supervisor restarts it): no swap
+                self._terminate([proc], 5)
+                self.procs.pop(new, None)
+                raise
             last = int(old_st["active_until"])
             self._control(service, new, "activate", from_tick=last + 1)
             self.active[service] = new
