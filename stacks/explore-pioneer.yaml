@@ -9,6 +9,7 @@ services:
     module: services.recorder
     args: ["--out", "{run_dir}/{robot}.mcap"]
     restart: never   # a new recorder would start the file over: a recorder that ends ends the run
+    deadline_s: 10   # a disk that stalls for a few seconds is not a hung recorder (killing it would end the run)
   - name: detector
     module: services.detector
   - name: explorer
