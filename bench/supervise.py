@@ -34,17 +34,21 @@ def bench_supervise(kills: int = 5, target_s: float = 2.0) -> dict:
         for s in st.spec["services"]:
             if s["name"] == "controller":
                 s["restart"] = {"policy": "on-failure", "limit": kills + 1}
-        resume, restart, down, episodes = [], [], [], []
+        resume, restart, down, episodes, ended = [], [], [], [], []
         try:
             st.start()
             ctl = status_key("pioneer", "controller", "controller")
+            last = 0
             for _ in range(kills):
+                if ended:
+                    break
                 t_end = time.monotonic() + 30
                 sts = []
-                while time.monotonic() < t_end and not sts:
-                    sts = query_status(st.session, ctl, timeout=1.0)
+                while time.monotonic() < t_end and not sts:  # mid-run: 30 ticks after the last restart
+                    sts = [x for x in query_status(st.session, ctl, timeout=1.0) if x["last_tick"] >= last + 30]
                 if not sts:
                     break
+                last = sts[0]["last_tick"]
                 t_kill = time.monotonic()
                 os.kill(sts[0]["pid"], signal.SIGKILL)
                 got = set()
@@ -63,22 +67,25 @@ def bench_supervise(kills: int = 5, target_s: float = 2.0) -> dict:
                         got.add("restart")
                     elif ev["event"] == "episode_end":
                         episodes.append(ev["data"])
-            while True:
+                    elif ev["event"] == "run_end":
+                        ended.append(now)
+            t_end = time.monotonic() + 120
+            while not ended and time.monotonic() < t_end:
                 ev = st.next_event(1.0)
                 st.check_processes()
                 if ev is not None and ev["event"] == "episode_end":
                     episodes.append(ev["data"])
                 elif ev is not None and ev["event"] == "run_end":
-                    break
+                    ended.append(time.monotonic())
         finally:
             st.stop()
 
     def stats(xs):
         return {"p50_s": round(float(np.median(xs)), 3), "max_s": round(float(max(xs)), 3)} if xs else {}
     worst = max(resume + restart) if resume and restart else None
-    return {"kills": kills, "kill_to_resume": stats(resume), "kill_to_restart_event": stats(restart),
+    return {"kills": len(restart), "kill_to_resume": stats(resume), "kill_to_restart_event": stats(restart),
             "launcher_down_s": stats(down), "target_s": target_s, "met": worst is not None and worst <= target_s,
-            "episodes": len(episodes), "episodes_with_cmd_timeouts": sum(1 for e in episodes if e.get("cmd_timeouts")),
+            "run_completed": bool(ended), "episodes": len(episodes), "episodes_with_cmd_timeouts": sum(1 for e in episodes if e.get("cmd_timeouts")),
             "episodes_held": sum(1 for e in episodes if e.get("holds"))}
 
 
