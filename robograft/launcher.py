@@ -30,9 +30,9 @@ import msgpack
 import yaml
 import zenoh
 
-from robograft import supervisor
 from bus_schema import (DEFAULT_ENDPOINT, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
                         key, parse_key_or_none, status_key, status_pattern)
+from robograft import supervisor
 from services.runtime import query_status, zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
