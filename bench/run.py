@@ -1127,7 +1127,8 @@ def bench_inprocess(ctx: Ctx) -> dict:
 HOOKS = (("bench_nao", "bench_nao", "Nao stack"), ("bench_policy", "bench_policy", "learned-policy inference"),
          ("bench_swap", "bench_swap", "hot swap"), ("bench_mapper", "bench_mapper", "learned action mapper inference"),
          ("bench_recording", "bench_recording", "recording bytes per episode"),
-         ("bench_load", "bench_load", "four robots at once in realtime (2 Pioneers, 2 Naos)"))
+         ("bench_load", "bench_load", "four robots at once in realtime (2 Pioneers, 2 Naos)"),
+         ("bench_supervise", "bench_supervise", "a SIGKILLed controller's restart in lockstep"))
 
 
 def bench_hooks(ctx: Ctx) -> None:

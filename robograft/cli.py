@@ -29,7 +29,7 @@ from tqdm import tqdm
 from bus_schema import DEFAULT_ENDPOINT
 from robograft import catalog, control, runs
 from robograft.errors import check_run_args, explain
-from robograft.evaluation import format_table, summarise
+from robograft.evaluation import disturbance_note, format_table, summarise
 from robograft.options import positive_int, show_defaults
 
 INTERRUPTED = 130  # the shell's code for a command stopped by Ctrl-C (128 + SIGINT)
@@ -70,7 +70,7 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
                 bar.update(1)
                 if on_episode:
                     on_episode(d, bar)
-            st.run_episodes(each)
+            st.run_episodes(each, timeout=getattr(args, "run_timeout", None))
             bar.close()
         else:  # the part of the stack on another host runs the episodes
             from robograft import hosts
@@ -137,7 +137,9 @@ def cmd_up(args) -> int:
                            "action_mapper": ["--model", _nao_mapper(getattr(args, "mapper", None))]}
     results, paths = run_stack(args, show)
     if results:
-        print(format_table(summarise(results), paths["interrupted"] or ""))
+        summary = summarise(results)
+        print(format_table(summary, paths["interrupted"] or ""))
+        print(disturbance_note(summary))
     for k in ("mcap", "rrd"):
         if paths.get(k):
             print(f"{k}: {paths[k]}")
@@ -182,6 +184,8 @@ def cmd_eval(args) -> int:
     via = f" via adapter {adapter}, mapper {mapper}" if adapter else ""
     print(format_table(summary, f"{args.robot}{via} / {args.controller} {args.behaviour} / {args.scenarios} / {where}"
                                 + (f" / {interrupted}" if interrupted else "")))
+    if not args.in_process and results:
+        print(disturbance_note(summary))
     for k in ("mcap", "rrd"):
         if paths.get(k):
             print(f"{k}: {paths[k]}")
@@ -257,6 +261,8 @@ def add_run_args(p, mode_default="lockstep"):
                    help="listen beyond loopback without access control (a private network you trust)")
     p.add_argument("--behaviour", choices=("approach", "avoid", "combined"), default="combined",
                    help="which of the controller's behaviours run")
+    p.add_argument("--run-timeout", type=float, default=None, metavar="S",
+                   help="end the run with an error if it has not finished within S wall seconds")
 
 
 RERUN_HELP = "Rerun sink: off, save to recordings/<run>/<robot>.rrd, or connect to a running viewer"
@@ -333,12 +339,22 @@ def main(argv=None) -> int:
     # SIGTERM stops a stack as Ctrl-C does (children stopped, recordings finalised); and a
     # shell's background job has SIGINT ignored, so take it back.
     signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGHUP, _interrupt)  # a closed terminal: the same clean stop
     signal.signal(signal.SIGINT, signal.default_int_handler)
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args) or 0
-    except KeyboardInterrupt:  # outside a run (which stops its stack itself)
-        print("\ninterrupted", file=sys.stderr)
+    except KeyboardInterrupt:
+        if runs.CUT_SHORT:
+            # A stop given up (Ctrl-C three times): the services end with this process (each
+            # has a parent-death signal and watches our pid), and the recorder finishes its
+            # file. Leave at once: a stop cut short leaves zenoh's callback threads, which a
+            # normal exit would wait for, and the services would wait for this process.
+            print("\nleaving now; the services stop with the launcher", file=sys.stderr)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(INTERRUPTED)
+        print("\ninterrupted", file=sys.stderr)  # outside a run (which stops its stack itself)
         return INTERRUPTED
     except BrokenPipeError:
         # Whoever read our output went away (`robograft ps | head`): not an error of ours.

@@ -77,17 +77,6 @@ def _open(connect: str, run=None):
     return zenoh.open(zenoh_config("client", connect=[connect]))
 
 
-def _services(session, robot: str | None) -> tuple[list[tuple], dict]:
-    from bus_schema import alive_pattern, parse_key_or_none, status_pattern
-    from services.runtime import query_status
-    pattern = alive_pattern(robot or "*")
-    tokens = [parse_key_or_none(str(r.ok.key_expr)) for r in session.liveliness().get(pattern, timeout=2.0) if r.ok]
-    alive = sorted({(t["robot"], t["service"], t["instance"]) for t in tokens if t})
-    status = {(st.get("robot"), st.get("service"), st.get("instance")): st
-              for st in query_status(session, status_pattern(robot or "*"))}
-    return alive, status
-
-
 def _details(st: dict) -> list[str]:
     """`ps -v`: what a service's @status says beyond the counters."""
     out = [f"session {st.get('session', '?')}, episode {st.get('episode', '?')}, last tick {st.get('last_tick', '?')}, "
@@ -116,9 +105,8 @@ def _details(st: dict) -> list[str]:
 
 
 def cmd_ps(args) -> int:
+    from robograft.supervisor import format_ps, ps_rows
     targets = find_targets(args.connect, None if args.robot in (None, "*") else args.robot)
-    header = (f"{'robot':<10} {'service':<14} {'instance':<22} {'state':<8} {'pid':>7} {'in':>8} {'rej':>5} "
-              f"{'out':>8}  model")
     found = 0
     parts: dict[tuple, list[Target]] = {}  # the parts of one stack over hosts share a router: list it once
     for t in targets:
@@ -133,22 +121,19 @@ def cmd_ps(args) -> int:
                 print(f"{where}: its router does not answer at {t.connect}")
                 continue
         with _open(t.connect, t.run) as s:
-            alive, status = _services(s, t.robot)
-        if not alive:
+            rows = ps_rows(s, t.robot or "*")
+        if not rows:
             print(f"{where}: no live services")
             continue
         print(f"{where}:")
-        print(header)
-        for robot, service, instance in alive:
+        lines = format_ps(rows).splitlines()
+        print(lines[0])
+        for row, line in zip(rows, lines[1:]):
             found += 1
-            st = status.get((robot, service, instance), {})
-            state = "active" if st.get("active", True) else "standby"
-            print(f"{robot:<10} {service:<14} {instance:<22} {state:<8} {st.get('pid', '?'):>7} "
-                  f"{sum(st.get('received', {}).values()):>8} {sum(st.get('rejected', {}).values()):>5} "
-                  f"{sum(st.get('published', {}).values()):>8}  {st.get('model') or '-'}")
-            if args.verbose:
-                for line in _details(st):
-                    print(f"{'':<12}{line}")
+            print(line)
+            if args.verbose and row["status"]:
+                for detail in _details(row["status"]):
+                    print(f"{'':<12}{detail}")
     if not found:
         return 1
     return 0

@@ -7,7 +7,8 @@ not survive it), waits for each one's liveliness token, and follows rg/<robot>/e
 `Stack.stop()` stops the simulator first, lets the rest drain (each service, the recorder
 among them, handles what it was sent), stops them, and the recorder last, then merges the
 per-service Rerun files into one; a recording that stopped short makes it raise
-`RecordingIncomplete`.
+`RecordingIncomplete`. While it runs, `robograft.supervisor` restarts what dies or hangs, by
+each service's restart policy, and ends the run naming a service that cannot come back.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ import zenoh
 
 from bus_schema import (DEFAULT_ENDPOINT, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
                         key, parse_key_or_none, status_key, status_pattern)
-from robograft import access, hosts
+from robograft import access, hosts, supervisor
 from services.runtime import query_status, zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -101,6 +102,10 @@ def event_data_problem(name: str, data) -> str | None:
             return f"data {f!r} = {str(v)[:40]!r}, expected {expected}"
     if name == "episode_end" and data.get("crash_with") is not None and not isinstance(data["crash_with"], str):
         return "data 'crash_with' is not a string"
+    for f in ("cmd_timeouts", "holds") if name == "episode_end" else ():  # optional: a simulator before them
+        v = data.get(f, 0)
+        if type(v) is not int or v < 0:
+            return f"data {f!r} = {str(v)[:40]!r}, expected int >= 0"
     return None
 
 
@@ -117,6 +122,10 @@ def load_stack(name_or_path: str) -> dict:
     for s in d["services"]:
         if "name" not in s or "module" not in s:
             raise StackError(f"{p}: every service needs 'name' and 'module' (got {s!r})")
+    try:
+        supervisor.check_stack(d, str(p))
+    except ValueError as e:
+        raise StackError(str(e)) from None
     return d
 
 
@@ -126,6 +135,8 @@ class Proc:
     instance: str
     popen: subprocess.Popen
     log_path: Path
+    spec: dict = field(default_factory=dict)  # its stack entry and extra arguments: what a restart starts again
+    extra: tuple = ()
 
     def tail(self, n: int = 20) -> str:
         try:
@@ -229,6 +240,8 @@ class Stack:
         self._swap_n = 0
         self._ev_seq = 0
         self._run_ended = threading.Event()
+        self._ev_lock = threading.Lock()
+        self.supervisor = None
 
     # ---- start ------------------------------------------------------------------------
     def _fill(self, a: str) -> str:
@@ -244,7 +257,8 @@ class Stack:
     def command(self, svc: dict, instance: str, standby: bool = False, extra=()) -> list[str]:
         cmd = [sys.executable, "-m", svc["module"], "--robot", self.robot, "--instance", instance,
                "--connect", self.connect or self.endpoint, "--rerun", self.rerun, "--rerun-dir", str(self.run_dir / "rrd"),
-               "--rerun-url", self.rerun_url, "--recording-id", self.run_id, "--record", self.record]
+               "--rerun-url", self.rerun_url, "--recording-id", self.run_id, "--record", self.record,
+               "--parent-pid", str(os.getpid())]
         if standby:
             cmd.append("--standby")
         if self.session_mode != "client":
@@ -265,9 +279,9 @@ class Stack:
         if not standby:  # a swap's standby that cannot load its model says so itself (_wait_ready)
             hosts.check_model_here(svc, cmd)
         with open(log_path, "ab") as logf:
-            p = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
+            p = supervisor.popen(cmd, stdout=logf, stderr=subprocess.STDOUT,
                                  env=env, cwd=os.getcwd(), start_new_session=True)
-        proc = Proc(svc["name"], instance, p, log_path)
+        proc = Proc(svc["name"], instance, p, log_path, svc, tuple(extra))
         self.procs[instance] = proc
         return proc
 
@@ -306,6 +320,7 @@ class Stack:
             self.spawn(s)
             self.active[s["name"]] = s["name"]
         self.wait_alive([s["name"] for s in last], wait_timeout)
+        self.supervisor = supervisor.Supervisor(self)
 
     def _send_blueprint(self) -> None:
         """The run's Rerun layout (services.rerun_view): into the .rrd, or to the viewer."""
@@ -404,7 +419,8 @@ class Stack:
             for svc, inst in list(self.active.items()):
                 k = active_key(self.robot, svc)
                 if zenoh.KeyExpr(k).intersects(q.key_expr):
-                    q.reply(k, msgpack.packb({"service": svc, "instance": inst}))
+                    sup = self.supervisor.info(svc) if self.supervisor is not None else {}
+                    q.reply(k, msgpack.packb({"service": svc, "instance": inst, **sup}))
 
     def _on_swap(self, q) -> None:
         # A swap takes seconds (a process starts): answer from a worker thread, not
@@ -439,6 +455,9 @@ class Stack:
             old = self.active.get(service)
             if old is None:
                 raise StackError(f"no active instance of {service}")
+            state = self.supervisor.info(service).get("state", "up") if self.supervisor is not None else "up"
+            if state != "up":
+                raise StackError(f"swap refused: {service} is not up (supervisor: {state}); try again once it is")
             self._swap_n += 1
             new = f"{service}-{self._swap_n}"
             t0 = time.monotonic()
@@ -455,7 +474,12 @@ class Stack:
             # already served; the new one takes the ticks after that.
             first = ready.get("first_tick")  # set once, by the first sample it heard
             until = {"until": int(first) - 1} if first is not None else {}
-            old_st = self._control(service, old, "deactivate", **until)
+            try:
+                old_st = self._control(service, old, "deactivate", **until)
+            except StackError:  # the old one died meanwhile (the supervisor restarts it): no swap
+                self._terminate([proc], 5)
+                self.procs.pop(new, None)
+                raise
             last = int(old_st["active_until"])
             self._control(service, new, "activate", from_tick=last + 1)
             self.active[service] = new
@@ -507,10 +531,11 @@ class Stack:
         return st[0]
 
     def _event(self, name: str, text: str, **data) -> None:
-        ev = header(self._ev_seq, 0.0, -1, -1, "launcher/launcher")
-        ev.update({"event": name, "text": text, "data": data})
-        self._ev_seq += 1
-        self.session.put(key(self.robot, "events"), encode(key(self.robot, "events"), ev))
+        with self._ev_lock:  # the supervisor's thread and a swap's put events too
+            ev = header(self._ev_seq, 0.0, -1, -1, "launcher/launcher")
+            ev.update({"event": name, "text": text, "data": data})
+            self._ev_seq += 1
+            self.session.put(key(self.robot, "events"), encode(key(self.robot, "events"), ev))
         if not self.quiet:
             print(f"[{name}] {text}", file=sys.stderr)
 
@@ -521,9 +546,10 @@ class Stack:
             return None
 
     def check_processes(self) -> None:
-        for inst, p in self.procs.items():
-            if p.popen.poll() is not None and p.popen.returncode not in (0, -signal.SIGTERM):
-                raise StackError(f"service {inst} died with code {p.popen.returncode}:\n{p.tail()}")
+        """Raise StackError naming the service that ended and cannot come back (the supervisor
+        restarts the others)."""
+        if self.supervisor is not None and self.supervisor.failure:
+            raise StackError(self.supervisor.failure)
 
     def run_episodes(self, on_episode=None, timeout: float | None = None) -> list[dict]:
         """Follow events until run_end; returns the episode_end data, in order."""
@@ -531,16 +557,16 @@ class Stack:
         t_end = None if timeout is None else time.monotonic() + timeout
         while True:
             ev = self.next_event(0.5)
+            self.check_processes()
+            if t_end is not None and time.monotonic() > t_end:
+                raise StackError(f"run did not finish within {timeout:g} s ({len(results)} episode(s) ended)")
             if ev is None:
-                self.check_processes()
-                if t_end is not None and time.monotonic() > t_end:
-                    raise StackError(f"run did not finish within {timeout} s")
                 continue
             if ev["event"] == "episode_end":
                 results.append(ev["data"])
                 if on_episode:
                     on_episode(ev["data"])
-            elif ev["event"] in ("cmd_timeout", "fault") and not self.quiet:
+            elif ev["event"] in ("cmd_timeout", "fault", "hold", "resume") and not self.quiet:
                 print(f"[{ev['event']}] {ev['text']}", file=sys.stderr)
             elif ev["event"] == "run_end":
                 return results
@@ -606,6 +632,8 @@ class Stack:
         out = {"mcap": None, "rrd": None}
         if self.session is None:
             return out
+        if self.supervisor is not None:
+            self.supervisor.stop()  # what stops now is not restarted
         recorders = [p for p in self.procs.values() if p.name == "recorder"]
         sources = [p for p in self.procs.values() if p.name == "simulator"]
         others = [p for p in self.procs.values() if p.name not in ("recorder", "simulator")]

@@ -125,6 +125,10 @@ def live_runs() -> list[LiveRun]:
     return sorted(out, key=lambda r: r.started)
 
 
+CUT_SHORT = False
+"""set when a stack's stop was given up (the third Ctrl-C): the launcher leaves at once"""
+
+
 @contextlib.contextmanager
 def stopping():
     """While a stack stops, another Ctrl-C (or SIGTERM) says so instead of leaving its
@@ -138,6 +142,8 @@ def stopping():
     def say(signum, frame):
         asked.append(signum)
         if len(asked) >= 3:
+            global CUT_SHORT
+            CUT_SHORT = True
             raise KeyboardInterrupt
         print("\nstill stopping the stack (finishing its recording); Ctrl-C twice more leaves it unfinished",
               file=sys.stderr)

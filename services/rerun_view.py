@@ -31,7 +31,7 @@ FOV_LENGTH_M = 1.2  # how far the field-of-view wedge reaches on the map
 
 # Text-log levels: what goes wrong stands out, routine lines do not.
 ERROR_EVENTS = {"fault", "crash", "service_died", "recording_fault"}
-WARN_EVENTS = {"cmd_timeout", "swap", "restart", "interrupted", "lost", "timeout"}
+WARN_EVENTS = {"cmd_timeout", "hold", "swap", "restart", "interrupted", "lost", "timeout"}
 QUIET_EVENTS = {"episode_start"}
 WARN_OUTCOMES = {"lost", "timeout", "interrupted"}
 
