@@ -72,11 +72,13 @@ class AdaptConfig:
     """training processes (spawned): the nets are independent"""
     figure_position: int = 5
     controller_epochs: int = 100
-    migration_runs: int = 10
+    migration_runs: int = 5
     """seeded episodes per combined scenario and (robot, adapter, controller) in the migration table"""
+    migration_scenarios: int | None = None
+    """the first N scenarios of combined_report only (quick runs); None: all 40"""
 
 
-QUICK = AdaptConfig(epochs=60, both_epochs=30, controller_epochs=40, migration_runs=1)
+QUICK = AdaptConfig(epochs=60, both_epochs=30, controller_epochs=40, migration_runs=1, migration_scenarios=9)
 
 
 # ---- datasets ---------------------------------------------------------------------------------
@@ -366,8 +368,8 @@ def closed_loop(adapters: dict, scenarios: str = "approach", progress: bool = Tr
     return out
 
 
-def migration(adapters: dict, controllers: dict, scenarios: str = "combined", runs: int = 3,
-              progress: bool = True) -> dict:
+def migration(adapters: dict, controllers: dict, scenarios: str = "combined_report", runs: int = 3,
+              progress: bool = True, limit: int | None = None) -> dict:
     """Beyond chapter 4: the whole combined task (approach the notebook, avoid the ball) on the
     Nao through each adapter, for each of the Pioneer's controllers (defined, and learned in
     chapter 3), beside the Pioneer itself; in-process, seeded, success with its 95 % Wilson
@@ -377,7 +379,7 @@ def migration(adapters: dict, controllers: dict, scenarios: str = "combined", ru
     from robograft.evaluation import wilson
     from robograft.pipeline import Pipeline
     from sim import scenario as scenario_mod
-    plan = [(s, i) for s in scenario_mod.load(scenarios) for i in range(runs)]
+    plan = [(s, i) for s in scenario_mod.load(scenarios)[:limit] for i in range(runs)]
     rows = [(c, "Pioneer (its own camera)", "pioneer", None) for c in controllers]
     rows += [(c, f"Nao, {a}", "nao", spec) for c in controllers for a, spec in adapters.items()]
     bar = tqdm(total=len(plan) * len(rows), desc="migration", unit="ep", disable=not progress, file=sys.stderr,
@@ -678,7 +680,8 @@ def run(cfg: AdaptConfig, ccfg, calibration_dir: Path, models_dir: Path, out_dir
         ctls[f"learned ({best_ctl.name})"] = str(best_ctl)
     moves = migration({"identity (no adapter)": "identity", "geometric": "geometric",
                        "learned (adapter-best)": str(models_dir / "adapter-best")}, ctls,
-                      runs=cfg.migration_runs, progress=progress)
+                      scenarios="combined_report", runs=cfg.migration_runs, progress=progress,
+                      limit=cfg.migration_scenarios)
     timing["migration_s"] = round(time.monotonic() - t, 1)
     timing["total_s"] = round(time.monotonic() - t_start, 1)
     out = {"closed_loop": loop, "migration": moves, "config": dataclasses.asdict(cfg), "calibration_config": dataclasses.asdict(ccfg), "counts": counts,
@@ -793,8 +796,8 @@ def write_report(r: dict, path: Path) -> Path:
         n_runs = r.get("config", {}).get("migration_runs", "?")
         L += ["## The migration in closed loop (beyond chapter 4): the combined task on the Nao", "",
               f"The Pioneer's combined controllers (approach + avoid with memory, 3.3) on the combined set "
-              f"(sim/scenarios/combined.json: the ball between start and notebook), {n_runs} seeded episodes per "
-              "scenario, in-process, the gaze moving the Nao's head and the modelled action mapper acting; the "
+              f"(sim/scenarios/combined_report.json: the ball between start and notebook, 40 starts and ball positions "
+              f"no model was chosen on), {n_runs} seeded episodes per scenario, in-process, the gaze moving the Nao's head and the modelled action mapper acting; the "
               "Pioneer's own runs beside them. Success with its 95 % Wilson interval; crash, lost and timeout "
               "counts.", "",
               "| controller | robot, adapter | episodes | success | 95 % CI | crash / lost / timeout |",
@@ -828,6 +831,8 @@ def write_report(r: dict, path: Path) -> Path:
                   "of the same design the epochs kept were 132-395. `robograft adapt` without --epochs runs 1000.\n")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(L) + "\n" + notes)
+    from experiments.tables import write_json
+    write_json(path, {"timing": r.get("timing")})  # docs/chapter4.json: the tables as data
     return path
 
 

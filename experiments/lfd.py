@@ -84,8 +84,11 @@ class Budget:
                                                               "avoid": 500})
     eval_runs: int = 4
     """table 3.2 runs per position and seed (thesis: 4)"""
-    combined_episodes: int = 207
-    """table 3.4 seeded episodes per controller (23 per start of the 9-start combined set)"""
+    combined_episodes: int = 200
+    """table 3.4 seeded episodes per controller: episodes 0-4 of the 40 starts of combined_report
+    (no choice is made on them)"""
+    val_episodes: int = 60
+    """episodes 0-2 of the 20 starts of combined_val: controller-best is chosen on these"""
     dagger_iters: int = 3
     dagger_rollouts: int = 2
     """DAgger rollouts per combined start and iteration"""
@@ -102,7 +105,7 @@ class Budget:
         return cls(quick=True, runs=1, n_test=2, seeds=seeds or 1,
                    archs=("ffnn-5", "mffnn-5", "rnn-5", "mesn-20"), modern=("ffnn-5",), avoid_sizes=(5,),
                    epochs={"ffnn": 5, "mffnn": 5, "rnn": 5, "esn": 5, "avoid": 5}, eval_runs=1,
-                   combined_episodes=10, dagger_iters=1, dagger_rollouts=1,
+                   combined_episodes=10, val_episodes=4, dagger_iters=1, dagger_rollouts=1,
                    dagger_epochs={"approach": 5, "avoid": 5}, eval_timeout=8.0, bus_check=2)
 
 
@@ -261,6 +264,19 @@ def _plan(name: str, indices: Sequence[int], timeout: float | None = None, index
     return [(s, i) for s in scs for i in indices]
 
 
+REPORT_SET, VAL_SET = "combined_report", "combined_val"
+
+
+def report_plan(b: "Budget") -> list:
+    """Table 3.4's episodes: combined_report, episode-major (every start before the next index)."""
+    return _plan(REPORT_SET, range(5), b.eval_timeout, index_major=True)[:b.combined_episodes]
+
+
+def val_plan_(b: "Budget") -> list:
+    """The episodes that choose controller-best: combined_val, never reported."""
+    return _plan(VAL_SET, range(3), b.eval_timeout, index_major=True)[:b.val_episodes]
+
+
 def evaluate(controller: str, behaviour: str, plan: list, record: bool = False) -> list:
     """Episodes of the in-process pipeline; `controller` is 'defined' or a model stem, loaded
     through services.learned.LearnedController exactly as the controller service does."""
@@ -290,8 +306,7 @@ def _task_defined(t: dict) -> dict:
     b: Budget = t["budget"]
     grid = evaluate("defined", "approach", _plan("approach", range(APPROACH_EVAL_INDEX, APPROACH_EVAL_INDEX + b.eval_runs),
                                                   b.eval_timeout))
-    comb = evaluate("defined", "combined", _plan("combined", range(math.ceil(b.combined_episodes / 9)), b.eval_timeout,
-                                                  index_major=True)[:b.combined_episodes])
+    comb = evaluate("defined", "combined", report_plan(b))
     av = _avoid_headings("defined")
     return {"grid": grid_times(grid), "combined": [r.to_dict() for r in comb], "avoid_headings": av}
 
@@ -397,8 +412,7 @@ def _task_combined(t: dict) -> dict:
     from learning.datasets import n_samples, read_episodes, to_demos
     from robograft.evaluation import summarise
     b: Budget = t["budget"]
-    eval_plan = _plan("combined", range(math.ceil(b.combined_episodes / 9)), b.eval_timeout,
-                      index_major=True)[:b.combined_episodes]
+    eval_plan, val_plan = report_plan(b), val_plan_(b)
     a_train, o_train = list(t["a_train"]), list(t["o_train"])
     stem, parts = _train_ext(t, a_train, t["a_test"], o_train, t["o_test"], b.epochs[parse_arch(t["arch_a"])[0]],
                              b.epochs["avoid"], "plain")
@@ -406,7 +420,10 @@ def _task_combined(t: dict) -> dict:
     grid = evaluate(parts["approach"]["stem"], "approach",
                     _plan("approach", range(APPROACH_EVAL_INDEX, APPROACH_EVAL_INDEX + b.eval_runs), b.eval_timeout))
     res = [r.to_dict() for r in evaluate(stem, "combined", eval_plan)]
+    val_res = [r.to_dict() for r in evaluate(stem, "combined", val_plan)]
+    val = summarise(val_res)["all"]
     stages = [{"iter": 0, "stem": stem, "parts": parts, "summary": summarise(res)["all"], "episodes": res,
+               "val_summary": val, "val_episodes": val_res,
                "approach_train_samples": n_samples(a_train), "avoid_train_samples": n_samples(o_train)}]
     ex_a, ex_o = _expert("approach"), _expert("avoid")
     rec_dir = Path(t["rec_dir"])
@@ -422,7 +439,10 @@ def _task_combined(t: dict) -> dict:
         stem, parts = _train_ext(t, a_train, t["a_test"], o_train, t["o_test"], b.dagger_epochs["approach"],
                                  b.dagger_epochs["avoid"], f"dagger{it}")
         res = [r.to_dict() for r in evaluate(stem, "combined", eval_plan)]
+        val_res = [r.to_dict() for r in evaluate(stem, "combined", val_plan)]
+        val = summarise(val_res)["all"]
         stages.append({"iter": it, "stem": stem, "parts": parts, "summary": summarise(res)["all"], "episodes": res,
+                       "val_summary": val, "val_episodes": val_res,
                        "rollouts": str(path), "rollout_outcomes": outcomes,
                        "approach_train_samples": n_samples(a_train), "avoid_train_samples": n_samples(o_train)})
     return {"seed": t["seed"], "arch_a": t["arch_a"], "arch_o": t["arch_o"], "grid": grid_times(grid),
@@ -544,7 +564,7 @@ def run(out_dir: str | Path = "docs", models_dir: str | Path = "models", recordi
                              "a_test": ea_te, "o_train": eo_tr, "o_test": eo_te, "workdir": str(work),
                              "rec_dir": str(recordings / "dagger"), "rec_a": rec_a, "rec_o": rec_o}) for s in seeds_]
     (recordings / "dagger").mkdir(parents=True, exist_ok=True)
-    units_b = b.seeds * (10 * (1 + b.dagger_iters) + 9 * b.eval_runs + b.combined_episodes * (1 + b.dagger_iters)
+    units_b = b.seeds * (10 * (1 + b.dagger_iters) + 9 * b.eval_runs + (b.combined_episodes + b.val_episodes) * (1 + b.dagger_iters)
                          + 9 * b.dagger_rollouts * b.dagger_iters)
     res_b = run_tasks(_dispatch, tasks_b, min(jobs, len(tasks_b)), "lfd: combined + DAgger", units_b)
     timing["phase_b_s"] = time.monotonic() - t0
@@ -621,10 +641,23 @@ def ship_models(approach: list, avoid: list, combined: list, models_dir: Path) -
                                                   models_dir / f"avoid-ext-{c0['arch_o']}")
     if len(c0["stages"]) > 1:
         out["combined-dagger"] = _copy_model(c0["stages"][-1]["stem"], models_dir / "combined-dagger")
-    cands = [(st["summary"]["rate"], -st["iter"], c["seed"], st) for c in combined for st in c["stages"]]
+    # Chosen on combined_val only: the rates reported (combined_report) chose nothing.
+    cands = [(st["val_summary"]["rate"], -st["iter"], c["seed"], st) for c in combined for st in c["stages"]]
     best = max(cands, key=lambda x: (x[0], x[1], -x[2]))[3]
     out["controller-best"] = _copy_model(best["stem"], models_dir / "controller-best")
     out["controller-best-from"] = Path(best["stem"]).name
+    from sim import scenario as scenario_mod
+    from sim.episode import episode_seed
+    meta_p = models_dir / "controller-best.json"
+    meta = json.loads(meta_p.read_text())
+    val = {s.name: s for s in scenario_mod.load(VAL_SET)}
+    meta["selected_on"] = {
+        "scenarios": VAL_SET, "episode_seeds": sorted({episode_seed(val[r["scenario"]], r["index"])
+                                                       for r in best.get("val_episodes", [])}) or None,
+        "metric": "success rate, Pioneer, combined behaviour", "value": best["val_summary"]["rate"],
+        "candidates": {Path(st["stem"]).name: st["val_summary"]["rate"] for c in combined for st in c["stages"]},
+        "chosen": Path(best["stem"]).name, "never_used_for": f"any reported rate ({REPORT_SET})"}
+    meta_p.write_text(json.dumps(meta, indent=1) + "\n")
     return out
 
 
@@ -841,8 +874,9 @@ def write_doc(R: dict, out_dir: Path) -> Path:
     dlo, dhi = wilson(dk, len(dres))
     w(f"The extended nets ({label(R['arch_a'])} on the target's x, y, size, time, visible; {label(R['arch_o'])} on "
       "the obstacle's) summed into one model (a `sum` composite, `learning/policy.py`), against the defined "
-      f"controller, on the same {n_ep} seeded episodes of `combined.json` (one obstacle-target configuration, "
-      f"9 jittered starts; thesis: 30 runs each). 95 % Wilson intervals.\n")
+      f"controller, on the same {n_ep} seeded episodes of `combined_report.json` (the obstacle-target configuration "
+      f"of figure 3.7 with starts and ball moved at random, 40 starts; thesis: 30 runs each); nothing was chosen on "
+      f"them (controller-best was chosen on `combined_val.json`). 95 % Wilson intervals.\n")
     w("| controller | episodes | success | rate | 95 % CI | crash / lost / timeout | thesis |")
     w("|---|---|---|---|---|---|---|")
 
@@ -905,7 +939,8 @@ def write_doc(R: dict, out_dir: Path) -> Path:
     w("`models/<name>.pt` + `.json` (architecture, input/output fields, normalisation, the MCAP recordings "
       "they were trained on, errors, training settings). Seed 0 of every net above, and:\n")
     w(f"* `models/controller-best`: the combined controller (plain or DAgger, any seed) with the highest success "
-      f"rate in the evaluation above (`{best}`); chosen on those same episodes, so its own rate is optimistic. "
+      f"rate on the validation episodes of `combined_val.json` (`{best}`; its `.json` says what chose it), not on the "
+      "episodes reported above. "
       "It is one `sum` composite: the approach and the avoid net, each on its own fields, outputs added.")
     w("* `models/combined-learned` (seed 0, demonstrations only), `models/combined-dagger` (seed 0, last DAgger "
       "iteration), and the extended parts of the former.")
@@ -924,6 +959,8 @@ def write_doc(R: dict, out_dir: Path) -> Path:
     text = text.replace(DISCUSSION_MARKER, disc)
     p = out_dir / "chapter3.md"
     p.write_text(text + "\n")
+    from experiments.tables import write_json
+    write_json(p, {"budget": b, "timing": R["timing"]})  # docs/chapter3.json: the tables as data
     return p
 
 

@@ -7,7 +7,10 @@ avoid     the obstacle presented ahead from various distances and sides, the tar
 combined  the obstacle between start and target (figure 3.7), from 9 starts, jittered.
 combined_val / combined_report
           the combined set's starts and ball moved at random, two disjoint draws: the
-          first chooses "best" models (chapter 5), the second is the one rates are reported on.
+          first chooses "best" models (chapters 3-5), the second is the one rates are reported on.
+approach_val / approach_report, avoid_val / avoid_report
+          the same for the approach grid and the avoid presentations (moved at random, two
+          disjoint draws with their own seeds).
 
 The demonstration sets of thesis chapter 3 (`robograft demos`, experiments/demos.py):
 
@@ -105,6 +108,53 @@ def combined_val():
 
 def combined_report():
     return combined_moved(40, 23, "combined-report", 8000)
+
+
+def approach_moved(n: int, seed: int, prefix: str, seed0: int):
+    """The 9 approach positions moved at random (up to 0.12 m in x and y, 15 deg of heading
+    off facing the target): `approach_val` chooses, `approach_report` reports (disjoint draws
+    and seeds, as combined_val / combined_report)."""
+    import random
+    rng = random.Random(seed)
+    base = approach()
+    out = []
+    for k in range(1, n + 1):
+        x, y, _ = base[(k - 1) % len(base)]["start"]
+        x, y = x + rng.uniform(-0.12, 0.12), y + rng.uniform(-0.12, 0.12)
+        h = facing(x, y) + math.radians(rng.uniform(-15, 15))
+        out.append({"name": f"{prefix}-{k}", "start": [round(x, 3), round(y, 3), round(h, 4)],
+                    "target": list(TARGET), "obstacle": None, "seed": seed0 + k, "timeout_s": 40.0})
+    return out
+
+
+def approach_val():
+    return approach_moved(18, 31, "approach-val", 7100)
+
+
+def approach_report():
+    return approach_moved(40, 37, "approach-report", 8100)
+
+
+def avoid_moved(n: int, seed: int, prefix: str, seed0: int):
+    """The avoid presentations moved at random (ball 0.8-2.0 m ahead, up to 0.3 m aside):
+    `avoid_val` chooses, `avoid_report` reports."""
+    import random
+    rng = random.Random(seed)
+    return [{"name": f"{prefix}-{k}", "start": [0.0, 0.0, math.pi], "target": list(TARGET),
+             "obstacle": [round(-rng.uniform(0.8, 2.0), 3), round(rng.uniform(-0.3, 0.3), 3)],
+             "seed": seed0 + k, "timeout_s": 15.0} for k in range(1, n + 1)]
+
+
+def avoid_val():
+    return avoid_moved(18, 41, "avoid-val", 7200)
+
+
+def avoid_report():
+    return avoid_moved(40, 43, "avoid-report", 8200)
+
+
+# Validation / report pairs: a test holds their starts and episode seeds disjoint.
+VAL_REPORT = (("combined_val", "combined_report"), ("approach_val", "approach_report"), ("avoid_val", "avoid_report"))
 
 
 def avoid_demo(distances, sides, seed0, prefix):
@@ -218,6 +268,8 @@ def avoid_ext_test():
 
 SETS = (("approach", approach), ("avoid", avoid), ("combined", combined),
         ("combined_val", combined_val), ("combined_report", combined_report),
+        ("approach_val", approach_val), ("approach_report", approach_report),
+        ("avoid_val", avoid_val), ("avoid_report", avoid_report),
         ("avoid_demo_train", avoid_demo_train), ("avoid_demo_test", avoid_demo_test),
         ("approach_ext_train", approach_ext_train), ("approach_ext_test", approach_ext_test),
         ("avoid_ext_train", avoid_ext_train), ("avoid_ext_test", avoid_ext_test))

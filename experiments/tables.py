@@ -1,0 +1,87 @@
+"""One small table renderer for the reports, and the reports' tables as data.
+
+`render(columns, rows)` is the markdown table every new report writes (docs/reproduction.md,
+the selection tables). `parse(markdown)` reads every table of a report back as
+{"columns": [...], "rows": [[...], ...]} keyed by the section it is in ("Table 3.1: ..."),
+so that `write_json` can give each chapter report a JSON twin (docs/chapter3.json,
+docs/chapter4.json) that docs/reproduction.md is generated from. A section's second table
+is keyed "<section> (2)", and so on.
+"""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+
+def _cell(v) -> str:
+    return "" if v is None else str(v).replace("|", "\\|").replace("\n", " ")
+
+
+def render(columns, rows) -> list[str]:
+    """Markdown lines of a table: a header, the separator, one line a row."""
+    out = ["| " + " | ".join(_cell(c) for c in columns) + " |", "|" + "---|" * len(columns)]
+    for r in rows:
+        if len(r) != len(columns):
+            raise ValueError(f"row {r!r} has {len(r)} cells; the table has {len(columns)} columns")
+        out.append("| " + " | ".join(_cell(c) for c in r) + " |")
+    return out
+
+
+def _split(line: str) -> list[str]:
+    cells = re.split(r"(?<!\\)\|", line.strip())[1:-1]
+    return [c.strip().replace("\\|", "|") for c in cells]
+
+
+def parse(md: str) -> dict:
+    """Every table of a markdown report, by section heading."""
+    tables: dict = {}
+    section = ""
+    lines = md.splitlines()
+    i = 0
+    while i < len(lines):
+        line = lines[i]
+        if line.startswith("#"):
+            section = line.lstrip("#").strip()
+        if line.startswith("|") and i + 1 < len(lines) and re.match(r"^\|(\s*:?-+:?\s*\|)+\s*$", lines[i + 1]):
+            cols = _split(line)
+            rows = []
+            i += 2
+            while i < len(lines) and lines[i].startswith("|"):
+                rows.append(_split(lines[i]))
+                i += 1
+            key, k = section, 2
+            while key in tables:
+                key, k = f"{section} ({k})", k + 1
+            tables[key] = {"columns": cols, "rows": rows}
+            continue
+        i += 1
+    return tables
+
+
+def table(tables: dict, prefix: str) -> dict:
+    """The first table whose section starts with `prefix` (e.g. "Table 3.1")."""
+    for k, v in tables.items():
+        if k.startswith(prefix):
+            return v
+    raise KeyError(f"no table under a section starting {prefix!r} (sections: {', '.join(tables)})")
+
+
+def cell(t: dict, row_label: str, column: str) -> str:
+    """The cell of the row whose first cell is `row_label`, in the column named `column`."""
+    j = t["columns"].index(column)
+    for r in t["rows"]:
+        if r[0] == row_label:
+            return r[j]
+    raise KeyError(f"no row {row_label!r} (rows: {', '.join(r[0] for r in t['rows'])})")
+
+
+def write_json(md_path: Path, extra: dict | None = None) -> Path:
+    """docs/chapterN.md -> docs/chapterN.json: its tables as data (and `extra`)."""
+    md_path = Path(md_path)
+    out = md_path.with_suffix(".json")
+    data = {"source": md_path.name, "tables": parse(md_path.read_text())}
+    if extra:
+        data.update(extra)
+    out.write_text(json.dumps(data, indent=1, ensure_ascii=False) + "\n")
+    return out
