@@ -35,7 +35,7 @@ from experiments.evaluate import Row, plan, run_row
 CONTROLLERS = ("models/combined-learned", "models/combined-dagger", "models/combined-dagger2-s1")
 """the combined controllers `robograft lfd` kept: plain seed 0, DAgger (3 iterations) seed 0,
 and DAgger 2 iterations seed 1 (the one the old selection on the reported episodes chose)"""
-ADAPTER_PAIRS = ((10, 5), (5, 5), (7, 7), (10, 10), (10, 7))
+ADAPTER_PAIRS = ((10, 5), (5, 5), (10, 10))
 """(target hidden units, obstacle hidden units): the first is what table 4.1's test MSE chose"""
 
 
@@ -45,6 +45,8 @@ class SelectConfig:
     adapter_pairs: tuple = ADAPTER_PAIRS
     val_scenarios: str = "combined_val"
     val_indices: tuple = (0, 1, 2)
+    adapter_val_indices: tuple = (0,)
+    """the Nao's episodes are about 10x the Pioneer's: 20 validation episodes an adapter pair"""
     report_scenarios: str = "combined_report"
     report_indices: tuple = (0, 1, 2, 3, 4)
     scenario_limit: int | None = None
@@ -56,8 +58,9 @@ class SelectConfig:
     jobs: int = 2
 
 
-SMOKE = SelectConfig(controllers=CONTROLLERS[:2], adapter_pairs=ADAPTER_PAIRS[:2], val_indices=(0,),
-                     report_indices=(0,), scenario_limit=1, timeout_s=6.0, nao_identity=False, jobs=1)
+SMOKE = SelectConfig(controllers=CONTROLLERS[:1], adapter_pairs=ADAPTER_PAIRS[:1], val_indices=(0,),
+                     adapter_val_indices=(0,), report_indices=(0,), scenario_limit=1, timeout_s=3.0,
+                     nao_identity=False, jobs=1)
 
 
 def episode_seeds(scenarios: str, indices, limit: int | None = None) -> list[int]:
@@ -68,8 +71,9 @@ def episode_seeds(scenarios: str, indices, limit: int | None = None) -> list[int
 
 
 def _plan(cfg: SelectConfig, which: str) -> list:
-    name, idx = ((cfg.val_scenarios, cfg.val_indices) if which == "val"
-                 else (cfg.report_scenarios, cfg.report_indices))
+    name, idx = {"val": (cfg.val_scenarios, cfg.val_indices),
+                 "val_adapter": (cfg.val_scenarios, cfg.adapter_val_indices),
+                 "report": (cfg.report_scenarios, cfg.report_indices)}[which]
     tasks = plan(name, idx, cfg.scenario_limit)
     if cfg.timeout_s is not None:
         tasks = [({**s, "timeout_s": min(s["timeout_s"], cfg.timeout_s)}, i) for s, i in tasks]
@@ -105,16 +109,18 @@ class Rows:
         if f.exists():
             return json.loads(f.read_text())
         eps = run_row(row, tasks, jobs=self.cfg.jobs, progress=self.progress, desc=desc)
-        out = {"row": asdict(row), "scenarios": self.cfg.val_scenarios if which == "val" else self.cfg.report_scenarios,
+        out = {"row": asdict(row), "scenarios": self.cfg.report_scenarios if which == "report" else self.cfg.val_scenarios,
                "summary": _summary(eps), "episodes": eps}
         f.write_text(json.dumps(out))
         return out
 
 
-def _selected_on(cfg: SelectConfig, metric: str, value: float, candidates: dict, chosen: str) -> dict:
-    return {"scenarios": cfg.val_scenarios, "indices": list(cfg.val_indices),
+def _selected_on(cfg: SelectConfig, metric: str, value: float, candidates: dict, chosen: str,
+                 indices: tuple | None = None) -> dict:
+    indices = cfg.val_indices if indices is None else indices
+    return {"scenarios": cfg.val_scenarios, "indices": list(indices),
             "scenario_limit": cfg.scenario_limit,
-            "episode_seeds": episode_seeds(cfg.val_scenarios, cfg.val_indices, cfg.scenario_limit),
+            "episode_seeds": episode_seeds(cfg.val_scenarios, indices, cfg.scenario_limit),
             "metric": metric, "value": value, "candidates": candidates, "chosen": chosen,
             "never_used_for": f"any reported rate ({cfg.report_scenarios})"}
 
@@ -187,13 +193,14 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
     for pair in cfg.adapter_pairs:
         name = f"adapter-t{pair[0]}-o{pair[1]}"
         stems[name] = make_adapter(Path(models_dir), pair, work / name)
-        r = rows.get(Row("nao", "defined", stems[name]), "val", f"val nao {name}")
+        r = rows.get(Row("nao", "defined", stems[name]), "val_adapter", f"val nao {name}")
         val_a[name] = r["summary"]
         R["validation"][f"nao defined | {name}"] = r["summary"]
         dump()
     best_a = max(val_a, key=lambda n: val_a[n]["rate"])
     sel_a = _selected_on(cfg, "success rate, Nao, defined combined controller, modelled mapper",
-                         val_a[best_a]["rate"], {k: v["rate"] for k, v in val_a.items()}, best_a)
+                         val_a[best_a]["rate"], {k: v["rate"] for k, v in val_a.items()}, best_a,
+                         cfg.adapter_val_indices)
     ad_best = Path(models_dir) / "adapter-best"
     if ship_models:
         ship(stems[best_a], ad_best, sel_a)
@@ -207,24 +214,30 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
                    ("pioneer | controller-best", Row("pioneer", ctl_best_s))]
     report_rows += [(f"pioneer | {Path(c).name}", Row("pioneer", mdl(c))) for c in cfg.controllers
                     if Path(c).name != Path(best_c).name]
-    adapters = [("geometric", "geometric"), ("adapter-best", ad_best_s)] + (
+    # the rows that use both choices first: a stopped run has the ones that matter most
+    adapters = [("adapter-best", ad_best_s), ("geometric", "geometric")] + (
         [("identity", "identity")] if cfg.nao_identity else [])
     for ad_label, ad in adapters:
-        for c_label, c in (("defined", "defined"), ("controller-best", ctl_best_s)):
+        for c_label, c in (("controller-best", ctl_best_s), ("defined", "defined")):
             report_rows.append((f"nao {c_label} | {ad_label}", Row("nao", c, ad)))
+    R["report_plan"] = {"scenarios": cfg.report_scenarios, "indices": list(cfg.report_indices),
+                        "episode_seeds": episode_seeds(cfg.report_scenarios, cfg.report_indices, cfg.scenario_limit)}
     for label, row in report_rows:
         r = rows.get(row, "report", f"report {label}")
         R["report"][label] = {**r["summary"], "controller": Path(row.controller).name,
                               "adapter": None if row.adapter is None else Path(str(row.adapter)).name}
         dump()
-    R["report_plan"] = {"scenarios": cfg.report_scenarios, "indices": list(cfg.report_indices),
-                        "episode_seeds": episode_seeds(cfg.report_scenarios, cfg.report_indices, cfg.scenario_limit)}
     R["timing"] = {"total_s": round(time.monotonic() - t0, 1)}
     dump()
     return R
 
 
 def cmd_select(args) -> int:
+    if args.patch_docs:
+        docs = Path(args.out).parent
+        patch_docs(json.loads(Path(args.out).read_text()), docs)
+        print(f"patched {docs}/chapter3.md, chapter4.md (and their .json) from {args.out}")
+        return 0
     cfg = SMOKE if args.smoke else SelectConfig()
     if args.jobs:
         cfg = replace(cfg, jobs=args.jobs)
@@ -258,4 +271,111 @@ def add_parser(sub) -> None:
     p.add_argument("--jobs", type=int, default=None, help="processes (default 2)")
     p.add_argument("--no-identity", action="store_true", help="leave out the Nao-without-adapter rows")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--patch-docs", action="store_true",
+                   help="only rewrite the rows of docs/chapter3.md and chapter4.md from docs/selection.json")
     p.set_defaults(fn=cmd_select)
+
+
+# ---- the chapters' rows, from docs/selection.json ------------------------------------------------
+BEGIN, END = "<!-- select: {name} (written by `robograft select --patch-docs` from docs/selection.json) -->", \
+    "<!-- /select: {name} -->"
+OLD_3_4 = {"defined": "0.60 [0.53, 0.66]", "controller-best": "0.66 [0.59, 0.72], chosen on them",
+           "combined-learned": "0.60 [0.54, 0.67]", "combined-dagger": "0.64 [0.57, 0.70]"}
+"""the rates docs/chapter3.md gave before: 207 episodes of combined.json, the same episodes that
+chose controller-best (then as now combined-dagger2-s1)"""
+OLD_MIGRATION = {"nao controller-best | adapter-best": "56 % [45, 65] (90)", "nao defined | adapter-best": "46 % [36, 56] (90)",
+                 "nao controller-best | geometric": "51 % [41, 61] (90)", "nao defined | geometric": "57 % [46, 66] (90)",
+                 "pioneer | defined": "56 % [45, 65] (90)", "pioneer | controller-best": "62 % [52, 72] (90)"}
+"""chapter 4's migration table before: 10 episodes of each of combined.json's 9 starts"""
+
+
+def _r(s: dict, pct: bool = False) -> str:
+    if pct:
+        return f"{100 * s['rate']:.0f} % [{100 * s['ci95'][0]:.0f}, {100 * s['ci95'][1]:.0f}]"
+    return f"{s['rate']:.2f} [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]"
+
+
+def _oc(s: dict) -> str:
+    o = s["outcomes"]
+    return f"{o['crash']} / {o['lost']} / {o['timeout']}"
+
+
+def table_3_4(R: dict, ch5: dict | None = None) -> list[str]:
+    from experiments.tables import render
+    rep, val = R["report"], R["validation"]
+    best = R["chosen"]["controller-best"]["from"]
+    rows = []
+    for label, name in (("defined", "defined"), ("learned: controller-best", best)):
+        key = "pioneer | defined" if name == "defined" else "pioneer | controller-best"
+        s = rep.get(key)
+        v = val.get(f"pioneer | {name}")
+        rows.append([label if name == "defined" else f"{label} (= {name})", "-" if v is None else _r(v),
+                     "(not measured)" if s is None else s["episodes"], "" if s is None else _r(s),
+                     "" if s is None else _oc(s), OLD_3_4.get(name if name == "defined" else "controller-best"),
+                     "0.81 (30 runs)" if name == "defined" else "0.87 (30 runs)"])
+    for c in R["config"]["controllers"]:
+        name = Path(c).name
+        if name == best:
+            continue
+        s, v = rep.get(f"pioneer | {name}"), val.get(f"pioneer | {name}")
+        rows.append([f"learned: {name}", "-" if v is None else _r(v), "(not measured)" if s is None else s["episodes"],
+                     "" if s is None else _r(s), "" if s is None else _oc(s), OLD_3_4.get(name, "-"), "0.87 (30 runs)"])
+    return render(["controller", f"validation ({R['config']['val_scenarios']}, 60 ep.: chooses)",
+                   f"report episodes ({R['config']['report_scenarios']})", "report rate [95 % CI]",
+                   "crash / lost / timeout", "before (combined.json, 207 ep.)", "thesis"], rows)
+
+
+def table_migration(R: dict, ch5: dict | None = None) -> list[str]:
+    """Chapter 4's closed-loop migration rows on the report set. A row this run did not measure is
+    taken from docs/chapter5.json's table 5.4 when that measured the same models (by file hash)
+    on the same episodes, and says so."""
+    from experiments.tables import render
+    rep = R["report"]
+    ch5_rows = {"pioneer | defined": "pioneer_defined", "pioneer | controller-best": "pioneer_learned",
+                "nao controller-best | adapter-best": "nao_learned_modelled_mapper",
+                "nao defined | adapter-best": "nao_defined_modelled_mapper",
+                "nao controller-best | geometric": "nao_learned_baseline", "nao defined | geometric": "nao_defined_baseline"}
+    rows = []
+    for key, (ctl, robot) in {"pioneer | defined": ("defined", "Pioneer (its own camera)"),
+                              "pioneer | controller-best": ("learned (controller-best)", "Pioneer (its own camera)"),
+                              "nao defined | geometric": ("defined", "Nao, geometric"),
+                              "nao defined | adapter-best": ("defined", "Nao, learned (adapter-best)"),
+                              "nao controller-best | geometric": ("learned (controller-best)", "Nao, geometric"),
+                              "nao controller-best | adapter-best": ("learned (controller-best)",
+                                                                     "Nao, learned (adapter-best)")}.items():
+        s, src = rep.get(key), "this run"
+        if s is None and ch5 and ch5_rows[key] in ch5.get("table_5_4", {}):
+            c = ch5["table_5_4"][ch5_rows[key]]
+            k = c["kinds"]
+            s = {"episodes": c["episodes"], "successes": c["successes"], "rate": c["rate"], "ci95": c["ci95"],
+                 "outcomes": {"crash": sum(v for n, v in k.items() if n.startswith("crash")), "lost": k["lost"],
+                              "timeout": k["timeout"]}}
+            src = "chapter5.json (same models, same episodes)"
+        if s is None:
+            rows.append([ctl, robot, "(not measured)", "", "", "", OLD_MIGRATION[key], ""])
+            continue
+        rows.append([ctl, robot, s["episodes"], s["successes"], _r(s, True), _oc(s), OLD_MIGRATION[key], src])
+    return render(["controller", "robot, adapter", "episodes", "success", "rate [95 % CI]", "crash / lost / timeout",
+                   "before (combined.json)", "measured by"], rows)
+
+
+def patch(doc: Path, name: str, lines: list[str]) -> None:
+    """Put `lines` between the doc's markers for `name` (the markers must be there)."""
+    b, e = BEGIN.format(name=name), END.format(name=name)
+    text = Path(doc).read_text()
+    if b not in text or e not in text:
+        raise ValueError(f"{doc}: no markers for {name!r} ({b} ... {e})")
+    head, rest = text.split(b, 1)
+    _, tail = rest.split(e, 1)
+    Path(doc).write_text(head + b + "\n" + "\n".join(lines) + "\n" + e + tail)
+
+
+def patch_docs(R: dict, docs: Path) -> None:
+    ch5p = Path(docs) / "chapter5.json"
+    ch5 = json.loads(ch5p.read_text()) if ch5p.exists() else None
+    from experiments.tables import write_json
+    patch(Path(docs) / "chapter3.md", "table-3.4", table_3_4(R, ch5))
+    patch(Path(docs) / "chapter4.md", "migration", table_migration(R, ch5))
+    for n in (3, 4):
+        write_json(Path(docs) / f"chapter{n}.md", {"note": "tables read from the report; the run's own results "
+                                                            "file (recordings/) was not kept"})

@@ -1,0 +1,310 @@
+"""`robograft reproduce`: every procedure that docs/reproduction.md is made from, in order, with
+a progress display and the total time; then docs/reproduction.md itself.
+
+  1. lfd        chapter 3: demonstrations, tables 3.1-3.4, figure 3.8   (docs/chapter3.md/.json)
+  2. adapt      chapter 4: adapters, tables 4.1-4.3, figure 4.3          (docs/chapter4.md/.json)
+  3. select     controller-best and adapter-best chosen on combined_val, their rows on
+                combined_report                                            (docs/selection.json)
+  4. migrate    chapter 5: exploration, mappers, tables 5.1-5.4, figures 5.2-5.4 (docs/chapter5.json)
+  5. figures    figures 3.3, 3.4 and 4.2                                   (docs/figures.json)
+  6. report     docs/reproduction.md from the files above (`--report-only` does only this)
+
+`--quick` runs every stage at its quick budget under recordings/quick/ (the shipped docs/ and
+models/ are not touched). `--smoke` runs the in-process stages (select, figures, report) on a
+minimal budget into a scratch directory: what the test suite runs (stages 1, 2 and 4 have
+their own quick tests: tests/test_lfd.py, tests/test_migrate.py).
+
+docs/reproduction.md is generated only from the results files, so it cannot drift from them;
+tests/test_reproduction.py regenerates it and compares.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import sys
+import time
+from pathlib import Path
+
+from experiments.tables import cell, render, table
+
+THESIS = {
+    "3.1": "FFNN-10h 0.0033 (smallest; FFNNs 0.0033-0.0037, RNN-5/10h 0.023/0.045, mESN-100h 0.042)",
+    "3.2": "defined 18.1 s; quickest mFFNN-10h 17.5 s; nets 17.5-23.3 s",
+    "3.3": "FFNN-10h 0.0114 (smallest; 5h 0.0128, 20h 0.064)",
+    "3.4": "defined 81 %, learned 87 % (30 runs each)",
+    "4.1": "red FFNN-5h 0.0074; green FFNN-10h 0.0077",
+    "4.2": "learned controller on the Pioneer 0.0017 ± 0.0038; Nao, correct converter, original controller "
+           "0.0449 ± 0.1439",
+    "4.3": "learned controller on the Pioneer 0.0722 ± 0.1142; Nao, correct converter, original controller "
+           "0.0478 ± 0.0916",
+    "5.1": "FFNN-20h 0.000394 (smallest of 5-200h, 0.000394-0.000452)",
+    "5.2": "FFNN-7h 0.1404 (2-7h 0.1404-0.1417)",
+    "5.3": "FFNN-5h 0.2600 (2-7h 0.2600-0.2615)",
+    "5.4": "Pioneer defined 81 %, learned 87 % (30 runs); Nao learned 78 % (23 runs)",
+    "fig 3.3": "approach movement and turning force over x and size (defined)",
+    "fig 3.4": "avoid turning force over x and size; turn reverses at the middle line",
+    "fig 3.8": "training / testing MSE per epoch; ESN (3.8e) hard to optimise",
+    "fig 4.2": "both robots' views of both objects: different colours, lens distortion",
+    "fig 4.3": "error where nothing is seen 0.0087; minimum where seen 0.00029",
+    "fig 5.2": "model-predicted target size does not grow moving forward",
+    "fig 5.3": "Euclidean nearest-pair distance: mean 8.849e-4, sd 0.026",
+    "fig 5.4": "product matching: pairs above the mean kept (4,473 pairs)",
+}
+
+SOURCES = ("chapter3.json", "chapter4.json", "chapter5.json", "selection.json", "figures.json")
+
+
+def _num(s: str) -> float:
+    m = re.search(r"-?\d+(\.\d+)?(e-?\d+)?", s)
+    if not m:
+        raise ValueError(f"no number in {s!r}")
+    return float(m.group(0))
+
+
+def _rate(s: dict) -> str:
+    return f"{100 * s['rate']:.0f} % [{100 * s['ci95'][0]:.0f}, {100 * s['ci95'][1]:.0f}] (n = {s['episodes']})"
+
+
+def _best(t: dict, col: str, rows=None, tie: str | None = None) -> tuple[str, str]:
+    """The row with the lowest number in `col` (ties, as rounded: the lowest in `tie`)."""
+    j = t["columns"].index(col)
+    rs = [r for r in t["rows"] if (rows is None or r[0] in rows) and r[j] not in ("", "-")]
+    k = t["columns"].index(tie) if tie else j
+    r = min(rs, key=lambda r: (_num(r[j]), _num(r[k])))
+    return r[0], r[j]
+
+
+def rows_from(docs: Path) -> list[list[str]]:
+    """The reproduction table's rows: item, thesis, ours (with its interval), where / why they differ, source."""
+    docs = Path(docs)
+    load = lambda name: json.loads((docs / name).read_text())  # noqa: E731
+    c3, c4, c5 = load("chapter3.json")["tables"], load("chapter4.json")["tables"], load("chapter5.json")
+    sel, figs = load("selection.json"), load("figures.json")
+    out = []
+    # ---- chapter 3
+    t = table(c3, "Table 3.1")
+    thesis_rows = [r[0] for r in t["rows"] if r[t["columns"].index("thesis")] != "-"]
+    net, v = _best(t, "test MSE (mean ± sd over seeds)", thesis_rows, tie="min")
+    ratio = _num(THESIS["3.1"].split()[1]) / _num(v)
+    rnn = [r for r in t["rows"] if r[0].startswith(("RNN", "ESN", "mESN"))]
+    out.append(["Table 3.1", THESIS["3.1"], f"{net} {v} (sd over seeds); recurrent "
+                f"{min(_num(r[1]) for r in rnn):.4f}-{max(_num(r[1]) for r in rnn):.4f}",
+                f"errors {ratio:.1f}x smaller (probably the steady simulated blob: less sensor noise); the ESN's annealing kept "
+                "its first reservoir, so mESN = ESN (issue 10 item 2 open)", "chapter3.json"])
+    t = table(c3, "Table 3.2")
+    d_avg = cell(t, "defined", "average").split()[0]
+    avgs = {r[0]: _num(r[t["columns"].index("average")]) for r in t["rows"]}
+    quick = min((k for k in avgs if k != "defined"), key=avgs.get)
+    out.append(["Table 3.2", THESIS["3.2"], f"defined {d_avg} s; quickest {quick} {avgs[quick]:.1f} s; nets "
+                f"{min(avgs.values()):.1f}-{max(avgs.values()):.1f} s (ok: {cell(t, 'defined', 'ok')} defined)",
+                "about 4x faster for every controller: no robot start-up, episodes end 1 s after the stop; the table "
+                "cannot tell the nets apart (issue 10 item 2 open)", "chapter3.json"])
+    t = table(c3, "Table 3.3")
+    net, v = _best(t, "test MSE (mean ± sd)", tie="min")
+    out.append(["Table 3.3", THESIS["3.3"], f"{net} {v} (sd over seeds)",
+                "the defined avoid turn here spans ±4 and flips at the centre: MSEs not on the thesis's scale "
+                "(compare the relative error column of chapter 3)", "chapter3.json"])
+    rep = sel["report"]
+    d, b = rep.get("pioneer | defined"), rep.get("pioneer | controller-best")
+    ours = "; ".join(f"{k} {_rate(s)}" for k, s in (("defined", d), ("learned (controller-best)", b)) if s)
+    ch = sel["chosen"].get("controller-best", {})
+    out.append(["Table 3.4", THESIS["3.4"], ours or "not measured",
+                f"controller-best ({ch.get('from', '?')}) chosen on {sel['config']['val_scenarios']} only; rates on "
+                f"{sel['config']['report_scenarios']}. Every failure is a crash into the ball (the remembered avoid "
+                "turn of a sliver at the image edge is next to nothing); learned and defined overlap, as the "
+                "thesis's 30 runs did", "selection.json"])
+    # ---- chapter 4
+    t = table(c4, "Table 4.1")
+    sizes = ("FFNN-5h", "FFNN-7h", "FFNN-10h")
+    bt = _best(t, "target (red notebook)", sizes)
+    bo = _best(t, "obstacle (green ball)", sizes)
+    ad = sel["chosen"].get("adapter-best", {})
+    out.append(["Table 4.1", THESIS["4.1"], f"red {bt[0]} {bt[1]}; green {bo[0]} {bo[1]} (one seed: no interval)",
+                f"the epoch is chosen on the test positions, as the thesis did (optimistic); adapter-best re-chosen "
+                f"in closed loop on validation starts: {ad.get('from', '?')}", "chapter4.json, selection.json"])
+    for key, name in (("4.2", "Table 4.2"), ("4.3", "Table 4.3")):
+        t = table(c4, name)
+        lp = "Learned controller on Pioneer"
+        na = "Nao, correct adapter, original (defined) controller"
+        col = "13 positions (as the thesis)"
+        why = ("the learned controller (approach-mffnn-5, seed 0 without time) is asked about positions its "
+               "demonstrations never showed (x beyond ±0.05, position 13 unseen); issue 10 item 3 open"
+               if key == "4.2" else
+               "the avoid turn spans ±4 (clipped to [-1, 1] here); the Nao's sweep first looks up, so the ball on "
+               "the floor is unseen at the start of each position")
+        out.append([name, THESIS[key], f"learned on Pioneer {cell(t, lp, col)} ± {cell(t, lp, 'STD')}; Nao, correct "
+                    f"adapter, defined {cell(t, na, col)} ± {cell(t, na, 'STD')} (± sd over observations)", why,
+                    "chapter4.json"])
+    # ---- chapter 5
+    m = c5["mappers"]
+    fm = m["forward_model"]["sizes"]
+    k = min(fm, key=lambda s: fm[s]["test_raw"])
+    out.append(["Table 5.1", THESIS["5.1"], f"FFNN-{k}h {fm[k]['test_raw']:.6f} ({min(v['test_raw'] for v in fm.values()):.6f}"
+                f"-{max(v['test_raw'] for v in fm.values()):.6f})",
+                "same order as the thesis; the model predicts badly in closed loop all the same (figure 5.2)",
+                "chapter5.json"])
+    for key, meth in (("5.2", "euclid"), ("5.3", "product")):
+        sz = m[meth]["sizes"]
+        k = min(sz, key=lambda s: sz[s]["test_raw"])
+        out.append([f"Table {key}", THESIS[key], f"FFNN-{k}h {sz[k]['test_raw']:.4f} "
+                    f"({min(v['test_raw'] for v in sz.values()):.4f}-{max(v['test_raw'] for v in sz.values()):.4f})",
+                    f"{sz[k]['test_raw'] / _num(THESIS[key].split()[1]):.1f}x the "
+                    "thesis's error (why was not analysed); as there, the sizes hardly differ, and in closed loop this "
+                    "mapper moved the Nao to no success (table 5.4)", "chapter5.json"])
+    t5 = c5["table_5_4"]
+    nb = t5.get("nao_learned_best")
+    nm = t5.get("nao_learned_modelled_mapper")
+    out.append(["Table 5.4", THESIS["5.4"], f"Pioneer defined {_rate(t5['pioneer_defined'])}; learned "
+                f"{_rate(t5['pioneer_learned'])}; Nao learned, learned mapper {_rate(nb)}; Nao learned, modelled "
+                f"mapper {_rate(nm)}",
+                "no learned mapper carried the controller as well as the modelled one on validation; 200 episodes a "
+                "row on combined_report", "chapter5.json"])
+    # ---- figures
+    f3, f4 = figs["3.3"], figs["3.4"]
+    out.append(["Figure 3.3", THESIS["fig 3.3"], f"[figure](figures/{f3['png']}): defined vs {f3['model']}, mean "
+                f"|difference| where demonstrated: forward {f3['mean_abs_diff_demonstrated']['forward']:.3f}, turn "
+                f"{f3['mean_abs_diff_demonstrated']['turn']:.3f}",
+                f"the approach demonstrations start facing the target: x only {f3['demonstrated']['x'][0]:+.2f}.."
+                f"{f3['demonstrated']['x'][1]:+.2f}; outside it the net extrapolates (max |diff| turn "
+                f"{f3['max_abs_diff']['turn']:.2f})", "figures.json"])
+    out.append(["Figure 3.4", THESIS["fig 3.4"], f"[figure](figures/{f4['png']}): defined vs {f4['model']}, mean "
+                f"|difference| of the turn {f4['mean_abs_diff']['turn']:.2f} (defined spans "
+                f"{f4['turn_range_defined'][0]:+.1f}..{f4['turn_range_defined'][1]:+.1f})",
+                "the ball covers at most ~1 % of the image here (size axis 0-0.012); the net smooths the sign flip "
+                "at the centre, as the thesis's did", "figures.json"])
+    ap = sorted(p for p in (docs / "figures").glob("ch3-approach-*.png"))
+    out.append(["Figure 3.8", THESIS["fig 3.8"], f"{len(ap)} curves (docs/figures/ch3-approach-*.png)",
+                "ESN-100h kept epoch 0 in every seed (annealing never improved the test error; issue 10 item 2 "
+                "open)", "chapter3.json"])
+    f42 = figs["4.2"]
+    out.append(["Figure 4.2", THESIS["fig 4.2"], f"[figure](figures/{f42['png']}): " + "; ".join(f42["views"]),
+                "rendered by the simulator's cameras (sim/camera.py): the colour response and distortion are "
+                "modelled, not the thesis's webcams", "figures.json"])
+    t = table(c4, "Figure 4.3")
+    p = t["rows"][0]
+    out.append(["Figure 4.3", THESIS["fig 4.3"], f"not seen (median) {cell(t, p[0], 'median where not seen')}; min "
+                f"where seen {cell(t, p[0], 'min where seen')}",
+                "same shape (the unseen region one to two orders of magnitude worse than the seen one)",
+                "chapter4.json"])
+    ch = str(m["forward_model"]["chosen"])
+    f52 = m["figure_5_2"][ch]
+    out.append(["Figure 5.2", THESIS["fig 5.2"], f"FFNN-{ch}h, from size {f52['forward'][0]:.2f}: "
+                f"{f52['forward'][-1]:.3f} after {len(f52['forward']) - 1} steps forward, {f52['backward'][-1]:.3f} "
+                "backward", "the same failure: the predicted size shrinks both ways", "chapter5.json"])
+    e, pr = m["euclid"], m["product"]
+    out.append(["Figure 5.3", THESIS["fig 5.3"], f"mean {e['match']['mean']:.4f}, sd {e['match']['sd']:.4f}; "
+                f"{e['kept']} of {e['of']} kept", f"a mean {e['match']['mean'] / 8.849e-4:.0f}x the thesis's (the reason "
+                "was not analysed)", "chapter5.json"])
+    out.append(["Figure 5.4", THESIS["fig 5.4"], f"mean {pr['match']['mean']:.4f}, sd {pr['match']['sd']:.4f}; "
+                f"{pr['kept']} of {pr['of']} kept", "fewer pairs kept than the thesis's 4,473 of a like total (its "
+                "5,770 Nao pairs): the products are skewed (sd > mean)", "chapter5.json"])
+    return out
+
+
+def build(docs: Path) -> str:
+    docs = Path(docs)
+    L = ["# Reproduction: every thesis table and figure beside ours", "",
+         "Generated by `robograft reproduce --report-only` from the results files beside it "
+         f"({', '.join(f'`{s}`' for s in SOURCES)}): every number below is read from them, and "
+         "tests/test_reproduction.py regenerates this page and compares. Success rates carry 95 % Wilson intervals "
+         "and come from seeds no choice was made on (`combined_report`; the choices were made on "
+         "`combined_val`, see the models' `selected_on`). MSEs carry the standard deviation over seeds where there "
+         "were seeds.", ""]
+    L += render(["thesis", "thesis's headline", "ours", "where and why they differ", "from"], rows_from(docs))
+    return "\n".join(L) + "\n"
+
+
+def write(docs: Path) -> Path:
+    p = Path(docs) / "reproduction.md"
+    p.write_text(build(docs))
+    return p
+
+
+# ---- the whole run ------------------------------------------------------------------------------
+def stages(mode: str, docs: Path, models: Path, rec: Path) -> list[tuple[str, list | None]]:
+    """(name, CLI argv or None for an in-process stage)."""
+    if mode == "smoke":
+        return [("select", None), ("figures", None), ("report", None)]
+    q = ["--quick"] if mode == "quick" else []
+    return [("lfd", ["lfd", *q, "--reuse-demos", "--out-dir", str(docs), "--models-dir", str(models)]),
+            ("adapt", ["adapt", *q, "--out-dir", str(docs), "--models", str(models)]),
+            ("select", ["select", *(["--smoke"] if mode == "quick" else []), "--models-dir", str(models),
+                        "--out", str(docs / "selection.json"), "--recordings", str(rec / "select"), "--no-progress"]),
+            ("migrate", ["migrate", *q, "--out-dir", str(docs), "--models-dir", str(models), "--no-progress"]),
+            ("figures", None), ("report", None)]
+
+
+def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    from robograft.cli import main as cli_main
+    plan = stages(mode, docs, models, rec)
+    t0 = time.monotonic()
+    times = {}
+    bar = tqdm(total=len(plan), desc="reproduce", unit="stage", file=sys.stderr, disable=not progress,
+               dynamic_ncols=True)
+    for name, argv in plan:
+        bar.set_postfix_str(name)
+        t = time.monotonic()
+        if argv is not None:
+            rc = cli_main(argv)
+            if rc:
+                raise SystemExit(f"reproduce: stage {name} failed (robograft {' '.join(argv)}: exit {rc})")
+        elif name == "select":
+            from experiments import select as sel
+            sel.run(sel.SMOKE, models, docs / "selection.json", rec / "select", progress=False, ship_models=False)
+        elif name == "figures":
+            from experiments.figures import make_all
+            make_all(docs, models, n=5 if mode == "smoke" else 41)
+        elif name == "report":
+            write(docs)
+        times[name] = round(time.monotonic() - t, 1)
+        print(f"reproduce: {name} done in {times[name]:.1f} s ({time.monotonic() - t0:.0f} s so far)", file=sys.stderr)
+        bar.update()
+    bar.close()
+    return {"stages": times, "total_s": round(time.monotonic() - t0, 1)}
+
+
+def cmd_reproduce(args) -> int:
+    docs, models = Path(args.out_dir), Path(args.models_dir)
+    if args.report_only:
+        missing = [s for s in SOURCES if not (docs / s).exists()]
+        if missing:
+            print(f"reproduce: no {', '.join(missing)} in {docs}/ (run `robograft reproduce` first)", file=sys.stderr)
+            return 2
+        print(f"wrote {write(docs)}")
+        return 0
+    mode = "smoke" if args.smoke else ("quick" if args.quick else "full")
+    if mode == "smoke":
+        # the in-process stages on the shipped models, into a scratch copy of the results files
+        scratch = Path(args.scratch)
+        (scratch / "docs" / "figures").mkdir(parents=True, exist_ok=True)
+        for s in SOURCES[:3]:
+            shutil.copyfile(docs / s, scratch / "docs" / s)
+        docs = scratch / "docs"
+    elif mode == "quick":
+        docs, models = Path("recordings/quick/docs"), Path("recordings/quick/models")
+        docs.mkdir(parents=True, exist_ok=True)
+        models.mkdir(parents=True, exist_ok=True)
+    r = run(mode, docs, models, Path(args.recordings), progress=not args.no_progress)
+    (docs / "reproduce-timing.json").write_text(json.dumps({"mode": mode, **r}, indent=1) + "\n")
+    print(f"reproduction: {docs / 'reproduction.md'}; total {r['total_s']:.0f} s "
+          f"({', '.join(f'{k} {v:.0f} s' for k, v in r['stages'].items())})")
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("reproduce", help="run everything docs/reproduction.md is made from, then write it",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--quick", action="store_true", help="every stage at its quick budget, under recordings/quick/")
+    g.add_argument("--smoke", action="store_true", help="the in-process stages on a minimal budget (seconds; the test)")
+    g.add_argument("--report-only", action="store_true", help="only regenerate docs/reproduction.md")
+    p.add_argument("--out-dir", default="docs")
+    p.add_argument("--models-dir", default="models")
+    p.add_argument("--recordings", default="recordings", help="where stage caches go (default recordings)")
+    p.add_argument("--scratch", default="recordings/reproduce-smoke", help="--smoke's output directory")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(fn=cmd_reproduce)
