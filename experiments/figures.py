@@ -160,11 +160,97 @@ def figure_4_2(out: Path) -> dict:
             "scene": {"start": list(start), "target": list(target), "ball": list(ball)}}
 
 
-def make_all(docs: Path = Path("docs"), models: Path = Path("models"), n: int = 41) -> dict:
+def approach_demos(runs: int = 5) -> list[dict]:
+    """The approach demonstrations of chapter 3 in-process: the defined controller from the 9
+    positions, `runs` episodes each (indices 0..runs-1, as `robograft demos`), one demonstration
+    an episode: X = target x, y, size, visible; Y = forward, turn."""
+    from robograft.pipeline import Pipeline
+    from sim import scenario as scenario_mod
+    pipe = Pipeline("pioneer", "defined", "approach")
+    out = []
+    for s in scenario_mod.load("approach"):
+        for i in range(runs):
+            r = pipe.run(s, i, record=True)
+            X = [[o["target"][f] for f in ("x", "y", "size", "visible")] for _, o, _, _ in r.steps]
+            Y = [[d["forward"], d["turn"]] for _, _, d, _ in r.steps]
+            out.append({"demo": f"{s.name}#{i}", "X": np.array(X, float), "Y": np.array(Y, float)})
+    return out
+
+
+def figure_anneal(out: Path, epochs: int = 1000, hidden: int = 100, seed: int = 0, runs: int = 5) -> dict:
+    """The ESN's annealing search (thesis 2.3.3, 3.3.2) shown: every epoch's perturbed reservoir,
+    accepted or rejected on its training error, its test error beside, and the current net's
+    errors. Demonstrations in-process (the same as the bus ones, `robograft demos`), split by
+    demonstration (every 9th to test), inputs standardised on the training ones."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from learning import esn as esn_mod
+    from learning.train import TrainConfig
+    demos = approach_demos(runs)
+    test = demos[4::9]
+    train = [d for d in demos if d not in test]
+    Xall = np.concatenate([d["X"] for d in train])
+    mu, sd = Xall.mean(0), np.maximum(Xall.std(0), 0.01)
+    norm = lambda ds: ([(d["X"] - mu) / sd for d in ds], [d["Y"] for d in ds])  # noqa: E731
+    cfg = TrainConfig(family="esn", hidden=hidden, epochs=epochs, seed=seed)
+    shape = esn_mod.ESNShape(4, hidden, 2, cfg.washout)
+    rng = np.random.default_rng(seed)
+    params = esn_mod.init_params(shape, rng, spectral_radius=cfg.spectral_radius, density=cfg.density,
+                                 input_scale=cfg.input_scale)
+
+    def mse(pred, tgt):
+        return float(np.mean(np.concatenate([(a - b) ** 2 for a, b in zip(pred, tgt)])))
+    res = esn_mod.anneal(params, shape, norm(train), mse, rng, epochs=epochs, temperature=cfg.temperature,
+                         decay=cfg.decay, p_accept=cfg.p_accept, select=norm(test))
+    t = np.arange(1, len(res.candidates) + 1)
+    acc = np.array(res.accepted)
+    better = np.array([c < e for c, e in zip(res.candidates, res.train[:-1])])
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.4), sharex=True)
+    ax = axes[0]
+    ax.scatter(t[~acc], np.array(res.candidates)[~acc], s=4, c="0.7", label="rejected move (train error)")
+    ax.scatter(t[acc & better], np.array(res.candidates)[acc & better], s=9, c="tab:green", label="accepted: better")
+    ax.scatter(t[acc & ~better], np.array(res.candidates)[acc & ~better], s=16, c="tab:red", marker="x",
+               label="accepted: worse (p = 0.1 * 0.99^t)")
+    ax.plot(np.arange(len(res.train)), res.train, c="tab:blue", lw=1.2, label="current net, train")
+    ax.set_yscale("log")
+    ax.set_xlabel("annealing epoch")
+    ax.set_ylabel("MSE")
+    ax.set_title(f"ESN-{hidden}h: moves on the training error")
+    ax.legend(fontsize=7)
+    ax = axes[1]
+    cs = np.array([np.nan if c is None else c for c in res.candidates_select])
+    ax.scatter(t[~acc], cs[~acc], s=4, c="0.7", label="rejected move (test error)")
+    ax.scatter(t[acc], cs[acc], s=9, c="tab:green", label="accepted move (test error)")
+    ax.plot(np.arange(len(res.select)), res.select, c="tab:red", lw=1.2, label="current net, test")
+    ax.axhline(res.select[0], c="k", ls=":", lw=1, label=f"starting reservoir, test {res.select[0]:.4f}")
+    ax.set_yscale("log")
+    ax.set_xlabel("annealing epoch")
+    ax.set_title(f"the same nets on the test demonstrations (kept: epoch {res.best_epoch})")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
+    plt.close(fig)
+    n_acc = int(acc.sum())
+    return {"png": out.name, "epochs": epochs, "hidden": hidden, "seed": seed, "train_demos": len(train),
+            "test_demos": len(test), "accepted": n_acc, "accepted_worse": int(res.accepted_worse),
+            "rejected": int(len(acc) - n_acc), "train_start": res.train[0], "train_end": res.train[-1],
+            "train_min": float(min(res.train)), "test_start": res.select[0], "test_end": res.select[-1],
+            "test_min_of_candidates": float(np.nanmin(cs)) if len(cs) else None, "kept_epoch": res.best_epoch,
+            "accepted_better_also_better_on_test": int(sum(
+                1 for k in range(len(acc)) if acc[k] and better[k] and cs[k] < res.select[k]))}
+
+
+def make_all(docs: Path = Path("docs"), models: Path = Path("models"), n: int = 41, anneal: int = 1000) -> dict:
+    """Every figure; `anneal`: the ESN's annealing epochs (0: no annealing figure)."""
     figs = docs / "figures"
     out = {"3.3": figure_3_3(figs / "fig3.3-approach-forces.png", models, n),
            "3.4": figure_3_4(figs / "fig3.4-avoid-turn.png", models, n),
            "4.2": figure_4_2(figs / "fig4.2-views.png")}
+    if anneal:
+        out["anneal"] = figure_anneal(figs / "fig3.8e-anneal.png", epochs=anneal)
     (docs / "figures.json").write_text(json.dumps(out, indent=1) + "\n")
     return out
 

@@ -76,7 +76,9 @@ class Budget:
     """approach test demonstrations (thesis: 5 of 45)"""
     seeds: int = 3
     archs: tuple = ("ffnn-5", "ffnn-10", "ffnn-20", "mffnn-5", "mffnn-10", "mffnn-20",
-                    "rnn-5", "rnn-10", "rnn-20", "esn-100", "mesn-100")
+                    "rnn-5", "rnn-10", "rnn-20", "mrnn-5", "mrnn-10", "mrnn-20",
+                    "esn-50", "esn-100", "esn-200", "mesn-50", "mesn-100", "mesn-200")
+    """the thesis's 3.4.1 (mRNN 5/10/20 and ESN/mESN 50/200 were run there and failed)"""
     modern: tuple = ("ffnn-10", "mffnn-10")
     """architectures also trained in the modern mode (Adam, early stopping on validation demos)"""
     avoid_sizes: tuple = (5, 10, 20)
@@ -216,6 +218,12 @@ def train_arch(arch: str, train: list, test: list, inputs: list[str], seed: int,
 LR_LADDER = (0.05, 0.02, 0.01, 0.005)
 
 
+def per_output_seed(seed: int, j: int) -> int:
+    """The seed of output j's net in a one-net-per-output model (mESN, mRNN): output 0 keeps the
+    model's seed, the others are drawn apart from it."""
+    return seed if j == 0 else seed + 1000 * j
+
+
 def _train_arch(cfg, per_output: bool, train: list, test: list, inputs: list[str], recordings) -> dict:
     from learning.policy import make_composite
     from learning.train import train_policy
@@ -228,7 +236,11 @@ def _train_arch(cfg, per_output: bool, train: list, test: list, inputs: list[str
         parts, hists = [], []
         for j, out in enumerate(OUT):
             one = lambda ds: [{**d, "Y": d["Y"][:, [j]]} for d in ds]  # noqa: E731
-            r = train_policy(one(train), one(test), input_fields=inputs, output_fields=[out], config=cfg,
+            # One net per output, each its own (thesis 2.3: one reservoir per output): output j > 0
+            # draws its initial weights / reservoir from another seed, or every mESN part would
+            # start from the ESN's reservoir and the mESN would equal the ESN.
+            cfg_j = dataclasses.replace(cfg, seed=per_output_seed(cfg.seed, j))
+            r = train_policy(one(train), one(test), input_fields=inputs, output_fields=[out], config=cfg_j,
                              recordings=list(recordings))
             parts.append(r.policy)
             hists.append(r.history)
@@ -534,7 +546,7 @@ def run(out_dir: str | Path = "docs", models_dir: str | Path = "models", recordi
                                     "dataset": ds_o}))
     # Longest first, so that the pool does not end on one long task.
     order = {"defined": 0, "approach": 1, "avoid": 2}
-    tasks.sort(key=lambda kv: (order[kv[0]], -(kv[1].get("arch", "").startswith(("rnn", "mesn", "esn")))))
+    tasks.sort(key=lambda kv: (order[kv[0]], -(kv[1].get("arch", "").startswith(("rnn", "mrnn", "mesn", "esn")))))
     units = (9 * b.eval_runs + b.combined_episodes + 12) + sum(
         5 + 9 * b.eval_runs if k == "approach" else 5 + 12 for k, _ in tasks[1:])
     res_a = run_tasks(_dispatch, tasks, jobs, "lfd: tables 3.1-3.3", units)
@@ -967,6 +979,28 @@ def write_doc(R: dict, out_dir: Path) -> Path:
 DISCUSSION_MARKER = "<<discussion>>"
 
 
+def _esn_sentence(R: dict) -> str:
+    """What the ESNs' annealing kept, and whether the mESN (one reservoir per output) differs
+    from the ESN of the same size, from the results."""
+    esn = [r for r in R["approach"] if r["mode"] == "thesis" and parse_arch(r["arch"])[0] == "esn"
+           and not parse_arch(r["arch"])[2]]
+    if not esn:
+        return ""
+    kept0 = sum(r["best_epoch"] == 0 for r in esn)
+    out = (f"The ESN's annealing kept its starting reservoir (epoch 0: no accepted move lowered the *test* error) "
+           f"in {kept0} of {len(esn)} runs" + (", the thesis's \"3.8e is hard to optimize\". " if kept0 else ". "))
+    same = []
+    for r in esn:
+        m = next((x for x in R["approach"] if x["mode"] == "thesis" and x["seed"] == r["seed"]
+                  and x["arch"] == "m" + r["arch"]), None)
+        if m is not None:
+            same.append(abs(m["test_mse"] - r["test_mse"]) < 1e-12)
+    if same:
+        out += (f"The mESN (one reservoir per output, thesis 2.3) equals the ESN of its size in {sum(same)} of "
+                f"{len(same)} runs. ")
+    return out
+
+
 def discussion(R: dict) -> str:
     """The differences, stated from this run's numbers (the reasoning is hand-written, every
     number is measured)."""
@@ -1044,11 +1078,7 @@ def discussion(R: dict) -> str:
                    "summed over its steps, which at lr 0.05 / momentum 0.8 diverged within 3 epochs when tried "
                    "here (learning/train.py); here an update is made per 20-step window. What remains of the "
                    "gap is the recurrent state's start-up at the beginning of each demonstration (the thesis's "
-                   "own explanation, its 3.5). The ESN's annealing never produced a reservoir with a lower "
-                   "*test* error than the initial one (kept epoch 0 in every seed), the thesis's \"3.8e is hard "
-                   "to optimize\"; for the same reason mESN equals ESN exactly here: with the starting reservoir "
-                   "(same seed) kept, one readout per output is the same least-squares fit as one readout for "
-                   "both. The ESN still drives the robot to the band.")
+                   "own explanation, its 3.5). " + _esn_sentence(R))
     mo = [r for r in R["approach"] if r["mode"] == "modern"]
     if mo:
         out.append("* **The modern option** (Adam, lr 1e-3, mini-batches of 32, early stopping on 20 % of the "

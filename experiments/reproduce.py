@@ -257,7 +257,8 @@ def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True) -
             sel.run(sel.SMOKE, models, docs / "selection.json", rec / "select", progress=False, ship_models=False)
         elif name == "figures":
             from experiments.figures import make_all
-            make_all(docs, models, n=5 if mode == "smoke" else 41)
+            make_all(docs, models, n=5 if mode == "smoke" else 41, anneal=0 if mode == "smoke" else
+                     (50 if mode == "quick" else 1000))
         elif name == "report":
             write(docs)
         times[name] = round(time.monotonic() - t, 1)

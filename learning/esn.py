@@ -112,6 +112,10 @@ class AnnealResult:
     accepted: list[bool]
     """Whether the perturbed net of each epoch became the current net."""
     accepted_worse: int
+    candidates: list[float] = dataclasses.field(default_factory=list)
+    """Training error of each epoch's perturbed net (entry t-1 for epoch t), taken or not."""
+    candidates_select: list[float | None] = dataclasses.field(default_factory=list)
+    """The same nets' error on the selection set (None without one)."""
 
 
 Sequences = tuple[Sequence[np.ndarray], Sequence[np.ndarray]]
@@ -177,6 +181,7 @@ def anneal(params: Params, shape: ESNShape, train: Sequences, error: ErrorFn,
     best_sel = s_cur if select is not None else e_cur
     best_train = e_cur
     hist_train, hist_sel, accepted = [e_cur], ([s_cur] if select is not None else None), []
+    cands, cands_sel = [], []
     n_worse, since_improved = 0, 0
     if on_epoch:
         on_epoch(0, current, True, e_cur, s_cur)
@@ -189,6 +194,8 @@ def anneal(params: Params, shape: ESNShape, train: Sequences, error: ErrorFn,
         cand = {**current, "w_in": current["w_in"] + rng.normal(0.0, std, current["w_in"].shape),
                 "w": current["w"] + noise_w}
         cand, e_cand, s_cand = evaluate(cand)
+        cands.append(e_cand)
+        cands_sel.append(s_cand)
         take = e_cand < e_cur
         if not take and rng.random() < p_accept * s:
             take = True
@@ -210,4 +217,4 @@ def anneal(params: Params, shape: ESNShape, train: Sequences, error: ErrorFn,
             since_improved += 1
         if patience is not None and since_improved >= patience:
             break
-    return AnnealResult(best, best_epoch, hist_train, hist_sel, accepted, n_worse)
+    return AnnealResult(best, best_epoch, hist_train, hist_sel, accepted, n_worse, cands, cands_sel)
