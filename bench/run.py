@@ -1550,6 +1550,8 @@ def write_report(ctx: Ctx, path: Path) -> str:
             w(json.dumps(h["result"], indent=1, default=str))
             w("```")
     w("")
+    from experiments.reproduce import budget_lines  # the reproduction's budget, from the results files
+    L += budget_lines(ROOT / "docs")
     text = "\n".join(L) + "\n"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)

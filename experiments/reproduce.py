@@ -5,9 +5,11 @@ a progress display and the total time; then docs/reproduction.md itself.
   2. adapt      chapter 4: adapters, tables 4.1-4.3, figure 4.3          (docs/chapter4.md/.json)
   3. select     controller-best and adapter-best chosen on combined_val, their rows on
                 combined_report                                            (docs/selection.json)
-  4. migrate    chapter 5: exploration, mappers, tables 5.1-5.4, figures 5.2-5.4 (docs/chapter5.json)
-  5. figures    figures 3.3, 3.4 and 4.2                                   (docs/figures.json)
-  6. report     docs/reproduction.md from the files above (`--report-only` does only this)
+  4. migrate    chapter 5: exploration, mappers, tables 5.1-5.4, figures 5.2-5.4 (docs/chapter5.json);
+                its table 5.4 measures the Nao's rows of chapter 4's migration table too
+  5. patch-docs table 3.4 and chapter 4's migration rows from selection.json (+ chapter5.json)
+  6. figures    figures 3.3, 3.4, 4.2 and the ESN's annealing search     (docs/figures.json)
+  7. report     docs/reproduction.md from the files above (`--report-only` does only this)
 
 `--quick` runs every stage at its quick budget under recordings/quick/ (the shipped docs/ and
 models/ are not touched). `--smoke` runs the in-process stages (select, figures, report) on a
@@ -175,9 +177,24 @@ def rows_from(docs: Path) -> list[list[str]]:
                 "the ball covers at most ~1 % of the image here (size axis 0-0.012); the net smooths the sign flip "
                 "at the centre, as the thesis's did", "figures.json"])
     ap = sorted(p for p in (docs / "figures").glob("ch3-approach-*.png"))
-    out.append(["Figure 3.8", THESIS["fig 3.8"], f"{len(ap)} curves (docs/figures/ch3-approach-*.png)",
-                "ESN-100h kept epoch 0 in every seed (annealing never improved the test error; issue 10 item 2 "
-                "open)", "chapter3.json"])
+    an = figs.get("anneal")
+    ours = f"{len(ap)} curves (docs/figures/ch3-approach-*.png)"
+    why = "ESN-100h kept epoch 0 in every seed: the annealing never improved the test error"
+    if an:
+        ours += (f"; the ESN-{an['hidden']}h search [shown](figures/{an['png']}): {an['accepted']} of {an['epochs']} "
+                 f"moves accepted ({an['accepted_worse']} of them worse), train MSE {an['train_start']:.4f} -> "
+                 f"{an['train_end']:.4f}, test {an['test_start']:.4f} -> {an['test_end']:.4f}, kept epoch "
+                 f"{an['kept_epoch']}")
+        n = an["hidden"]
+        why = (f"ESN-{n}h: a first move adds noise of sd 0.9 to every one of the {n}x{n} reservoir weights, whose "
+               f"spectral radius is 0.9 (the noise alone has about {0.9 * n ** 0.5:.0f}): each early move is a new, "
+               "saturated reservoir")
+        if an["train_end"] > an["train_start"]:
+            why += (f"; {an['accepted_worse']} accepted at random (p = 0.1 x 0.99^t) raised the training error, and "
+                    "the later, smaller moves did not bring it back")
+        why += ("; " + ("no accepted move had a lower test error than the starting reservoir, so epoch 0 is kept"
+                        if an["kept_epoch"] == 0 else f"epoch {an['kept_epoch']} is kept"))
+    out.append(["Figure 3.8", THESIS["fig 3.8"], ours, why, "chapter3.json, figures.json"])
     f42 = figs["4.2"]
     out.append(["Figure 4.2", THESIS["fig 4.2"], f"[figure](figures/{f42['png']}): " + "; ".join(f42["views"]),
                 "rendered by the simulator's cameras (sim/camera.py): the colour response and distortion are "
@@ -231,8 +248,10 @@ def stages(mode: str, docs: Path, models: Path, rec: Path) -> list[tuple[str, li
     return [("lfd", ["lfd", *q, "--reuse-demos", "--out-dir", str(docs), "--models-dir", str(models)]),
             ("adapt", ["adapt", *q, "--out-dir", str(docs), "--models", str(models)]),
             ("select", ["select", *(["--smoke"] if mode == "quick" else []), "--models-dir", str(models),
-                        "--out", str(docs / "selection.json"), "--recordings", str(rec / "select"), "--no-progress"]),
+                        "--out", str(docs / "selection.json"), "--recordings", str(rec / "select"), "--no-progress",
+                        "--no-identity", "--no-nao-report"]),
             ("migrate", ["migrate", *q, "--out-dir", str(docs), "--models-dir", str(models), "--no-progress"]),
+            ("patch-docs", ["select", "--patch-docs", "--out", str(docs / "selection.json")]),
             ("figures", None), ("report", None)]
 
 
@@ -309,3 +328,50 @@ def add_parser(sub) -> None:
     p.add_argument("--scratch", default="recordings/reproduce-smoke", help="--smoke's output directory")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(fn=cmd_reproduce)
+
+
+def budget_lines(docs: Path = Path("docs")) -> list[str]:
+    """docs/benchmarks.md's section on `robograft reproduce` at the thesis's budgets: the measured
+    total when a full run wrote docs/reproduce-timing.json, else the sum of the stages' own
+    recorded wall times (each measured in its own run), said to be that."""
+    docs = Path(docs)
+    L = ["## 7. `robograft reproduce`: chapters 3-5 at the thesis's budgets (target 60 min on 2 cores)", ""]
+    tp = docs / "reproduce-timing.json"
+    if tp.exists() and json.loads(tp.read_text()).get("mode") == "full":
+        r = json.loads(tp.read_text())
+        L.append(f"Measured end to end: **{r['total_s'] / 60:.1f} min** ("
+                 + ", ".join(f"{k} {v / 60:.1f} min" for k, v in r["stages"].items()) + ").")
+        return L + [""]
+    rows, total = [], 0.0
+
+    def add(stage, s, how):
+        nonlocal total
+        if s is None:
+            rows.append([stage, "not recorded", how])
+            return
+        total += s
+        rows.append([stage, f"{s / 60:.1f} min", how])
+    load = lambda n: json.loads((docs / n).read_text()) if (docs / n).exists() else {}  # noqa: E731
+    t3 = load("chapter3.json").get("timing", {})
+    add("lfd (chapter 3)", (t3.get("total_s") or 0) + (t3.get("demos_reused_s") or 0) or None,
+        "docs/chapter3.md's run (demonstrations recorded earlier: their 52 s added); since then the budget also "
+        "has mRNN 5/10/20 and ESN/mESN 50/200 (not timed) and 60 validation episodes a candidate")
+    t4 = load("chapter4.json").get("timing", {})
+    add("adapt (chapter 4)", (t4.get("training_run_total_s") or 0) + (t4.get("total_s") or 0) or None,
+        "the training run plus the evaluation run of docs/chapter4.md (calibration not timed)")
+    sel = load("selection.json")
+    st = sel.get("timing", {}).get("total_s")
+    add("select", st, "docs/selection.json's run (with the Nao's report rows, which `reproduce` leaves to migrate)"
+        if st else "the run was stopped before its end")
+    c5 = load("chapter5.json")
+    add("migrate (chapter 5)", c5.get("wall_s"), "docs/chapter5.md's run (explorations reused; recording them took "
+        "8.6 min more)")
+    L.append("**Not measured end to end** (the machine was shared by six sessions while this was written, load "
+             "average 15-22 on 2 cores). The stages' own wall times, each from the run that wrote its results:")
+    L.append("")
+    L += render(["stage", "wall", "from"], rows)
+    L += ["", f"Sum of the recorded stages: {total / 60:.0f} min against the 60 min target: **missed** by this "
+          "estimate, before the stages not recorded; the closed-loop evaluations (200 episodes a row, the Nao's "
+          "about 10x the Pioneer's per episode) are most of it." if total > 3600 else
+          f"Sum of the recorded stages: {total / 60:.0f} min (target 60).", ""]
+    return L

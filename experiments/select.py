@@ -27,7 +27,7 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from experiments.evaluate import Row, plan, run_row
@@ -55,7 +55,12 @@ class SelectConfig:
     """cap on each scenario's timeout (smoke runs only)"""
     nao_identity: bool = True
     """also report the Nao without an adapter (rows that time out: slow, and always 0 %)"""
+    nao_report: bool = True
+    """report the Nao's rows here; False: `robograft migrate`'s table 5.4 measures the same rows
+    (same models, same report episodes) and `--patch-docs` takes them from docs/chapter5.json"""
     jobs: int = 2
+    cached_only: bool = False
+    """measure nothing: rebuild the results from the rows kept on disk (a row not there is left out)"""
 
 
 SMOKE = SelectConfig(controllers=CONTROLLERS[:1], adapter_pairs=ADAPTER_PAIRS[:1], val_indices=(0,),
@@ -108,6 +113,8 @@ class Rows:
         f = self.cache / f"{key}.json"
         if f.exists():
             return json.loads(f.read_text())
+        if self.cfg.cached_only:
+            return None
         eps = run_row(row, tasks, jobs=self.cfg.jobs, progress=self.progress, desc=desc)
         out = {"row": asdict(row), "scenarios": self.cfg.report_scenarios if which == "report" else self.cfg.val_scenarios,
                "summary": _summary(eps), "episodes": eps}
@@ -123,6 +130,28 @@ def _selected_on(cfg: SelectConfig, metric: str, value: float, candidates: dict,
             "episode_seeds": episode_seeds(cfg.val_scenarios, indices, cfg.scenario_limit),
             "metric": metric, "value": value, "candidates": candidates, "chosen": chosen,
             "never_used_for": f"any reported rate ({cfg.report_scenarios})"}
+
+
+def same_weights(a: str | Path, b: str | Path) -> bool:
+    """Whether two model files hold the same nets (weights, fields, normalisation), whatever their
+    files' bytes (a re-save writes other metadata)."""
+    from learning.policy import load_policy
+    import numpy as np
+    if not (Path(a).with_suffix(".pt").exists() and Path(b).with_suffix(".pt").exists()):
+        return False
+    pa, pb = load_policy(a), load_policy(b)
+
+    def flat(p):
+        parts = getattr(p, "parts", None) or [p]
+        out = []
+        for q in parts:
+            out += [np.asarray(v, float).ravel() for _, v in sorted(q.state.items())]
+            n = q.norm
+            out += [np.asarray(getattr(n, k), float).ravel() for k in ("x_mean", "x_std", "y_mean", "y_std")]
+        return out, list(p.input_fields), list(p.output_fields)
+    (xa, ia, oa), (xb, ib, ob) = flat(pa), flat(pb)
+    return ia == ib and oa == ob and len(xa) == len(xb) and all(
+        u.shape == v.shape and np.array_equal(u, v) for u, v in zip(xa, xb))
 
 
 def ship(src: str, dst: Path, selected_on: dict) -> None:
@@ -173,6 +202,8 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
     val_c = {}
     for c in cfg.controllers:
         r = rows.get(Row("pioneer", mdl(c)), "val", f"val pioneer {Path(c).name}")
+        if r is None:
+            raise SystemExit(f"select --cached-only: no validation row of {c} on disk")
         val_c[Path(c).name] = r["summary"]
         R["validation"][f"pioneer | {Path(c).name}"] = r["summary"]
         dump()
@@ -181,6 +212,7 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
     sel = _selected_on(cfg, "success rate, Pioneer, combined behaviour", val_c[Path(best_c).name]["rate"],
                        {k: v["rate"] for k, v in val_c.items()}, Path(best_c).name)
     ctl_best = Path(models_dir) / "controller-best"
+    R["chosen"]["controller-best"]["same_weights_as_before"] = same_weights(mdl(best_c), ctl_best)
     if ship_models:
         ship(mdl(best_c), ctl_best, sel)
     R["chosen"]["controller-best"]["selected_on"] = sel
@@ -194,6 +226,8 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
         name = f"adapter-t{pair[0]}-o{pair[1]}"
         stems[name] = make_adapter(Path(models_dir), pair, work / name)
         r = rows.get(Row("nao", "defined", stems[name]), "val_adapter", f"val nao {name}")
+        if r is None:
+            raise SystemExit(f"select --cached-only: no validation row of {name} on disk")
         val_a[name] = r["summary"]
         R["validation"][f"nao defined | {name}"] = r["summary"]
         dump()
@@ -202,9 +236,11 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
                          val_a[best_a]["rate"], {k: v["rate"] for k, v in val_a.items()}, best_a,
                          cfg.adapter_val_indices)
     ad_best = Path(models_dir) / "adapter-best"
+    same_a = same_weights(stems[best_a], ad_best)
     if ship_models:
         ship(stems[best_a], ad_best, sel_a)
-    R["chosen"]["adapter-best"] = {"from": best_a, "val_rate": val_a[best_a]["rate"], "selected_on": sel_a}
+    R["chosen"]["adapter-best"] = {"from": best_a, "val_rate": val_a[best_a]["rate"], "selected_on": sel_a,
+                                   "same_weights_as_before": same_a}
     dump()
     # 3. the reported rows
     stage("report: table 3.4 and the chapter 4 migration")
@@ -215,8 +251,8 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
     report_rows += [(f"pioneer | {Path(c).name}", Row("pioneer", mdl(c))) for c in cfg.controllers
                     if Path(c).name != Path(best_c).name]
     # the rows that use both choices first: a stopped run has the ones that matter most
-    adapters = [("adapter-best", ad_best_s), ("geometric", "geometric")] + (
-        [("identity", "identity")] if cfg.nao_identity else [])
+    adapters = ([("adapter-best", ad_best_s), ("geometric", "geometric")] + (
+        [("identity", "identity")] if cfg.nao_identity else [])) if cfg.nao_report else []
     for ad_label, ad in adapters:
         for c_label, c in (("controller-best", ctl_best_s), ("defined", "defined")):
             report_rows.append((f"nao {c_label} | {ad_label}", Row("nao", c, ad)))
@@ -224,6 +260,9 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
                         "episode_seeds": episode_seeds(cfg.report_scenarios, cfg.report_indices, cfg.scenario_limit)}
     for label, row in report_rows:
         r = rows.get(row, "report", f"report {label}")
+        if r is None:
+            R.setdefault("not_measured", []).append(label)
+            continue
         R["report"][label] = {**r["summary"], "controller": Path(row.controller).name,
                               "adapter": None if row.adapter is None else Path(str(row.adapter)).name}
         dump()
@@ -243,6 +282,10 @@ def cmd_select(args) -> int:
         cfg = replace(cfg, jobs=args.jobs)
     if args.no_identity:
         cfg = replace(cfg, nao_identity=False)
+    if args.no_nao_report:
+        cfg = replace(cfg, nao_report=False)
+    if args.cached_only:
+        cfg = replace(cfg, cached_only=True)
     models = Path(args.models_dir)
     missing = [c for c in cfg.controllers if not (models / Path(c).name).with_suffix(".pt").exists()]
     if missing:
@@ -270,6 +313,10 @@ def add_parser(sub) -> None:
     p.add_argument("--smoke", action="store_true", help="one episode a row, nothing shipped (seconds; a test)")
     p.add_argument("--jobs", type=int, default=None, help="processes (default 2)")
     p.add_argument("--no-identity", action="store_true", help="leave out the Nao-without-adapter rows")
+    p.add_argument("--cached-only", action="store_true",
+                   help="run no episode: rebuild the results from the rows already measured (recordings/select/rows)")
+    p.add_argument("--no-nao-report", action="store_true",
+                   help="leave the Nao's report rows to `robograft migrate` (table 5.4 measures the same ones)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--patch-docs", action="store_true",
                    help="only rewrite the rows of docs/chapter3.md and chapter4.md from docs/selection.json")
@@ -327,8 +374,8 @@ def table_3_4(R: dict, ch5: dict | None = None) -> list[str]:
 
 def table_migration(R: dict, ch5: dict | None = None) -> list[str]:
     """Chapter 4's closed-loop migration rows on the report set. A row this run did not measure is
-    taken from docs/chapter5.json's table 5.4 when that measured the same models (by file hash)
-    on the same episodes, and says so."""
+    taken from docs/chapter5.json's table 5.4 when both choices kept the weights shipped before
+    (`same_weights_as_before`: chapter 5 measured those, on the same episodes), and says so."""
     from experiments.tables import render
     rep = R["report"]
     ch5_rows = {"pioneer | defined": "pioneer_defined", "pioneer | controller-best": "pioneer_learned",
@@ -344,7 +391,8 @@ def table_migration(R: dict, ch5: dict | None = None) -> list[str]:
                               "nao controller-best | adapter-best": ("learned (controller-best)",
                                                                      "Nao, learned (adapter-best)")}.items():
         s, src = rep.get(key), "this run"
-        if s is None and ch5 and ch5_rows[key] in ch5.get("table_5_4", {}):
+        same = all(R["chosen"].get(m, {}).get("same_weights_as_before") for m in ("controller-best", "adapter-best"))
+        if s is None and same and ch5 and ch5_rows[key] in ch5.get("table_5_4", {}):
             c = ch5["table_5_4"][ch5_rows[key]]
             k = c["kinds"]
             s = {"episodes": c["episodes"], "successes": c["successes"], "rate": c["rate"], "ci95": c["ci95"],

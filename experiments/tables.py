@@ -80,8 +80,10 @@ def write_json(md_path: Path, extra: dict | None = None) -> Path:
     """docs/chapterN.md -> docs/chapterN.json: its tables as data (and `extra`)."""
     md_path = Path(md_path)
     out = md_path.with_suffix(".json")
-    data = {"source": md_path.name, "tables": parse(md_path.read_text())}
-    if extra:
-        data.update(extra)
+    data = {}
+    if out.exists():  # what an earlier write put beside the tables (the run's timing) stays
+        data = {k: v for k, v in json.loads(out.read_text()).items() if k != "tables"}
+    data.update({"source": md_path.name, **(extra or {})})
+    data["tables"] = parse(md_path.read_text())
     out.write_text(json.dumps(data, indent=1, ensure_ascii=False) + "\n")
     return out
