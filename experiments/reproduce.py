@@ -56,6 +56,7 @@ THESIS = {
 }
 
 SOURCES = ("chapter3.json", "chapter4.json", "chapter5.json", "selection.json", "figures.json")
+"""the results files the page is made from (and docs/chapter3-extra.json when there is one)"""
 
 
 def _num(s: str) -> float:
@@ -91,8 +92,12 @@ def rows_from(docs: Path) -> list[list[str]]:
     net, v = _best(t, "test MSE (mean ± sd over seeds)", thesis_rows, tie="min")
     ratio = _num(THESIS["3.1"].split()[1]) / _num(v)
     rnn = [r for r in t["rows"] if r[0].startswith(("RNN", "ESN", "mESN"))]
+    ex = json.loads((docs / "chapter3-extra.json").read_text())["nets"] if (docs / "chapter3-extra.json").exists() else {}
+    extra = ("; beyond the run (chapter3-extra.json, seed 0): " + ", ".join(
+        f"{v['label']} {v['test_mse']:.4f} ({v['reached_band']}/{v['runs']} reach the band)" for v in ex.values())
+        if ex else "")
     out.append(["Table 3.1", THESIS["3.1"], f"{net} {v} (sd over seeds); recurrent "
-                f"{min(_num(r[1]) for r in rnn):.4f}-{max(_num(r[1]) for r in rnn):.4f}",
+                f"{min(_num(r[1]) for r in rnn):.4f}-{max(_num(r[1]) for r in rnn):.4f}" + extra,
                 f"errors {ratio:.1f}x smaller (probably the steady simulated blob: less sensor noise); the ESN's annealing kept "
                 "its first reservoir, so mESN = ESN (issue 10 item 2 open)", "chapter3.json"])
     t = table(c3, "Table 3.2")
@@ -114,9 +119,11 @@ def rows_from(docs: Path) -> list[list[str]]:
     ch = sel["chosen"].get("controller-best", {})
     out.append(["Table 3.4", THESIS["3.4"], ours or "not measured",
                 f"controller-best ({ch.get('from', '?')}) chosen on {sel['config']['val_scenarios']} only; rates on "
-                f"{sel['config']['report_scenarios']}. Every failure is a crash into the ball (the remembered avoid "
-                "turn of a sliver at the image edge is next to nothing); learned and defined overlap, as the "
-                "thesis's 30 runs did", "selection.json"])
+                f"{sel['config']['report_scenarios']}; defined lower than the thesis's: its failures are crashes into "
+                "the ball (the remembered avoid turn of a sliver at the image edge is next to nothing); "
+                + ("learned and defined intervals overlap, as the thesis's 30 runs did" if d and b and
+                   d["ci95"][1] >= b["ci95"][0] and b["ci95"][1] >= d["ci95"][0] else
+                   "learned and defined intervals do not overlap"), "selection.json"])
     # ---- chapter 4
     t = table(c4, "Table 4.1")
     sizes = ("FFNN-5h", "FFNN-7h", "FFNN-10h")
@@ -125,7 +132,8 @@ def rows_from(docs: Path) -> list[list[str]]:
     ad = sel["chosen"].get("adapter-best", {})
     out.append(["Table 4.1", THESIS["4.1"], f"red {bt[0]} {bt[1]}; green {bo[0]} {bo[1]} (one seed: no interval)",
                 f"the epoch is chosen on the test positions, as the thesis did (optimistic); adapter-best re-chosen "
-                f"in closed loop on validation starts: {ad.get('from', '?')}", "chapter4.json, selection.json"])
+                f"in closed loop on validation starts: {ad.get('from', '?')}"
+                + (" (the same nets)" if ad.get("same_weights_as_before") else ""), "chapter4.json, selection.json"])
     for key, name in (("4.2", "Table 4.2"), ("4.3", "Table 4.3")):
         t = table(c4, name)
         lp = "Learned controller on Pioneer"

@@ -55,6 +55,8 @@ class SelectConfig:
     """cap on each scenario's timeout (smoke runs only)"""
     nao_identity: bool = True
     """also report the Nao without an adapter (rows that time out: slow, and always 0 %)"""
+    nao_geometric: bool = True
+    """also report the Nao with the geometric adapter (the modelled baseline)"""
     nao_report: bool = True
     """report the Nao's rows here; False: `robograft migrate`'s table 5.4 measures the same rows
     (same models, same report episodes) and `--patch-docs` takes them from docs/chapter5.json"""
@@ -65,7 +67,7 @@ class SelectConfig:
 
 SMOKE = SelectConfig(controllers=CONTROLLERS[:1], adapter_pairs=ADAPTER_PAIRS[:1], val_indices=(0,),
                      adapter_val_indices=(0,), report_indices=(0,), scenario_limit=1, timeout_s=3.0,
-                     nao_identity=False, jobs=1)
+                     nao_identity=False, nao_geometric=False, jobs=1)
 
 
 def episode_seeds(scenarios: str, indices, limit: int | None = None) -> list[int]:
@@ -251,7 +253,7 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
     report_rows += [(f"pioneer | {Path(c).name}", Row("pioneer", mdl(c))) for c in cfg.controllers
                     if Path(c).name != Path(best_c).name]
     # the rows that use both choices first: a stopped run has the ones that matter most
-    adapters = ([("adapter-best", ad_best_s), ("geometric", "geometric")] + (
+    adapters = ([("adapter-best", ad_best_s)] + ([("geometric", "geometric")] if cfg.nao_geometric else []) + (
         [("identity", "identity")] if cfg.nao_identity else [])) if cfg.nao_report else []
     for ad_label, ad in adapters:
         for c_label, c in (("controller-best", ctl_best_s), ("defined", "defined")):
