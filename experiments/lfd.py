@@ -584,6 +584,7 @@ def run(out_dir: str | Path = "docs", models_dir: str | Path = "models", recordi
     dump()
     # 4. models, the bus check, the doc
     results["shipped"] = ship_models(approach, avoid, res_b, models_dir)
+    results["shipped"].update(ship_behaviour_best(arch_a, mse, arch_o, mse_o, models_dir))
     dump()
     results["bus_check"] = bus_check(results["shipped"]["controller-best"], b, listen, work) if b.bus_check else None
     timing["total_s"] = time.monotonic() - t_start
@@ -670,6 +671,27 @@ def ship_models(approach: list, avoid: list, combined: list, models_dir: Path) -
         "candidates": {Path(st["stem"]).name: st["val_summary"]["rate"] for c in combined for st in c["stages"]},
         "chosen": Path(best["stem"]).name, "never_used_for": f"any reported rate ({REPORT_SET})"}
     meta_p.write_text(json.dumps(meta, indent=1) + "\n")
+    return out
+
+
+def ship_behaviour_best(arch_a: str, mse_a: dict, arch_o: str, mse_o: dict, models_dir: Path) -> dict:
+    """models/approach-best and avoid-best: seed 0 of the architecture with the lowest mean test
+    MSE over seeds (tables 3.1 and 3.3), the "best controller obtained in chapter 3" that chapter 4
+    takes (experiments/adapt.find_learned_controller looks for <behaviour>-best first)."""
+    out = {}
+    for beh, arch, errs in (("approach", arch_a, mse_a), ("avoid", arch_o, {f"ffnn-{k}": v for k, v in mse_o.items()})):
+        src = models_dir / f"{beh}-{arch}"
+        if not src.with_suffix(".json").exists():
+            continue
+        dst = models_dir / f"{beh}-best"
+        _copy_model(str(src), dst)
+        meta = json.loads(dst.with_suffix(".json").read_text())
+        meta["selected_on"] = {"scenarios": None, "data": "the test demonstrations of chapter 3 (tables 3.1 / 3.3)",
+                               "metric": "mean test MSE over seeds", "value": errs[arch], "candidates": errs,
+                               "chosen": arch, "never_used_for": "the closed-loop rates (combined_report); it is "
+                               "the thesis's own choice, on the data its test errors are reported on"}
+        dst.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
+        out[f"{beh}-best"] = str(dst)
     return out
 
 

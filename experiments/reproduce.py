@@ -242,9 +242,18 @@ def build(docs: Path) -> str:
 
 
 def write(docs: Path) -> Path:
+    """docs/reproduction.md, and section 7 of docs/benchmarks.md (the reproduction's budget)."""
     p = Path(docs) / "reproduction.md"
     p.write_text(build(docs))
+    bench = Path(docs) / "benchmarks.md"
+    if bench.exists():
+        text = bench.read_text()
+        head = text.split(BUDGET_HEADING, 1)[0].rstrip("\n")
+        bench.write_text(head + "\n\n" + "\n".join(budget_lines(docs)) + "\n")
     return p
+
+
+BUDGET_HEADING = "## 7. `robograft reproduce`"
 
 
 # ---- the whole run ------------------------------------------------------------------------------
@@ -343,7 +352,7 @@ def budget_lines(docs: Path = Path("docs")) -> list[str]:
     total when a full run wrote docs/reproduce-timing.json, else the sum of the stages' own
     recorded wall times (each measured in its own run), said to be that."""
     docs = Path(docs)
-    L = ["## 7. `robograft reproduce`: chapters 3-5 at the thesis's budgets (target 60 min on 2 cores)", ""]
+    L = [BUDGET_HEADING + ": chapters 3-5 at the thesis's budgets (target 60 min on 2 cores)", ""]
     tp = docs / "reproduce-timing.json"
     if tp.exists() and json.loads(tp.read_text()).get("mode") == "full":
         r = json.loads(tp.read_text())
@@ -370,7 +379,7 @@ def budget_lines(docs: Path = Path("docs")) -> list[str]:
     sel = load("selection.json")
     st = sel.get("timing", {}).get("total_s")
     add("select", st, "docs/selection.json's run (with the Nao's report rows, which `reproduce` leaves to migrate)"
-        if st else "the run was stopped before its end")
+        if st else "not timed: the recorded run was stopped and its results rebuilt from the rows it had measured")
     c5 = load("chapter5.json")
     add("migrate (chapter 5)", c5.get("wall_s"), "docs/chapter5.md's run (explorations reused; recording them took "
         "8.6 min more)")

@@ -268,7 +268,8 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
         R["report"][label] = {**r["summary"], "controller": Path(row.controller).name,
                               "adapter": None if row.adapter is None else Path(str(row.adapter)).name}
         dump()
-    R["timing"] = {"total_s": round(time.monotonic() - t0, 1)}
+    R["timing"] = ({"total_s": None, "rebuilt_from_rows_on_disk_s": round(time.monotonic() - t0, 1)}
+                   if cfg.cached_only else {"total_s": round(time.monotonic() - t0, 1)})
     dump()
     return R
 
@@ -280,6 +281,7 @@ def cmd_select(args) -> int:
         print(f"patched {docs}/chapter3.md, chapter4.md (and their .json) from {args.out}")
         return 0
     cfg = SMOKE if args.smoke else SelectConfig()
+    t_cmd = time.monotonic()
     if args.jobs:
         cfg = replace(cfg, jobs=args.jobs)
     if args.no_identity:
@@ -301,7 +303,7 @@ def cmd_select(args) -> int:
     for label, s in R["report"].items():
         print(f"  {label:<40} {s['successes']:>4}/{s['episodes']:<4} {s['rate']:.2f} "
               f"[{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]")
-    print(f"results: {args.out} ({R['timing']['total_s']:.0f} s)")
+    print(f"results: {args.out} ({time.monotonic() - t_cmd:.0f} s)")
     return 0
 
 
@@ -405,8 +407,21 @@ def table_migration(R: dict, ch5: dict | None = None) -> list[str]:
             rows.append([ctl, robot, "(not measured)", "", "", "", OLD_MIGRATION[key], ""])
             continue
         rows.append([ctl, robot, s["episodes"], s["successes"], _r(s, True), _oc(s), OLD_MIGRATION[key], src])
-    return render(["controller", "robot, adapter", "episodes", "success", "rate [95 % CI]", "crash / lost / timeout",
-                   "before (combined.json)", "measured by"], rows)
+    lines = render(["controller", "robot, adapter", "episodes", "success", "rate [95 % CI]", "crash / lost / timeout",
+                    "before (combined.json)", "measured by"], rows)
+    same, differ = [], []
+    for key, c5k in ch5_rows.items():
+        s, c = rep.get(key), (ch5 or {}).get("table_5_4", {}).get(c5k)
+        if s and c:
+            k = c["kinds"]
+            c_out = (c["successes"], sum(v for n, v in k.items() if n.startswith("crash")), k["lost"], k["timeout"])
+            s_out = (s["successes"], s["outcomes"]["crash"], s["outcomes"]["lost"], s["outcomes"]["timeout"])
+            (same if (c["episodes"], c_out) == (s["episodes"], s_out) else differ).append(f"{key} ({s['successes']})")
+    if same or differ:
+        lines += ["", "Rows measured both here and by chapter 5 (table 5.4, same episodes): "
+                  + (f"identical outcome counts: {', '.join(same)}" if same else "")
+                  + (f"; **different**: {', '.join(differ)}" if differ else "") + "."]
+    return lines
 
 
 def patch(doc: Path, name: str, lines: list[str]) -> None:
