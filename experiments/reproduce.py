@@ -388,7 +388,9 @@ def budget_lines(docs: Path = Path("docs")) -> list[str]:
     L.append("")
     L += render(["stage", "wall", "from"], rows)
     L += ["", f"Sum of the recorded stages: {total / 60:.0f} min against the 60 min target: **missed** by this "
-          "estimate, before the stages not recorded; the closed-loop evaluations (200 episodes a row, the Nao's "
-          "about 10x the Pioneer's per episode) are most of it." if total > 3600 else
+          "estimate (select's run measured the Nao's report rows too, which `reproduce` leaves to migrate's table "
+          "5.4; calibration and the nets added to lfd's budget since are not in it). The closed-loop evaluations "
+          "(200 episodes a row, the Nao's several times the Pioneer's per episode) are most of it, under a load "
+          "that slowed every stage." if total > 3600 else
           f"Sum of the recorded stages: {total / 60:.0f} min (target 60).", ""]
     return L

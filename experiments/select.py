@@ -268,8 +268,11 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
         R["report"][label] = {**r["summary"], "controller": Path(row.controller).name,
                               "adapter": None if row.adapter is None else Path(str(row.adapter)).name}
         dump()
-    R["timing"] = ({"total_s": None, "rebuilt_from_rows_on_disk_s": round(time.monotonic() - t0, 1)}
-                   if cfg.cached_only else {"total_s": round(time.monotonic() - t0, 1)})
+    if cfg.cached_only:  # the rows are the earlier run's: so is its measured time, when it had one
+        prev = R.get("previous_timing") or {}
+        R["timing"] = {"total_s": prev.get("total_s"), "rebuilt_from_rows_on_disk_s": round(time.monotonic() - t0, 1)}
+    else:
+        R["timing"] = {"total_s": round(time.monotonic() - t0, 1)}
     dump()
     return R
 
