@@ -219,9 +219,11 @@ LR_LADDER = (0.05, 0.02, 0.01, 0.005)
 
 
 def per_output_seed(seed: int, j: int) -> int:
-    """The seed of output j's net in a one-net-per-output model (mESN, mRNN): output 0 keeps the
-    model's seed, the others are drawn apart from it."""
-    return seed if j == 0 else seed + 1000 * j
+    """The seed of output j's net in a one-net-per-output model (mESN, mRNN): every output's apart
+    from the model's seed and from each other, so no part starts from the one-net model's weights
+    (the ESN of the same seed): the turn is a linear function of x that any reservoir's readout
+    fits, so with the forward part on the ESN's own reservoir the mESN equalled the ESN."""
+    return seed + 1000 * (j + 1)
 
 
 def _train_arch(cfg, per_output: bool, train: list, test: list, inputs: list[str], recordings) -> dict:
@@ -236,9 +238,9 @@ def _train_arch(cfg, per_output: bool, train: list, test: list, inputs: list[str
         parts, hists = [], []
         for j, out in enumerate(OUT):
             one = lambda ds: [{**d, "Y": d["Y"][:, [j]]} for d in ds]  # noqa: E731
-            # One net per output, each its own (thesis 2.3: one reservoir per output): output j > 0
-            # draws its initial weights / reservoir from another seed, or every mESN part would
-            # start from the ESN's reservoir and the mESN would equal the ESN.
+            # One net per output, each its own (thesis 2.3: one reservoir per output), each drawn
+            # from its own seed: with the model's seed every mESN part would start from the ESN's
+            # reservoir and the mESN would equal the ESN.
             cfg_j = dataclasses.replace(cfg, seed=per_output_seed(cfg.seed, j))
             r = train_policy(one(train), one(test), input_fields=inputs, output_fields=[out], config=cfg_j,
                              recordings=list(recordings))

@@ -79,6 +79,14 @@ def _best(t: dict, col: str, rows=None, tie: str | None = None) -> tuple[str, st
     return r[0], r[j]
 
 
+def _mesn_vs_esn(ex: dict) -> str:
+    pairs = [(ex[f"esn-{n}"], ex[f"mesn-{n}"]) for n in (50, 100, 200) if f"esn-{n}" in ex and f"mesn-{n}" in ex]
+    if not pairs:
+        return ""
+    return ("; with a reservoir per output (seed 0): " + ", ".join(
+        f"{m['label']} {m['test_mse']:.4f} against {e['label']} {e['test_mse']:.4f}" for e, m in pairs))
+
+
 def rows_from(docs: Path) -> list[list[str]]:
     """The reproduction table's rows: item, thesis, ours (with its interval), where / why they differ, source."""
     docs = Path(docs)
@@ -98,8 +106,13 @@ def rows_from(docs: Path) -> list[list[str]]:
         if ex else "")
     out.append(["Table 3.1", THESIS["3.1"], f"{net} {v} (sd over seeds); recurrent "
                 f"{min(_num(r[1]) for r in rnn):.4f}-{max(_num(r[1]) for r in rnn):.4f}" + extra,
-                f"errors {ratio:.1f}x smaller (probably the steady simulated blob: less sensor noise); the ESN's annealing kept "
-                "its first reservoir, so mESN = ESN (issue 10 item 2 open)", "chapter3.json"])
+                f"errors {ratio:.1f}x smaller (probably the steady simulated blob: less sensor noise); in chapter 3's "
+                "run the ESN's annealing kept its first reservoir and the mESN's parts started from the ESN's, so "
+                "mESN = ESN" + _mesn_vs_esn(ex) + "; the thesis's mRNNs never reached the target, " + (
+                    "ours reach the band from " + ", ".join(f"{v['label']} {v['reached_band']} of {v['runs']}"
+                                                            for k, v in ex.items() if k.startswith("mrnn"))
+                    + " positions" if any(k.startswith("mrnn") for k in ex) else "ours were not run"),
+                "chapter3.json" + (", chapter3-extra.json" if ex else "")])
     t = table(c3, "Table 3.2")
     d_avg = cell(t, "defined", "average").split()[0]
     avgs = {r[0]: _num(r[t["columns"].index("average")]) for r in t["rows"]}

@@ -42,5 +42,5 @@ def test_mesn_parts_have_their_own_reservoirs():
     cfg = TrainConfig(family="esn", hidden=12, epochs=2, seed=3, progress=False)
     r = _train_arch(cfg, True, demos[:2], demos[2:], ["target.x", "target.y", "target.size", "target.visible"], [])
     a, b = r["policy"].parts
-    assert per_output_seed(3, 0) == 3 and per_output_seed(3, 1) != 3
+    assert len({3, per_output_seed(3, 0), per_output_seed(3, 1)}) == 3
     assert not np.allclose(np.asarray(a.state["w"]), np.asarray(b.state["w"]))
