@@ -352,11 +352,11 @@ def add_parser(sub) -> None:
     g.add_argument("--quick", action="store_true", help="every stage at its quick budget, under recordings/quick/")
     g.add_argument("--smoke", action="store_true", help="the in-process stages on a minimal budget (seconds; the test)")
     g.add_argument("--report-only", action="store_true", help="only regenerate docs/reproduction.md")
-    p.add_argument("--out-dir", default="docs")
-    p.add_argument("--models-dir", default="models")
+    p.add_argument("--out-dir", default="docs", help="where the results files and the page go (default docs)")
+    p.add_argument("--models-dir", default="models", help="where the stages' models go (default models)")
     p.add_argument("--recordings", default="recordings", help="where stage caches go (default recordings)")
     p.add_argument("--scratch", default="recordings/reproduce-smoke", help="--smoke's output directory")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress display (logs and CI)")
     p.set_defaults(fn=cmd_reproduce)
 
 

@@ -314,7 +314,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser("select", help="issue 10: choose controller-best and adapter-best on validation seeds, "
                                       "report their rows on fresh seeds",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--models-dir", default="models")
+    p.add_argument("--models-dir", default="models",
+                   help="where the candidates are and the chosen -best models go (default models)")
     p.add_argument("--out", default="docs/selection.json", help="results file (default docs/selection.json)")
     p.add_argument("--recordings", default="recordings/select", help="row cache (default recordings/select)")
     p.add_argument("--smoke", action="store_true", help="one episode a row, nothing shipped (seconds; a test)")
@@ -324,7 +325,7 @@ def add_parser(sub) -> None:
                    help="run no episode: rebuild the results from the rows already measured (recordings/select/rows)")
     p.add_argument("--no-nao-report", action="store_true",
                    help="leave the Nao's report rows to `robograft migrate` (table 5.4 measures the same ones)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (logs and CI)")
     p.add_argument("--patch-docs", action="store_true",
                    help="only rewrite the rows of docs/chapter3.md and chapter4.md from docs/selection.json")
     p.set_defaults(fn=cmd_select)
