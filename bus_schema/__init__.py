@@ -6,6 +6,7 @@ robograft's.
 """
 from bus_schema.keys import (  # noqa: F401
     DEFAULT_ENDPOINT,
+    LAUNCHER_SOURCE,
     KeyError_,
     active_key,
     active_pattern,

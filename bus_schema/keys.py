@@ -21,6 +21,8 @@ TOPICS = ("camera", "joints", "pose", "obs", "obs_as", "decision", "cmd", "head_
 CTL_VERBS = ("swap",)
 # The router a service, the CLI and the launcher use when not told otherwise.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+LAUNCHER_SOURCE = "launcher/launcher"
+"""the `source` of the launcher's own events on rg/<robot>/events (restart, health, failed, swap, run_interrupted)"""
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_\-]*$")
 ANY = "*"
 

@@ -30,7 +30,7 @@ import msgpack
 import yaml
 import zenoh
 
-from bus_schema import (DEFAULT_ENDPOINT, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
+from bus_schema import (DEFAULT_ENDPOINT, LAUNCHER_SOURCE, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
                         key, parse_key_or_none, status_key, status_pattern)
 from robograft import access, hosts, supervisor
 from services.runtime import query_status, zenoh_config
@@ -400,7 +400,7 @@ class Stack:
                 return "replayed", (f"episode_end of episode {ev['data']['episode']} from {src} ignored: episode "
                                     f"{self._last_episode_end} has already ended")
             return None
-        ours = {"launcher/launcher"} | {f"{p.name}/{p.instance}" for p in list(self.procs.values())}
+        ours = {LAUNCHER_SOURCE} | {f"{p.name}/{p.instance}" for p in list(self.procs.values())}
         ours |= {f"{s['name']}/{s['name']}" for s in self.spec["services"] if s["name"] not in self.only}
         if src not in ours:
             return "stranger", f"{name} from {src!r} ignored: not a process of this stack"
@@ -532,7 +532,7 @@ class Stack:
 
     def _event(self, name: str, text: str, **data) -> None:
         with self._ev_lock:  # the supervisor's thread and a swap's put events too
-            ev = header(self._ev_seq, 0.0, -1, -1, "launcher/launcher")
+            ev = header(self._ev_seq, 0.0, -1, -1, LAUNCHER_SOURCE)
             ev.update({"event": name, "text": text, "data": data})
             self._ev_seq += 1
             self.session.put(key(self.robot, "events"), encode(key(self.robot, "events"), ev))

@@ -42,7 +42,8 @@ from mcap.data_stream import RecordBuilder
 from mcap.records import DataEnd, Footer
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
-from bus_schema import DecodeError, data_pattern, decode, parse_key_or_none
+from bus_schema import LAUNCHER_SOURCE, DecodeError, data_pattern, decode, parse_key_or_none
+from services.rerun_view import event_level
 
 log = logging.getLogger("robograft")
 
@@ -439,8 +440,14 @@ def main(argv=None) -> int:
                             report_fault()
                         else:
                             note(rec.last_refusal, k, s)
-                if d is not None:
+                if d is not None and d["source"] == LAUNCHER_SOURCE and k.endswith("/events"):
+                    # The launcher's events (restarts, health, failed services, swaps) have no
+                    # tick of their own and no Rerun stream: on the timeline where the run was.
+                    svc.rerun.time(max(last["tick"], 0), last["stamp"], max(last["episode"], 0))
+                    svc.rerun.text(f"{svc.robot}/events", f"[launcher] {d['text']}", event_level(d["event"], d["data"]))
+                elif d is not None:
                     last.update(stamp=d["stamp"], tick=d["tick"], episode=d["episode"])
+                if d is not None:
                     svc.note_seen(k, d)
             except Exception as e:  # noqa: BLE001 - the recorder never dies of one sample
                 log.exception("recording a sample on %s failed", k)

@@ -30,8 +30,8 @@ PATH_BLOCK = 50  # ticks of path per entity: a path is re-logged in blocks, neve
 FOV_LENGTH_M = 1.2  # how far the field-of-view wedge reaches on the map
 
 # Text-log levels: what goes wrong stands out, routine lines do not.
-ERROR_EVENTS = {"fault", "crash", "service_died", "recording_fault"}
-WARN_EVENTS = {"cmd_timeout", "hold", "swap", "restart", "interrupted", "lost", "timeout"}
+ERROR_EVENTS = {"fault", "crash", "service_died", "recording_fault", "failed"}
+WARN_EVENTS = {"cmd_timeout", "hold", "health", "swap", "restart", "interrupted", "lost", "timeout"}
 QUIET_EVENTS = {"episode_start"}
 WARN_OUTCOMES = {"lost", "timeout", "interrupted"}
 

@@ -127,7 +127,7 @@ def test_stopped_killed_and_hung_services_come_back_with_no_tick_lost_until_one_
                         action_mapper={"module": "tests.hanging_mapper", "deadline_s": 1.0,
                                        "args": ["--hang-in-episode", "2", "--hang-after", "15",
                                                 "--hang-flag", str(tmp_path / "hung-once")]})
-    st = Stack(str(stack), endpoint=endpoint, rerun="off", run_dir=tmp_path / "run", quiet=True,
+    st = Stack(str(stack), endpoint=endpoint, rerun="save", record="no-camera", run_dir=tmp_path / "run", quiet=True,
                params={"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "behaviour": "combined",
                        "policy": "defined"})
     ctl = status_key("pioneer", "controller", "controller")
@@ -193,6 +193,18 @@ def test_stopped_killed_and_hung_services_come_back_with_no_tick_lost_until_one_
     assert any(s == "action_mapper" and r.startswith("hung (no heartbeat for") for s, r in restarts), restarts
     assert any(e["event"] == "health" and e["data"]["service"] == "action_mapper" and e["data"]["hung"] for e in events)
     assert [e["data"]["service"] for e in events if e["event"] == "failed"] == ["controller"]
+    # ... and on the Rerun timeline, at the tick the run was at, as warnings and the failure as an error
+    from rerun.chunk import RrdReader
+    store = RrdReader(str(paths["rrd"])).stream().collect()
+    launcher_lines = []  # every logged line (a table indexed by tick keeps only one line a tick)
+    for batch in (ch.to_record_batch() for ch in store.stream().filter(content="/pioneer/events")):
+        cols = batch.to_pydict()
+        for tick, t, lv in zip(cols["tick"], cols["TextLog:text"], cols["TextLog:level"]):
+            if t and t[0].startswith("[launcher] "):
+                launcher_lines.append((tick, t[0], lv[0]))
+    assert sum(" restarted (" in t and lv == "WARN" for _, t, lv in launcher_lines) >= 3, launcher_lines
+    assert any("controller" in t and lv == "ERROR" for _, t, lv in launcher_lines), launcher_lines
+    assert all(tick > 0 for tick, _, _ in launcher_lines), "a launcher event not at the tick the run was at"
     print("restarts, seconds down:", [(e["data"]["reason"], round(e["data"]["down_s"], 2))
                                       for e in events if e["event"] == "restart"])
 
