@@ -77,16 +77,20 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
             print(hosts.describe_end(st, hosts.serve_until_run_end(st)), file=sys.stderr)
     except KeyboardInterrupt:
         # The run's last event (and so its recording) says it was cut short.
-        st.interrupted = f"run interrupted: {len(results)} of {total} episode(s)"
+        st.interrupted = f"run interrupted: {{episodes}} of {total} episode(s)"
         if bar is not None:
             bar.close()
-        print(f"\n{st.interrupted}; stopping the stack", file=sys.stderr)
+        print(f"\nrun interrupted after {len(results)} of {total} episode(s); stopping the stack", file=sys.stderr)
     finally:
         with runs.stopping():
             try:
                 paths = st.stop()
             finally:
                 runs.unregister(run_file)
+    for d in st.pending_results() if st.interrupted else ():  # ended between the Ctrl-C and the simulator's stop
+        results.append(d)
+        if on_episode and bar is not None:
+            on_episode(d, bar)
     paths["run_dir"] = str(st.run_dir)
     paths["interrupted"] = st.interrupted
     return results, paths

@@ -204,7 +204,9 @@ class Stack:
     loopback unless asked: other hosts' peers link to this address"""
     interrupted: str | None = None
     """Set by a caller whose run was cut short (Ctrl-C): `stop` makes it the text of the run's
-    last event, `run_interrupted`, after the simulator's own run_end."""
+    last event, `run_interrupted`, after the simulator's own run_end, with `{episodes}` filled
+    in: the episodes that ended, counted once the simulator has stopped (one may end between
+    the Ctrl-C and the stop; `pending_results` has it)."""
     secure: bool = False
     """user/password authentication and ACL on the embedded router (robograft/access.py)"""
     insecure: bool = False
@@ -539,6 +541,15 @@ class Stack:
         if not self.quiet:
             print(f"[{name}] {text}", file=sys.stderr)
 
+    def pending_results(self) -> list[dict]:
+        """The episode_end data still queued: after a run cut short and stopped, the episodes
+        that ended after the caller stopped following events."""
+        out = []
+        while (ev := self.next_event(0.0)) is not None:
+            if ev["event"] == "episode_end":
+                out.append(ev["data"])
+        return out
+
     def next_event(self, timeout: float = 1.0) -> dict | None:
         try:
             return self.events.get(timeout=timeout)
@@ -644,6 +655,7 @@ class Stack:
             # Once the simulator's run_end has come through this router, every subscriber
             # (the recorder) hears this event after it: the run's last word.
             self._run_ended.wait(2.0 if sources else 0.0)
+            self.interrupted = self.interrupted.replace("{episodes}", str(self._last_episode_end + 1))
             self._event("run_interrupted", self.interrupted, episodes=self._last_episode_end + 1)
         if not self.drain(stopped=stopped):
             print(f"[launcher] stack {self.robot} did not drain within 5 s; stopping anyway "

@@ -309,7 +309,8 @@ def test_ps_verbose_shows_timeouts_and_errors():
 
 # ---- one real run: found without flags, then Ctrl-C -------------------------------------------------
 @pytest.mark.bus
-def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, tmp_path, monkeypatch):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP], ids=["ctrl-c", "terminal-closed"])
+def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, tmp_path, monkeypatch, sig):
     import queue
     import threading
 
@@ -345,7 +346,7 @@ def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, 
         assert rc == 0 and f"at {ep}" in ps_out and "simulator" in ps_out and "cmd_timeouts" in ps_out
         rc, _, err_text = cli("ps", "--robot", "nao")
         assert rc == 1 and "no stack for robot 'nao' is running; up: pioneer" in err_text
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         rest, _ = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:

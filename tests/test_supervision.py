@@ -257,3 +257,78 @@ def test_a_sigkilled_launcher_leaves_no_service_and_a_finished_recording(tmp_pat
     assert {"rg/pioneer/camera", "rg/pioneer/cmd", "rg/pioneer/events"} <= topics
     for svc in pids:  # each stopped cleanly (SIGTERM from the parent-death signal, or its parent watch)
         assert f"{svc} {svc} stopped" in (run_dir / "logs" / f"{svc}.log").read_text(), svc
+
+
+@pytest.mark.bus
+def test_in_realtime_the_robot_stands_while_a_killed_controller_restarts(tmp_path, endpoint):
+    """Realtime (10 Hz wall clock): the controller SIGKILLed mid-episode is restarted, the
+    simulator steps the robot with a zero command while the controller is down (held ticks),
+    and the episode runs on to its end."""
+    scen = _scenarios(tmp_path / "s.json", ["combined-7"])
+    st = Stack("pioneer", endpoint=endpoint, rerun="off", record="no-camera", run_dir=tmp_path / "run", quiet=True,
+               params={"scenarios": str(scen), "episodes": 1, "mode": "realtime", "behaviour": "combined",
+                       "policy": "defined"})
+    seen = {}
+
+    def kill_controller():
+        try:
+            def running():
+                sts = query_status(st.session, status_pattern("pioneer"), timeout=1.0)
+                by = {x["service"]: x for x in sts}
+                return "controller" in by and by.get("simulator", {}).get("last_tick", -1) >= 10 and by
+            by = _wait(running, 30, "the realtime run at tick 10", poll=0.05)
+            seen["pid"] = by["controller"]["pid"]
+            os.kill(seen["pid"], signal.SIGKILL)
+            sim = status_key("pioneer", "simulator", "simulator")
+            seen["sim"] = _wait(lambda: [s for s in query_status(st.session, sim, timeout=1.0)
+                                         if s["config"]["counters"]["held_ticks"] > 0], 30, "held ticks")[0]
+        except BaseException as e:  # noqa: BLE001 - the test thread reports it
+            seen["error"] = e
+    try:
+        st.start()
+        threading.Thread(target=kill_controller, daemon=True).start()
+        results = st.run_episodes(timeout=90)
+    finally:
+        paths = st.stop()
+    assert "error" not in seen, repr(seen.get("error"))
+    assert len(results) == 1 and results[0]["outcome"] in ("success", "crash", "timeout", "lost"), results
+    events = [d for _, d, _ in read_messages(paths["mcap"], topics=["rg/pioneer/events"]) if d["source"] == "launcher/launcher"]
+    assert [(e["data"]["service"], e["data"]["reason"]) for e in events if e["event"] == "restart"] == \
+        [("controller", "killed by SIGKILL")]
+    # while it was down the simulator stood the robot still rather than replay its last command
+    assert seen["sim"]["config"]["counters"]["held_ticks"] >= 1
+    cmds = [d for _, d, _ in read_messages(paths["mcap"], topics=["rg/pioneer/cmd"])]
+    assert cmds[-1]["tick"] > seen["sim"]["last_tick"] - 5, "no command after the restart"
+
+
+@pytest.mark.bus
+def test_a_clean_exit_under_on_failure_ends_the_run_naming_the_service(tmp_path, endpoint):
+    """`on-failure` (the default) restarts what dies, not what exits 0: a controller told
+    `cmd=stop` ends the run within seconds, with an error naming it, not a stall."""
+    scen = _scenarios(tmp_path / "s.json", ["combined-7", "combined-8"])
+    st = Stack("pioneer", endpoint=endpoint, rerun="off", record="none", run_dir=tmp_path / "run", quiet=True,
+               params={"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "behaviour": "combined",
+                       "policy": "defined"})
+    ctl = status_key("pioneer", "controller", "controller")
+    seen = {}
+
+    def stop_controller():
+        try:
+            _wait(lambda: [s for s in query_status(st.session, ctl, timeout=1.0) if s["last_tick"] >= 5], 30, "tick 5")
+            seen["t"] = time.monotonic()
+            st._control("controller", "controller", "stop")
+        except BaseException as e:  # noqa: BLE001 - the test thread reports it
+            seen["error"] = e
+    failed = None
+    try:
+        st.start()
+        threading.Thread(target=stop_controller, daemon=True).start()
+        st.run_episodes(timeout=60)
+    except StackError as e:
+        failed, t_failed = str(e), time.monotonic()
+    finally:
+        st.stop()
+    assert "error" not in seen, repr(seen.get("error"))
+    assert failed is not None and failed.startswith("service controller exited with code 0"), failed
+    assert "on-failure" in failed, failed
+    assert t_failed - seen["t"] < 5.0, "the run stalled before it ended"
