@@ -45,7 +45,7 @@ def _scenario_count(name: str) -> int:
 
 
 def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
-    from robograft.launcher import Stack
+    from robograft.launcher import RecordingIncomplete, Stack
     params = {"episodes": args.episodes, "scenarios": args.scenarios, "mode": args.mode,
               "behaviour": getattr(args, "behaviour", "combined"), "policy": getattr(args, "policy", "defined")}
     connect = getattr(args, "connect", None)
@@ -58,7 +58,8 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     total = _scenario_count(args.scenarios) * args.episodes
     paths = {}
     results = []
-    run_file = bar = None
+    run_file = bar = stop_error = None
+    ran = False
     try:
         run_file = runs.register_or_warn(st, command=getattr(args, "cmd", None) or "up")
         st.start()
@@ -75,16 +76,22 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
         else:  # the part of the stack on another host runs the episodes
             from robograft import hosts
             print(hosts.describe_end(st, hosts.serve_until_run_end(st)), file=sys.stderr)
+        ran = True
     except KeyboardInterrupt:
         # The run's last event (and so its recording) says it was cut short.
         st.interrupted = f"run interrupted: {{episodes}} of {total} episode(s)"
         if bar is not None:
             bar.close()
         print(f"\nrun interrupted after {len(results)} of {total} episode(s); stopping the stack", file=sys.stderr)
+        ran = True
     finally:
         with runs.stopping():
             try:
                 paths = st.stop()
+            except RecordingIncomplete as e:  # the run failed: its table is shown all the same, then this
+                paths, stop_error = dict(e.paths), e
+                if not ran:  # another error is on its way out: say this one too
+                    print(f"robograft: error: {e}", file=sys.stderr)
             finally:
                 runs.unregister(run_file)
     for d in st.pending_results() if st.interrupted else ():  # ended between the Ctrl-C and the simulator's stop
@@ -93,6 +100,7 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
             on_episode(d, bar)
     paths["run_dir"] = str(st.run_dir)
     paths["interrupted"] = st.interrupted
+    paths["error"] = stop_error
     return results, paths
 
 
@@ -148,6 +156,8 @@ def cmd_up(args) -> int:
         if paths.get(k):
             print(f"{k}: {paths[k]}")
     print(f"logs: {paths['run_dir']}/logs")
+    if paths["error"] is not None:  # the recording stopped short: the run failed, table or not
+        raise paths["error"]
     return INTERRUPTED if paths["interrupted"] else 0
 
 
@@ -200,8 +210,11 @@ def cmd_eval(args) -> int:
                                                "behaviour": args.behaviour, "scenarios": args.scenarios,
                                                "episodes_per_scenario": args.episodes, "where": where,
                                                "interrupted": interrupted,
+                                               "error": str(paths["error"]) if paths.get("error") else None,
                                                "summary": summary, "episodes": results}, indent=1))
         print(f"json: {args.json}")
+    if paths.get("error") is not None:  # the recording stopped short: the run failed, table or not
+        raise paths["error"]
     return INTERRUPTED if interrupted else 0
 
 

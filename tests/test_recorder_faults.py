@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -231,6 +232,7 @@ def test_robograft_up_fails_naming_the_recording_that_ran_out_of_room(endpoint, 
     assert r.returncode != 0, r.stderr[-3000:]
     assert f"recording {mcap} is incomplete" in r.stderr and "EFBIG" in r.stderr, r.stderr[-3000:]
     assert f"[fault] recording {mcap} stopped" in r.stderr  # said during the run, too
+    assert re.search(r"^all +1 ", r.stdout, re.M), r.stdout  # the episode's table is shown all the same
     records = whole_records(mcap)
     assert isinstance(records[-1], Footer)
     assert sum(isinstance(x, Message) for x in records) >= 2
