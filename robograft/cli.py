@@ -75,7 +75,8 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
             bar.close()
         else:  # the part of the stack on another host runs the episodes
             from robograft import hosts
-            print(hosts.describe_end(st, hosts.serve_until_run_end(st)), file=sys.stderr)
+            print(hosts.describe_end(st, hosts.serve_until_run_end(st, timeout=getattr(args, "run_timeout", None))),
+                  file=sys.stderr)
         ran = True
     except KeyboardInterrupt:
         # The run's last event (and so its recording) says it was cut short.

@@ -17,8 +17,10 @@ events of another part's simulator (instance `simulator`) are believed here too.
 """
 from __future__ import annotations
 
+import os
 import socket
 import sys
+import time
 from pathlib import Path
 
 from bus_schema import alive_pattern, parse_key_or_none
@@ -122,14 +124,36 @@ def missing_model_note(spec: dict, proc) -> str:
     return ""
 
 
-def serve_until_run_end(stack, poll: float = 0.5, quiet: bool = False) -> str:
-    """Keep a part without the simulator running until the run has ended; returns how it ended."""
+REMIND_ENV = "RG_REMIND_S"
+"""seconds between a part's reminders that it has seen no simulator (default 30)"""
+
+
+def serve_until_run_end(stack, poll: float = 0.5, quiet: bool = False, timeout: float | None = None,
+                        remind_s: float | None = None) -> str:
+    """Keep a part without the simulator running until the run has ended; returns how it ended.
+    While no simulator of the robot has been seen it says so every `remind_s` seconds (the
+    part with it may not have been started, or started against another router); after
+    `timeout` seconds (`--run-timeout`) it gives up with a StackError."""
+    from robograft.launcher import StackError
+    remind_s = remind_s or float(os.environ.get(REMIND_ENV, 30))
     own = set(stack.only)
     watch = {"simulator", "recorder"} - own  # the parts that end the run, and record it
     ended, seen = None, set()
+    t0 = next_reminder = time.monotonic()
+    next_reminder += remind_s
     if not quiet:
         print(f"[{stack.robot}] serving {', '.join(stack.only)}; waiting for the run's end", file=sys.stderr)
     while True:
+        now = time.monotonic()
+        if timeout is not None and now - t0 > timeout:
+            raise StackError(f"run did not finish within {timeout:g} s"
+                             + ("" if "simulator" in seen else f" (no simulator of rg/{stack.robot} was ever seen "
+                                f"at {stack.connect or stack.endpoint})"))
+        if "simulator" not in seen and "simulator" not in own and now >= next_reminder:
+            print(f"[{stack.robot}] no simulator of rg/{stack.robot} at {stack.connect or stack.endpoint} after "
+                  f"{now - t0:.0f} s: start the part with it (`robograft up {stack.robot} --connect ... --only "
+                  "simulator,...`) against the same router", file=sys.stderr)
+            next_reminder = now + remind_s
         ev = stack.next_event(poll)
         if ev is not None and ev["event"] == "run_end":
             ended = ended or "run_end"

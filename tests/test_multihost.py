@@ -187,3 +187,30 @@ def test_a_model_that_is_not_on_this_host_is_refused_by_name(tmp_path, monkeypat
     monkeypatch.chdir(tmp_path)  # a host without models/
     with pytest.raises(PartError, match="models/controller-best"):
         check_model_here(svc, ["--policy", "models/controller-best"])
+
+
+def test_a_part_whose_simulator_never_comes_says_so_and_gives_up_at_its_run_timeout(tmp_path):
+    """On one host (loopback): a real standalone router and a part without the simulator. It
+    reminds that no simulator was seen, and `--run-timeout` ends it with an error saying so."""
+    import time
+
+    from tests.conftest import free_port
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    bin_dir = Path(sys.executable).parent
+    env = dict(os.environ, RG_REMIND_S="1")
+    router = subprocess.Popen([str(bin_dir / "robograft"), "router", "--listen", ep],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.monotonic()
+        r = subprocess.run([str(bin_dir / "robograft"), "up", "pioneer", "--connect", ep, "--only", "detector",
+                            "--run-timeout", "4", "--run-dir", str(tmp_path / "run")],
+                           capture_output=True, text=True, timeout=90, env=env)
+        took = time.monotonic() - t0
+    finally:
+        router.terminate()
+        router.wait(15)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert f"no simulator of rg/pioneer at {ep} after" in r.stderr, r.stderr[-2000:]
+    assert f"run did not finish within 4 s (no simulator of rg/pioneer was ever seen at {ep})" in r.stderr
+    assert "Traceback" not in r.stderr
+    assert took < 60
