@@ -236,14 +236,19 @@ def main(argv=None) -> int:
             event("fault", f"tick {tick}: {', '.join(presence.missing())} still down after {held:.0f} s: "
                            "going on without", tick=tick, services=presence.missing())
 
+    def start_episode():
+        """The episode core.next_episode() has set up: its scene logged, its counters reset, its
+        episode_start sent."""
+        s, i = core.plan[core.k]
+        log_scene()
+        per_episode.update(cmd_timeouts=0, holds=0)
+        event("episode_start", f"episode {core.k}: {s.name} #{i} (seed {core.episode.seed})",
+              scenario=s.name, index=i, seed=core.episode.seed, episode=core.k)
+        return core.episode
+
     def run_lockstep():
         while not svc.stop_event.is_set() and core.next_episode():
-            s, i = core.plan[core.k]
-            log_scene()
-            per_episode.update(cmd_timeouts=0, holds=0)
-            event("episode_start", f"episode {core.k}: {s.name} #{i} (seed {core.episode.seed})",
-                  scenario=s.name, index=i, seed=core.episode.seed, episode=core.k)
-            ep = core.episode
+            ep = start_episode()
             while ep.outcome is None and not svc.stop_event.is_set():
                 cmd, tries, hold_until = None, 0, None
                 while tries <= args.retries and not svc.stop_event.is_set():
@@ -291,12 +296,7 @@ def main(argv=None) -> int:
     def run_realtime():
         period = 1.0 / (args.rate or (1.0 / core.dt))
         while not svc.stop_event.is_set() and core.next_episode():
-            s, i = core.plan[core.k]
-            log_scene()
-            per_episode.update(cmd_timeouts=0, holds=0)
-            event("episode_start", f"episode {core.k}: {s.name} #{i} (seed {core.episode.seed})",
-                  scenario=s.name, index=i, seed=core.episode.seed, episode=core.k)
-            ep = core.episode
+            ep = start_episode()
             t_next = time.monotonic()
             while ep.outcome is None and not svc.stop_event.is_set():
                 publish_frame()
