@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.stats import summary_us
+
 TARGET_US = 50.0
 
 
@@ -40,12 +42,6 @@ def _train(stem: Path, hidden: int = 10) -> Path:
     return stem
 
 
-def _stats(us: list[float]) -> dict:
-    a = np.asarray(us)
-    return {"p50_us": round(float(np.percentile(a, 50)), 2), "p99_us": round(float(np.percentile(a, 99)), 2),
-            "mean_us": round(float(a.mean()), 2), "n": int(len(a))}
-
-
 def _time(core, decisions: list[dict], steps: int) -> dict:
     for d in decisions[:100]:  # warm up
         core.step(d)
@@ -55,7 +51,7 @@ def _time(core, decisions: list[dict], steps: int) -> dict:
         t = time.perf_counter_ns()
         core.step(d)
         us.append((time.perf_counter_ns() - t) / 1e3)
-    return _stats(us)
+    return summary_us(us)
 
 
 def bench_mapper(steps: int = 5000) -> dict:

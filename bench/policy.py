@@ -18,6 +18,8 @@ import time
 
 import numpy as np
 
+from bench.stats import summary_us
+
 A5 = ["target.x", "target.y", "target.size", "target.time", "target.visible"]
 O5 = ["obstacle.x", "obstacle.y", "obstacle.size", "obstacle.time", "obstacle.visible"]
 OUT = ["forward", "turn"]
@@ -70,8 +72,7 @@ def _time(fn, obs: dict, n: int, warmup: int) -> dict:
         fn(obs)
         ts[i] = clock() - t0
     us = ts / 1e3
-    return {"p50_us": round(float(np.percentile(us, 50)), 2), "p99_us": round(float(np.percentile(us, 99)), 2),
-            "mean_us": round(float(us.mean()), 2)}
+    return summary_us(us)
 
 
 def bench_policy(n: int = 20000, warmup: int = 2000) -> dict:

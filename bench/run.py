@@ -44,6 +44,9 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from bench.stats import stats_us
+from robograft.supervisor import stop_group
+
 ROOT = Path(__file__).resolve().parent.parent
 BENCH_VENV = ROOT / ".bench-venv"
 DOCS = ROOT / "docs" / "benchmarks.md"
@@ -87,14 +90,6 @@ class BenchConfig:
 
 
 # ---- statistics ------------------------------------------------------------------------
-def stats_us(ns) -> dict:
-    a = np.asarray(ns, dtype=np.float64) / 1e3
-    if a.size == 0:
-        return {"p50": float("nan"), "p99": float("nan"), "n": 0, "mean": float("nan"), "max": float("nan")}
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "n": int(a.size),
-            "mean": float(a.mean()), "max": float(a.max())}
-
-
 def fmt_us(s: dict | None) -> str:
     if not s or not s.get("n"):
         return "—"
@@ -133,21 +128,7 @@ class Procs:
 
     @staticmethod
     def stop(p: subprocess.Popen, timeout: float = 5.0) -> None:
-        if p.poll() is None:
-            try:
-                os.killpg(p.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-                p.wait(5)
-        # A leader that already exited is left alone: once reaped, its pid (and so the group id)
-        # may belong to someone else's process.
+        stop_group(p, timeout)
         if p.stdout:
             p.stdout.close()
 

@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench.stats import summary_us
+
 
 def _obs(rng) -> dict:
     o = {}
@@ -55,12 +57,6 @@ def _model(tmp: Path) -> str:
     return str(tmp / "adapter-random")
 
 
-def _stats(us: list[float]) -> dict:
-    a = np.asarray(us)
-    return {"p50_us": round(float(np.percentile(a, 50)), 1), "p99_us": round(float(np.percentile(a, 99)), 1),
-            "mean_us": round(float(a.mean()), 1), "n": int(len(a))}
-
-
 def bench_inference(model: str, steps: int = 5000) -> dict:
     from services.adapter import Adapter
     rng = np.random.default_rng(1)
@@ -75,7 +71,7 @@ def bench_inference(model: str, steps: int = 5000) -> dict:
             t = time.perf_counter_ns()
             core.step(obs[i % len(obs)])
             us.append((time.perf_counter_ns() - t) / 1e3)
-        out[name] = {**_stats(us), "meets_target": float(np.percentile(us, 50)) <= 50.0}
+        out[name] = {**summary_us(us, 1), "meets_target": float(np.percentile(us, 50)) <= 50.0}
     out["model"] = model
     return out
 

@@ -16,12 +16,13 @@ import argparse
 import glob
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from robograft.supervisor import stop_group
 
 VULKAN_ICDS = "/usr/share/vulkan/icd.d/lvp_icd.*.json"  # Mesa's software Vulkan (lavapipe)
 
@@ -62,23 +63,9 @@ def _start_xvfb(size: tuple[int, int]) -> tuple[subprocess.Popen, str]:
         num = f.readline().strip()
     if not num:
         err = x.stderr.read().decode(errors="replace")[-500:] if x.poll() is not None else ""
-        _stop(x)
+        stop_group(x)
         raise Unavailable(f"Xvfb did not start: {err or 'no display number'}")
     return x, f":{num}"
-
-
-def _stop(p: subprocess.Popen | None) -> None:
-    if p is None or p.poll() is not None:
-        return
-    try:
-        os.killpg(p.pid, signal.SIGTERM)
-        p.wait(5)
-    except (ProcessLookupError, subprocess.TimeoutExpired):
-        try:
-            os.killpg(p.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        p.wait(5)
 
 
 def _changed(a, b) -> float:
@@ -164,8 +151,8 @@ def screenshot(rrd: str | Path, out: str | Path, timeout: float = 120.0, settle:
             shot.save(out)
             return out
         finally:
-            _stop(viewer)
-            _stop(xvfb)
+            stop_group(viewer)
+            stop_group(xvfb)
             if viewer is not None:
                 viewer_log.close()
 

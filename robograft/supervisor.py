@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import math
+import os
 import queue
 import signal
 import subprocess
@@ -131,6 +132,26 @@ def popen(*args, **kwargs) -> subprocess.Popen:
     fut: concurrent.futures.Future = concurrent.futures.Future()
     _spawn_q.put((args, kwargs, fut))
     return fut.result()
+
+
+def stop_group(p: subprocess.Popen | None, timeout: float = 5.0) -> None:
+    """Stop a process started with `start_new_session=True` and whatever it started: SIGTERM to
+    its process group, SIGKILL after `timeout` s. A leader that already exited is left alone:
+    once reaped, its pid (and so the group id) may belong to someone else's process."""
+    if p is None or p.poll() is not None:
+        return
+    try:
+        os.killpg(p.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        pass
+    try:
+        p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        p.wait(5)
 
 
 # ---- the supervisor ------------------------------------------------------------------------
