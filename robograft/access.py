@@ -31,6 +31,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+from dataclasses import dataclass
 from pathlib import Path
 
 from services.runtime import AUTH_ENV as ENV  # the variable naming a process's credentials file
@@ -79,21 +80,51 @@ controller, or for the controller and mapper); events stay open to the services 
 service's), the launcher believing an episode's events from the active simulator only"""
 
 
-def acl(robot: str, services: list[str]) -> dict:
-    """The router's access_control section for one robot's stack (deny rules over a default
-    allow for authenticated sessions: anyone else cannot open a session at all)."""
-    roles = sorted(set(services) | {LAUNCHER, OBSERVER})
-    others = lambda owners: [r for r in roles if r not in owners]  # noqa: E731
-    r = f"rg/{robot}"
+@dataclass(frozen=True)
+class Layout:
+    """Where a bus's credentials live and what its users are called.
+
+    A run's embedded router (`up --secure`) serves one robot: users are the roles (a
+    service's name, `launcher`, `observer`), `<root>/<role>.json`. A standalone router
+    (`robograft router --secure`) may serve several: users are `<robot>.<role>` in
+    `<root>/<robot>/<role>.json` (the same service of two robots holds two rights), with one
+    `observer` reading every robot's keys. Both have `<root>/users.txt` (the router's
+    dictionary), `acl.json` and `observer.json5`."""
+    root: Path
+    stacks: dict  # robot -> its services
+    per_robot: bool = False
+
+    def roles(self, robot: str) -> list[str]:
+        return sorted(set(self.stacks[robot]) | {LAUNCHER, OBSERVER})
+
+    def user(self, robot: str, role: str) -> str:
+        return role if role == OBSERVER or not self.per_robot else f"{robot}.{role}"
+
+    def file(self, robot: str, role: str) -> Path:
+        return self.root / (robot if self.per_robot and role != OBSERVER else "") / f"{role}.json"
+
+    def users(self) -> dict[str, tuple[str, str]]:
+        """user -> (robot, role)"""
+        return {self.user(r, role): (r, role) for r in sorted(self.stacks) for role in self.roles(r)}
+
+
+def acl_of(layout: Layout) -> dict:
+    """A router's access_control section (deny rules over a default allow for authenticated
+    sessions: anyone else cannot open a session at all). On each robot's keys, every user but
+    the owner is denied: another robot's simulator cannot put this robot's camera either."""
+    everyone = sorted(layout.users())
     rules, who = [], {}
-    for topic, owners in OWNERS.items():
-        rid = f"put-{topic.split('/')[0]}"
-        rules.append(_rule(rid, ["put", "delete"], [f"{r}/{topic}"]))
-        who[rid] = others(owners)
-    rules += [_rule("control", ["query"], [f"{r}/@ctl/**", f"{r}/@status/**"]),
-              _rule("control-queryable", ["declare_queryable"], [f"{r}/@ctl/**"]),
-              _rule("read-only", ["put", "delete", "query", "declare_queryable", "liveliness_token"], ["**"])]
-    who["control"] = who["control-queryable"] = others((LAUNCHER,))
+    for robot in sorted(layout.stacks):
+        r, pre = f"rg/{robot}", f"{robot}:" if layout.per_robot else ""
+        others = lambda owners: [u for u in everyone if u not in {layout.user(robot, o) for o in owners}]  # noqa: E731
+        for topic, owners in OWNERS.items():
+            rid = f"{pre}put-{topic.split('/')[0]}"
+            rules.append(_rule(rid, ["put", "delete"], [f"{r}/{topic}"]))
+            who[rid] = others(owners)
+        rules += [_rule(f"{pre}control", ["query"], [f"{r}/@ctl/**", f"{r}/@status/**"]),
+                  _rule(f"{pre}control-queryable", ["declare_queryable"], [f"{r}/@ctl/**"])]
+        who[f"{pre}control"] = who[f"{pre}control-queryable"] = others((LAUNCHER,))
+    rules.append(_rule("read-only", ["put", "delete", "query", "declare_queryable", "liveliness_token"], ["**"]))
     who["read-only"] = [OBSERVER]
     subjects, policies = [], []
     for rid, users in who.items():
@@ -105,29 +136,63 @@ def acl(robot: str, services: list[str]) -> dict:
             "policies": policies}
 
 
+def acl(robot: str, services: list[str]) -> dict:
+    """The ACL of one robot's stack on its run's embedded router."""
+    return acl_of(Layout(Path("."), {robot: services}))
+
+
 def _write_private(path: Path, text: str) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(text)
 
 
-def create(run_dir: Path, robot: str, services: list[str], endpoint: str) -> Path:
-    """Write a run's credentials and the observer's client configuration; returns the directory."""
-    d = Path(run_dir) / "access"
+def _private_dir(d: Path) -> None:
     d.mkdir(parents=True, exist_ok=True)
     os.chmod(d, 0o700)
-    roles = sorted(set(services) | {LAUNCHER, OBSERVER})
-    passwords = {role: secrets.token_urlsafe(18) for role in roles}
+
+
+def _passwords_in(users_txt: Path) -> dict[str, str]:
+    """The passwords a dictionary already holds (a standalone router restarted keeps them, so
+    the parts on other hosts need no new copy)."""
+    if not users_txt.exists():
+        return {}
+    out = {}
+    for line in users_txt.read_text().splitlines():
+        user, sep, pw = line.partition(":")
+        if sep and user and pw:
+            out[user] = pw
+    return out
+
+
+def write(layout: Layout, endpoint: str, tls_dir=None) -> Path:
+    """Write the credentials of `layout` (new passwords for users it does not hold yet), its
+    ACL and the observer's client configuration; returns its root."""
+    d = layout.root
+    _private_dir(d)
+    old = _passwords_in(d / "users.txt")
+    users = layout.users()
+    passwords = {u: old.get(u) or secrets.token_urlsafe(18) for u in users}
     _write_private(d / "users.txt", "".join(f"{u}:{p}\n" for u, p in passwords.items()))
-    for role, pw in passwords.items():
-        _write_private(d / f"{role}.json", json.dumps({"user": role, "password": pw}))
+    for u, (robot, role) in users.items():
+        f = layout.file(robot, role)
+        _private_dir(f.parent)
+        _write_private(f, json.dumps({"user": u, "password": passwords[u]}))
     from robograft.errors import connect_endpoint
     observer = {"mode": "client", "connect": {"endpoints": [connect_endpoint(endpoint)]},
                 "scouting": {"multicast": {"enabled": False}},
                 "transport": {"auth": {"usrpwd": {"user": OBSERVER, "password": passwords[OBSERVER]}}}}
+    if tls_dir is not None:
+        from services.runtime import tls_config
+        observer["transport"]["link"] = {"tls": tls_config(tls_dir)}
     _write_private(d / "observer.json5", json.dumps(observer, indent=1))
-    _write_private(d / "acl.json", json.dumps(acl(robot, services), indent=1))
+    _write_private(d / "acl.json", json.dumps(acl_of(layout), indent=1))
     return d
+
+
+def create(run_dir: Path, robot: str, services: list[str], endpoint: str) -> Path:
+    """Write a run's credentials and the observer's client configuration; returns the directory."""
+    return write(Layout(Path(run_dir) / "access", {robot: services}), endpoint)
 
 
 def router_entries(access_dir: Path) -> list[tuple[str, str]]:
@@ -139,3 +204,44 @@ def router_entries(access_dir: Path) -> list[tuple[str, str]]:
 def env_for(access_dir: Path | None, role: str) -> dict:
     """The environment entry that hands `role` its credentials (nothing for an open stack)."""
     return {} if access_dir is None else {ENV: str(Path(access_dir) / f"{role}.json")}
+
+
+def part_access(access_dir, robot: str, roles: list[str]) -> Path:
+    """The directory of `robot`'s credentials in a standalone router's access directory (a
+    copy on this host), every role of `roles` and the launcher readable there; else an
+    AccessError naming what is missing."""
+    from services.runtime import session_credentials
+    root = Path(access_dir)
+    if not root.is_dir():
+        raise AccessError(f"--access {access_dir}: no such directory (copy the one `robograft router --secure "
+                          "--access-dir DIR` wrote to this host)")
+    d = root / robot
+    if not d.is_dir():
+        has = sorted(p.name for p in root.iterdir() if p.is_dir())
+        raise AccessError(f"--access {access_dir}: no credentials for robot {robot} (it has: {', '.join(has) or 'none'}); "
+                          f"start the router with --stack {robot}")
+    for role in [LAUNCHER, *roles]:
+        try:
+            session_credentials(d / f"{role}.json")
+        except ValueError as e:
+            raise AccessError(f"--access {access_dir}: {e}") from None
+    return d
+
+
+def check_tls(endpoints: list[str], tls_dir, flag: str) -> None:
+    """`tls/` endpoints come with a certificates directory, and one comes with them; its
+    files are there and PEM (else the file is named)."""
+    from services.runtime import TLS_FILES, tls_config
+    tls_eps = [ep for ep in endpoints if ep.startswith("tls/")]
+    if tls_dir is None:
+        if tls_eps:
+            raise AccessError(f"{flag} {tls_eps[0]} is a TLS endpoint: give --tls DIR ({', '.join(TLS_FILES)}; "
+                              "README 'Across hosts' makes them)")
+        return
+    if not tls_eps:
+        raise AccessError(f"--tls {tls_dir}: {flag} {', '.join(endpoints)} has no tls/HOST:PORT endpoint "
+                          "(TLS runs on tls/ links only)")
+    try:
+        tls_config(tls_dir)
+    except ValueError as e:
+        raise AccessError(str(e)) from None

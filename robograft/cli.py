@@ -54,7 +54,8 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
                rerun=args.rerun, record=getattr(args, "record", "all"), run_dir=getattr(args, "run_dir", None),
                extra_args=getattr(args, "extra_args", None) or {}, session_mode=getattr(args, "session", "client"),
                connect=connect, only=getattr(args, "only", None), peer_listen=args.listen if connect else None,
-               secure=getattr(args, "secure", False), insecure=getattr(args, "insecure", False))
+               secure=getattr(args, "secure", False), insecure=getattr(args, "insecure", False),
+               router_access=getattr(args, "access", None), tls=getattr(args, "tls", None))
     total = _scenario_count(args.scenarios) * args.episodes
     paths = {}
     results = []
@@ -279,6 +280,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="run against a router elsewhere (`robograft router`) instead of an embedded one")
     up.add_argument("--only", default=None, metavar="SVC,SVC",
                     help="start only these services of the stack (the rest run on other hosts)")
+    up.add_argument("--access", default=None, metavar="DIR",
+                    help="with --connect: a copy of the access directory of a `robograft router --secure`; the "
+                         "part's services and launcher authenticate with their roles' credentials in it")
+    up.add_argument("--tls", default=None, metavar="DIR",
+                    help="with --connect tls/HOST:PORT: mutual TLS with DIR/ca.pem, cert.pem and key.pem "
+                         "(README 'Across hosts' makes them)")
     up.add_argument("--rerun", choices=("off", "save", "connect"), default="save", help=RERUN_HELP)
     up.add_argument("--record", choices=("all", "no-camera", "none"), default="all",
                     help="what the run's .mcap and .rrd keep: all (camera frames as JPEG), all but the camera "

@@ -8,7 +8,6 @@ message lists the ones that are.
 """
 from __future__ import annotations
 
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,24 +56,19 @@ def find_targets(connect: str | None, robot: str | None, service: str | None = N
 
 
 def _open(connect: str, run=None):
-    """A client session to a stack; to a `--secure` one with its launcher's credentials (the
-    run's access directory, readable by whoever started it: robograft/access.py)."""
+    """A client session to a stack; to a secure one with its launcher's credentials (the
+    run's access directory, or the `up --access` copy its run file names, readable by whoever
+    started it: robograft/access.py), over TLS with the certificates of its `up --tls`."""
     import zenoh
 
     from robograft import access
     from services.runtime import zenoh_config
-    creds = Path(run.run_dir) / "access" / f"{access.LAUNCHER}.json" if run is not None else None
-    if creds is not None and creds.exists():
-        old = os.environ.get(access.ENV)
-        os.environ[access.ENV] = str(creds)
-        try:
-            return zenoh.open(zenoh_config("client", connect=[connect]))
-        finally:
-            if old is None:
-                os.environ.pop(access.ENV, None)
-            else:
-                os.environ[access.ENV] = old
-    return zenoh.open(zenoh_config("client", connect=[connect]))
+    auth = tls = None
+    if run is not None:
+        own = Path(run.run_dir) / "access" / f"{access.LAUNCHER}.json"
+        auth = run.auth or (str(own) if own.exists() else None)
+        tls = run.tls
+    return zenoh.open(zenoh_config("client", connect=[connect], auth=auth, tls=tls))
 
 
 def _details(st: dict) -> list[str]:

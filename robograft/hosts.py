@@ -45,23 +45,29 @@ def check_only(spec: dict, only) -> list[str]:
     return [n for n in names if n in wanted]
 
 
-def open_client(connect: str, timeout: float, quiet: bool = False):
-    """A client session of the router at `connect`, waiting up to `timeout` s for the router
-    to come up: a part (a container) may well start before the router does."""
+def open_client(connect: str, timeout: float, quiet: bool = False, auth=None, tls=None):
+    """A client session of the router at `connect` (authenticated with the credentials file
+    `auth`, its TLS links with the certificates in `tls`, when given), waiting up to `timeout` s
+    for the router to come up: a part (a container) may well start before the router does."""
     import time
 
     import zenoh
 
     from services.runtime import zenoh_config
+    conf = lambda: zenoh_config("client", connect=[connect], auth=auth, tls=tls)  # noqa: E731 - a Config opens once
     t_end = time.monotonic() + timeout
     told = quiet
     while True:
         try:
-            return zenoh.open(zenoh_config("client", connect=[connect]))
+            return zenoh.open(conf())
         except zenoh.ZError as e:
             if time.monotonic() > t_end:
-                raise PartError(f"no router at {connect} after {timeout:.0f} s (start one with `robograft router "
-                                f"--listen EP`): {e}") from None
+                # A router that refuses this part's credentials or certificate looks the same to zenoh.
+                held = " and ".join(w for w, given in (("credentials (--access)", auth),
+                                                       ("certificate (--tls)", tls)) if given)
+                why = f", or it refused this part's {held}" if held else ""
+                raise PartError(f"no router at {connect} after {timeout:.0f} s{why} (start one with `robograft "
+                                f"router --listen EP`): {e}") from None
         if not told:
             print(f"waiting for the router at {connect}", file=sys.stderr)
             told = True

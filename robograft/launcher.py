@@ -33,7 +33,7 @@ import zenoh
 from bus_schema import (DEFAULT_ENDPOINT, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
                         key, parse_key_or_none, status_key, status_pattern)
 from robograft import access, hosts, supervisor
-from services.runtime import query_status, zenoh_config
+from services.runtime import TLS_ENV, query_status, zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
 STACK_DIR = ROOT / "stacks"
@@ -209,24 +209,43 @@ class Stack:
     """user/password authentication and ACL on the embedded router (robograft/access.py)"""
     insecure: bool = False
     """listen beyond loopback without access control (a private network the user trusts)"""
+    router_access: Path | None = None
+    """with `connect`: this host's copy of a standalone router's access directory (`robograft
+    router --secure --access-dir DIR`); each service, and the launcher, authenticates with its
+    role's credentials in `<DIR>/<robot>/`"""
+    tls: Path | None = None
+    """with `connect` to a `tls/` endpoint: the directory of ca.pem, cert.pem and key.pem that
+    every session of this launcher uses (RG_ZENOH_TLS for the services)"""
 
     def __post_init__(self):
         if self.session_mode not in ("client", "peer"):
             raise StackError(f"session_mode must be 'client' or 'peer', not {self.session_mode!r}")
         if self.secure and (self.session_mode == "peer" or self.connect):
             raise StackError("--secure protects the embedded router; peer sessions link past it and a router "
-                             "elsewhere has its own access (run client sessions on the embedded router)")
+                             "elsewhere has its own access (run client sessions on the embedded router; against "
+                             "a `robograft router --secure`, give its credentials with --access DIR)")
+        if self.router_access is not None and (self.session_mode == "peer" or not self.connect):
+            raise StackError(f"--access {self.router_access}: the credentials of a standalone router are for a part "
+                             "started with --connect and client sessions (peers link past the router's ACL; the "
+                             "embedded router makes its own with --secure)")
         try:
             if not self.connect:
                 access.check_listen(self.endpoint, self.secure, self.insecure)
             if self.session_mode == "peer" and self.peer_listen:
-                access.check_listen(self.peer_listen, self.secure, self.insecure, flag="peers' --listen")
+                access.check_listen(self.peer_listen, self.secure or self.peer_listen.startswith("tls/"),
+                                    self.insecure, flag="peers' --listen")
+            access.check_tls([self.connect] if self.connect else [], self.tls, "--connect")
         except access.AccessError as e:
             raise StackError(str(e)) from None
         self.access_dir: Path | None = None
         self.spec = load_stack(self.stack)
         self.only = hosts.check_only(self.spec, self.only)
         self.robot = self.robot or self.spec.get("robot", "pioneer")
+        if self.router_access is not None:
+            try:
+                self.access_dir = access.part_access(self.router_access, self.robot, self.only)
+            except access.AccessError as e:
+                raise StackError(str(e)) from None
         self.run_id = f"{self.robot}-{time.strftime('%Y%m%d-%H%M%S')}-{uuid.uuid4().hex[:6]}"
         self.run_dir = Path(self.run_dir or (Path("recordings") / self.run_id))
         self.procs: dict[str, Proc] = {}
@@ -275,6 +294,9 @@ class Stack:
         env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
         env.pop(access.ENV, None)
         env.update(access.env_for(self.access_dir, svc["name"]))
+        env.pop(TLS_ENV, None)
+        if self.tls is not None:
+            env[TLS_ENV] = str(Path(self.tls).resolve())
         cmd = self.command(svc, instance, standby, extra)
         if not standby:  # a swap's standby that cannot load its model says so itself (_wait_ready)
             hosts.check_model_here(svc, cmd)
@@ -291,17 +313,15 @@ class Stack:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._send_blueprint()
         if self.connect:
-            self.session = hosts.open_client(self.connect, wait_timeout, self.quiet)
+            self.session = hosts.open_client(self.connect, wait_timeout, self.quiet, tls=self.tls,
+                                             auth=access.env_for(self.access_dir, access.LAUNCHER).get(access.ENV))
         else:
             extra = ()
             if self.secure:
                 self.access_dir = access.create(self.run_dir, self.robot, [sv["name"] for sv in self.spec["services"]],
                                                 self.endpoint)
-                extra = access.router_entries(self.access_dir)
-            conf = zenoh_config("router", listen=[self.endpoint])
-            for k, v in extra:
-                conf.insert_json5(k, v)
-            self.session = zenoh.open(conf)
+                extra = [f"{k}:{v}" for k, v in access.router_entries(self.access_dir)]
+            self.session = zenoh.open(zenoh_config("router", listen=[self.endpoint], extra=extra))
         self._ev_sub = self.session.declare_subscriber(key(self.robot, "events"), self._on_event)
         self._active_q = self.session.declare_queryable(active_pattern(self.robot), self._on_active)
         self._swap_q = self.session.declare_queryable(ctl_key(self.robot, "swap"), self._on_swap)

@@ -45,6 +45,8 @@ class LiveRun:
     run_dir: str
     services: list[str] = field(default_factory=list)
     command: str = "up"
+    auth: str | None = None  # the launcher's credentials against a `router --secure` (up --access)
+    tls: str | None = None  # the certificates directory of its TLS links (up --tls)
 
     @property
     def connect(self) -> str:
@@ -73,6 +75,14 @@ def _pid_alive(pid: int) -> bool:
     return b"robograft" in cmdline or b"python" in cmdline or b"pytest" in cmdline
 
 
+def _launcher_credentials(stack) -> str | None:
+    """The launcher's credentials file of a part against a `router --secure` (an embedded
+    secure router's are found in the run directory: they are written when it starts)."""
+    from robograft.access import LAUNCHER
+    d = getattr(stack, "access_dir", None)
+    return str((Path(d) / f"{LAUNCHER}.json").resolve()) if d is not None else None
+
+
 def register(stack, command: str = "up") -> Path:
     """Write the run file of a started (or starting) `robograft.launcher.Stack`."""
     d = runtime_dir()
@@ -82,7 +92,8 @@ def register(stack, command: str = "up") -> Path:
                   endpoint=getattr(stack, "connect", None) or stack.endpoint,
                   pid=os.getpid(), started=time.time(), run_dir=str(Path(stack.run_dir).resolve()),
                   services=[s["name"] for s in stack.spec["services"] if only is None or s["name"] in only],
-                  command=command)
+                  command=command, tls=str(Path(stack.tls).resolve()) if getattr(stack, "tls", None) else None,
+                  auth=_launcher_credentials(stack))
     path = d / f"{stack.run_id}.json"
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(asdict(run), indent=1))

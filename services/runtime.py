@@ -67,28 +67,59 @@ def robot_kind(args) -> str:
 
 AUTH_ENV = "RG_ZENOH_AUTH"
 """names a file {"user", "password"}: the session authenticates with it (robograft/access.py)"""
+TLS_ENV = "RG_ZENOH_TLS"
+"""names a directory of ca.pem, cert.pem and key.pem: the session's TLS links use them (robograft/access.py)"""
+TLS_FILES = ("ca.pem", "cert.pem", "key.pem")
 
 
-def session_credentials() -> dict | None:
-    """The credentials RG_ZENOH_AUTH names (a secure stack's launcher sets it), or None."""
-    path = os.environ.get(AUTH_ENV)
+def session_credentials(path=None) -> dict | None:
+    """The credentials in the file `path`, else in the one RG_ZENOH_AUTH names (a secure
+    stack's launcher sets it), or None."""
+    where = str(path) if path else f"{AUTH_ENV}={os.environ.get(AUTH_ENV)}"
+    path = path or os.environ.get(AUTH_ENV)
     if not path:
         return None
     try:
         d = json.loads(Path(path).read_text())
     except (OSError, ValueError) as e:
-        raise ValueError(f"{AUTH_ENV}={path}: cannot read the credentials ({e})") from None
+        raise ValueError(f"{where}: cannot read the credentials ({e})") from None
     if not (isinstance(d, dict) and isinstance(d.get("user"), str) and isinstance(d.get("password"), str)):
-        raise ValueError(f"{AUTH_ENV}={path}: expected {{\"user\": ..., \"password\": ...}}")
+        raise ValueError(f"{where}: expected {{\"user\": ..., \"password\": ...}}")
     return {"user": d["user"], "password": d["password"]}
 
 
-def zenoh_config(mode: str = "client", connect=None, listen=None, extra=()) -> zenoh.Config:
+def tls_config(tls_dir) -> dict:
+    """zenoh's transport/link/tls section for the certificates in `tls_dir`: links verified
+    against its ca.pem both ways (mutual TLS: a router accepts only sessions whose cert.pem the
+    CA signed, a session only a router whose certificate the CA signed for the address it
+    dials); a file missing, unreadable or not PEM is named."""
+    d = Path(tls_dir)
+    for name in TLS_FILES:
+        f = d / name
+        try:
+            head = f.read_bytes()[:4096]
+        except OSError as e:
+            raise ValueError(f"--tls {tls_dir}: {f}: {(e.strerror or str(e)).lower()} (the directory holds "
+                             f"{', '.join(TLS_FILES)}; README 'Across hosts' makes them)") from None
+        if b"-----BEGIN " not in head:
+            raise ValueError(f"--tls {tls_dir}: {f} is not a PEM file (no -----BEGIN line)")
+    ca, cert, key = (str((d / n).resolve()) for n in TLS_FILES)
+    return {"root_ca_certificate": ca, "enable_mtls": True, "listen_certificate": cert, "listen_private_key": key,
+            "connect_certificate": cert, "connect_private_key": key}
+
+
+def zenoh_config(mode: str = "client", connect=None, listen=None, extra=(), auth=None, tls=None) -> zenoh.Config:
+    """A session's configuration; `auth` (a credentials file) and `tls` (a certificates
+    directory) default to what RG_ZENOH_AUTH and RG_ZENOH_TLS name: the launcher hands its
+    services their part of a secure run that way, never on a command line."""
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
-    creds = session_credentials() if mode != "router" else None
+    creds = session_credentials(auth) if mode != "router" else None
     if creds:
         c.insert_json5("transport/auth/usrpwd", json.dumps(creds))
+    tls = tls or os.environ.get(TLS_ENV)
+    if tls:
+        c.insert_json5("transport/link/tls", json.dumps(tls_config(tls)))
     # No multicast scouting: stacks find each other through the router they are given,
     # never a stranger's on the same LAN.
     c.insert_json5("scouting/multicast/enabled", "false")

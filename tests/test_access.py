@@ -66,12 +66,12 @@ def test_acl_gives_each_right_to_its_owner_only():
 
 
 # ---- a secure stack (bus) ------------------------------------------------------------------------
-def _client(endpoint, creds=None):
+def _client(endpoint, creds=None, timeout_ms=2000):
     c = zenoh.Config()
     c.insert_json5("mode", '"client"')
     c.insert_json5("connect/endpoints", json.dumps([endpoint]))
     c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("connect/timeout_ms", "2000")
+    c.insert_json5("connect/timeout_ms", str(timeout_ms))
     if creds is not None:
         c.insert_json5("transport/auth/usrpwd", json.dumps(creds))
     return zenoh.open(c)
@@ -94,7 +94,7 @@ def test_secure_stack_keeps_strangers_out_and_each_service_to_its_job(endpoint, 
         # A stranger (no credentials) and a wrong password: no session at all.
         for bad in (None, {"user": "controller", "password": "guess"}):
             with pytest.raises(zenoh.ZError):
-                _client(endpoint, bad)
+                _client(endpoint, bad, timeout_ms=1000)
         sessions["forger"] = _client(endpoint, creds("detector"))  # a real service's name, the wrong role
         sessions["observer"] = zenoh.open(zenoh.Config.from_file(str(acc / "observer.json5")))
         sessions["witness"] = _client(endpoint, creds("recorder"))
@@ -165,3 +165,94 @@ def test_a_swap_request_names_a_service_and_a_model_and_nothing_else():
             swap_request(spec, pack(bad))
     with pytest.raises(StackError, match="not msgpack"):
         swap_request(spec, b"\xc1")
+
+
+# ---- a secure standalone router (robograft router --secure) and its parts -----------------------------
+def _robograft(args, log, env=None):
+    import subprocess
+    import sys
+    with open(log, "wb") as f:
+        return subprocess.Popen([sys.executable, "-m", "robograft.cli", *args], stdout=f, stderr=subprocess.STDOUT,
+                                env=env, start_new_session=True)
+
+
+def _stop(procs):
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(15)
+        except Exception:  # noqa: BLE001 - a part that will not stop: its group goes
+            os.killpg(p.pid, 9)
+            p.wait(5)
+
+
+@pytest.mark.bus
+def test_a_secure_standalone_router_holds_each_host_to_its_roles(endpoint, tmp_path):
+    """Router, two parts (each with its own copy of the access directory, as two hosts would
+    have), a stranger, a wrong password and a forger with a real service's credentials."""
+    import shutil
+
+    from mcap.reader import make_reader
+
+    from tests.test_multihost import wait_for_line
+    scen = write_scenarios(tmp_path / "one.json", ["approach-5"])
+    acc = tmp_path / "router-access"
+    env = dict(os.environ, ROBOGRAFT_RUNTIME_DIR=str(tmp_path / "rt"))
+    router = _robograft(["router", "--listen", endpoint, "--secure", "--access-dir", str(acc)], tmp_path / "router.log",
+                        env)
+    procs, sessions, forged, stop = [router], {}, {"n": 0}, threading.Event()
+    seen = []
+    try:
+        wait_for_line(tmp_path / "router.log", "router listening", router, 30)
+        for f in [acc, *acc.rglob("*")]:
+            assert stat.S_IMODE(os.stat(f).st_mode) == (0o700 if f.is_dir() else 0o600), f
+        creds = lambda role: json.loads((acc / "pioneer" / f"{role}.json").read_text())  # noqa: E731
+        assert creds("simulator")["user"] == "pioneer.simulator"
+        for bad in (None, {"user": "pioneer.action_mapper", "password": "guess"}):
+            with pytest.raises(zenoh.ZError):
+                _client(endpoint, bad, timeout_ms=1000)
+        sessions["forger"] = _client(endpoint, creds("detector"))
+        sessions["observer"] = zenoh.open(zenoh.Config.from_file(str(acc / "observer.json5")))
+        sessions["observer"].declare_subscriber(
+            "rg/pioneer/cmd", lambda s: seen.append(msgpack.unpackb(s.payload.to_bytes())["source"]))
+
+        def on_frame(s):  # a command for every tick, reversing at full speed
+            if not stop.is_set():
+                tick = msgpack.unpackb(s.payload.to_bytes())["tick"]
+                h = header(forged["n"], 0.0, tick, 0, "forger/forger")
+                sessions["forger"].put("rg/pioneer/cmd", msgpack.packb({**h, "kind": "pioneer", "v": -0.75, "w": 2.0}))
+                forged["n"] += 1
+        sessions["forger"].declare_subscriber("rg/pioneer/camera", on_frame)
+        run = {"scenarios": str(scen), "episodes": "1", "mode": "lockstep", "behaviour": "approach",
+               "rerun": "off", "run-dir": str(tmp_path / "run")}
+        flags = [a for k, v in run.items() for a in (f"--{k}", v)]
+        hosts = {}
+        for host, only in (("ctl", "detector,controller,action_mapper"), ("sim", "recorder,simulator")):
+            shutil.copytree(acc, tmp_path / host)  # what each host has: its own copy
+            hosts[host] = _robograft(["up", "pioneer", "--connect", endpoint, "--access", str(tmp_path / host),
+                                      "--only", only, *flags], tmp_path / f"{host}.log", env)
+            procs.append(hosts[host])
+        rc = {h: p.wait(120) for h, p in hosts.items()}
+        stop.set()
+        swaps = list(sessions["forger"].get(f"{ctl_key('pioneer', 'swap')}?service=controller&model=defined",
+                                            timeout=1.0))
+    finally:
+        stop.set()
+        for s in sessions.values():
+            s.close()
+        _stop(procs)
+    logs = {h: (tmp_path / f"{h}.log").read_text() for h in ("sim", "ctl")}
+    assert rc == {"ctl": 0, "sim": 0}, logs
+    assert "approach-5     #0  success" in logs["sim"], logs["sim"]
+    assert forged["n"] > 10, "the forger never saw a frame: the test did not test"
+    assert swaps == []
+    assert seen and set(seen) == {"action_mapper/action_mapper"}  # the observer reads, the real cmds only
+    cmds = []
+    with open(tmp_path / "run" / "pioneer.mcap", "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages():
+            if ch.topic == "rg/pioneer/cmd":
+                cmds.append(msgpack.unpackb(m.data)["source"])
+    local = Pipeline("pioneer", "defined", "approach").run(scenario_mod.load(str(scen))[0], 0)
+    assert set(cmds) == {"action_mapper/action_mapper"} and len(cmds) >= local.ticks - 1, cmds[:5]
