@@ -57,15 +57,18 @@ def is_loopback(endpoint: str) -> bool:
     return h.startswith("127.") or h in _LOOPBACK_HOSTS
 
 
-def check_listen(endpoint: str, secure: bool, insecure: bool, flag: str = "--listen") -> None:
-    """Refuse an open listener beyond loopback, saying how to turn access control on."""
+SECURE_HOW = ("Add --secure (zenoh user/password and ACL: only the simulator puts sensors, only the action mapper "
+              "cmd, only the launcher @ctl; observers read with <run>/access/observer.json5)")
+
+
+def check_listen(endpoint: str, secure: bool, insecure: bool, flag: str = "--listen", how: str = SECURE_HOW) -> None:
+    """Refuse an open listener beyond loopback, saying `how` to turn access control on."""
     if secure or insecure or is_loopback(endpoint):
         return
     raise AccessError(
         f"{flag} {endpoint} listens beyond loopback ({host_of(endpoint)}), where anyone who reaches it "
-        "could put rg/<robot>/cmd, stop services or start swaps. Add --secure (zenoh user/password and "
-        "ACL: only the simulator puts sensors, only the action mapper cmd, only the launcher @ctl; "
-        "observers read with <run>/access/observer.json5), or --insecure on a private network you trust.")
+        f"could put rg/<robot>/cmd, stop services or start swaps. {how}, or --insecure on a private network "
+        "you trust.")
 
 
 def _rule(rid: str, messages: list[str], keys: list[str]) -> dict:

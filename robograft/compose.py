@@ -37,8 +37,9 @@ RUN_DIR = ("RG_RUN_DIR", "recordings/compose")
 
 def router_command(listen: str) -> list[str]:
     """The command of a standalone router listening on `listen`: open (`--insecure`) where that is
-    beyond loopback, as on compose's private network or the test's namespaces; a standalone
-    router has no user/password mode yet (robograft/access.py)."""
+    beyond loopback, as on compose's private network or the test's namespaces (a `--secure`
+    router's access directory would have to be copied into every container: README, Across
+    hosts)."""
     from robograft.access import is_loopback
     return ["robograft", "router", "--listen", listen] + ([] if is_loopback(listen) else ["--insecure"])
 

@@ -66,7 +66,10 @@ def cmd_router(args) -> int:
     try:
         access.check_tls(args.listen, args.tls, "--listen")
         for ep in args.listen:  # mutual TLS keeps out hosts without a certificate of the CA
-            access.check_listen(ep, secure=args.secure or ep.startswith("tls/"), insecure=args.insecure)
+            access.check_listen(ep, secure=args.secure or ep.startswith("tls/"), insecure=args.insecure, how=(
+                "Add --secure --access-dir DIR (zenoh user/password and ACL for the robots of --stack: only the "
+                "simulator puts sensors, only the action mapper cmd, only the launcher @ctl), listen on "
+                "tls/HOST:PORT with --tls DIR (mutual TLS: only hosts with a certificate of your CA)"))
     except access.AccessError as e:
         print(f"robograft router: {e}", file=sys.stderr)
         return 2

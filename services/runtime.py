@@ -81,8 +81,10 @@ def session_credentials(path=None) -> dict | None:
         return None
     try:
         d = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as e:
-        raise ValueError(f"{where}: cannot read the credentials ({e})") from None
+    except OSError as e:
+        raise ValueError(f"{where}: cannot read the credentials ({(e.strerror or str(e)).lower()})") from None
+    except ValueError as e:
+        raise ValueError(f"{where}: cannot read the credentials (not JSON: {e})") from None
     if not (isinstance(d, dict) and isinstance(d.get("user"), str) and isinstance(d.get("password"), str)):
         raise ValueError(f"{where}: expected {{\"user\": ..., \"password\": ...}}")
     return {"user": d["user"], "password": d["password"]}
