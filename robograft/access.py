@@ -248,3 +248,10 @@ def check_tls(endpoints: list[str], tls_dir, flag: str) -> None:
         tls_config(tls_dir)
     except ValueError as e:
         raise AccessError(str(e)) from None
+
+
+def refused_hint(auth, tls) -> str:
+    """What else a router that does not answer may be doing, when a session brings credentials or
+    a certificate (zenoh reports a refused one as a connect timeout)."""
+    held = " and ".join(w for w, given in (("credentials (--access)", auth), ("certificate (--tls)", tls)) if given)
+    return f", or it refused this session's {held}" if held else ""

@@ -68,7 +68,13 @@ def _open(connect: str, run=None):
         own = Path(run.run_dir) / "access" / f"{access.LAUNCHER}.json"
         auth = run.auth or (str(own) if own.exists() else None)
         tls = run.tls
-    return zenoh.open(zenoh_config("client", connect=[connect], auth=auth, tls=tls))
+    try:
+        return zenoh.open(zenoh_config("client", connect=[connect], auth=auth, tls=tls))
+    except zenoh.ZError:
+        if not (auth or tls):
+            raise  # explained as no router there
+        raise NotRunning(f"cannot reach the router of {run.run_id} at {connect}{access.refused_hint(auth, tls)}") \
+            from None
 
 
 def _details(st: dict) -> list[str]:

@@ -62,12 +62,9 @@ def open_client(connect: str, timeout: float, quiet: bool = False, auth=None, tl
             return zenoh.open(conf())
         except zenoh.ZError as e:
             if time.monotonic() > t_end:
-                # A router that refuses this part's credentials or certificate looks the same to zenoh.
-                held = " and ".join(w for w, given in (("credentials (--access)", auth),
-                                                       ("certificate (--tls)", tls)) if given)
-                why = f", or it refused this part's {held}" if held else ""
-                raise PartError(f"no router at {connect} after {timeout:.0f} s{why} (start one with `robograft "
-                                f"router --listen EP`): {e}") from None
+                from robograft.access import refused_hint
+                raise PartError(f"no router at {connect} after {timeout:.0f} s{refused_hint(auth, tls)} (start one "
+                                f"with `robograft router --listen EP`): {e}") from None
         if not told:
             print(f"waiting for the router at {connect}", file=sys.stderr)
             told = True

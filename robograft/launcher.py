@@ -228,6 +228,11 @@ class Stack:
             raise StackError(f"--access {self.router_access}: the credentials of a standalone router are for a part "
                              "started with --connect and client sessions (peers link past the router's ACL; the "
                              "embedded router makes its own with --secure)")
+        if self.tls is not None and self.session_mode == "peer":
+            # Measured with zenoh 1.10.2: a peer's TLS link to a peer it learns of through the router
+            # fails the name check (BadCertificate) though the certificate names the address dialled.
+            raise StackError(f"--tls {self.tls} with --session peer: zenoh's TLS links between peers fail its name "
+                             "check here; run client sessions (the default) over TLS")
         try:
             if not self.connect:
                 access.check_listen(self.endpoint, self.secure, self.insecure)

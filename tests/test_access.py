@@ -256,3 +256,30 @@ def test_a_secure_standalone_router_holds_each_host_to_its_roles(endpoint, tmp_p
                 cmds.append(msgpack.unpackb(m.data)["source"])
     local = Pipeline("pioneer", "defined", "approach").run(scenario_mod.load(str(scen))[0], 0)
     assert set(cmds) == {"action_mapper/action_mapper"} and len(cmds) >= local.ticks - 1, cmds[:5]
+
+
+def test_a_router_of_several_robots_gives_each_robots_rights_to_its_own_services_only(tmp_path):
+    from robograft.router import served_stacks
+    stacks = served_stacks(["pioneer", "nao", "explore-pioneer"])
+    assert set(stacks) == {"pioneer", "nao"} and "explorer" in stacks["pioneer"]  # one robot's two stacks: the union
+    lay = access.Layout(tmp_path / "acc", stacks, per_robot=True)
+    a = access.acl_of(lay)
+    who = {p["rules"][0]: next(s["usernames"] for s in a["subjects"] if s["id"] == p["subjects"][0])
+           for p in a["policies"]}
+    assert "pioneer.simulator" not in who["pioneer:put-camera"] and "nao.simulator" in who["pioneer:put-camera"]
+    assert "nao.simulator" not in who["nao:put-camera"] and "pioneer.simulator" in who["nao:put-camera"]
+    assert {"pioneer.action_mapper", "pioneer.explorer"}.isdisjoint(who["pioneer:put-cmd"])
+    assert "nao.action_mapper" in who["pioneer:put-cmd"] and "observer" in who["pioneer:put-cmd"]
+    assert "pioneer.launcher" not in who["pioneer:control"] and "nao.launcher" in who["pioneer:control"]
+    assert who["read-only"] == ["observer"]
+    keys = {r["id"]: r["key_exprs"] for r in a["rules"]}
+    assert keys["nao:put-cmd"] == ["rg/nao/cmd"] and keys["pioneer:control"][0] == "rg/pioneer/@ctl/**"
+    # Written twice (a router restarted on its directory): the same passwords, the copies stay good.
+    first = access.write(lay, "tcp/0.0.0.0:7447")
+    before = (first / "users.txt").read_text()
+    access.write(lay, "tcp/0.0.0.0:7447")
+    assert (first / "users.txt").read_text() == before
+    assert json.loads((first / "nao" / "gaze.json").read_text())["user"] == "nao.gaze"
+    obs = json.loads((first / "observer.json5").read_text())
+    assert obs["connect"]["endpoints"] == ["tcp/127.0.0.1:7447"]
+    assert obs["transport"]["auth"]["usrpwd"]["user"] == "observer"

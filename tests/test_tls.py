@@ -121,6 +121,53 @@ def test_a_part_links_only_to_a_router_whose_certificate_names_the_address_it_di
         _session(f"tls/127.0.0.2:{port}", tls_config(certs / "ctl")).close()
 
 
+@pytest.mark.bus
+def test_secure_and_tls_together_parts_ps_and_the_observer(certs, tmp_path):
+    """The README's recommendation between hosts: a `--secure --tls` router, two parts each with
+    its own certificate and copy of the access directory, `robograft ps` on a part's host (the
+    run file names the launcher's credentials and the certificates), and the observer's file."""
+    import msgpack
+
+    from tests.test_access import _robograft, _stop
+    from tests.test_multihost import wait_for_line
+    ep = f"tls/127.0.0.1:{free_port()}"
+    scen = write_scenarios(tmp_path / "one.json", ["approach-5"])
+    acc = tmp_path / "access"
+    env = dict(os.environ, ROBOGRAFT_RUNTIME_DIR=str(tmp_path / "rt"))
+    router = _robograft(["router", "--listen", ep, "--tls", str(certs / "router"), "--secure", "--access-dir",
+                         str(acc)], tmp_path / "router.log", env)
+    procs, seen, sessions = [router], [], []
+    run = ["--scenarios", str(scen), "--episodes", "1", "--mode", "lockstep", "--behaviour", "approach",
+           "--rerun", "off", "--run-dir", str(tmp_path / "run")]
+    try:
+        wait_for_line(tmp_path / "router.log", "router listening", router, 30)
+        observer = zenoh.open(zenoh.Config.from_file(str(acc / "observer.json5")))
+        sessions.append(observer)
+        observer.declare_subscriber("rg/pioneer/cmd",
+                                    lambda s: seen.append(msgpack.unpackb(s.payload.to_bytes())["source"]))
+        parts = {}
+        for host, only in (("ctl", "detector,controller,action_mapper"), ("sim", "recorder,simulator")):
+            shutil.copytree(acc, tmp_path / host)
+            parts[host] = _robograft(["up", "pioneer", "--connect", ep, "--tls", str(certs / host), "--access",
+                                      str(tmp_path / host), "--only", only, *run], tmp_path / f"{host}.log", env)
+            procs.append(parts[host])
+            if host == "ctl":  # it serves until the run ends: ps sees it, through TLS, as its launcher
+                wait_for_line(tmp_path / "ctl.log", "waiting for the run's end", parts["ctl"], 60)
+                ps = subprocess.run([sys.executable, "-m", "robograft.cli", "ps"], capture_output=True, text=True,
+                                    env=env, timeout=60)
+        rc = {h: p.wait(120) for h, p in parts.items()}
+    finally:
+        for x in sessions:
+            x.close()
+        _stop(procs)
+    logs = {h: (tmp_path / f"{h}.log").read_text() for h in parts}
+    assert rc == {"ctl": 0, "sim": 0}, logs
+    assert "approach-5     #0  success" in logs["sim"], logs["sim"]
+    assert ps.returncode == 0, ps.stderr
+    assert all(f" {svc} " in ps.stdout for svc in ("detector", "controller", "action_mapper")), ps.stdout
+    assert seen and set(seen) == {"action_mapper/action_mapper"}
+
+
 # ---- bad input: named, one line, before anything starts ---------------------------------------------
 from tests.test_cli import cli  # noqa: E402,F401 - the CLI fixture (main in-process, its own runtime dir)
 
@@ -155,6 +202,8 @@ def test_tls_flags_and_endpoints_go_together(cli, certs, tmp_path):
     for argv, words in ((["up", "pioneer", "--connect", "tcp/127.0.0.1:7", "--tls", certs / "sim"], "no tls/HOST:PORT"),
                         (["up", "pioneer", "--connect", "tls/127.0.0.1:7"], "give --tls DIR"),
                         (["router", "--listen", "tls/127.0.0.1:7"], "give --tls DIR"),
+                        (["up", "pioneer", "--connect", "tls/127.0.0.1:7", "--tls", certs / "sim", "--session", "peer"],
+                         "run client sessions (the default) over TLS"),
                         (["router", "--listen", "tcp/127.0.0.1:7", "--tls", certs / "router"], "no tls/HOST:PORT")):
         rc, _, err = cli(*argv, *(["--rerun", "off", "--run-dir", tmp_path / "run"] if argv[0] == "up" else []))
         assert rc == 2 and words in err and "Traceback" not in err, (argv, err)
