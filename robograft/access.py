@@ -146,6 +146,7 @@ def acl(robot: str, services: list[str]) -> dict:
 
 def _write_private(path: Path, text: str) -> None:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)  # a file that was there (a router's directory written again) keeps no wider mode
     with os.fdopen(fd, "w") as f:
         f.write(text)
 
@@ -172,6 +173,10 @@ def write(layout: Layout, endpoint: str, tls_dir=None) -> Path:
     """Write the credentials of `layout` (new passwords for users it does not hold yet), its
     ACL and the observer's client configuration; returns its root."""
     d = layout.root
+    if d.is_dir() and any(d.iterdir()) and not (d / "users.txt").exists():
+        # Its modes are about to become 0700/0600: only for a directory of credentials.
+        raise AccessError(f"--access-dir {d}: the directory holds other files and no users.txt; give a new or "
+                          "empty directory, or one a router wrote")
     _private_dir(d)
     old = _passwords_in(d / "users.txt")
     users = layout.users()
@@ -204,9 +209,14 @@ def router_entries(access_dir: Path) -> list[tuple[str, str]]:
             ("access_control", (Path(access_dir) / "acl.json").read_text())]
 
 
+def role_file(access_dir: Path | None, role: str) -> str | None:
+    """The credentials file of `role` in a run's (or a part's) access directory; None for an open stack."""
+    return None if access_dir is None else str((Path(access_dir) / f"{role}.json").resolve())
+
+
 def env_for(access_dir: Path | None, role: str) -> dict:
     """The environment entry that hands `role` its credentials (nothing for an open stack)."""
-    return {} if access_dir is None else {ENV: str(Path(access_dir) / f"{role}.json")}
+    return {} if access_dir is None else {ENV: role_file(access_dir, role)}
 
 
 def part_access(access_dir, robot: str, roles: list[str]) -> Path:

@@ -237,8 +237,7 @@ class Stack:
             if not self.connect:
                 access.check_listen(self.endpoint, self.secure, self.insecure)
             if self.session_mode == "peer" and self.peer_listen:
-                access.check_listen(self.peer_listen, self.secure or self.peer_listen.startswith("tls/"),
-                                    self.insecure, flag="peers' --listen")
+                access.check_listen(self.peer_listen, self.secure, self.insecure, flag="peers' --listen")
             access.check_tls([self.connect] if self.connect else [], self.tls, "--connect")
         except access.AccessError as e:
             raise StackError(str(e)) from None
@@ -319,7 +318,7 @@ class Stack:
         self._send_blueprint()
         if self.connect:
             self.session = hosts.open_client(self.connect, wait_timeout, self.quiet, tls=self.tls,
-                                             auth=access.env_for(self.access_dir, access.LAUNCHER).get(access.ENV))
+                                             auth=access.role_file(self.access_dir, access.LAUNCHER))
         else:
             extra = ()
             if self.secure:

@@ -75,16 +75,9 @@ def _pid_alive(pid: int) -> bool:
     return b"robograft" in cmdline or b"python" in cmdline or b"pytest" in cmdline
 
 
-def _launcher_credentials(stack) -> str | None:
-    """The launcher's credentials file of a part against a `router --secure` (an embedded
-    secure router's are found in the run directory: they are written when it starts)."""
-    from robograft.access import LAUNCHER
-    d = getattr(stack, "access_dir", None)
-    return str((Path(d) / f"{LAUNCHER}.json").resolve()) if d is not None else None
-
-
 def register(stack, command: str = "up") -> Path:
     """Write the run file of a started (or starting) `robograft.launcher.Stack`."""
+    from robograft import access
     d = runtime_dir()
     d.mkdir(parents=True, exist_ok=True, mode=0o700)
     only = getattr(stack, "only", None)  # the part of a stack spanning hosts that this launcher runs
@@ -93,7 +86,9 @@ def register(stack, command: str = "up") -> Path:
                   pid=os.getpid(), started=time.time(), run_dir=str(Path(stack.run_dir).resolve()),
                   services=[s["name"] for s in stack.spec["services"] if only is None or s["name"] in only],
                   command=command, tls=str(Path(stack.tls).resolve()) if getattr(stack, "tls", None) else None,
-                  auth=_launcher_credentials(stack))
+                  # a part's against a `router --secure`; an embedded secure router's are written when it
+                  # starts, and found in the run directory
+                  auth=access.role_file(getattr(stack, "access_dir", None), access.LAUNCHER))
     path = d / f"{stack.run_id}.json"
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(asdict(run), indent=1))

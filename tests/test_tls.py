@@ -233,6 +233,8 @@ def test_a_broken_access_directory_is_refused_naming_what_is_missing(cli, tmp_pa
     assert rc == 2 and "peers link past the router" in err, err
     for argv, words in ((["router", "--listen", "tcp/127.0.0.1:7", "--secure"], "--secure and --access-dir DIR go together"),
                         (["router", "--listen", "tcp/127.0.0.1:7", "--stack", "nao"], "without --secure"),
+                        (["router", "--listen", "tcp/127.0.0.1:7", "--secure", "--access-dir", tmp_path],
+                         "holds other files and no users.txt"),
                         (["router", "--listen", "tcp/127.0.0.1:7", "--secure", "--access-dir", good, "--stack", "robot9"],
                          "--stack 'robot9'")):
         rc, _, err = cli(*argv)
