@@ -249,13 +249,17 @@ def test_a_secure_standalone_router_holds_each_host_to_its_roles(endpoint, tmp_p
     assert forged["n"] > 10, "the forger never saw a frame: the test did not test"
     assert swaps == []
     assert seen and set(seen) == {"action_mapper/action_mapper"}  # the observer reads, the real cmds only
-    cmds = []
+    cmds, poses = [], {}
     with open(tmp_path / "run" / "pioneer.mcap", "rb") as f:
         for _, ch, m in make_reader(f).iter_messages():
+            d = msgpack.unpackb(m.data)
             if ch.topic == "rg/pioneer/cmd":
-                cmds.append(msgpack.unpackb(m.data)["source"])
+                cmds.append(d["source"])
+            elif ch.topic == "rg/pioneer/pose":
+                poses[d["tick"]] = (d["x"], d["y"])
     local = Pipeline("pioneer", "defined", "approach").run(scenario_mod.load(str(scen))[0], 0)
     assert set(cmds) == {"action_mapper/action_mapper"} and len(cmds) >= local.ticks - 1, cmds[:5]
+    assert [poses[t] for t in sorted(poses)] == [tuple(p) for p in local.path]  # no forged command taken
 
 
 def test_a_router_of_several_robots_gives_each_robots_rights_to_its_own_services_only(tmp_path):
