@@ -212,7 +212,7 @@ def check_run_args(args, robot: str, controller: str) -> None:
 
 
 # ---- errors of the libraries below us ----------------------------------------------------
-def _zenoh_words(text: str) -> str:
+def zenoh_words(text: str) -> str:
     """A zenoh error without the Rust source locations and wrappers it carries."""
     text = re.sub(r"\s*at /\S+?\.rs:\d+\.?", "", text)
     m = re.search(r'msg: "([^"]*)"', text)
@@ -226,7 +226,7 @@ def explain(e: BaseException) -> tuple[str, int] | None:
     text = str(e)
     name = type(e).__name__
     if name == "ZError" or type(e).__module__.startswith("zenoh"):
-        text = _zenoh_words(text)
+        text = zenoh_words(text)
         if "Address already in use" in text or "EADDRINUSE" in text:
             return f"the router cannot listen: {text}. Pick a free port with --listen {ENDPOINT_FORM}", 2
         if "Unable to connect" in text or "connect" in text.lower():

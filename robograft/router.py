@@ -38,7 +38,8 @@ def open_router(listen: list[str], cfg=(), access_dir: Path | None = None, tls=N
     try:
         return zenoh.open(conf)
     except zenoh.ZError as e:
-        raise RuntimeError(f"cannot listen on {', '.join(listen)}: {e}") from None
+        from robograft.errors import zenoh_words
+        raise RuntimeError(f"cannot listen on {', '.join(listen)}: {zenoh_words(str(e))}") from None
 
 
 def served_stacks(names: list[str]) -> dict[str, list[str]]:

@@ -70,6 +70,10 @@ AUTH_ENV = "RG_ZENOH_AUTH"
 TLS_ENV = "RG_ZENOH_TLS"
 """names a directory of ca.pem, cert.pem and key.pem: the session's TLS links use them (robograft/access.py)"""
 TLS_FILES = ("ca.pem", "cert.pem", "key.pem")
+_CERT = (b"-----BEGIN CERTIFICATE-----", "a certificate", "-----BEGIN CERTIFICATE-----")
+_PEM_OF = {"ca.pem": _CERT, "cert.pem": _CERT,
+           "key.pem": (b"PRIVATE KEY-----", "a private key", "-----BEGIN ... PRIVATE KEY-----")}
+"""what each file holds: (the bytes it has, what it is, the line it starts with)"""
 
 
 def session_credentials(path=None) -> dict | None:
@@ -94,7 +98,7 @@ def tls_config(tls_dir) -> dict:
     """zenoh's transport/link/tls section for the certificates in `tls_dir`: links verified
     against its ca.pem both ways (mutual TLS: a router accepts only sessions whose cert.pem the
     CA signed, a session only a router whose certificate the CA signed for the address it
-    dials); a file missing, unreadable or not PEM is named."""
+    dials); a file missing, unreadable, encrypted or not what it should be is named."""
     d = Path(tls_dir)
     for name in TLS_FILES:
         f = d / name
@@ -103,8 +107,11 @@ def tls_config(tls_dir) -> dict:
         except OSError as e:
             raise ValueError(f"--tls {tls_dir}: {f}: {(e.strerror or str(e)).lower()} (the directory holds "
                              f"{', '.join(TLS_FILES)}; README 'Across hosts' makes them)") from None
-        if b"-----BEGIN " not in head:
-            raise ValueError(f"--tls {tls_dir}: {f} is not a PEM file (no -----BEGIN line)")
+        if b"ENCRYPTED PRIVATE KEY" in head:
+            raise ValueError(f"--tls {tls_dir}: {f} is encrypted; zenoh reads unencrypted keys only (openssl ... -nodes)")
+        marker, what, line = _PEM_OF[name]
+        if marker not in head:
+            raise ValueError(f"--tls {tls_dir}: {f} is not {what} in PEM (no {line} line)")
     ca, cert, key = (str((d / n).resolve()) for n in TLS_FILES)
     return {"root_ca_certificate": ca, "enable_mtls": True, "listen_certificate": cert, "listen_private_key": key,
             "connect_certificate": cert, "connect_private_key": key}

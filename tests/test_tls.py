@@ -176,7 +176,8 @@ def _broken_certs(certs: Path, tmp_path: Path) -> dict[str, tuple[Path, str]]:
     """name -> (a certificates directory, the file its error must name)"""
     out = {}
     for name, f, damage in (("missing key", "key.pem", "rm"), ("cert a directory", "cert.pem", "dir"),
-                            ("ca not PEM", "ca.pem", "garbage")):
+                            ("ca not PEM", "ca.pem", "garbage"), ("a certificate for the key", "key.pem", "cert"),
+                            ("a key for the certificate", "cert.pem", "key"), ("an encrypted key", "key.pem", "enc")):
         d = tmp_path / name.replace(" ", "-")
         shutil.copytree(certs / "sim", d)
         (d / f).unlink()
@@ -184,6 +185,10 @@ def _broken_certs(certs: Path, tmp_path: Path) -> dict[str, tuple[Path, str]]:
             (d / f).mkdir()
         elif damage == "garbage":
             (d / f).write_bytes(b"\x00not a certificate")
+        elif damage == "enc":
+            (d / f).write_text("-----BEGIN ENCRYPTED PRIVATE KEY-----\nMIIB\n-----END ENCRYPTED PRIVATE KEY-----\n")
+        elif damage in ("cert", "key"):
+            shutil.copy(certs / "sim" / f"{damage}.pem", d / f)
         out[name] = (d, str(d / f))
     return out
 
