@@ -260,8 +260,15 @@ def check_tls(endpoints: list[str], tls_dir, flag: str) -> None:
         raise AccessError(str(e)) from None
 
 
+def refused_what(auth, tls) -> str:
+    """What a router may refuse of a session that brings credentials or a certificate."""
+    return " or ".join(w for w, given in (
+        ("credentials (--access: a copy of the router's access directory as it is now?)", auth),
+        ("certificate (--tls: signed by the router's CA?)", tls)) if given)
+
+
 def refused_hint(auth, tls) -> str:
-    """What else a router that does not answer may be doing, when a session brings credentials or
-    a certificate (zenoh reports a refused one as a connect timeout)."""
-    held = " and ".join(w for w, given in (("credentials (--access)", auth), ("certificate (--tls)", tls)) if given)
-    return f", or it refused this session's {held}" if held else ""
+    """What else a router that does not answer may be doing (zenoh reports a refused session
+    as one it could not connect)."""
+    what = refused_what(auth, tls)
+    return f", or it refused this session's {what}" if what else ""

@@ -80,9 +80,9 @@ def check_listen(ep: str, flag: str = "--listen") -> None:
 
 def check_connect(ep: str, flag: str = "--connect", timeout: float = 2.0,
                   hint: str = "Start one with `robograft up pioneer`, or give the --connect of a running one") -> None:
-    """Something listens at `ep` (a TCP connect answers); else says so, and `hint`."""
+    """Something listens at `ep` (a TCP connect answers: tls/ runs over TCP); else says so, and `hint`."""
     proto, host, port = parse_endpoint(ep, flag)
-    if proto != "tcp":
+    if proto not in ("tcp", "tls"):
         return
     try:
         with socket.create_connection((host, port), timeout=timeout):

@@ -53,19 +53,32 @@ def open_client(connect: str, timeout: float, quiet: bool = False, auth=None, tl
 
     import zenoh
 
+    from robograft.access import refused_hint, refused_what
+    from robograft.errors import NotRunning, check_connect
     from services.runtime import zenoh_config
     conf = lambda: zenoh_config("client", connect=[connect], auth=auth, tls=tls)  # noqa: E731 - a Config opens once
     t_end = time.monotonic() + timeout
     told = quiet
+    refusals = 0
     while True:
         try:
             return zenoh.open(conf())
         except zenoh.ZError as e:
+            if auth or tls:
+                # zenoh's words are the same for a router not up and one that refuses this part: a
+                # router whose port answers, three times running, is one that refuses.
+                try:
+                    check_connect(connect)
+                    refusals += 1
+                except NotRunning:
+                    refusals = 0
+                if refusals >= 3:
+                    raise PartError(f"the router at {connect} answers but refuses this part's "
+                                    f"{refused_what(auth, tls)}") from None
             if time.monotonic() > t_end:
-                from robograft.access import refused_hint
                 raise PartError(f"no router at {connect} after {timeout:.0f} s{refused_hint(auth, tls)} (start one "
                                 f"with `robograft router --listen EP`): {e}") from None
-        if not told:
+        if not told and not refusals:
             print(f"waiting for the router at {connect}", file=sys.stderr)
             told = True
         time.sleep(0.1)  # the router is not up yet: try again

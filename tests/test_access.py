@@ -193,6 +193,8 @@ def test_a_secure_standalone_router_holds_each_host_to_its_roles(endpoint, tmp_p
     """Router, two parts (each with its own copy of the access directory, as two hosts would
     have), a stranger, a wrong password and a forger with a real service's credentials."""
     import shutil
+    import subprocess
+    import sys
 
     from mcap.reader import make_reader
 
@@ -236,6 +238,15 @@ def test_a_secure_standalone_router_holds_each_host_to_its_roles(endpoint, tmp_p
             procs.append(hosts[host])
         rc = {h: p.wait(120) for h, p in hosts.items()}
         stop.set()
+        # A host whose copy is stale (the router's directory made again since): told so at once.
+        shutil.copytree(acc, tmp_path / "stale")
+        (tmp_path / "stale" / "pioneer" / "launcher.json").write_text(
+            json.dumps({"user": "pioneer.launcher", "password": "an-older-one"}))
+        t0 = time.monotonic()
+        stale = subprocess.run([sys.executable, "-m", "robograft.cli", "up", "pioneer", "--connect", endpoint,
+                                "--access", str(tmp_path / "stale"), "--only", "detector", *flags],
+                               capture_output=True, text=True, env=env, timeout=60)
+        stale_s = time.monotonic() - t0
         swaps = list(sessions["forger"].get(f"{ctl_key('pioneer', 'swap')}?service=controller&model=defined",
                                             timeout=1.0))
     finally:
@@ -248,6 +259,8 @@ def test_a_secure_standalone_router_holds_each_host_to_its_roles(endpoint, tmp_p
     assert "approach-5     #0  success" in logs["sim"], logs["sim"]
     assert forged["n"] > 10, "the forger never saw a frame: the test did not test"
     assert swaps == []
+    assert stale.returncode == 2 and "answers but refuses this part's credentials (--access" in stale.stderr, stale.stderr
+    assert "Traceback" not in stale.stderr and stale_s < 30, stale_s  # not the 60 s wait for a router to come up
     assert seen and set(seen) == {"action_mapper/action_mapper"}  # the observer reads, the real cmds only
     cmds, poses = [], {}
     with open(tmp_path / "run" / "pioneer.mcap", "rb") as f:

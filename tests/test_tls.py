@@ -101,11 +101,17 @@ def test_a_tls_router_carries_an_episode_and_keeps_out_sessions_without_the_ca(c
         with _session(ep, tls_config(certs / "ctl")):  # a certificate of the CA links
             pass
         rc = up.wait(120)
+        # A part whose certificate is not of the router's CA is told so at once.
+        stranger = subprocess.run([sys.executable, "-m", "robograft.cli", "up", "pioneer", "--connect", ep, "--tls",
+                                   str(certs / "stranger"), "--only", "detector", "--rerun", "off", "--run-dir",
+                                   str(tmp_path / "run2")], capture_output=True, text=True, env=env, timeout=60)
     finally:
         _stop(procs)
     log = (tmp_path / "up.log").read_text()
     assert rc == 0 and "approach-5     #0  success" in log, log
     assert all(refused.values()), refused
+    assert stranger.returncode == 2 and "answers but refuses this part's certificate (--tls" in stranger.stderr, \
+        stranger.stderr
     assert (tmp_path / "run" / "pioneer.mcap").stat().st_size > 0
 
 
