@@ -80,9 +80,9 @@ def check_listen(ep: str, flag: str = "--listen") -> None:
 
 def check_connect(ep: str, flag: str = "--connect", timeout: float = 2.0,
                   hint: str = "Start one with `robograft up pioneer`, or give the --connect of a running one") -> None:
-    """Something listens at `ep` (a TCP connect answers); else says so, and `hint`."""
+    """Something listens at `ep` (a TCP connect answers: tls/ runs over TCP); else says so, and `hint`."""
     proto, host, port = parse_endpoint(ep, flag)
-    if proto != "tcp":
+    if proto not in ("tcp", "tls"):
         return
     try:
         with socket.create_connection((host, port), timeout=timeout):
@@ -212,7 +212,7 @@ def check_run_args(args, robot: str, controller: str) -> None:
 
 
 # ---- errors of the libraries below us ----------------------------------------------------
-def _zenoh_words(text: str) -> str:
+def zenoh_words(text: str) -> str:
     """A zenoh error without the Rust source locations and wrappers it carries."""
     text = re.sub(r"\s*at /\S+?\.rs:\d+\.?", "", text)
     m = re.search(r'msg: "([^"]*)"', text)
@@ -226,7 +226,7 @@ def explain(e: BaseException) -> tuple[str, int] | None:
     text = str(e)
     name = type(e).__name__
     if name == "ZError" or type(e).__module__.startswith("zenoh"):
-        text = _zenoh_words(text)
+        text = zenoh_words(text)
         if "Address already in use" in text or "EADDRINUSE" in text:
             return f"the router cannot listen: {text}. Pick a free port with --listen {ENDPOINT_FORM}", 2
         if "Unable to connect" in text or "connect" in text.lower():

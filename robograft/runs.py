@@ -45,6 +45,8 @@ class LiveRun:
     run_dir: str
     services: list[str] = field(default_factory=list)
     command: str = "up"
+    auth: str | None = None  # the launcher's credentials against a `router --secure` (up --access)
+    tls: str | None = None  # the certificates directory of its TLS links (up --tls)
 
     @property
     def connect(self) -> str:
@@ -75,6 +77,7 @@ def _pid_alive(pid: int) -> bool:
 
 def register(stack, command: str = "up") -> Path:
     """Write the run file of a started (or starting) `robograft.launcher.Stack`."""
+    from robograft import access
     d = runtime_dir()
     d.mkdir(parents=True, exist_ok=True, mode=0o700)
     only = getattr(stack, "only", None)  # the part of a stack spanning hosts that this launcher runs
@@ -82,7 +85,10 @@ def register(stack, command: str = "up") -> Path:
                   endpoint=getattr(stack, "connect", None) or stack.endpoint,
                   pid=os.getpid(), started=time.time(), run_dir=str(Path(stack.run_dir).resolve()),
                   services=[s["name"] for s in stack.spec["services"] if only is None or s["name"] in only],
-                  command=command)
+                  command=command, tls=str(Path(stack.tls).resolve()) if getattr(stack, "tls", None) else None,
+                  # a part's against a `router --secure`; an embedded secure router's are written when it
+                  # starts, and found in the run directory
+                  auth=access.role_file(getattr(stack, "access_dir", None), access.LAUNCHER))
     path = d / f"{stack.run_id}.json"
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(asdict(run), indent=1))
