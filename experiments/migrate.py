@@ -49,6 +49,9 @@ class MigrateConfig:
     method's validation error chose (False: what the thesis's tables 5.2 and 5.3 pick by)"""
     scenario_limit: int | None = None
     """the first N scenarios of each set only (--quick); None: all"""
+    report_every_method: bool = True
+    """table 5.4 measures every learned method's chosen mapper (True), or only the best one
+    beside the modelled mapper and the Pioneer (`--main-rows`: a third of the time)"""
     jobs: int = 2
     explore: explore_mod.ExploreConfig = field(default_factory=explore_mod.ExploreConfig)
     mapper: mapper_mod.MapperConfig = field(default_factory=mapper_mod.MapperConfig)
@@ -180,10 +183,17 @@ def report_rows(cfg: MigrateConfig, adapter: str, best: str, candidates: dict) -
         rows.append((f"nao_{tag}_best", Row("nao", c, adapter, best)))
         rows.append((f"nao_{tag}_modelled_mapper", Row("nao", c, adapter, "modelled")))
         rows.append((f"nao_{tag}_baseline", Row("nao", c, "geometric", "modelled")))
-    for method, stem in candidates.items():
-        if stem != best:
-            rows.append((f"nao_{'learned' if primary != 'defined' else 'defined'}_{method}", Row("nao", primary, adapter, stem)))
-    return rows
+    if cfg.report_every_method:
+        for method, stem in candidates.items():
+            if stem != best:
+                rows.append((f"nao_{'learned' if primary != 'defined' else 'defined'}_{method}",
+                             Row("nao", primary, adapter, stem)))
+    seen, out = set(), []
+    for name, row in rows:  # with --adapter geometric the baseline is the modelled-mapper row: once
+        if row not in seen:
+            seen.add(row)
+            out.append((name, row))
+    return out
 
 
 def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, quick: bool = False,
@@ -264,7 +274,7 @@ def cmd_migrate(args) -> int:
     else:
         cfg = MigrateConfig(controllers=tuple(controllers))
         docs, models, rec = args.out_dir or "docs", args.models_dir or "models", args.recordings or "recordings/migrate"
-    cfg = replace(cfg, adapter=args.adapter, jobs=args.jobs)
+    cfg = replace(cfg, adapter=args.adapter, jobs=args.jobs, report_every_method=not args.main_rows)
     r = run(cfg, Path(docs), Path(models), Path(rec), quick=args.quick, fresh=args.fresh, progress=not args.no_progress)
     t = r["table_5_4"]
     b = r["best"]
@@ -291,6 +301,9 @@ def add_parser(sub) -> None:
                    help="the Nao's input adapter (made first by calibrate + adapt if it does not exist)")
     p.add_argument("--quick", action="store_true", help="minutes: small exploration and budgets, under recordings/quick/")
     p.add_argument("--fresh", action="store_true", help="explore again even if a matching exploration exists")
+    p.add_argument("--main-rows", action="store_true",
+                   help="table 5.4 with the Pioneer, the best learned mapper and the modelled one only (not every "
+                        "learned method's)")
     p.add_argument("--jobs", type=positive_int, default=2, help="processes for the closed-loop episodes")
     p.add_argument("--out-dir", default=None, help="where chapter5.md goes (default docs/, quick: recordings/quick/docs)")
     p.add_argument("--models-dir", default=None, help="where mapper-* go (default models/, quick: recordings/quick/models)")

@@ -52,3 +52,19 @@ def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(tmp_pa
         assert (docs / "figures" / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # A quick run never writes over the shipped models and reports.
     assert {p: p.stat().st_mtime for p in shipped} == shipped
+
+
+def test_table_rows_are_measured_once_and_main_rows_leave_out_the_other_methods():
+    from experiments.evaluate import Row
+    from experiments.migrate import MigrateConfig, report_rows
+    cands = {"effect": "models/mapper-effect-7", "model": "models/mapper-model-5", "linear": "models/mapper-linear-0"}
+    full = report_rows(MigrateConfig(), "models/adapter-best", cands["effect"], cands)
+    names = [n for n, _ in full]
+    assert names[:2] == ["pioneer_defined", "pioneer_learned"]
+    assert {"nao_learned_model", "nao_learned_linear"} <= set(names) and "nao_learned_effect" not in names
+    # through the geometric adapter, the baseline (geometric + modelled) is the modelled-mapper row: once
+    geo = report_rows(MigrateConfig(report_every_method=False), "geometric", cands["effect"], cands)
+    rows = [r for _, r in geo]
+    assert len(rows) == len(set(rows)) == 6
+    assert Row("nao", "models/controller-best", "geometric", "modelled") in rows
+    assert not any(r.mapper in (cands["model"], cands["linear"]) for r in rows)
