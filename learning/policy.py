@@ -88,6 +88,28 @@ def _expected_keys(family: str, arch: dict[str, int]) -> set[str]:
     raise ValueError(f"unknown net family {family!r}; known: {FAMILIES}")
 
 
+def _expected_shapes(family: str, arch: dict[str, int]) -> dict[str, tuple]:
+    """The shape of every weight the sizes in ``arch`` imply (a crafted .pt with the right names
+    but other shapes would otherwise fail deep inside a matrix product, or broadcast silently)."""
+    n_in, n_out = arch["n_in"], arch["n_out"]
+    if family in ("ffnn", "rnn", "mffnn"):
+        h = arch["n_hidden"]
+    if family == "ffnn":
+        return {"hidden.weight": (h, n_in), "hidden.bias": (h,), "out.weight": (n_out, h), "out.bias": (n_out,)}
+    if family == "mffnn":
+        return {f"nets.{k}.{name}": shape for k in range(n_out) for name, shape in
+                (("hidden.weight", (h, n_in)), ("hidden.bias", (h,)), ("out.weight", (1, h)), ("out.bias", (1,)))}
+    if family == "rnn":
+        return {"rnn.weight_ih_l0": (h, n_in), "rnn.weight_hh_l0": (h, h), "rnn.bias_ih_l0": (h,),
+                "rnn.bias_hh_l0": (h,), "out.weight": (n_out, h), "out.bias": (n_out,)}
+    if family == "esn":
+        r = arch["n_res"]
+        return {"w_in": (r, n_in + 1), "w": (r, r), "w_out": (n_out, r + n_in + 1)}
+    if family == "linear":
+        return {"out.weight": (n_out, n_in), "out.bias": (n_out,)}
+    raise ValueError(f"unknown net family {family!r}; known: {FAMILIES}")
+
+
 class Policy:
     """A trained net behind ``reset()`` / ``step(x)``; use :func:`make_policy` to build one.
 
@@ -118,6 +140,15 @@ class Policy:
         if set(self.state) != keys:
             raise ValueError(f"{family} weights: missing {sorted(keys - set(self.state))}, "
                              f"unexpected {sorted(set(self.state) - keys)}")
+        shapes = _expected_shapes(family, arch)
+        wrong = {k: (tuple(np.shape(self.state[k])), want) for k, want in shapes.items()
+                 if tuple(np.shape(self.state[k])) != want}
+        if wrong:
+            raise ValueError(f"{family} weights of the wrong shape for its sizes {dict(arch)}: "
+                             + ", ".join(f"{k} is {got}, expected {want}" for k, (got, want) in sorted(wrong.items())))
+        bad = [k for k, v in self.state.items() if not np.all(np.isfinite(np.asarray(v, np.float64)))]
+        if bad:
+            raise ValueError(f"{family} weights {sorted(bad)} hold NaN or infinite values")
         if len(norm.x_mean) != self.n_in or len(norm.y_mean) != self.n_out:
             raise ValueError("normalisation sizes do not match the net's inputs/outputs")
         self._fold()

@@ -84,6 +84,9 @@ class TrainConfig:
     """modern: stop after this many epochs without a lower validation error"""
     val_demos: int | None = None
     """modern: demonstrations held out for validation; None: 20% of the training ones (>= 1)"""
+    val_ids: tuple | None = None
+    """modern: the ids of the training demonstrations to hold out for validation (instead of
+    val_demos drawn at random; e.g. so many of each of two sources)"""
     std_floor: float = 1e-2
     """lower bound on the normalisation std, raw units"""
     progress: bool = True
@@ -157,7 +160,10 @@ def train_policy(train: Sequence[Demo], test: Sequence[Demo], *, input_fields: S
         if len(train) <= n_val:
             raise ValueError(f"modern mode needs more than {n_val} training demonstrations to "
                              f"hold out {n_val} for validation; got {len(train)}")
-        train, val = split_demos(train, n_test=n_val, seed=cfg.seed)
+        if cfg.val_ids is not None:
+            train, val = split_demos(train, test_ids=cfg.val_ids)
+        else:
+            train, val = split_demos(train, n_test=n_val, seed=cfg.seed)
     norm = Normalization.fit(train, cfg.std_floor)
     sets = {"train": norm.normalized(train), "test": norm.normalized(test),
             "val": norm.normalized(val)}

@@ -25,6 +25,13 @@ memory (thesis 3.3) reads it as such; a net asked to reproduce a clock would onl
 error to it. A learned `visible` is thresholded at 0.5; x, y and size are clipped to
 their ranges, so the output is always a valid Pioneer observation.
 
+A learned model says in its json who decides visibility and memory (`visibility`):
+"pioneer_hold" (the default: the feed-forward nets of 4.3.1, behind the hand-written
+`PioneerHold` rule) or "learned" (a net that learned them itself, e.g. the recurrent
+adapters of `robograft adapt-memory`, trained to say visible when the Pioneer's detector
+would; its outputs are used as they come, only thresholded and clipped). Every field of
+one object comes from models of one kind.
+
 A learned model must fit: its inputs must be fields of the Nao's observation, its
 outputs (of all the models given, together) exactly the Pioneer's non-time fields, each
 once. Anything else is refused at load, with a message naming the fields, before the
@@ -68,11 +75,19 @@ def _clip(v: float, lo: float, hi: float) -> float:
     return lo if v < lo else hi if v > hi else v
 
 
+TIME_CAP = 60.0  # s: services/detector.py's cap on `time` ('never seen' and 'seen long ago')
+
+
 def finish(obj_out: dict, nao_obj: dict) -> dict:
-    """A valid Pioneer object observation from adapted values; time from the Nao."""
+    """A valid Pioneer object observation from adapted values; time from the Nao unless the
+    model learned it (then clipped to [0, TIME_CAP], and 0 while visible, as a detector says)."""
+    visible = 1 if obj_out["visible"] >= 0.5 else 0
+    if "time" in obj_out:
+        t = 0.0 if visible else _clip(float(obj_out["time"]), 0.0, TIME_CAP)
+    else:
+        t = float(nao_obj["time"])
     return {"x": _clip(float(obj_out["x"]), -1.0, 1.0), "y": _clip(float(obj_out["y"]), -1.0, 1.0),
-            "size": _clip(float(obj_out["size"]), 0.0, 1.0), "time": float(nao_obj["time"]),
-            "visible": 1 if obj_out["visible"] >= 0.5 else 0}
+            "size": _clip(float(obj_out["size"]), 0.0, 1.0), "time": t, "visible": visible}
 
 
 class PioneerHold:
@@ -103,18 +118,35 @@ class PioneerHold:
 
 
 # ---- learned ---------------------------------------------------------------------------------
+VISIBILITY = ("pioneer_hold", "learned")
+"""who decides an adapted object's visibility and memory: `PioneerHold`, or the net itself"""
+
+
+def model_visibility(meta: dict, name: str) -> str:
+    """A model's `visibility` (its json); absent: "pioneer_hold" (every adapter before it)."""
+    v = meta.get("visibility", "pioneer_hold")
+    if not isinstance(v, str) or v not in VISIBILITY:
+        raise AdapterFieldError(f"adapter model {name}: visibility {v!r} is not one of {list(VISIBILITY)} "
+                                "(\"learned\": the net decides visibility and memory; \"pioneer_hold\": the "
+                                "PioneerHold rule does)")
+    return v
+
+
 @dataclass
 class _Part:
     name: str
     policy: object
     reads: list  # (object, field) per model input
     writes: list  # (object, field) per model output
+    visibility: str = "pioneer_hold"
 
 
 class LearnedAdapter:
     """One or more nets whose outputs together cover every Pioneer field except time.
 
-    `hold` (default) applies `PioneerHold`; without it each step is the nets' mapping alone.
+    `hold` (default) applies `PioneerHold` to the objects whose models leave visibility to it
+    (`visibility` "pioneer_hold"); without it each step is the nets' mapping alone. Objects
+    set by models with `visibility` "learned" never pass through the rule.
 
     `rename` maps a model's object names to the object it is applied to: the "wrong
     adapter" of tables 4.2 / 4.3 is the obstacle's net applied to the target, {"obstacle":
@@ -146,26 +178,40 @@ class LearnedAdapter:
                 raise AdapterFieldError(
                     f"adapter model {name}: input fields {policy.input_fields} are not all fields of a Nao "
                     f"observation: {bad_in} not in {sorted(nao)}")
-            bad_out = [orig for orig, (o, f) in zip(policy.output_fields, writes) if f"{o}.{f}" not in allowed_out]
+            vis = model_visibility(getattr(policy, "meta", {}) or {}, name)
+            # Only a net that learned visibility and memory may also say `time` (the Pioneer's
+            # seconds since it last saw the object); behind PioneerHold it passes through.
+            may_set = allowed_out | ({f"{o}.time" for o in self.objects} if vis == "learned" else set())
+            bad_out = [orig for orig, (o, f) in zip(policy.output_fields, writes) if f"{o}.{f}" not in may_set]
             if bad_out:
                 raise AdapterFieldError(
                     f"adapter model {name}: output fields {policy.output_fields} are not Pioneer observation "
-                    f"fields the adapter sets: {bad_out} not in {required_outputs(self.objects)} "
-                    f"(time passes through from the Nao)")
+                    f"fields the adapter sets: {bad_out} not in {sorted(may_set)} "
+                    f"(time passes through from the Nao unless the model's visibility is \"learned\")")
             for o, f in writes:
                 k = f"{o}.{f}"
                 if k in covered:
                     raise AdapterFieldError(f"adapter models {covered[k]} and {name} both set {k}")
                 covered[k] = name
-            self.parts.append(_Part(name, policy, reads, writes))
+            self.parts.append(_Part(name, policy, reads, writes, vis))
         missing = [f for f in required_outputs(self.objects) if f not in covered]
         if missing:
             raise AdapterFieldError(
                 f"adapter model(s) {[p.name for p in self.parts]} leave Pioneer fields {missing} unset: give "
                 f"models that together cover {required_outputs(self.objects)} (e.g. models/adapter-best, or "
                 f"models/adapter-target-N,models/adapter-obstacle-N)")
+        kind_of: dict[str, tuple] = {}
+        for p in self.parts:
+            for o, _ in p.writes:
+                prev = kind_of.setdefault(o, (p.visibility, p.name))
+                if prev[0] != p.visibility:
+                    raise AdapterFieldError(
+                        f"adapter models {prev[1]} (visibility {prev[0]}) and {p.name} (visibility {p.visibility}) "
+                        f"both set fields of {o}: one object's visibility is either learned or PioneerHold's")
+        held = tuple(o for o in self.objects if kind_of[o][0] == "pioneer_hold")
+        self.visibility = {o: kind_of[o][0] for o in self.objects}
         self._x = [np.zeros(len(p.reads)) for p in self.parts]
-        self.hold = PioneerHold(self.objects) if hold else None
+        self.hold = PioneerHold(held) if hold and held else None
 
     def reset(self) -> None:
         for p in self.parts:
@@ -183,7 +229,7 @@ class LearnedAdapter:
                 vals[o][f] = float(y[i])
         out = {o: finish(vals[o], obs[o]) for o in self.objects}
         if self.hold is not None:
-            out = {o: self.hold(o, out[o], obs[o]) for o in self.objects}
+            out.update({o: self.hold(o, out[o], obs[o]) for o in self.hold.objects})
         return {"kind": "pioneer", **out}
 
 

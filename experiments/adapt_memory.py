@@ -1,0 +1,588 @@
+"""`robograft adapt-memory`: an input adapter that learns visibility and memory itself (issue 10
+item 3), the learned alternative to the hand-written `PioneerHold` rule of services/adapter.py.
+
+  robograft adapt-memory [--quick] [--hidden 10,20] [--seeds 0] [--calibration DIR] [--jobs 2]
+
+The feed-forward adapters of thesis 4.3.1 (`robograft adapt`) map one Nao observation to one
+Pioneer observation; whether the adapted object is visible, and what is held while it is not,
+is decided after them by `PioneerHold` (visible only while the Nao sees it, else the last
+adapted values). The thesis set out to learn such things, not to model them. Here one Elman
+RNN per object (thesis 2.3.2) reads the Nao's observation stream, x, y, size, yaw, pitch,
+visible and time (seconds since the Nao last saw it), and is trained to say what the Pioneer's
+detector reports at the same place: x, y, size and visible, the Pioneer's visible included
+(it sees the object or not whatever the Nao's head does). The two nets are saved as one model
+(a `concat` composite, `visibility` "learned" in its json), which the adapter service and the
+pipeline load like any other `--model models/...`; numpy at run time, the RNN's state reset
+at every episode.
+
+Data: the chapter 4 calibration (`robograft calibrate`, 4.3.2), each position's Nao sweep as
+one sequence in the order the head visited the angles, each frame paired with the Pioneer's
+i mod n-th observation there. One label is changed: rows in which the Nao has not yet seen the
+object at that position say "not visible, zeros", what a Pioneer that never saw it reports.
+The Pioneer there may well see it (looking down it sees the ball at once, the Nao looks up
+first), but nothing in the Nao's stream can tell, and a net taught to guess there says
+"visible, ahead" for a ball the Nao has never seen: the very failure `PioneerHold` was added
+for (docs/chapter4.md).
+
+Training: Adam, truncated BPTT, the epoch chosen on 3 training positions held out (modern
+mode of learning/train.py): the test positions are only reported. Candidates (hidden sizes x
+seeds) are then compared in closed loop, the Nao running the combined task in-process with the
+defined controller and the modelled action mapper, on `combined_val`; the one with the highest
+success there is `models/adapter-memory` (its json has `selected_on`), and its rate, beside
+`models/adapter-best` (PioneerHold), on `combined_report`, episodes no choice used.
+
+Writes docs/chapter4-memory.json (every number) and the section "A learned alternative to
+PioneerHold" of docs/chapter4.md, and docs/figures/ch4-memory-size.png.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from experiments import calibrate as cal_mod
+
+NAO_IN = ("x", "y", "size", "yaw", "pitch", "visible", "time")
+PIO_OUT = ("x", "y", "size", "visible")
+OBJECTS = ("target", "obstacle")
+
+
+VARIANTS = ("calibration", "moving", "moving-time")
+"""what a candidate learns from, and whether it says `time`:
+calibration  the calibration's sweeps only (4.3.2); time passes through from the Nao
+moving       the sweeps and the moving calibration (both robots' views along closed-loop paths)
+moving-time  the same data; the net also says the Pioneer's `time` (seconds since it last saw)"""
+
+
+@dataclass(frozen=True)
+class MemoryConfig:
+    variants: tuple = VARIANTS
+    hidden: tuple = (20,)
+    """RNN hidden units per object (the candidates: variants x hidden x seeds)"""
+    seeds: tuple = (0,)
+    """training seeds per hidden size (each a candidate)"""
+    epochs: int = 100
+    patience: int = 15
+    """epochs without a lower validation error before stopping"""
+    bptt_len: int = 50
+    """steps per truncated-BPTT window (5 s at 0.1 s a frame)"""
+    adam_lr: float = 3e-3
+    val_demos: int = 3
+    """calibration positions held out to choose the epoch (and 20 % of the moving episodes)"""
+    moving_sets: tuple = (("combined", 10), ("approach", 3), ("avoid", 3))
+    """(scenario set, episodes a scenario) driven for the moving calibration: the training sets
+    of chapter 3, none of combined_val / combined_report"""
+    moving_driver: str = "models/adapter-best"
+    """the adapter that drives the Nao while the moving calibration records"""
+    val_scenarios: str = "combined_val"
+    val_indices: tuple = (0, 1, 2)
+    report_scenarios: str = "combined_report"
+    report_indices: tuple = (0, 1, 2, 3, 4)
+    scenario_limit: int | None = None
+    jobs: int = 2
+    baseline: str = "models/adapter-best"
+    """the feed-forward adapters behind PioneerHold, compared on the same episodes"""
+
+
+QUICK = MemoryConfig(hidden=(10,), epochs=8, moving_sets=(("combined", 1),), val_indices=(0,), report_indices=(0,),
+                     scenario_limit=4)
+
+
+# ---- data -------------------------------------------------------------------------------------
+def sequences(cal: dict, obj: str, split: str, relabel_unseen: bool = True, outputs: tuple = PIO_OUT) -> list[dict]:
+    """One demonstration per position of `split`: the Nao's stream (NAO_IN) and the Pioneer's
+    report at the same place (PIO_OUT), rows in sweep order; before the Nao's first sight of
+    the object, the target is "not visible, zeros" (relabel_unseen)."""
+    out = []
+    for n, p in cal.items():
+        if p.split != split or not p.nao:
+            continue
+        rows = cal_mod.pairs(cal, numbers=[n])
+        X = np.array([[float(d[obj][f]) for f in NAO_IN] for d, *_ in rows])
+        Y = np.array([[float(pio[obj][f]) for f in outputs] for _, _, pio, _ in rows])
+        if relabel_unseen:
+            seen = np.maximum.accumulate(X[:, NAO_IN.index("visible")] > 0)
+            Y[~seen] = 0.0
+            if "time" in outputs:
+                from services.adapter import TIME_CAP
+                Y[~seen, outputs.index("time")] = TIME_CAP
+        out.append({"demo": f"{obj}-{n}", "X": X, "Y": Y})
+    return out
+
+
+_COLLECT = None
+
+
+def _collect_init(driver: str) -> None:
+    global _COLLECT
+    import cv2
+
+    from robograft.pipeline import Pipeline
+    cv2.setNumThreads(1)
+    _COLLECT = Pipeline("nao", "defined", "combined", adapter=driver)
+
+
+def _collect_episode(task) -> dict:
+    """One closed-loop Nao episode; per tick the Nao's observation and what the Pioneer's
+    detector reports through a Pioneer camera at the Nao's body pose (the episode judge's)."""
+    from services.detector import Detector
+    from sim.scenario import parse
+    sc, i = task
+    s = parse({"scenarios": [sc]})[0]
+    det = Detector("pioneer")
+    nao, pio = [], []
+
+    def on_tick(ep, img, obs, dec, cmd):
+        frame = ep.judge_camera.render(ep.judge_pose(), ep.world.background, ep.world.objects, True, None)
+        nao.append(obs)
+        pio.append(det.step(frame, ep.t))
+    r = _COLLECT.run(s, i, on_tick=on_tick)
+    return {"demo": f"{s.name}#{i}", "outcome": r.outcome, "nao": nao, "pioneer": pio}
+
+
+def moving_calibration(cfg: MemoryConfig, progress: bool = True) -> list[dict]:
+    """The moving calibration: closed-loop episodes of the Nao (driven by cfg.moving_driver)
+    with both robots' observations of every tick."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    from sim import scenario as scenario_mod
+    tasks = [(sc.to_dict(), i) for name, n in cfg.moving_sets for sc in scenario_mod.load(name) for i in range(n)]
+    bar = tqdm(total=len(tasks), desc="moving calibration", unit="ep", disable=not progress, file=sys.stderr,
+               leave=False)
+    out = []
+    with ProcessPoolExecutor(max(1, cfg.jobs), mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_collect_init, initargs=(cfg.moving_driver,)) as pool:
+        for d in pool.map(_collect_episode, tasks, chunksize=2):
+            out.append(d)
+            bar.update()
+    bar.close()
+    return out
+
+
+def moving_sequences(eps: list[dict], obj: str, outputs: tuple) -> list[dict]:
+    return [{"demo": f"{obj}-{e['demo']}", "X": np.array([[float(o[obj][f]) for f in NAO_IN] for o in e["nao"]]),
+             "Y": np.array([[float(o[obj][f]) for f in outputs] for o in e["pioneer"]])} for e in eps]
+
+
+def train_object(cal: dict, obj: str, hidden: int, seed: int, cfg: MemoryConfig, recording: str, variant: str,
+                 moving: list | None = None):
+    from learning.data import split_demos
+    from learning.train import TrainConfig, train_policy
+    outs = PIO_OUT + (("time",) if variant == "moving-time" else ())
+    tr, te = sequences(cal, obj, "train", outputs=outs), sequences(cal, obj, "test", outputs=outs)
+    val_ids = None
+    if variant != "calibration":
+        mv = moving_sequences(moving, obj, outs)
+        mv_tr, mv_val = split_demos(mv, n_test=max(1, round(0.2 * len(mv))), seed=seed)
+        cal_tr, cal_val = split_demos(tr, n_test=cfg.val_demos, seed=seed)
+        tr = cal_tr + mv_tr + cal_val + mv_val
+        val_ids = [d["demo"] for d in cal_val + mv_val]
+    tc = TrainConfig(family="rnn", hidden=hidden, mode="modern", epochs=cfg.epochs, patience=cfg.patience,
+                     bptt_len=cfg.bptt_len, adam_lr=cfg.adam_lr, val_demos=cfg.val_demos, seed=seed, progress=False)
+    if val_ids is not None:
+        tc = replace(tc, val_demos=len(val_ids), val_ids=tuple(val_ids))
+    return train_policy(tr, te, input_fields=[f"{obj}.{f}" for f in NAO_IN],
+                        output_fields=[f"{obj}.{f}" for f in outs], recordings=[recording], config=tc)
+
+
+def _train_job(job: dict) -> dict:
+    """Both objects' nets of one candidate (in a worker process), saved as one model."""
+    from learning.policy import make_composite, save_policy
+    cfg = MemoryConfig(**job["cfg"])
+    t0 = time.monotonic()
+    parts, info = [], {}
+    moving = json.loads(Path(job["moving"]).read_text()) if job.get("moving") else None
+    for obj in OBJECTS:
+        cal = cal_mod.load_calibration(job["mcap"][obj])
+        res = train_object(cal, obj, job["hidden"], job["seed"], cfg, job["mcap"][obj], job["variant"], moving)
+        pol = res.policy
+        hist = pol.meta.pop("history", {})
+        info[obj] = {"best_epoch": res.best_epoch, "epochs_run": hist["epoch"][-1], "train_mse": pol.meta["train_mse"],
+                     "val_mse": pol.meta.get("val_mse"), "test_mse": pol.meta["test_mse"],
+                     "val_demos": pol.meta["demos"]["val"], "train_demos": len(pol.meta["demos"]["train"]),
+                     "history": hist}
+        parts.append(pol)
+    comp = make_composite("concat", parts, meta={"name": job["name"]})
+    save_policy(comp, job["save"], meta_extra={
+        "kind": "adapter", "name": job["name"], "visibility": "learned", "variant": job["variant"],
+        "time_passes_through": job["variant"] != "moving-time",
+        "family_of_parts": "rnn", "hidden": job["hidden"], "seed": job["seed"],
+        "training": {k: v for k, v in asdict(cfg).items() if k in ("epochs", "patience", "bptt_len", "adam_lr",
+                                                                    "val_demos", "moving_sets", "moving_driver")},
+        "relabel": "calibration rows before the Nao's first sight of the object: not visible, zeros",
+        "per_object": {o: {k: v for k, v in d.items() if k != "history"} for o, d in info.items()},
+        "recordings": list(job["mcap"].values()) + ([job["moving"]] if job.get("moving") else [])})
+    return {"name": job["name"], "variant": job["variant"], "hidden": job["hidden"], "seed": job["seed"],
+            "path": job["save"], "objects": info, "seconds": round(time.monotonic() - t0, 1)}
+
+
+def train_candidates(cfg: MemoryConfig, mcap: dict, work: Path, progress: bool = True) -> dict:
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+    moving = None
+    if any(v != "calibration" for v in cfg.variants):
+        moving = work / "moving-calibration.json"
+        eps = moving_calibration(cfg, progress)
+        moving.write_text(json.dumps(eps))
+    jobs = [{"name": f"memory-{v}-{h}-s{s}", "variant": v, "hidden": h, "seed": s, "mcap": mcap,
+             "moving": str(moving) if moving and v != "calibration" else None,
+             "save": str(work / f"memory-{v}-{h}-s{s}"), "cfg": asdict(cfg)}
+            for v in cfg.variants for h in cfg.hidden for s in cfg.seeds]
+    out = {}
+    bar = tqdm(total=len(jobs), desc="memory adapters", unit="net", disable=not progress, file=sys.stderr, leave=False)
+    if cfg.jobs <= 1 or len(jobs) == 1:
+        for j in jobs:
+            r = _train_job(j)
+            out[r["name"]] = r
+            bar.update()
+    else:
+        with ProcessPoolExecutor(min(cfg.jobs, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
+            for f in as_completed([pool.submit(_train_job, j) for j in jobs]):
+                r = f.result()
+                out[r["name"]] = r
+                bar.update()
+    bar.close()
+    return dict(sorted(out.items()))
+
+
+# ---- open loop: table 4.1's error, on the test positions --------------------------------------
+def open_loop(cal_by_obj: dict, spec: str) -> dict:
+    """Per object, MSE of the adapted (x, y, size, visible) against the Pioneer's, each test
+    position run as one sequence from a reset adapter: against the Pioneer's report as
+    recorded (table 4.1's target) and against the relabelled one (never-seen rows zeros)."""
+    from services.adapter import Adapter
+    ad = Adapter(spec)
+    out = {}
+    for obj, cal in cal_by_obj.items():
+        raw, rel, vis_agree = [], [], []
+        for n, p in cal.items():
+            if p.split != "test":
+                continue
+            ad.reset()
+            seen = False
+            for d, _, pio, _ in cal_mod.pairs(cal, numbers=[n]):
+                a = ad.step(d)[obj]
+                seen = seen or bool(d[obj]["visible"])
+                e = [(float(a[f]) - float(pio[obj][f])) ** 2 for f in PIO_OUT]
+                raw.append(e)
+                rel.append(e if seen else [float(a[f]) ** 2 for f in PIO_OUT])
+                vis_agree.append(int(a["visible"]) == int(pio[obj]["visible"]))
+        raw, rel = np.array(raw), np.array(rel)
+        out[obj] = {"mse": float(raw.mean()), "mse_per_field": dict(zip(PIO_OUT, map(float, raw.mean(0)))),
+                    "mse_relabelled": float(rel.mean()), "visible_agrees": float(np.mean(vis_agree)),
+                    "observations": len(raw)}
+    return out
+
+
+# ---- closed loop -------------------------------------------------------------------------------
+def _plan(cfg: MemoryConfig, which: str) -> list:
+    from experiments.evaluate import plan
+    name, idx = ((cfg.val_scenarios, cfg.val_indices) if which == "val" else (cfg.report_scenarios, cfg.report_indices))
+    return plan(name, idx, cfg.scenario_limit)
+
+
+def closed_loop(adapter: str, tasks: list, cfg: MemoryConfig, progress: bool, desc: str) -> dict:
+    from experiments.evaluate import Row, run_row
+    from experiments.select import _summary
+    t0 = time.monotonic()
+    eps = run_row(Row("nao", "defined", adapter), tasks, jobs=cfg.jobs, progress=progress, desc=desc)
+    s = _summary(eps)
+    s["crash_with"] = {w: sum(1 for e in eps if e.get("crash_with") == w) for w in
+                       sorted({e.get("crash_with") for e in eps if e.get("crash_with")})}
+    s["wall_s"] = round(time.monotonic() - t0, 1)
+    return {"summary": s, "episodes": eps}
+
+
+def size_trace(adapter: str, scenarios: str = "approach", limit: int | None = None) -> dict:
+    """The adapted target size against the geometric adapter's, tick by tick, where the Nao
+    sees the notebook, over the approach starts (defined approach controller driving with
+    `adapter`): does the learned size saturate as the Nao gets close?"""
+    from robograft.pipeline import Pipeline
+    from services.adapter import Adapter
+    from sim import scenario as scenario_mod
+    pipe = Pipeline("nao", "defined", "approach", adapter=adapter)
+    twin, geo = Adapter(adapter), Adapter("geometric")
+    rows, outcomes = [], {}
+    for s in scenario_mod.load(scenarios)[:limit]:
+        twin.reset()
+        geo.reset()
+
+        def on_tick(ep, img, obs, dec, cmd):
+            a, g = twin.step(obs)["target"], geo.step(obs)["target"]
+            if obs["target"]["visible"]:
+                rows.append((ep.distance_to_target(), a["size"], g["size"], ep.fraction("target", pioneer_eyes=True)))
+        r = pipe.run(s, 0, on_tick=on_tick)
+        outcomes[r.outcome] = outcomes.get(r.outcome, 0) + 1
+    R = np.array(rows).reshape(-1, 4)
+    near = R[:, 0] < np.quantile(R[:, 0], 0.1) if len(R) else np.zeros(0, bool)
+    return {"outcomes": outcomes, "ticks": len(R), "rows": R.tolist(),
+            "max_size": float(R[:, 1].max()) if len(R) else None,
+            "nearest_decile": {"distance_max": float(R[near, 0].max()) if near.any() else None,
+                               "adapted_mean": float(R[near, 1].mean()) if near.any() else None,
+                               "geometric_mean": float(R[near, 2].mean()) if near.any() else None,
+                               "pioneer_eyes_mean": float(R[near, 3].mean()) if near.any() else None}}
+
+
+def plot_sizes(traces: dict, path: Path) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    first = next(iter(traces.values()))
+    R0 = np.array(first["rows"]).reshape(-1, 4)
+    if len(R0):
+        ax.scatter(R0[:, 0], R0[:, 3], s=4, c="k", alpha=0.35, label="the Pioneer's camera at the Nao's pose")
+        ax.scatter(R0[:, 0], R0[:, 2], s=4, c="tab:green", alpha=0.35, label="geometric adapter")
+    for (label, tr), c in zip(traces.items(), ("tab:red", "tab:blue", "tab:orange")):
+        R = np.array(tr["rows"]).reshape(-1, 4)
+        if len(R):
+            ax.scatter(R[:, 0], R[:, 1], s=4, c=c, alpha=0.5, label=f"{label} (its own run)")
+    ax.axhspan(0.35, 0.50, color="0.85", zorder=0, label="approach band (stop)")
+    ax.set_xlabel("camera distance to the notebook's face (m)")
+    ax.set_ylabel("adapted target size")
+    ax.set_title("Adapted notebook size as the Nao approaches (approach starts, defined controller)")
+    ax.legend(fontsize=7, markerscale=3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ---- the run -------------------------------------------------------------------------------------
+def run(cfg: MemoryConfig, calibration: Path, models_dir: Path, docs_dir: Path, quick: bool, progress: bool = True
+        ) -> dict:
+    from experiments.select import episode_seeds, ship
+    t_start = time.monotonic()
+    mcap = {o: str(calibration / f"calibration-{o}.mcap") for o in OBJECTS}
+    missing = [p for p in mcap.values() if not Path(p).exists()]
+    if missing:
+        raise SystemExit(f"no calibration at {missing}: run `robograft calibrate{' --quick' if quick else ''}` first")
+    work = Path(cal_mod.QUICK_DIR if quick else "recordings") / "adapt-memory"
+    work.mkdir(parents=True, exist_ok=True)
+    R: dict = {"config": asdict(cfg), "calibration": mcap, "quick": quick, "timing": {}}
+    t0 = time.monotonic()
+    R["training"] = train_candidates(cfg, mcap, work, progress)
+    R["timing"]["training_s"] = round(time.monotonic() - t0, 1)
+    cal_by_obj = {o: cal_mod.load_calibration(p) for o, p in mcap.items()}
+    cands = {name: r["path"] for name, r in R["training"].items()}
+    specs = {**cands, "adapter-best (PioneerHold)": cfg.baseline, "geometric": "geometric"}
+    t0 = time.monotonic()
+    R["open_loop"] = {label: open_loop(cal_by_obj, spec) for label, spec in specs.items()}
+    R["timing"]["open_loop_s"] = round(time.monotonic() - t0, 1)
+    # Choose on validation episodes only.
+    t0 = time.monotonic()
+    val_tasks = _plan(cfg, "val")
+    R["validation"] = {label: closed_loop(spec, val_tasks, cfg, progress, f"val {label}")["summary"]
+                       for label, spec in {**cands, "adapter-best (PioneerHold)": cfg.baseline}.items()}
+    R["timing"]["validation_s"] = round(time.monotonic() - t0, 1)
+    rates = {n: R["validation"][n]["rate"] for n in cands}
+    chosen = max(cands, key=lambda n: (rates[n], -list(cands).index(n)))
+    sel = {"scenarios": cfg.val_scenarios, "indices": list(cfg.val_indices), "scenario_limit": cfg.scenario_limit,
+           "episode_seeds": episode_seeds(cfg.val_scenarios, cfg.val_indices, cfg.scenario_limit),
+           "metric": "success rate, Nao, combined behaviour, defined controller, modelled mapper",
+           "value": rates[chosen], "candidates": rates, "chosen": chosen,
+           "never_used_for": f"any reported rate ({cfg.report_scenarios})"}
+    R["chosen"] = {"from": chosen, "selected_on": sel}
+    dst = (Path(cal_mod.QUICK_DIR) / "models" if quick else models_dir) / "adapter-memory"
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    ship(cands[chosen], dst, sel)
+    R["chosen"]["path"] = str(dst)
+    # Report on episodes no choice used.
+    t0 = time.monotonic()
+    rep_tasks = _plan(cfg, "report")
+    R["report"] = {}
+    for label, spec in (("adapter-memory (learned visibility)", str(dst)), ("adapter-best (PioneerHold)", cfg.baseline),
+                        ("geometric", "geometric")):
+        r = closed_loop(spec, rep_tasks, cfg, progress, f"report {label}")
+        R["report"][label] = r["summary"]
+        R["report"][label]["outcome_by_episode"] = [e["outcome"] for e in r["episodes"]]
+    R["timing"]["report_s"] = round(time.monotonic() - t0, 1)
+    R["report_plan"] = {"scenarios": cfg.report_scenarios, "indices": list(cfg.report_indices),
+                        "scenario_limit": cfg.scenario_limit}
+    R["paired"] = paired(R["report"]["adapter-memory (learned visibility)"]["outcome_by_episode"],
+                         R["report"]["adapter-best (PioneerHold)"]["outcome_by_episode"])
+    t0 = time.monotonic()
+    lim = 3 if quick else None
+    R["size_trace"] = {"adapter-memory": size_trace(str(dst), limit=lim),
+                       "adapter-best (PioneerHold)": size_trace(cfg.baseline, limit=lim)}
+    R["timing"]["size_trace_s"] = round(time.monotonic() - t0, 1)
+    R["timing"]["total_s"] = round(time.monotonic() - t_start, 1)
+    out_docs = Path(cal_mod.QUICK_DIR) / "docs" if quick else docs_dir
+    plot_sizes({k: v for k, v in R["size_trace"].items()}, out_docs / "figures" / "ch4-memory-size.png")
+    slim = json.loads(json.dumps(R))
+    for v in slim["size_trace"].values():
+        v.pop("rows")
+    for v in slim["training"].values():
+        for o in v["objects"].values():
+            o["history"] = {k: [round(x, 6) for x in vals] for k, vals in o["history"].items()}
+    (out_docs / "chapter4-memory.json").write_text(json.dumps(slim, indent=1) + "\n")
+    return slim
+
+
+def write_docs(R: dict, docs_dir: Path) -> None:
+    from experiments.adapt import thesis_values
+    md = docs_dir / "chapter4.md"
+    if md.exists():
+        patch_doc(md, section(R, thesis_values()["table41"]))
+
+
+def paired(a: list, b: list) -> dict:
+    """Episode by episode (the same seeds): successes of one only, and an exact two-sided
+    McNemar (sign) test on the discordant pairs."""
+    ab = sum(1 for x, y in zip(a, b) if x == "success" and y != "success")
+    ba = sum(1 for x, y in zip(a, b) if x != "success" and y == "success")
+    n = ab + ba
+    p = min(1.0, 2 * sum(math.comb(n, k) for k in range(0, min(ab, ba) + 1)) / 2 ** n) if n else 1.0
+    return {"only_first": ab, "only_second": ba, "mcnemar_p": p, "episodes": len(a)}
+
+
+def cmd_adapt_memory(args) -> int:
+    if args.report_only:
+        write_docs(json.loads((Path(args.out_dir) / "chapter4-memory.json").read_text()), Path(args.out_dir))
+        print(f"{Path(args.out_dir) / 'chapter4.md'}: section rewritten")
+        return 0
+    cfg = QUICK if args.quick else MemoryConfig()
+    if args.hidden:
+        cfg = replace(cfg, hidden=tuple(int(h) for h in args.hidden.split(",")))
+    if args.seeds:
+        cfg = replace(cfg, seeds=tuple(int(s) for s in args.seeds.split(",")))
+    cfg = replace(cfg, jobs=args.jobs)
+    calib = Path(args.calibration or cal_mod.calibration_dir(args.quick))
+    R = run(cfg, calib, Path(args.models), Path(args.out_dir), args.quick)
+    if not args.quick:
+        write_docs(R, Path(args.out_dir))
+    print(f"chosen on {cfg.val_scenarios}: {R['chosen']['from']} -> {R['chosen']['path']}")
+    for label, s in R["report"].items():
+        lo, hi = s["ci95"]
+        print(f"{label:<40} {s['successes']}/{s['episodes']} {s['rate']:.0%} [{lo:.0%}, {hi:.0%}] {s['outcomes']}")
+    print(f"total {R['timing']['total_s']:.0f} s")
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("adapt-memory", help="issue 10: an adapter that learns visibility and memory (RNN), against "
+                       "PioneerHold", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="one small net, 8 epochs, 4 scenarios (smoke run; writes under "
+                   f"{cal_mod.QUICK_DIR})")
+    p.add_argument("--hidden", default=None, help="comma-separated RNN sizes (default 10,20)")
+    p.add_argument("--seeds", default=None, help="comma-separated training seeds (default 0)")
+    p.add_argument("--calibration", default=None, help="calibration dir (default recordings/calibration)")
+    p.add_argument("--models", default="models", help="where models/adapter-memory goes")
+    p.add_argument("--out-dir", default="docs", help="where chapter4-memory.json and the figure go")
+    p.add_argument("--jobs", type=int, default=2, help="processes for training and episodes")
+    p.add_argument("--report-only", action="store_true", help="measure nothing: rewrite the section of "
+                   "docs/chapter4.md from docs/chapter4-memory.json")
+    p.set_defaults(fn=cmd_adapt_memory)
+
+
+# ---- the report ----------------------------------------------------------------------------------
+SECTION = ("<!-- adapt-memory: written by `robograft adapt-memory` from docs/chapter4-memory.json -->",
+           "<!-- /adapt-memory -->")
+
+
+def _pct(s: dict) -> str:
+    lo, hi = s["ci95"]
+    return f"{100 * s['rate']:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def _oc(s: dict) -> str:
+    o = s["outcomes"]
+    w = ", ".join(f"{k} {v}" for k, v in s.get("crash_with", {}).items())
+    return f"{o['crash']} / {o['lost']} / {o['timeout']}" + (f" ({w})" if w else "")
+
+
+def section(R: dict, thesis41: dict | None = None) -> str:
+    c = R["config"]
+    L = [SECTION[0], "", "## A learned alternative to PioneerHold (issue 10 item 3)", "",
+         "`robograft adapt-memory` (experiments/adapt_memory.py): one Elman RNN per object (thesis 2.3.2) reads the "
+         "Nao's observation stream (x, y, size, yaw, pitch, visible, time) and says what the Pioneer's detector "
+         "reports at the same place: x, y, size and visible (and, variant *moving-time*, its `time`). No "
+         "`PioneerHold`: the model's json says `visibility: learned` and the adapter service uses its outputs as "
+         "they come (thresholded, clipped). Variants, by what they learn from:", "",
+         "* *calibration*: the calibration's sweeps only (4.3.2; each position one sequence, in the order the head "
+         "moved; rows before the Nao's first sight of the object relabelled \"not visible, zeros\");",
+         "* *moving*: the sweeps and a *moving calibration*: closed-loop Nao episodes on chapter 3's training "
+         f"scenario sets ({', '.join(f'{n} x{k}' for n, k in c['moving_sets'])} episodes a scenario; driven by "
+         f"`{c['moving_driver']}`), recording at every tick the Nao's observation and what the Pioneer's detector "
+         "reports through a Pioneer camera at the Nao's body pose (the episode judge's camera), memory and all;",
+         "* *moving-time*: the same data; the net also says the Pioneer's `time` (seconds since it last saw the "
+         "object), which the controllers' memory reads (3.3).", "",
+         f"Adam (lr {c['adam_lr']}), truncated BPTT over {c['bptt_len']} steps, at most {c['epochs']} epochs, the "
+         f"epoch chosen on held-out training sequences ({c['val_demos']} calibration positions, and 20 % of the moving "
+         "episodes), never on the test positions. The candidates were then run in closed loop on "
+         f"`{c['val_scenarios']}` (indices {c['val_indices']}), and the best is `models/adapter-memory` "
+         "(`selected_on` in its json); its rates below are on "
+         f"`{c['report_scenarios']}` (indices {c['report_indices']}), episodes no choice used. Wall time: "
+         f"{json.dumps(R['timing'])}.", "", "### Training", "",
+         "| candidate | object | best epoch / run | train MSE | val MSE | test MSE (relabelled) | s |", "|---|---|---|---|---|---|---|"]
+    for name, t in R["training"].items():
+        for obj, o in t["objects"].items():
+            L.append(f"| {name} | {obj} | {o['best_epoch']} / {o['epochs_run']} | {o['train_mse']:.4f} | "
+                     f"{o['val_mse']:.4f} | {o['test_mse']:.4f} | {t['seconds']:.0f} |")
+    L += ["", "### Open loop: table 4.1's error on the 9 test positions", "",
+          "Each test position run as one sequence from a reset adapter, as the adapter service would see it (so the "
+          "PioneerHold row includes its rule, unlike table 4.1 above, which scores the nets alone). MSE over x, y, "
+          "size, visible against the Pioneer's report as recorded (table 4.1's target), and against the relabelled "
+          "one; the share of observations whose adapted `visible` is the Pioneer's.", "",
+          "| adapter | target MSE | obstacle MSE | target, relabelled | obstacle, relabelled | visible agrees: target | obstacle |",
+          "|---|---|---|---|---|---|---|"]
+    for label, o in R["open_loop"].items():
+        t, b = o["target"], o["obstacle"]
+        L.append(f"| {label} | {t['mse']:.4f} | {b['mse']:.4f} | {t['mse_relabelled']:.4f} | {b['mse_relabelled']:.4f} "
+                 f"| {t['visible_agrees']:.2f} | {b['visible_agrees']:.2f} |")
+    if thesis41:
+        L += ["", f"Thesis table 4.1 (FFNN-5/7/10h, nets alone): target {thesis41['target']}, obstacle "
+                  f"{thesis41['obstacle']}."]
+    L += ["", f"### Closed loop, choosing: `{c['val_scenarios']}`", "",
+          "The Nao, the combined task (3.3), the defined controller, the modelled action mapper, in-process; success "
+          "with its 95 % Wilson interval; crash / lost / timeout (crashes by what was hit).", "",
+          "| adapter | episodes | success | rate [95 % CI] | crash / lost / timeout |", "|---|---|---|---|---|"]
+    for label, s in R["validation"].items():
+        mark = " (chosen)" if label == R["chosen"]["from"] else ""
+        L.append(f"| {label}{mark} | {s['episodes']} | {s['successes']} | {_pct(s)} | {_oc(s)} |")
+    L += ["", f"### Closed loop, reporting: `{c['report_scenarios']}`", "",
+          "| adapter | episodes | success | rate [95 % CI] | crash / lost / timeout | mean time of successes (s) |",
+          "|---|---|---|---|---|---|"]
+    for label, s in R["report"].items():
+        mt = "-" if s["mean_time_s"] is None else f"{s['mean_time_s']:.1f}"
+        L.append(f"| {label} | {s['episodes']} | {s['successes']} | {_pct(s)} | {_oc(s)} | {mt} |")
+    p = R["paired"]
+    L += ["", f"Episode by episode (the same {p['episodes']} seeds): adapter-memory succeeded where adapter-best did "
+              f"not in {p['only_first']}, the reverse in {p['only_second']}; exact McNemar p = {p['mcnemar_p']:.3g}.",
+          "", "### Does the adapted size saturate near the notebook?", "",
+          "The defined approach controller from the 9 approach starts, each adapter driving its own run; at every tick "
+          "the Nao sees the notebook, the adapted size beside the geometric adapter's on the same observation and the "
+          "Pioneer camera's own view at the Nao's pose (noise-free fraction of the image). Means over the nearest "
+          "10 % of those ticks (by camera distance to the notebook's face).", "",
+          "| adapter driving | outcomes | ticks | largest adapted size | nearest 10 %: distance up to (m) | adapted | geometric | Pioneer's camera |",
+          "|---|---|---|---|---|---|---|---|"]
+    for label, t in R["size_trace"].items():
+        n = t["nearest_decile"]
+        f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
+        L.append(f"| {label} | {t['outcomes']} | {t['ticks']} | {f(t['max_size'])} | {f(n['distance_max'])} | "
+                 f"{f(n['adapted_mean'])} | {f(n['geometric_mean'])} | {f(n['pioneer_eyes_mean'])} |")
+    L += ["", "![adapted size near the notebook](figures/ch4-memory-size.png)", "", SECTION[1]]
+    return "\n".join(L) + "\n"
+
+
+def patch_doc(md: Path, text: str, marks: tuple = SECTION) -> None:
+    """Put `text` (which starts and ends with `marks`) in place of the marked section, or at the end."""
+    doc = md.read_text()
+    if marks[0] in doc and marks[1] in doc:
+        a, b = doc.index(marks[0]), doc.index(marks[1]) + len(marks[1])
+        doc = doc[:a] + text.rstrip("\n") + doc[b:]
+    else:
+        doc = doc.rstrip("\n") + "\n\n" + text
+    md.write_text(doc)
