@@ -80,6 +80,13 @@ class MemoryConfig:
     of chapter 3, none of combined_val / combined_report"""
     moving_driver: str = "models/adapter-best"
     """the adapter that drives the Nao while the moving calibration records"""
+    dagger_rounds: int = 1
+    dagger_variants: tuple = ("moving",)
+    """rounds in which each moving candidate drives the Nao itself over the same scenarios, the
+    episodes are added to its data (labelled by the Pioneer's detector, as before) and it is
+    trained again (DAgger): the states its own mistakes lead to, which another driver never
+    visits (the first driver rarely walks head-on into the notebook; the net never learned
+    what the Pioneer sees there)"""
     val_scenarios: str = "combined_val"
     val_indices: tuple = (0, 1, 2)
     report_scenarios: str = "combined_report"
@@ -146,9 +153,9 @@ def _collect_episode(task) -> dict:
     return {"demo": f"{s.name}#{i}", "outcome": r.outcome, "nao": nao, "pioneer": pio}
 
 
-def moving_calibration(cfg: MemoryConfig, progress: bool = True) -> list[dict]:
-    """The moving calibration: closed-loop episodes of the Nao (driven by cfg.moving_driver)
-    with both robots' observations of every tick."""
+def moving_calibration(cfg: MemoryConfig, progress: bool = True, driver: str | None = None) -> list[dict]:
+    """The moving calibration: closed-loop episodes of the Nao (driven by `driver`, default
+    cfg.moving_driver) with both robots' observations of every tick."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -160,7 +167,7 @@ def moving_calibration(cfg: MemoryConfig, progress: bool = True) -> list[dict]:
                leave=False)
     out = []
     with ProcessPoolExecutor(max(1, cfg.jobs), mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_collect_init, initargs=(cfg.moving_driver,)) as pool:
+                             initializer=_collect_init, initargs=(driver or cfg.moving_driver,)) as pool:
         for d in pool.map(_collect_episode, tasks, chunksize=2):
             out.append(d)
             bar.update()
@@ -200,7 +207,9 @@ def _train_job(job: dict) -> dict:
     cfg = MemoryConfig(**job["cfg"])
     t0 = time.monotonic()
     parts, info = [], {}
-    moving = json.loads(Path(job["moving"]).read_text()) if job.get("moving") else None
+    # Episodes of the same scenario and index in several rounds are other episodes: ids by file.
+    moving = [{**e, "demo": f"{e['demo']}@{k}"} for k, f in enumerate(job.get("moving") or [])
+              for e in json.loads(Path(f).read_text())] or None
     for obj in OBJECTS:
         cal = cal_mod.load_calibration(job["mcap"][obj])
         res = train_object(cal, obj, job["hidden"], job["seed"], cfg, job["mcap"][obj], job["variant"], moving)
@@ -220,40 +229,97 @@ def _train_job(job: dict) -> dict:
                                                                     "val_demos", "moving_sets", "moving_driver")},
         "relabel": "calibration rows before the Nao's first sight of the object: not visible, zeros",
         "per_object": {o: {k: v for k, v in d.items() if k != "history"} for o, d in info.items()},
-        "recordings": list(job["mcap"].values()) + ([job["moving"]] if job.get("moving") else [])})
+        "dagger_round": job.get("round", 0),
+        "recordings": list(job["mcap"].values()) + list(job.get("moving") or [])})
     return {"name": job["name"], "variant": job["variant"], "hidden": job["hidden"], "seed": job["seed"],
-            "path": job["save"], "objects": info, "seconds": round(time.monotonic() - t0, 1)}
+            "path": job["save"], "objects": info, "seconds": round(time.monotonic() - t0, 1),
+            "round": job.get("round", 0), "moving_files": list(job.get("moving") or [])}
 
 
 def train_candidates(cfg: MemoryConfig, mcap: dict, work: Path, progress: bool = True) -> dict:
+    moving = None
+    if any(v != "calibration" for v in cfg.variants):
+        moving = work / "moving-calibration.json"
+        key = json.dumps({"moving_sets": [list(x) for x in cfg.moving_sets], "driver": cfg.moving_driver,
+                          "driver_sha": _sha(cfg.moving_driver)}, sort_keys=True)
+        side = moving.with_suffix(".key")
+        if not (moving.exists() and side.exists() and side.read_text() == key):
+            moving.write_text(json.dumps(moving_calibration(cfg, progress)))
+            side.write_text(key)
+    jobs = [{"name": f"memory-{v}-{h}-s{s}", "variant": v, "hidden": h, "seed": s, "mcap": mcap,
+             "moving": [str(moving)] if moving and v != "calibration" else None,
+             "save": str(work / f"memory-{v}-{h}-s{s}"), "cfg": asdict(cfg), "round": 0}
+            for v in cfg.variants for h in cfg.hidden for s in cfg.seeds]
+    out = _run_jobs(jobs, cfg, progress, "memory adapters")
+    for rnd in range(1, cfg.dagger_rounds + 1):
+        again = []
+        for j in jobs:
+            if j["variant"] not in cfg.dagger_variants:
+                continue
+            name = f"{j['name']}-r{rnd}"
+            f = work / f"moving-calibration-{name}.json"
+            f.write_text(json.dumps(moving_calibration(cfg, progress, driver=out[j["name"]]["path"])))
+            again.append({**j, "name": name, "moving": j["moving"] + [str(f)], "save": str(work / name), "round": rnd})
+        out.update(_run_jobs(again, cfg, progress, f"memory adapters, DAgger round {rnd}"))
+        jobs = [j for j in jobs if j["variant"] not in cfg.dagger_variants] + again
+    # The candidates: the calibration-only nets and each moving net after its last round.
+    final = {j["name"] for j in jobs}
+    for name, r in out.items():
+        r["candidate"] = name in final
+    return dict(sorted(out.items()))
+
+
+def _sha(stem: str) -> str:
+    import hashlib
+    p = Path(stem).with_suffix(".pt")
+    return hashlib.sha256(p.read_bytes()).hexdigest()[:16] if p.exists() else str(stem)
+
+
+def _job_key(job: dict) -> str:
+    """What a trained net depends on: the job (config, data files by content), not when it ran."""
+    import hashlib
+    files = {f: hashlib.sha256(Path(f).read_bytes()).hexdigest()[:16] for f in
+             list(job["mcap"].values()) + list(job.get("moving") or [])}
+    train = {k: job["cfg"][k] for k in ("epochs", "patience", "bptt_len", "adam_lr", "val_demos")}
+    rest = {k: v for k, v in job.items() if k not in ("save", "cfg")}
+    return json.dumps({**rest, "training": train, "files": files}, sort_keys=True, default=str)
+
+
+def _run_jobs(jobs: list, cfg: MemoryConfig, progress: bool, desc: str) -> dict:
+    """Train the jobs' nets; a net trained before from the same job and data is kept
+    (<save>.job.json beside it holds the job and its summary)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     from tqdm import tqdm
-    moving = None
-    if any(v != "calibration" for v in cfg.variants):
-        moving = work / "moving-calibration.json"
-        eps = moving_calibration(cfg, progress)
-        moving.write_text(json.dumps(eps))
-    jobs = [{"name": f"memory-{v}-{h}-s{s}", "variant": v, "hidden": h, "seed": s, "mcap": mcap,
-             "moving": str(moving) if moving and v != "calibration" else None,
-             "save": str(work / f"memory-{v}-{h}-s{s}"), "cfg": asdict(cfg)}
-            for v in cfg.variants for h in cfg.hidden for s in cfg.seeds]
-    out = {}
-    bar = tqdm(total=len(jobs), desc="memory adapters", unit="net", disable=not progress, file=sys.stderr, leave=False)
-    if cfg.jobs <= 1 or len(jobs) == 1:
+    out, todo = {}, []
+    for j in jobs:
+        side = Path(j["save"] + ".job.json")
+        key = _job_key(j)
+        if side.exists() and Path(j["save"] + ".pt").exists():
+            d = json.loads(side.read_text())
+            if d.get("key") == key:
+                out[j["name"]] = {**d["summary"], "reused": True}
+                continue
+        todo.append((j, key))
+    jobs = [j for j, _ in todo]
+    keys = {j["name"]: k for j, k in todo}
+
+    def keep(r):
+        Path(r["path"] + ".job.json").write_text(json.dumps({"key": keys[r["name"]], "summary": r}))
+        out[r["name"]] = r
+    bar = tqdm(total=len(jobs), desc=desc, unit="net", disable=not progress, file=sys.stderr, leave=False)
+    if cfg.jobs <= 1 or len(jobs) <= 1:
         for j in jobs:
-            r = _train_job(j)
-            out[r["name"]] = r
+            keep(_train_job(j))
             bar.update()
     else:
         with ProcessPoolExecutor(min(cfg.jobs, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
             for f in as_completed([pool.submit(_train_job, j) for j in jobs]):
-                r = f.result()
-                out[r["name"]] = r
+                keep(f.result())
                 bar.update()
     bar.close()
-    return dict(sorted(out.items()))
+    return out
 
 
 # ---- open loop: table 4.1's error, on the test positions --------------------------------------
@@ -334,6 +400,54 @@ def size_trace(adapter: str, scenarios: str = "approach", limit: int | None = No
                                "pioneer_eyes_mean": float(R[near, 3].mean()) if near.any() else None}}
 
 
+def shared_observations(specs: dict, driver: str, scenarios: str, indices, limit: int | None = None) -> dict:
+    """Every adapter in `specs` on the same observations: the Nao driven by `driver` (defined
+    controller, combined task), each adapter a twin stepping through the Nao's observations of
+    every tick, beside what the Pioneer's detector reports through a Pioneer camera at the Nao's
+    body pose. Per adapter: how often its `visible` is the Pioneer's, per object; and its target
+    size where the Pioneer's camera sees the notebook large (near it), by the Pioneer's size."""
+    from robograft.pipeline import Pipeline
+    from services.adapter import Adapter
+    from services.detector import Detector
+    from sim import scenario as scenario_mod
+    pipe = Pipeline("nao", "defined", "combined", adapter=driver)
+    twins = {k: Adapter(v) for k, v in specs.items()}
+    det = Detector("pioneer")
+    agree = {k: {o: [] for o in OBJECTS} for k in specs}
+    near = {k: [] for k in specs}
+    bins = (0.35, 0.5, 0.65, 1.01)
+    episodes = 0
+    for sc in scenario_mod.load(scenarios)[:limit]:
+        for i in indices:
+            for t in twins.values():
+                t.reset()
+            det.reset()
+
+            def on_tick(ep, img, obs, dec, cmd):
+                frame = ep.judge_camera.render(ep.judge_pose(), ep.world.background, ep.world.objects, True, None)
+                pio = det.step(frame, ep.t)
+                for k, t in twins.items():
+                    a = t.step(obs)
+                    for o in OBJECTS:
+                        agree[k][o].append(a[o]["visible"] == pio[o]["visible"])
+                    if pio["target"]["visible"] and pio["target"]["size"] >= bins[0]:
+                        near[k].append((pio["target"]["size"], a["target"]["size"]))
+            pipe.run(sc, i, on_tick=on_tick)
+            episodes += 1
+    out = {"driver": driver, "scenarios": scenarios, "indices": list(indices), "episodes": episodes, "adapters": {}}
+    for k in specs:
+        N = np.array(near[k]).reshape(-1, 2)
+        by_bin = {}
+        for lo, hi in zip(bins, bins[1:]):
+            m = (N[:, 0] >= lo) & (N[:, 0] < hi)
+            by_bin[f"{lo:.2f}-{min(hi, 1.0):.2f}"] = {"ticks": int(m.sum()),
+                                                     "pioneer_mean": float(N[m, 0].mean()) if m.any() else None,
+                                                     "adapted_mean": float(N[m, 1].mean()) if m.any() else None}
+        out["adapters"][k] = {"visible_agrees": {o: float(np.mean(v)) for o, v in agree[k].items()},
+                              "ticks": len(agree[k]["target"]), "target_size_near": by_bin}
+    return out
+
+
 def plot_sizes(traces: dict, path: Path) -> Path:
     import matplotlib
     matplotlib.use("Agg")
@@ -376,7 +490,7 @@ def run(cfg: MemoryConfig, calibration: Path, models_dir: Path, docs_dir: Path, 
     R["training"] = train_candidates(cfg, mcap, work, progress)
     R["timing"]["training_s"] = round(time.monotonic() - t0, 1)
     cal_by_obj = {o: cal_mod.load_calibration(p) for o, p in mcap.items()}
-    cands = {name: r["path"] for name, r in R["training"].items()}
+    cands = {name: r["path"] for name, r in R["training"].items() if r.get("candidate", True)}
     specs = {**cands, "adapter-best (PioneerHold)": cfg.baseline, "geometric": "geometric"}
     t0 = time.monotonic()
     R["open_loop"] = {label: open_loop(cal_by_obj, spec) for label, spec in specs.items()}
@@ -418,6 +532,11 @@ def run(cfg: MemoryConfig, calibration: Path, models_dir: Path, docs_dir: Path, 
     R["size_trace"] = {"adapter-memory": size_trace(str(dst), limit=lim),
                        "adapter-best (PioneerHold)": size_trace(cfg.baseline, limit=lim)}
     R["timing"]["size_trace_s"] = round(time.monotonic() - t0, 1)
+    t0 = time.monotonic()
+    R["shared"] = shared_observations({"adapter-memory": str(dst), "adapter-best (PioneerHold)": cfg.baseline,
+                                       "geometric": "geometric"}, cfg.baseline, cfg.report_scenarios, (0,),
+                                      4 if quick else None)
+    R["timing"]["shared_s"] = round(time.monotonic() - t0, 1)
     R["timing"]["total_s"] = round(time.monotonic() - t_start, 1)
     out_docs = Path(cal_mod.QUICK_DIR) / "docs" if quick else docs_dir
     plot_sizes({k: v for k, v in R["size_trace"].items()}, out_docs / "figures" / "ch4-memory-size.png")
@@ -449,6 +568,17 @@ def paired(a: list, b: list) -> dict:
 
 
 def cmd_adapt_memory(args) -> int:
+    if args.shared_only:
+        f = Path(args.out_dir) / "chapter4-memory.json"
+        R = json.loads(f.read_text())
+        c = MemoryConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in R["config"].items()
+                            if k in MemoryConfig.__dataclass_fields__})
+        t0 = time.monotonic()
+        R["shared"] = shared_observations({"adapter-memory": R["chosen"]["path"], "adapter-best (PioneerHold)": c.baseline,
+                                           "geometric": "geometric"}, c.baseline, c.report_scenarios, (0,))
+        R["timing"]["shared_s"] = round(time.monotonic() - t0, 1)
+        f.write_text(json.dumps(R, indent=1) + "\n")
+        args.report_only = True
     if args.report_only:
         write_docs(json.loads((Path(args.out_dir) / "chapter4-memory.json").read_text()), Path(args.out_dir))
         print(f"{Path(args.out_dir) / 'chapter4.md'}: section rewritten")
@@ -484,6 +614,8 @@ def add_parser(sub) -> None:
     p.add_argument("--jobs", type=int, default=2, help="processes for training and episodes")
     p.add_argument("--report-only", action="store_true", help="measure nothing: rewrite the section of "
                    "docs/chapter4.md from docs/chapter4-memory.json")
+    p.add_argument("--shared-only", action="store_true", help="measure only the adapters on the same observations "
+                   "(into docs/chapter4-memory.json), then rewrite the section")
     p.set_defaults(fn=cmd_adapt_memory)
 
 
@@ -573,6 +705,24 @@ def section(R: dict, thesis41: dict | None = None) -> str:
         f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
         L.append(f"| {label} | {t['outcomes']} | {t['ticks']} | {f(t['max_size'])} | {f(n['distance_max'])} | "
                  f"{f(n['adapted_mean'])} | {f(n['geometric_mean'])} | {f(n['pioneer_eyes_mean'])} |")
+    if "shared" in R:
+        sh = R["shared"]
+        L += ["", f"### The adapters on the same observations", "",
+              f"The Nao driven by `{sh['driver']}` ({sh['scenarios']}, indices {sh['indices']}: {sh['episodes']} "
+              "episodes; a diagnosis, nothing is chosen on it); every adapter a twin stepping through the same Nao "
+              "observations, beside what the Pioneer's detector reports through a Pioneer camera at the Nao's body "
+              "pose. *visible agrees*: the share of ticks whose adapted `visible` is the Pioneer's. Then the mean "
+              "adapted target size where the Pioneer's camera sees the notebook large, by the Pioneer's size.", ""]
+        bins = list(next(iter(sh["adapters"].values()))["target_size_near"])
+        L += ["| adapter | ticks | visible agrees: target | obstacle | " + " | ".join(f"Pioneer size {b}: adapted (ticks)" for b in bins) + " |",
+              "|---|---|---|---|" + "---|" * len(bins)]
+        for k, a in sh["adapters"].items():
+            cells = []
+            for b in bins:
+                d = a["target_size_near"][b]
+                cells.append("-" if d["adapted_mean"] is None else f"{d['adapted_mean']:.3f} (Pioneer {d['pioneer_mean']:.3f}; {d['ticks']})")
+            L.append(f"| {k} | {a['ticks']} | {a['visible_agrees']['target']:.3f} | {a['visible_agrees']['obstacle']:.3f} | "
+                     + " | ".join(cells) + " |")
     L += ["", "![adapted size near the notebook](figures/ch4-memory-size.png)", "", SECTION[1]]
     return "\n".join(L) + "\n"
 
@@ -586,3 +736,5 @@ def patch_doc(md: Path, text: str, marks: tuple = SECTION) -> None:
     else:
         doc = doc.rstrip("\n") + "\n\n" + text
     md.write_text(doc)
+    from experiments.tables import write_json
+    write_json(md)  # docs/chapter4.json: the report's tables as data, kept equal to it

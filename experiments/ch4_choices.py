@@ -73,7 +73,7 @@ def controller_rows(cals: dict, adapters: dict, learned: dict) -> dict:
 def run(seeds: tuple, calibration: Path, out: Path, jobs: int = 2, progress: bool = True, quick: bool = False,
         models_dir: Path = Path("models")) -> dict:
     from learning.policy import load_policy
-    from services.adapter import Adapter, GeometricAdapter, IdentityAdapter, LearnedAdapter
+    from services.adapter import LearnedAdapter
     from services.learned import LearnedController
     learned = {b: LearnedController(models_dir / Path(stem).name, obs_kind="pioneer") for b, stem in CONTROLLERS.items()}
     files = {o: calibration / f"calibration-{o}.mcap" for o in cal_mod.OBJECTS}
@@ -114,17 +114,7 @@ def run(seeds: tuple, calibration: Path, out: Path, jobs: int = 2, progress: boo
                                  "best_epochs": {k: v["best_epoch"] for k, v in res.items()},
                                  "seconds": round(time.monotonic() - t, 1)}
     R["timing"]["seeds_s"] = round(time.monotonic() - t0, 1)
-    t = time.monotonic()
-    shipped = {"correct": Adapter(str(models_dir / "adapter-best")).core,
-               "wrong": LearnedAdapter([models_dir / "adapter-best"], rename=SWAP),
-               "geometric": GeometricAdapter(), "identity": IdentityAdapter()}
-    if (models_dir / "adapter-memory.pt").exists():
-        shipped["memory (learned visibility)"] = Adapter(str(models_dir / "adapter-memory")).core
-    R["shipped"] = {"adapters": {k: ("models/adapter-best" if k in ("correct", "wrong") else
-                                     "models/adapter-memory" if k.startswith("memory") else k) for k in shipped},
-                    "controllers": {b: str(models_dir / Path(stem).name) for b, stem in CONTROLLERS.items()},
-                    "tables": controller_rows(cals, shipped, learned)}
-    R["timing"]["shipped_tables_s"] = round(time.monotonic() - t, 1)
+    shipped_tables(R, cals, learned, models_dir)
     R["timing"]["total_s"] = round(time.monotonic() - t0, 1)
     R["table41"] = summarise(R["per_seed"])
     R["tables_over_seeds"] = summarise_tables(R["per_seed"])
@@ -133,6 +123,29 @@ def run(seeds: tuple, calibration: Path, out: Path, jobs: int = 2, progress: boo
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(R, indent=1) + "\n")
     return R
+
+
+def shipped_tables(R: dict, cals: dict, learned: dict, models_dir: Path) -> None:
+    """Tables 4.2 / 4.3 for the shipped adapters (models/adapter-best, models/adapter-memory)."""
+    from services.adapter import Adapter, GeometricAdapter, IdentityAdapter, LearnedAdapter
+    t = time.monotonic()
+    shipped = {"correct": Adapter(str(models_dir / "adapter-best")).core,
+               "wrong": LearnedAdapter([models_dir / "adapter-best"], rename=SWAP),
+               "geometric": GeometricAdapter(), "identity": IdentityAdapter()}
+    if (models_dir / "adapter-memory.pt").exists():
+        shipped["memory (learned visibility)"] = Adapter(str(models_dir / "adapter-memory")).core
+    R["shipped"] = {"adapters": {k: ("models/adapter-best" if k in ("correct", "wrong") else
+                                     "models/adapter-memory" if k.startswith("memory") else k) for k in shipped},
+                    "adapter_sha": {k: _sha(models_dir / k) for k in ("adapter-best", "adapter-memory")},
+                    "controllers": {b: str(models_dir / Path(stem).name) for b, stem in CONTROLLERS.items()},
+                    "tables": controller_rows(cals, shipped, learned)}
+    R["timing"]["shipped_tables_s"] = round(time.monotonic() - t, 1)
+
+
+def _sha(stem: Path) -> str | None:
+    import hashlib
+    p = Path(stem).with_suffix(".pt")
+    return hashlib.sha256(p.read_bytes()).hexdigest()[:16] if p.exists() else None
 
 
 def summarise(per_seed: dict) -> dict:
@@ -172,6 +185,15 @@ def cmd_ch4_choices(args) -> int:
     seeds = tuple(int(s) for s in args.seeds.split(","))
     calib = Path(args.calibration or cal_mod.calibration_dir(args.quick))
     out = Path(cal_mod.QUICK_DIR) / "docs" / "chapter4-choices.json" if args.quick else Path(args.out)
+    if args.shipped_only:
+        from services.learned import LearnedController
+        R = json.loads(out.read_text())
+        cals = {o: cal_mod.load_calibration(f) for o, f in R["calibration"].items()}
+        learned = {b: LearnedController(Path("models") / Path(stem).name, obs_kind="pioneer")
+                   for b, stem in CONTROLLERS.items()}
+        shipped_tables(R, cals, learned, Path("models"))
+        out.write_text(json.dumps(R, indent=1) + "\n")
+        args.report_only = True
     if args.report_only:
         write_docs(json.loads(out.read_text()), out.parent / "chapter4.md")
         print(f"{out.parent / 'chapter4.md'}: section rewritten")
@@ -198,6 +220,9 @@ def add_parser(sub) -> None:
     p.add_argument("--jobs", type=int, default=2, help="training processes")
     p.add_argument("--report-only", action="store_true", help="measure nothing: rewrite the section of "
                    "docs/chapter4.md from the results file")
+    p.add_argument("--shipped-only", action="store_true", help="measure tables 4.2/4.3 of the shipped adapters "
+                   "again (after models/adapter-best or adapter-memory changed) into the results file, then rewrite "
+                   "the section")
     p.set_defaults(fn=cmd_ch4_choices)
 
 
@@ -215,11 +240,11 @@ def section(R: dict) -> str:
     th41 = R["thesis"]["table41"]
     L = [SECTION[0], "", "## Chapter 4 with the chapter's own choices (issue 10 item 3)", "",
          f"`robograft ch4-choices` (experiments/ch4_choices.py). Wall time: {json.dumps(R['timing'])}.", "",
-         f"### Table 4.1 over {len(seeds)} training seeds ({', '.join(map(str, seeds))})", "",
+         f"### Over seeds: table 4.1 for {len(seeds)} training seeds ({', '.join(map(str, seeds))})", "",
          "The adapters of table 4.1 above (4.3.1: online SGD, lr 0.1, momentum 0.8, decay x0.99, 1000 epochs, the "
          "lowest-test-error epoch kept, as the thesis; the modern net with early stopping on held-out training "
          "positions), trained once per seed on the same calibration; test MSE (x, y, size, visible; 9 test "
-         "positions), mean ± sample sd over the seeds, each seed's value in brackets.", "",
+         "positions), mean ± sample sd over the seeds, and each seed's value.", "",
          "| adapter | target (red notebook) | seeds | thesis | obstacle (green ball) | seeds | thesis |",
          "|---|---|---|---|---|---|---|"]
     t41 = R["table41"]
@@ -238,8 +263,8 @@ def section(R: dict) -> str:
         th = R["thesis"]["table42" if beh == "approach" else "table43"]
         sh = R["shipped"]["tables"][beh]
         ov = R["tables_over_seeds"][beh]
-        L += [f"### Table {num}: {beh} controller output error ({what}), learned controller "
-              f"`{R['shipped']['controllers'][beh]}`", "",
+        L += [f"### The thesis's controller: table {num}, {beh} controller output error ({what}), learned "
+              f"controller `{R['shipped']['controllers'][beh]}`", "",
               "Mean over observations of the squared difference (averaged over forward and turn, both clipped to "
               "[-1, 1]) from the defined controller on the Pioneer's observation at the same position, STD across "
               "observations (experiments/adapt.py). *Shipped*: models/adapter-best (correct; the other object's "
@@ -251,8 +276,9 @@ def section(R: dict) -> str:
             i = THESIS_ROWS.index(row) if row in THESIS_ROWS else None
             tv = "-" if i is None else f"{th['error'][i]:.4f}"
             ts = "-" if i is None else f"{th['std'][i]:.4f}"
-            o13 = _ms(ov["train13"][row]) if row in ov["train13"] else "-"
-            o9 = _ms(ov["test9"][row]) if row in ov["test9"] else "-"
+            seeded = row in ov["train13"] and row != "learned on Pioneer"  # no adapter: the same every seed
+            o13 = _ms(ov["train13"][row]) if seeded else "-"
+            o9 = _ms(ov["test9"][row]) if seeded else "-"
             label = row if row == "learned on Pioneer" else f"Nao, {row.replace(', ', ' adapter, ', 1)} controller"
             L.append(f"| {label} | {r13['error']:.4f} | {r13['std']:.4f} | {tv} | {ts} | {o13} | "
                      f"{sh['test9'][row]['error']:.4f} | {o9} |")
