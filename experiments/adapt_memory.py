@@ -465,7 +465,7 @@ def plot_sizes(traces: dict, path: Path) -> Path:
     ax.axhspan(0.35, 0.50, color="0.85", zorder=0, label="approach band (stop)")
     ax.set_xlabel("camera distance to the notebook's face (m)")
     ax.set_ylabel("adapted target size")
-    ax.set_title("Adapted notebook size as the Nao approaches (approach starts, defined controller)")
+    ax.set_title("Adapted notebook size as the Nao approaches (9 approach starts)", fontsize=10)
     ax.legend(fontsize=7, markerscale=3)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -577,6 +577,11 @@ def cmd_adapt_memory(args) -> int:
         R["shared"] = shared_observations({"adapter-memory": R["chosen"]["path"], "adapter-best (PioneerHold)": c.baseline,
                                            "geometric": "geometric"}, c.baseline, c.report_scenarios, (0,))
         R["timing"]["shared_s"] = round(time.monotonic() - t0, 1)
+        traces = {"adapter-memory": size_trace(R["chosen"]["path"]), "adapter-best (PioneerHold)": size_trace(c.baseline)}
+        plot_sizes(traces, Path(args.out_dir) / "figures" / "ch4-memory-size.png")
+        for k, v in traces.items():
+            v.pop("rows")
+            assert v == R["size_trace"][k], (k, "the size traces came out other than the run's")
         f.write_text(json.dumps(R, indent=1) + "\n")
         args.report_only = True
     if args.report_only:
@@ -650,7 +655,12 @@ def section(R: dict, thesis41: dict | None = None) -> str:
          f"`{c['moving_driver']}`), recording at every tick the Nao's observation and what the Pioneer's detector "
          "reports through a Pioneer camera at the Nao's body pose (the episode judge's camera), memory and all;",
          "* *moving-time*: the same data; the net also says the Pioneer's `time` (seconds since it last saw the "
-         "object), which the controllers' memory reads (3.3).", "",
+         "object), which the controllers' memory reads (3.3);",
+         f"* DAgger ({c.get('dagger_rounds', 0)} round(s), variants {list(c.get('dagger_variants', []))}): the trained net "
+         "drives the Nao itself over the same scenarios, those episodes (labelled by the Pioneer's detector as "
+         "before) join its data and it is trained again (`-r1`); the first-round net is then only the driver. "
+         "Without that round a net never sees where its own mistakes lead: driven by adapter-best the Nao rarely "
+         "walks head-on into the notebook, so the first-round net had not learned what the Pioneer sees there.", "",
          f"Adam (lr {c['adam_lr']}), truncated BPTT over {c['bptt_len']} steps, at most {c['epochs']} epochs, the "
          f"epoch chosen on held-out training sequences ({c['val_demos']} calibration positions, and 20 % of the moving "
          "episodes), never on the test positions. The candidates were then run in closed loop on "
@@ -663,7 +673,8 @@ def section(R: dict, thesis41: dict | None = None) -> str:
         for obj, o in t["objects"].items():
             L.append(f"| {name} | {obj} | {o['best_epoch']} / {o['epochs_run']} | {o['train_mse']:.4f} | "
                      f"{o['val_mse']:.4f} | {o['test_mse']:.4f} | {t['seconds']:.0f} |")
-    L += ["", "### Open loop: table 4.1's error on the 9 test positions", "",
+    L += ["", "MSE in raw units; the *moving-time* rows include `time` (s², which dominates them).", "",
+          "### Open loop: table 4.1's error on the 9 test positions", "",
           "Each test position run as one sequence from a reset adapter, as the adapter service would see it (so the "
           "PioneerHold row includes its rule, unlike table 4.1 above, which scores the nets alone). MSE over x, y, "
           "size, visible against the Pioneer's report as recorded (table 4.1's target), and against the relabelled "
@@ -690,6 +701,19 @@ def section(R: dict, thesis41: dict | None = None) -> str:
     for label, s in R["report"].items():
         mt = "-" if s["mean_time_s"] is None else f"{s['mean_time_s']:.1f}"
         L.append(f"| {label} | {s['episodes']} | {s['successes']} | {_pct(s)} | {_oc(s)} | {mt} |")
+    if "first_run" in R:
+        f0 = R["first_run"]
+        L += ["", f"The first full run, before the DAgger round ({f0['chosen']}, chosen on the same validation "
+                  "episodes), on the same episodes:", "",
+              "| run | adapter | episodes | success | rate [95 % CI] | crash / lost / timeout |", "|---|---|---|---|---|---|"]
+        for which in ("validation", "report"):
+            for label, s in f0[which].items():
+                L.append(f"| {which} | {label} | {s['episodes']} | {s['successes']} | {_pct(s)} | {_oc(s)} |")
+        L.append(f"\nPaired on the report episodes (first run): {f0['paired']['only_first']} successes of its own, "
+                 f"{f0['paired']['only_second']} of adapter-best's; McNemar p = {f0['paired']['mcnemar_p']:.3g}. "
+                 "The DAgger round was added after these report rows had been seen (the failure was diagnosed on a "
+                 "validation episode and the moving calibration, but the report rate was known): the report rate "
+                 "below has informed one design change, if no choice between models.")
     p = R["paired"]
     L += ["", f"Episode by episode (the same {p['episodes']} seeds): adapter-memory succeeded where adapter-best did "
               f"not in {p['only_first']}, the reverse in {p['only_second']}; exact McNemar p = {p['mcnemar_p']:.3g}.",
@@ -705,22 +729,30 @@ def section(R: dict, thesis41: dict | None = None) -> str:
         f = lambda v: "-" if v is None else f"{v:.3f}"  # noqa: E731
         L.append(f"| {label} | {t['outcomes']} | {t['ticks']} | {f(t['max_size'])} | {f(n['distance_max'])} | "
                  f"{f(n['adapted_mean'])} | {f(n['geometric_mean'])} | {f(n['pioneer_eyes_mean'])} |")
-    if "shared" in R:
-        sh = R["shared"]
-        L += ["", f"### The adapters on the same observations", "",
+    blocks = [("shared", "driven by the baseline, on report starts"),
+              ("shared_close", "driven into the notebook by the first-round moving net (before DAgger), on episodes "
+                               "of chapter 3's `combined` starts that no training used (indices 10-14; the DAgger "
+                               "round drove indices 0-9)")]
+    for key, what in blocks:
+        if key not in R:
+            continue
+        sh = R[key]
+        L += ["", f"### The adapters on the same observations: {what}", "",
               f"The Nao driven by `{sh['driver']}` ({sh['scenarios']}, indices {sh['indices']}: {sh['episodes']} "
               "episodes; a diagnosis, nothing is chosen on it); every adapter a twin stepping through the same Nao "
               "observations, beside what the Pioneer's detector reports through a Pioneer camera at the Nao's body "
               "pose. *visible agrees*: the share of ticks whose adapted `visible` is the Pioneer's. Then the mean "
               "adapted target size where the Pioneer's camera sees the notebook large, by the Pioneer's size.", ""]
         bins = list(next(iter(sh["adapters"].values()))["target_size_near"])
-        L += ["| adapter | ticks | visible agrees: target | obstacle | " + " | ".join(f"Pioneer size {b}: adapted (ticks)" for b in bins) + " |",
+        L += ["| adapter | ticks | visible agrees: target | obstacle | "
+              + " | ".join(f"Pioneer size {b}: adapted (Pioneer; ticks)" for b in bins) + " |",
               "|---|---|---|---|" + "---|" * len(bins)]
         for k, a in sh["adapters"].items():
             cells = []
             for b in bins:
                 d = a["target_size_near"][b]
-                cells.append("-" if d["adapted_mean"] is None else f"{d['adapted_mean']:.3f} (Pioneer {d['pioneer_mean']:.3f}; {d['ticks']})")
+                cells.append("-" if d["adapted_mean"] is None else
+                             f"{d['adapted_mean']:.3f} ({d['pioneer_mean']:.3f}; {d['ticks']})")
             L.append(f"| {k} | {a['ticks']} | {a['visible_agrees']['target']:.3f} | {a['visible_agrees']['obstacle']:.3f} | "
                      + " | ".join(cells) + " |")
     L += ["", "![adapted size near the notebook](figures/ch4-memory-size.png)", "", SECTION[1]]
