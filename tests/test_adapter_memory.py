@@ -173,3 +173,48 @@ def test_the_adapters_time_cap_is_the_detectors():
     from services.adapter import TIME_CAP
     from services.detector import TIME_CAP as DETECTOR_CAP
     assert TIME_CAP == DETECTOR_CAP
+
+
+@pytest.mark.bus
+@pytest.mark.skipif(not (ROOT / "models" / "adapter-memory.pt").exists(), reason="no models/adapter-memory")
+def test_the_adapter_service_runs_the_memory_adapter_as_its_core_does():
+    """Over a real router: the service with --model models/adapter-memory answers a stream of Nao
+    observations with what the in-process core answers to the same stream (state and all)."""
+    import threading
+
+    import msgpack
+    import zenoh
+
+    from bus_schema import header
+    from services.runtime import query_status, zenoh_config
+    from tests.conftest import free_port
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(zenoh_config("router", listen=[endpoint]))
+    proc = subprocess.Popen([sys.executable, "-m", "services.adapter", "--robot", "t2", "--instance", "x",
+                             "--connect", endpoint, "--model", "models/adapter-memory"], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    stream = [_obs(SEEN), _obs({**SEEN, "x": 0.1, "size": 0.35}), _obs({**SEEN, "visible": 0, "time": 0.1}),
+              _obs({**SEEN, "visible": 0, "time": 0.2}, {**SEEN, "x": -0.3, "y": 0.6, "size": 0.003})]
+    up, done, got = threading.Event(), threading.Event(), []
+
+    def on_out(s):
+        got.append(msgpack.unpackb(s.payload.to_bytes()))
+        if len(got) == len(stream):
+            done.set()
+    try:
+        router.liveliness().declare_subscriber("rg/t2/@alive/adapter/x", lambda s: up.set(), history=True)
+        assert up.wait(30), "adapter did not come up"
+        router.declare_subscriber("rg/t2/obs_as/pioneer", on_out)
+        for k, o in enumerate(stream):
+            router.put("rg/t2/obs", msgpack.packb({**header(k, 0.1 * k, k, 0, "t"), **o}))
+        assert done.wait(20), f"{len(got)} of {len(stream)} adapted observations"
+        assert query_status(router, "rg/t2/@status/adapter/x")[0]["model"] == "models/adapter-memory"
+    finally:
+        proc.terminate()
+        proc.wait(15)
+        router.close()
+    core = Adapter("models/adapter-memory")
+    want = [core.step(o) for o in stream]
+    for g, w in zip(sorted(got, key=lambda d: d["tick"]), want):
+        for o in ("target", "obstacle"):
+            assert g[o] == pytest.approx(w[o]), (g["tick"], o)
