@@ -379,7 +379,7 @@ class GeometricAdapter:
         if g.range_from == "plane" and ray[2] < -0.05:
             t = (g.height - pz) / ray[2]
         if t is None or t <= 0:
-            if bsize <= 0:
+            if bsize * cam.width * cam.height < 0.5:  # no blob the detector reports: nothing to range by
                 return None
             # Distance along the optical axis from the area the blob covers (pinhole, facing).
             pix = bsize * cam.width * cam.height / mag
@@ -409,6 +409,8 @@ class GeometricAdapter:
             * (nc.width * nc.height) / (c.width * c.height) * mag_p / mag_nao
         # Visible where the Pioneer's fixed wide camera would have the object in view, taking it to
         # be where the Nao last saw it: a Nao that looks elsewhere does not blind the Pioneer.
+        if not all(math.isfinite(v) for v in (x, y, size)):  # a point at infinity: no place to put it
+            return {"x": 0.0, "y": 0.0, "size": 0.0, "visible": 0}
         inside = abs(x) <= 1.0 and abs(y) <= 1.0
         return {"x": x, "y": y, "size": size, "visible": 1 if inside else 0}
 

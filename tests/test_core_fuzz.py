@@ -136,3 +136,15 @@ def _gaze():
     g = _cached("g", lambda: Gaze(GazeConfig()))
     g.reset()
     return g
+
+
+def test_the_geometric_adapter_answers_a_sub_pixel_blob_with_a_finite_observation():
+    """Found by the fuzz above (in one ordering of the suite): a remembered blob of 5e-324 of
+    the image ranged the object at infinity and the adapter answered NaN, which the contract
+    refuses (the tick would go unanswered). A blob under half a pixel cannot be ranged: unseen."""
+    from services.adapter import Adapter
+    edge = {"x": -1.0, "y": -1.0, "time": 0.0, "visible": 0, "yaw": -math.pi, "pitch": -math.pi}
+    for size in (5e-324, 1e-300, 1e-9):
+        out = Adapter("geometric").step({"kind": "nao", "target": {**edge, "size": size}, "obstacle": {**edge, "size": 0.0}})
+        assert all(math.isfinite(v) for o in ("target", "obstacle") for v in out[o].values()), (size, out)
+        _accepted("nao", "obs_as", out, to="pioneer")
