@@ -358,11 +358,12 @@ def _plan(cfg: MemoryConfig, which: str) -> list:
     return plan(name, idx, cfg.scenario_limit)
 
 
-def closed_loop(adapter: str, tasks: list, cfg: MemoryConfig, progress: bool, desc: str) -> dict:
+def closed_loop(adapter: str, tasks: list, cfg: MemoryConfig, progress: bool, desc: str,
+                controller: str = "defined") -> dict:
     from experiments.evaluate import Row, run_row
     from experiments.select import _summary
     t0 = time.monotonic()
-    eps = run_row(Row("nao", "defined", adapter), tasks, jobs=cfg.jobs, progress=progress, desc=desc)
+    eps = run_row(Row("nao", controller, adapter), tasks, jobs=cfg.jobs, progress=progress, desc=desc)
     s = _summary(eps)
     s["crash_with"] = {w: sum(1 for e in eps if e.get("crash_with") == w) for w in
                        sorted({e.get("crash_with") for e in eps if e.get("crash_with")})}
@@ -568,6 +569,25 @@ def paired(a: list, b: list) -> dict:
 
 
 def cmd_adapt_memory(args) -> int:
+    if args.controller_rows:
+        # The migration with the learned combined controller (models/controller-best) on the report
+        # episodes: measured only, nothing is chosen on it.
+        f = Path(args.out_dir) / "chapter4-memory.json"
+        R = json.loads(f.read_text())
+        c = MemoryConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in R["config"].items()
+                            if k in MemoryConfig.__dataclass_fields__})
+        c = replace(c, jobs=args.jobs)
+        tasks = _plan(c, "report")
+        R["report_controller_best"] = {}
+        runs = {}
+        for label, spec in (("adapter-memory (learned visibility)", R["chosen"]["path"]),
+                            ("adapter-best (PioneerHold)", c.baseline)):
+            r = closed_loop(spec, tasks, c, True, f"controller-best, {label}", controller="models/controller-best")
+            R["report_controller_best"][label] = r["summary"]
+            runs[label] = [e["outcome"] for e in r["episodes"]]
+        R["report_controller_best_paired"] = paired(*runs.values())
+        f.write_text(json.dumps(R, indent=1) + "\n")
+        args.report_only = True
     if args.shared_only:
         f = Path(args.out_dir) / "chapter4-memory.json"
         R = json.loads(f.read_text())
@@ -619,6 +639,8 @@ def add_parser(sub) -> None:
     p.add_argument("--jobs", type=int, default=2, help="processes for training and episodes")
     p.add_argument("--report-only", action="store_true", help="measure nothing: rewrite the section of "
                    "docs/chapter4.md from docs/chapter4-memory.json")
+    p.add_argument("--controller-rows", action="store_true", help="measure the report rows with the learned "
+                   "combined controller (models/controller-best) too (into docs/chapter4-memory.json), then rewrite")
     p.add_argument("--shared-only", action="store_true", help="measure only the adapters on the same observations "
                    "(into docs/chapter4-memory.json), then rewrite the section")
     p.set_defaults(fn=cmd_adapt_memory)
@@ -647,7 +669,8 @@ def section(R: dict, thesis41: dict | None = None) -> str:
          "Nao's observation stream (x, y, size, yaw, pitch, visible, time) and says what the Pioneer's detector "
          "reports at the same place: x, y, size and visible (and, variant *moving-time*, its `time`). No "
          "`PioneerHold`: the model's json says `visibility: learned` and the adapter service uses its outputs as "
-         "they come (thresholded, clipped). Variants, by what they learn from:", "",
+         "they come (thresholded, clipped); `time` passes through from the Nao, except that an object the net calls "
+         "visible has time 0, as a detector reports it. Variants, by what they learn from:", "",
          "* *calibration*: the calibration's sweeps only (4.3.2; each position one sequence, in the order the head "
          "moved; rows before the Nao's first sight of the object relabelled \"not visible, zeros\");",
          "* *moving*: the sweeps and a *moving calibration*: closed-loop Nao episodes on chapter 3's training "
@@ -714,6 +737,15 @@ def section(R: dict, thesis41: dict | None = None) -> str:
                  "The DAgger round was added after these report rows had been seen (the failure was diagnosed on a "
                  "validation episode and the moving calibration, but the report rate was known): the report rate "
                  "below has informed one design change, if no choice between models.")
+    if "report_controller_best" in R:
+        L += ["", "With the learned combined controller (`models/controller-best`, chosen on combined_val by "
+                  "`robograft select`) instead of the defined one, the same report episodes:", "",
+              "| adapter | episodes | success | rate [95 % CI] | crash / lost / timeout |", "|---|---|---|---|---|"]
+        for label, s in R["report_controller_best"].items():
+            L.append(f"| {label} | {s['episodes']} | {s['successes']} | {_pct(s)} | {_oc(s)} |")
+        q = R["report_controller_best_paired"]
+        L.append(f"\nPaired: {q['only_first']} successes with adapter-memory only, {q['only_second']} with adapter-best "
+                 f"only; McNemar p = {q['mcnemar_p']:.3g}.")
     p = R["paired"]
     L += ["", f"Episode by episode (the same {p['episodes']} seeds): adapter-memory succeeded where adapter-best did "
               f"not in {p['only_first']}, the reverse in {p['only_second']}; exact McNemar p = {p['mcnemar_p']:.3g}.",

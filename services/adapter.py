@@ -78,14 +78,16 @@ def _clip(v: float, lo: float, hi: float) -> float:
 TIME_CAP = 60.0  # s: services/detector.py's cap on `time` ('never seen' and 'seen long ago')
 
 
-def finish(obj_out: dict, nao_obj: dict) -> dict:
+def finish(obj_out: dict, nao_obj: dict, learned_visibility: bool = False) -> dict:
     """A valid Pioneer object observation from adapted values; time from the Nao unless the
-    model learned it (then clipped to [0, TIME_CAP], and 0 while visible, as a detector says)."""
+    model learned it (then clipped to [0, TIME_CAP]). Where the model decides visibility, a
+    visible object has time 0, as every detector reports it: the Nao's clock (seconds since
+    the Nao saw it) beside a "visible" the Nao does not see is an observation no Pioneer makes."""
     visible = 1 if obj_out["visible"] >= 0.5 else 0
     if "time" in obj_out:
         t = 0.0 if visible else _clip(float(obj_out["time"]), 0.0, TIME_CAP)
     else:
-        t = float(nao_obj["time"])
+        t = 0.0 if (visible and learned_visibility) else float(nao_obj["time"])
     return {"x": _clip(float(obj_out["x"]), -1.0, 1.0), "y": _clip(float(obj_out["y"]), -1.0, 1.0),
             "size": _clip(float(obj_out["size"]), 0.0, 1.0), "time": t, "visible": visible}
 
@@ -227,7 +229,7 @@ class LearnedAdapter:
             y = p.policy.step(x)
             for i, (o, f) in enumerate(p.writes):
                 vals[o][f] = float(y[i])
-        out = {o: finish(vals[o], obs[o]) for o in self.objects}
+        out = {o: finish(vals[o], obs[o], self.visibility[o] == "learned") for o in self.objects}
         if self.hold is not None:
             out.update({o: self.hold(o, out[o], obs[o]) for o in self.hold.objects})
         return {"kind": "pioneer", **out}

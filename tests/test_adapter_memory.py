@@ -71,7 +71,12 @@ def test_the_net_decides_visibility_not_pioneer_hold(tmp_path):
     ad = Adapter(_model(tmp_path / "always", visible_bias=5.0))
     out = ad.step(_obs(NEVER))
     assert out["target"]["visible"] == 1 and out["obstacle"]["visible"] == 1
-    assert out["target"]["time"] == 60.0  # time passes through unless the model says it
+    # Visible has time 0, as a detector reports it (not the Nao's 60 s since it saw the object);
+    # an object the net calls not visible keeps the Nao's clock.
+    assert out["target"]["time"] == 0.0
+    hidden = Adapter(_model(tmp_path / "hidden", visible_bias=-5.0))
+    out = hidden.step(_obs({**SEEN, "visible": 0, "time": 2.5}))["target"]
+    assert out["visible"] == 0 and out["time"] == 2.5
     # A model that says time: clipped to [0, 60], and 0 while visible.
     never = Adapter(_model(tmp_path / "never", with_time=True, visible_bias=-5.0, time_bias=500.0))
     out = never.step(_obs(SEEN))["target"]
