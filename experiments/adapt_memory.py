@@ -743,6 +743,11 @@ def section(R: dict, thesis41: dict | None = None) -> str:
               "| adapter | episodes | success | rate [95 % CI] | crash / lost / timeout |", "|---|---|---|---|---|"]
         for label, s in R["report_controller_best"].items():
             L.append(f"| {label} | {s['episodes']} | {s['successes']} | {_pct(s)} | {_oc(s)} |")
+        if "validation_controller_best" in R:
+            L.append("")
+            L.append("On the validation episodes (measured after the choice, not used for it): " + "; ".join(
+                f"{label} {s['successes']}/{s['episodes']} ({_pct(s)})" for label, s in R["validation_controller_best"].items())
+                + ".")
         q = R["report_controller_best_paired"]
         L.append(f"\nPaired: {q['only_first']} successes with adapter-memory only, {q['only_second']} with adapter-best "
                  f"only; McNemar p = {q['mcnemar_p']:.3g}.")
