@@ -143,10 +143,20 @@ def rows_from(docs: Path) -> list[list[str]]:
     bt = _best(t, "target (red notebook)", sizes)
     bo = _best(t, "obstacle (green ball)", sizes)
     ad = sel["chosen"].get("adapter-best", {})
-    out.append(["Table 4.1", THESIS["4.1"], f"red {bt[0]} {bt[1]}; green {bo[0]} {bo[1]} (one seed: no interval)",
+    choices = load("chapter4-choices.json") if (docs / "chapter4-choices.json").exists() else None
+    if choices:  # `robograft ch4-choices`: the same nets over training seeds
+        over = {obj: min(((k, v) for k, v in choices["table41"][obj].items() if k in sizes), key=lambda kv: kv[1]["mean"])
+                for obj in ("target", "obstacle")}
+        seeds_txt = "; ".join(f"{'red' if obj == 'target' else 'green'} {k} {v['mean']:.4f} ± {v['sd']:.4f}"
+                              for obj, (k, v) in over.items())
+        ours41 = (f"red {bt[0]} {bt[1]}; green {bo[0]} {bo[1]} (shipped, seed 0); over seeds "
+                  f"{', '.join(str(x) for x in choices['seeds'])}: {seeds_txt} (mean ± sd)")
+    else:
+        ours41 = f"red {bt[0]} {bt[1]}; green {bo[0]} {bo[1]} (one seed: no interval)"
+    out.append(["Table 4.1", THESIS["4.1"], ours41,
                 f"the epoch is chosen on the test positions, as the thesis did (optimistic); adapter-best re-chosen "
                 f"in closed loop on validation starts: {ad.get('from', '?')}"
-                + (" (the same nets)" if ad.get("same_weights_as_before") else ""), "chapter4.json, selection.json"])
+                + (" (the same nets)" if ad.get("same_weights_as_before") else ""), "chapter4.json, selection.json" + (", chapter4-choices.json" if choices else "")])
     for key, name in (("4.2", "Table 4.2"), ("4.3", "Table 4.3")):
         t = table(c4, name)
         lp = "Learned controller on Pioneer"
@@ -157,9 +167,22 @@ def rows_from(docs: Path) -> list[list[str]]:
                if key == "4.2" else
                "the avoid turn spans ±4 (clipped to [-1, 1] here); the Nao's sweep first looks up, so the ball on "
                "the floor is unseen at the start of each position")
-        out.append([name, THESIS[key], f"learned on Pioneer {cell(t, lp, col)} ± {cell(t, lp, 'STD')}; Nao, correct "
-                    f"adapter, defined {cell(t, na, col)} ± {cell(t, na, 'STD')} (± sd over observations)", why,
-                    "chapter4.json"])
+        ours = (f"learned on Pioneer {cell(t, lp, col)} ± {cell(t, lp, 'STD')}; Nao, correct adapter, defined "
+                f"{cell(t, na, col)} ± {cell(t, na, 'STD')} (± sd over observations)")
+        src = "chapter4.json"
+        if choices:  # the chapter's own learned controllers (approach-best mFFNN-10h, avoid-best)
+            beh = "approach" if key == "4.2" else "avoid"
+            ct = choices["shipped"]["tables"][beh]["train13"]
+            lc = choices["shipped"]["controllers"][beh].rsplit("/", 1)[-1]
+            ours += (f"; with {lc}, the chapter's learned controller: on Pioneer {ct['learned on Pioneer']['error']:.4f}"
+                     f", Nao correct adapter, learned {ct['correct, learned']['error']:.4f}")
+            if key == "4.2":
+                why = ("the first learned controller (approach-mffnn-5, seed 0 without time) was asked about positions "
+                       "its demonstrations never showed (x beyond ±0.05, position 13 unseen); approach-best does better "
+                       "on the Pioneer but stays far from the thesis's 0.0017 for the same reason: the approach "
+                       "demonstrations start facing the target, and 13 positions ask it to extrapolate")
+            src += ", chapter4-choices.json"
+        out.append([name, THESIS[key], ours, why, src])
     # ---- chapter 5
     m = c5["mappers"]
     fm = m["forward_model"]["sizes"]
