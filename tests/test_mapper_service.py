@@ -92,12 +92,20 @@ def test_learned_mapper_maps_and_clips(mapper_model, tmp_path):
 
 
 def test_a_non_finite_output_is_a_stop(tmp_path):
-    save_policy(ffnn(MAPPER_INPUTS, NAO_API, out_bias=[0.5, float("nan"), 0.1]), tmp_path / "mapper-nan")
-    m = NaoLearnedMapper(tmp_path / "mapper-nan")
+    # Weights that are not finite are refused by learning/policy.py, whether made or loaded
+    # (tests/test_adapter_memory.py loads crafted files) ...
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match=r"ffnn weights \['out.bias'\] hold NaN or infinite values"):
+            ffnn(MAPPER_INPUTS, NAO_API, out_bias=[0.5, bad, 0.1])
+    # ... so finite float32 weights computed in float64 cannot give a non-finite output. The stop
+    # stays as a guard (a policy family added later, a state corrupted in memory): set the loaded
+    # net's folded output bias to NaN, as such a fault would, and the step is a stop, counted.
+    save_policy(ffnn(MAPPER_INPUTS, NAO_API, out_bias=[0.5, 0.0, 0.1]), tmp_path / "mapper-ok")
+    m = NaoLearnedMapper(tmp_path / "mapper-ok")
+    assert m.step({"forward": 1.0, "turn": 0.2})["forward"] != 0.0
+    m.policy._b2 = np.array([0.5, np.nan, 0.1])
     assert m.step({"forward": 1.0, "turn": 0.2}) == {"kind": "nao", "forward": 0.0, "strafe": 0.0, "turn": 0.0}
     assert m.stops == 1
-    save_policy(ffnn(MAPPER_INPUTS, NAO_API, out_bias=[float("inf"), 0.0, 0.0]), tmp_path / "mapper-inf")
-    assert NaoLearnedMapper(tmp_path / "mapper-inf").step({"forward": 1.0, "turn": 0.2})["forward"] == 0.0
 
 
 def test_modelled_mappers_stay_the_baseline():
