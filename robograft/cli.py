@@ -257,6 +257,18 @@ def cmd_demo(args) -> int:
                                 listen=args.listen, behaviour="combined", policy=str(learned), run_dir=None,
                                 adapter=None, mapper=None)
         rc = cmd_up(ns) or rc
+    if rc == INTERRUPTED:
+        return rc
+    memory, via = Path("models/adapter-memory"), Path("models/mapper-via-memory")
+    if all(m.with_suffix(suf).exists() for m in (memory, via) for suf in (".json", ".pt")):
+        print(f"\nrobograft demo, part 4: both sides learned around the Pioneer's own controller — the defined\n"
+              f"controller on the Nao through the adapter that learns visibility and memory ({memory}, chapter 4)\n"
+              f"and the action mapper learned from both robots' exploration through it ({via}, chapter 5),\n"
+              "on the combined set. docs/migrations.md measures it: 49 % of 200 report episodes, the Pioneer 53.5 %.\n")
+        ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
+                                listen=args.listen, behaviour="combined", policy="defined", run_dir=None,
+                                adapter=str(memory), mapper=str(via))
+        rc = cmd_up(ns) or rc
     print("\nopen a timeline with:  .venv/bin/rerun <one of the .rrd files above>")
     return rc
 
