@@ -72,6 +72,11 @@ def describe_model(meta: dict) -> dict:
         else:
             selected = meta.get("note") or "-"
         err = meta.get("test_mse", meta.get("approach_test_mse"))
+    sel = meta.get("selected_on")
+    if isinstance(sel, dict) and sel.get("scenarios"):  # a closed-loop choice (select, migrate, adapt-memory)
+        idx = sel.get("indices", sel.get("episode_indices"))
+        closed = f"closed loop on {sel['scenarios']}" + (f" episodes {list(idx)}" if idx is not None else "")
+        selected = closed + ("" if selected in ("-", "") else f"; {selected}")
     return {"kind": model_kind(meta), "net": net, "behaviour": meta.get("behaviour") or meta.get("object") or "-",
             "inputs": list(meta.get("input_fields") or []), "outputs": list(meta.get("output_fields") or []),
             "trained_on": trained, "selected_on": selected, "test_error": err}

@@ -240,6 +240,7 @@ def test_version_models_and_scenarios(cli):
     assert rc == 0
     row = next(line for line in out.splitlines() if line.startswith("models/controller-best "))
     assert "controller" in row and "combined" in row and "lfd/demos/approach" in row and "stage" in row
+    assert "closed loop on combined_val episodes [0, 1, 2]" in row  # the choice, never the report episodes
     assert any(line.startswith("models/mapper-effect-7 ") and "effect matching" in line for line in out.splitlines())
     rc, out, _ = cli("models", "adapter-best")
     assert rc == 0 and "outputs (8): target.x" in out and "adapter-target-10 by test MSE" in out
