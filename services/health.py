@@ -98,7 +98,8 @@ class Heartbeat:
         # arrive looks like a hang.
         self.pub = svc.session.declare_publisher(self.key, congestion_control=zenoh.CongestionControl.BLOCK,
                                                  priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
-        threading.Thread(target=self._loop, daemon=True, name=f"{svc.name}-heartbeat").start()
+        self.thread = threading.Thread(target=self._loop, daemon=True, name=f"{svc.name}-heartbeat")
+        self.thread.start()
 
     def _loop(self) -> None:
         svc = self.svc

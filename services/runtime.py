@@ -369,6 +369,7 @@ class Service:
         self._status_q = self.session.declare_queryable(self._status_key, self._on_status)
         self._active_sub = None
         self._token = None
+        self._own_threads: list[threading.Thread] = []  # the heartbeat and `every` timers, joined by close()
 
     # ---- wiring -------------------------------------------------------------------
     def publisher(self, topic: str, kind: str | None = None) -> Publisher:
@@ -552,7 +553,9 @@ class Service:
             while not self.stop_event.wait(period_s):
                 with self.lock:
                     fn()
-        threading.Thread(target=loop, daemon=True, name=f"{self.name}-timer").start()
+        t = threading.Thread(target=loop, daemon=True, name=f"{self.name}-timer")
+        self._own_threads.append(t)
+        t.start()
 
     # ---- life -----------------------------------------------------------------------
     def run(self, body=None) -> int:
@@ -563,7 +566,7 @@ class Service:
             if self._token is None:
                 self.announce()
             if self._heartbeat_s and self._heartbeat_s > 0:
-                health.Heartbeat(self, self._heartbeat_s)
+                self._own_threads.append(health.Heartbeat(self, self._heartbeat_s).thread)
             if body is not None:
                 rc = body() or 0
             else:
@@ -582,6 +585,12 @@ class Service:
         return rc
 
     def close(self) -> None:
+        # The shell's own threads (heartbeat, timers) publish on the session: they end before it
+        # closes, not during (a put racing the close can abort the process at its exit).
+        self.stop_event.set()
+        for t in self._own_threads:
+            if t is not threading.current_thread():
+                t.join(2.0)
         try:
             if self._token is not None:
                 self._token.undeclare()

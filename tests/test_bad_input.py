@@ -108,7 +108,7 @@ def test_service_survives_bad_input(service, inputs, output, extra, endpoint, tm
         assert any("dropped sample on" in e for e in st["errors"])
         if output:
             assert outs.wait(10), f"{service} published nothing after the bad input"
-    assert proc.returncode == 0, "did not shut down cleanly on SIGTERM"
+    assert proc.returncode == 0, f"did not shut down cleanly on SIGTERM:\n{proc.stdout.read()[-3000:]}"
 
 
 def test_a_killed_recorder_leaves_a_readable_file(endpoint, tmp_path):
