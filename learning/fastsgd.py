@@ -14,6 +14,30 @@ from numba import njit
 
 
 @njit(cache=True, fastmath=False)
+def _gradients(W1, b1, W2, b2, lo, hi, x, y, h, e, dh):  # pragma: no cover - compiled
+    """The forward pass of one sample and its backward pass to the hidden layer, into h (the
+    hidden activations), e (the output errors) and dh (the hidden pre-activation gradients);
+    output o sees hidden units lo[o]..hi[o]-1 only."""
+    H, n_in = W1.shape
+    for j in range(H):
+        a = b1[j]
+        for k in range(n_in):
+            a += W1[j, k] * x[k]
+        h[j] = np.tanh(a)
+    for o in range(W2.shape[0]):
+        a = b2[o]
+        for j in range(lo[o], hi[o]):
+            a += W2[o, j] * h[j]
+        e[o] = a - y[o]
+    dh[:] = 0.0
+    for o in range(W2.shape[0]):
+        for j in range(lo[o], hi[o]):
+            dh[j] += W2[o, j] * e[o]
+    for j in range(H):
+        dh[j] *= 1.0 - h[j] * h[j]
+
+
+@njit(cache=True, fastmath=False)
 def online_epoch(W1, b1, W2, b2, lo, hi, X, Y, order, lr):  # pragma: no cover - compiled
     """One epoch in `order`. Output o sees hidden units lo[o]..hi[o]-1 only (its own net's);
     the rest of W2's row o stays zero and untouched."""
@@ -23,22 +47,7 @@ def online_epoch(W1, b1, W2, b2, lo, hi, X, Y, order, lr):  # pragma: no cover -
     e = np.empty(n_out, W1.dtype)
     dh = np.empty(H, W1.dtype)
     for i in order:
-        for j in range(H):
-            a = b1[j]
-            for k in range(n_in):
-                a += W1[j, k] * X[i, k]
-            h[j] = np.tanh(a)
-        for o in range(n_out):
-            a = b2[o]
-            for j in range(lo[o], hi[o]):
-                a += W2[o, j] * h[j]
-            e[o] = a - Y[i, o]
-        dh[:] = 0.0
-        for o in range(n_out):
-            for j in range(lo[o], hi[o]):
-                dh[j] += W2[o, j] * e[o]
-        for j in range(H):
-            dh[j] *= 1.0 - h[j] * h[j]
+        _gradients(W1, b1, W2, b2, lo, hi, X[i], Y[i], h, e, dh)
         for o in range(n_out):
             for j in range(lo[o], hi[o]):
                 W2[o, j] -= lr * e[o] * h[j]
@@ -62,22 +71,7 @@ def online_epoch_momentum(W1, b1, W2, b2, V1, c1, V2, c2, lo, hi, X, Y, order, l
     e = np.empty(n_out, W1.dtype)
     dh = np.empty(H, W1.dtype)
     for i in order:
-        for j in range(H):
-            a = b1[j]
-            for k in range(n_in):
-                a += W1[j, k] * X[i, k]
-            h[j] = np.tanh(a)
-        for o in range(n_out):
-            a = b2[o]
-            for j in range(lo[o], hi[o]):
-                a += W2[o, j] * h[j]
-            e[o] = a - Y[i, o]
-        dh[:] = 0.0
-        for o in range(n_out):
-            for j in range(lo[o], hi[o]):
-                dh[j] += W2[o, j] * e[o]
-        for j in range(H):
-            dh[j] *= 1.0 - h[j] * h[j]
+        _gradients(W1, b1, W2, b2, lo, hi, X[i], Y[i], h, e, dh)
         for j in range(H):
             for k in range(n_in):
                 V1[j, k] = mu * V1[j, k] + dh[j] * X[i, k]
