@@ -144,6 +144,18 @@ REMIND_ENV = "RG_REMIND_S"
 """seconds between a part's reminders that it has seen no simulator (default 30)"""
 
 
+def remind_interval() -> float:
+    """RG_REMIND_S as seconds (> 0, finite; default 30), or a PartError naming the variable."""
+    raw = os.environ.get(REMIND_ENV, "30")
+    try:
+        v = float(raw)
+    except ValueError:
+        v = float("nan")
+    if not (0 < v < float("inf")):
+        raise PartError(f"{REMIND_ENV}={raw!r}: seconds between reminders, a number above 0")
+    return v
+
+
 def serve_until_run_end(stack, poll: float = 0.5, quiet: bool = False, timeout: float | None = None,
                         remind_s: float | None = None) -> str:
     """Keep a part without the simulator running until the run has ended; returns how it ended.
@@ -151,7 +163,7 @@ def serve_until_run_end(stack, poll: float = 0.5, quiet: bool = False, timeout: 
     part with it may not have been started, or started against another router); after
     `timeout` seconds (`--run-timeout`) it gives up with a StackError."""
     from robograft.launcher import StackError
-    remind_s = remind_s or float(os.environ.get(REMIND_ENV, 30))
+    remind_s = remind_s or remind_interval()
     own = set(stack.only)
     watch = {"simulator", "recorder"} - own  # the parts that end the run, and record it
     ended, seen = None, set()

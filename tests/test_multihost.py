@@ -214,3 +214,13 @@ def test_a_part_whose_simulator_never_comes_says_so_and_gives_up_at_its_run_time
     assert f"run did not finish within 4 s (no simulator of rg/pioneer was ever seen at {ep})" in r.stderr
     assert "Traceback" not in r.stderr
     assert took < 60
+
+
+@pytest.mark.parametrize("raw", ["abc", "0", "-5", "inf", "nan"])
+def test_a_reminder_interval_that_is_not_seconds_is_refused_naming_the_variable(raw, monkeypatch):
+    from robograft.hosts import REMIND_ENV, PartError, remind_interval
+    monkeypatch.setenv(REMIND_ENV, raw)
+    with pytest.raises(PartError, match=rf"{REMIND_ENV}='{raw}': seconds between reminders"):
+        remind_interval()
+    monkeypatch.setenv(REMIND_ENV, "1.5")
+    assert remind_interval() == 1.5
