@@ -428,7 +428,8 @@ def main(argv=None) -> int:
                 except DecodeError as e:
                     # Recorded all the same (a recording shows what was sent), but counted.
                     svc._reject(k, s, str(e))
-                frame = (parse_key_or_none(k) or {}).get("topic") == "camera"
+                topic = (parse_key_or_none(k) or {}).get("topic")
+                frame = topic == "camera"
                 if frame and keep == "no-camera":
                     rec.stats["frames_left_out"] += 1
                 else:
@@ -440,7 +441,7 @@ def main(argv=None) -> int:
                             report_fault()
                         else:
                             note(rec.last_refusal, k, s)
-                if d is not None and d["source"] == LAUNCHER_SOURCE and k.endswith("/events"):
+                if d is not None and topic == "events" and d["source"] == LAUNCHER_SOURCE:
                     # The launcher's events (restarts, health, failed services, swaps) have no
                     # tick of their own and no Rerun stream: on the timeline where the run was.
                     svc.rerun.time(max(last["tick"], 0), last["stamp"], max(last["episode"], 0))
