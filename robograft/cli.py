@@ -30,7 +30,7 @@ from bus_schema import DEFAULT_ENDPOINT
 from robograft import catalog, control, runs
 from robograft.errors import check_run_args, explain
 from robograft.evaluation import disturbance_note, format_table, summarise
-from robograft.options import positive_int, show_defaults
+from robograft.options import positive_float, positive_int, show_defaults
 
 INTERRUPTED = 130  # the shell's code for a command stopped by Ctrl-C (128 + SIGINT)
 
@@ -292,7 +292,7 @@ def add_run_args(p, mode_default="lockstep"):
                    help="listen beyond loopback without access control (a private network you trust)")
     p.add_argument("--behaviour", choices=("approach", "avoid", "combined"), default="combined",
                    help="which of the controller's behaviours run")
-    p.add_argument("--run-timeout", type=float, default=None, metavar="S",
+    p.add_argument("--run-timeout", type=positive_float, default=None, metavar="S",
                    help="end the run with an error if it has not finished within S wall seconds")
 
 

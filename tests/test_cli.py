@@ -165,6 +165,13 @@ def test_episode_counts_below_one_are_refused(cli, n):
         assert rc == 2 and "--episodes" in err and "whole number >= 1" in err
 
 
+@pytest.mark.parametrize("s", ["0", "-1", "inf", "soon"])
+def test_a_run_timeout_that_is_not_seconds_is_refused(cli, s):
+    for cmd in (["up", "pioneer"], ["eval"]):
+        rc, _, err = cli(*cmd, "--run-timeout", s)
+        assert rc == 2 and "--run-timeout" in err and "expected a number of seconds > 0" in err
+
+
 def test_a_start_outside_the_arena_is_refused(cli, tmp_path):
     from sim.scenario import ScenarioError, parse
     good = {"name": "s", "start": [0.0, 0.0, 0.0], "target": [1.6, 0.0, 3.14], "obstacle": None, "seed": 1,
