@@ -4,10 +4,21 @@ It takes the same observation sample and gives the same decision (forward, turn)
 model's input field names ("target.x", ...) must all exist in the observation it is
 wired to and its outputs must be exactly the decision fields; anything else is refused
 at load with a message naming the fields, before the service announces itself.
+
+A model may carry an `input_envelope` (`robograft envelope`): per input field the range of
+values the controller saw on its own robot (`ranges`: {"target.time": [lo, hi], ...}), and
+each such input is held inside it before the net. A net answers anywhere, but only where its
+demonstrations went does its answer copy the demonstrator's: on a new body, a memory input
+such as "seconds since the target was seen" runs far beyond anything the source robot showed
+(docs/migrations.md), and the net then extrapolates. The envelope is data of the model file,
+checked at load like its fields (a range on a field the net does not read, a reversed or
+non-finite range, is refused naming it).
 """
 from __future__ import annotations
 
 from pathlib import Path
+
+import math
 
 import numpy as np
 
@@ -47,6 +58,9 @@ class LearnedController:
                                 f"{obs_kind} observation provides {available}: missing {missing}")
         self.fields = list(self.policy.input_fields)
         self._x = np.zeros(len(self.fields))
+        self.envelope = parse_envelope(self.policy.meta.get("input_envelope"), self.fields, str(self.stem))
+        self._lo = np.array([self.envelope.get(f, (-math.inf, math.inf))[0] for f in self.fields])
+        self._hi = np.array([self.envelope.get(f, (-math.inf, math.inf))[1] for f in self.fields])
 
     def reset(self) -> None:
         self.policy.reset()
@@ -56,5 +70,31 @@ class LearnedController:
         for i, f in enumerate(self.fields):
             obj, _, name = f.partition(".")
             x[i] = obs[obj][name]
+        if self.envelope:
+            np.clip(x, self._lo, self._hi, out=x)
         y = self.policy.step(x)
         return {"forward": float(y[0]), "turn": float(y[1])}
+
+
+def parse_envelope(env, fields: list[str], model: str) -> dict[str, tuple[float, float]]:
+    """A model's `input_envelope` -> {field: (lo, hi)}; {} when it has none. Refuses, naming
+    the field, a range on a field the model does not read, or one not of two finite numbers
+    lo <= hi."""
+    if env is None:
+        return {}
+    ranges = env.get("ranges") if isinstance(env, dict) else None
+    if not isinstance(ranges, dict):
+        raise ValueError(f"model {model}: input_envelope must be a map with 'ranges' ({{field: [lo, hi]}}), "
+                         f"not {type(env).__name__}")
+    out = {}
+    for f, r in ranges.items():
+        if f not in fields:
+            raise FieldMismatch(f"model {model}: input_envelope has a range for {f!r}, which the model does not "
+                                f"read (its inputs: {fields})")
+        ok = (isinstance(r, (list, tuple)) and len(r) == 2
+              and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in r))
+        if not ok or r[0] > r[1]:
+            raise ValueError(f"model {model}: input_envelope range of {f!r} must be [lo, hi], two finite numbers "
+                             f"with lo <= hi; got {r!r}")
+        out[f] = (float(r[0]), float(r[1]))
+    return out

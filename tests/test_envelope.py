@@ -1,0 +1,105 @@
+"""A learned controller's input envelope (`robograft envelope`, services/learned.py): inputs
+held in the range the controller's own robot fed it, a model file whose envelope is bad
+refused naming what is wrong, and the command's copy the same controller on the episodes
+it was measured on."""
+import json
+import math
+import shutil
+
+import pytest
+
+from robograft.cli import main
+from services.learned import LearnedController
+
+SRC = "models/controller-best"
+
+
+def _copy(tmp_path, envelope, name="ctl"):
+    out = tmp_path / name
+    shutil.copyfile(f"{SRC}.pt", out.with_suffix(".pt"))
+    meta = json.loads(open(f"{SRC}.json").read())
+    meta["input_envelope"] = envelope
+    out.with_suffix(".json").write_text(json.dumps(meta))
+    return out
+
+
+def _obs(t_target, t_obstacle=0.0):
+    return {"target": {"x": 0.0, "y": 0.0, "size": 0.0, "time": t_target, "visible": 0},
+            "obstacle": {"x": 0.42, "y": 0.45, "size": 0.0, "time": t_obstacle, "visible": 1}}
+
+
+@pytest.mark.core
+def test_inputs_are_held_inside_the_envelope(tmp_path):
+    plain = LearnedController(SRC)
+    held = LearnedController(_copy(tmp_path, {"ranges": {"target.time": [0.0, 0.3]}}))
+    # outside: the net reads the bound
+    assert held.step(_obs(12.4)) == plain.step(_obs(0.3))
+    assert held.step(_obs(12.4)) != plain.step(_obs(12.4))
+    # inside, and on fields without a range: untouched
+    assert held.step(_obs(0.2, 3.0)) == plain.step(_obs(0.2, 3.0))
+    assert held.step(_obs(0.1, 30.0)) == plain.step(_obs(0.1, 30.0))
+
+
+@pytest.mark.core
+@pytest.mark.parametrize("env, says", [
+    ({"ranges": {"target.colour": [0, 1]}}, "target.colour"),
+    ({"ranges": {"target.time": [1.0, 0.0]}}, "target.time"),
+    ({"ranges": {"target.time": [0.0, math.nan]}}, "target.time"),
+    ({"ranges": {"target.time": [0.0, math.inf]}}, "target.time"),
+    ({"ranges": {"target.time": ["0", "1"]}}, "target.time"),
+    ({"ranges": {"target.time": [0.0]}}, "target.time"),
+    ({"ranges": {"target.time": [True, 2]}}, "target.time"),
+    ({"ranges": [["target.time", 0, 1]]}, "input_envelope"),
+    ([0, 1], "input_envelope"),
+])
+def test_a_bad_envelope_is_refused_naming_it(tmp_path, env, says):
+    with pytest.raises(ValueError, match=says.replace(".", r"\.")):
+        LearnedController(_copy(tmp_path, env))
+
+
+def test_envelope_command_measures_on_validation_and_changes_nothing_there(tmp_path, capsys):
+    from experiments.evaluate import Row, plan, run_row
+    out = tmp_path / "ctl-env"
+    assert main(["envelope", "--controller", SRC, "--out", str(out), "--limit", "2", "--indices", "0",
+                 "--fields", "all", "--no-progress"]) == 0
+    meta = json.loads(out.with_suffix(".json").read_text())
+    env = meta["input_envelope"]
+    assert env["measured_on"]["scenarios"] == "combined_val" and env["measured_on"]["episodes"] == 2
+    assert set(env["ranges"]) == set(meta["input_fields"])
+    assert meta["weights_sha256"] == json.loads(open(f"{SRC}.json").read())["weights_sha256"]
+    assert meta["selected_on"] == json.loads(open(f"{SRC}.json").read())["selected_on"]
+    assert "target.time" in capsys.readouterr().out
+    # On the episodes it was measured on, no input left the range: the same episodes exactly.
+    tasks = plan("combined_val", (0,), limit=2)
+    a = run_row(Row("pioneer", SRC), tasks, jobs=1, progress=False)
+    b = run_row(Row("pioneer", str(out)), tasks, jobs=1, progress=False)
+    assert [(e["outcome"], e["ticks"], e["time_s"]) for e in a] == [(e["outcome"], e["ticks"], e["time_s"]) for e in b]
+
+
+@pytest.mark.parametrize("argv, says", [
+    (["--controller", "defined"], "learned model"),
+    (["--controller", "models/no-such-model"], "learned model"),
+])
+def test_envelope_command_refuses_what_it_cannot_bound(tmp_path, capsys, argv, says):
+    assert main(["envelope", *argv, "--out", str(tmp_path / "x"), "--no-progress"]) == 2
+    assert says in capsys.readouterr().err
+
+
+def test_envelope_command_will_not_overwrite_its_source(tmp_path, capsys):
+    src = _copy(tmp_path, None, "src")
+    meta = json.loads(src.with_suffix(".json").read_text())
+    meta.pop("input_envelope")
+    src.with_suffix(".json").write_text(json.dumps(meta))
+    before = src.with_suffix(".json").read_bytes()
+    assert main(["envelope", "--controller", str(src), "--out", str(src) + ".json", "--no-progress"]) == 2
+    assert "the controller itself" in capsys.readouterr().err
+    assert src.with_suffix(".json").read_bytes() == before
+
+
+@pytest.mark.parametrize("flag, value", [("--quantile", "0.3"), ("--quantile", "nan"), ("--quantile", "x"),
+                                         ("--indices", "a,b"), ("--indices", "-1"), ("--fields", "some")])
+def test_envelope_command_option_errors_name_the_option(capsys, flag, value):
+    with pytest.raises(SystemExit) as e:
+        main(["envelope", flag, value])
+    assert e.value.code == 2
+    assert flag in capsys.readouterr().err
