@@ -77,9 +77,15 @@ def describe_model(meta: dict) -> dict:
         idx = sel.get("indices", sel.get("episode_indices"))
         closed = f"closed loop on {sel['scenarios']}" + (f" episodes {list(idx)}" if idx is not None else "")
         selected = closed + ("" if selected in ("-", "") else f"; {selected}")
+    env = meta.get("input_envelope")
+    envelope = None
+    if isinstance(env, dict) and isinstance(env.get("ranges"), dict):
+        on = env.get("measured_on") or {}
+        envelope = (", ".join(f"{f} {r}" for f, r in env["ranges"].items())
+                    + f" (measured on the {on.get('robot', '?')}, {on.get('episodes', '?')} {on.get('scenarios', '?')} episodes)")
     return {"kind": model_kind(meta), "net": net, "behaviour": meta.get("behaviour") or meta.get("object") or "-",
             "inputs": list(meta.get("input_fields") or []), "outputs": list(meta.get("output_fields") or []),
-            "trained_on": trained, "selected_on": selected, "test_error": err}
+            "trained_on": trained, "selected_on": selected, "test_error": err, "envelope": envelope}
 
 
 def models(models_dir: Path = Path("models")) -> dict[str, dict]:
@@ -111,6 +117,8 @@ def cmd_models(args) -> int:
         print(f"  trained on: {d['trained_on']}")
         print(f"  selected on: {d['selected_on']}")
         print(f"  test error: {'-' if d['test_error'] is None else format(d['test_error'], '.4g')}")
+        if d.get("envelope"):
+            print(f"  inputs held in: {d['envelope']}")
         return 0
     if args.kind:
         found = {k: v for k, v in found.items() if v["kind"] == args.kind}
