@@ -88,8 +88,129 @@ def write(controller: str, out: str | Path, envelope: dict) -> Path:
     return out
 
 
+# ---- the report: the enveloped controller on the report episodes, beside controller-best -----
+REPORT_SCENARIOS, REPORT_INDICES = "combined_report", (0, 1, 2, 3, 4)
+REPORT_ROWS = (
+    # label, robot, adapter, mapper, (results file, row) of controller-best on the same episodes,
+    # (the same file, row) of the defined controller
+    ("Pioneer", "pioneer", None, "modelled",
+     ("docs/chapter5.json", "pioneer_learned"), ("docs/chapter5.json", "pioneer_defined")),
+    ("Nao, geometric adapter, learned mapper (mapper-via-geometric)", "nao", "geometric", "models/mapper-via-geometric",
+     ("docs/migrations/via-geometric/chapter5.json", "nao_learned_best"),
+     ("docs/migrations/via-geometric/chapter5.json", "nao_defined_best")),
+    ("Nao, geometric adapter, modelled mapper", "nao", "geometric", "modelled",
+     ("docs/migrations/via-geometric/chapter5.json", "nao_learned_modelled_mapper"),
+     ("docs/migrations/via-geometric/chapter5.json", "nao_defined_modelled_mapper")),
+    ("Nao, adapter-memory, learned mapper (mapper-via-memory)", "nao", "models/adapter-memory", "models/mapper-via-memory",
+     ("docs/migrations/via-memory/chapter5.json", "nao_learned_best"),
+     ("docs/migrations/via-memory/chapter5.json", "nao_defined_best")),
+    ("Nao, adapter-best, modelled mapper (the default stack)", "nao", "models/adapter-best", "modelled",
+     ("docs/chapter5.json", "nao_learned_modelled_mapper"), ("docs/chapter5.json", "nao_defined_modelled_mapper")),
+)
+WITHIN = 0.05
+"""issue 8's bar: the Nao within 5 points of the Pioneer on the same controller"""
+
+
+def _summary(eps: list[dict]) -> dict:
+    from robograft.evaluation import wilson
+    n, k = len(eps), sum(e["outcome"] == "success" for e in eps)
+    kinds: dict[str, int] = {}
+    for e in eps:
+        key = e["outcome"] + (f": {e['crash_with']}" if e.get("crash_with") else "")
+        kinds[key] = kinds.get(key, 0) + 1
+    sides = {s: sum(e["outcome"] == "success" and e.get("ball_side") == s for e in eps) for s in ("right", "left")}
+    return {"episodes": n, "successes": k, "rate": k / n if n else float("nan"), "ci95": list(wilson(k, n)),
+            "kinds": kinds, "passed_right": sides["right"], "passed_left": sides["left"]}
+
+
+def _earlier(ref: tuple, plan_ident: list) -> dict | None:
+    f, key = ref
+    try:
+        d = json.loads(Path(f).read_text())
+        r = d["table_5_4"][key]
+        cfg = d.get("config", {})
+    except (OSError, ValueError, KeyError):
+        return None
+    same = (cfg.get("report_scenarios") == REPORT_SCENARIOS and list(cfg.get("report_indices", [])) == list(REPORT_INDICES)
+            and cfg.get("scenario_limit") is None and plan_ident == [REPORT_SCENARIOS, list(REPORT_INDICES), None])
+    return {"file": f, "row": key, "controller": r["row"]["controller"], "mapper": r["row"]["mapper"],
+            "successes": r["successes"], "episodes": r["episodes"], "rate": r["rate"], "ci95": r["ci95"],
+            "kinds": r.get("kinds"), "same_episodes": same}
+
+
+def report(model: str, out_dir: Path, limit: int | None = None, jobs: int = 2, progress: bool = True) -> Path:
+    """The enveloped controller on REPORT_ROWS over combined_report; writes envelope.json and
+    envelope.md (rendered from it) in out_dir."""
+    from experiments.evaluate import Row, plan, run_row
+    tasks = plan(REPORT_SCENARIOS, REPORT_INDICES, limit)
+    ident = [REPORT_SCENARIOS, list(REPORT_INDICES), limit]
+    meta = json.loads(Path(model).with_suffix(".json").read_text())
+    rows, t0 = [], time.monotonic()
+    for label, robot, adapter, mapper, before, defined in REPORT_ROWS:
+        row = Row(robot, model, adapter, mapper)
+        eps = run_row(row, tasks, jobs, progress, f"{label[:40]}")
+        rows.append({"label": label, "row": {"robot": robot, "controller": model, "adapter": adapter, "mapper": mapper},
+                     **_summary(eps), "controller_best": _earlier(before, ident), "defined": _earlier(defined, ident)})
+    res = {"model": model, "envelope": meta.get("input_envelope"), "report_scenarios": REPORT_SCENARIOS,
+           "report_indices": list(REPORT_INDICES), "scenario_limit": limit, "episodes_a_row": len(tasks),
+           "rows": rows, "wall_s": round(time.monotonic() - t0, 1), "created": time.strftime("%Y-%m-%d %H:%M:%S")}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "envelope.json").write_text(json.dumps(res, indent=1) + "\n")
+    md = out_dir / "envelope.md"
+    md.write_text(render_report(res))
+    return md
+
+
+def _pct(r: dict | None) -> str:
+    if r is None:
+        return "-"
+    return f"{100 * r['rate']:.1f} % [{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}]"
+
+
+def render_report(res: dict) -> str:
+    """envelope.md from envelope.json: every number and every verdict read from it."""
+    from experiments.tables import render
+    env = res.get("envelope") or {}
+    on = env.get("measured_on") or {}
+    pioneer = res["rows"][0]
+    lines = [f"# {Path(res['model']).name}: the learned controller with its inputs held in its envelope", "",
+             "<!-- generated by `robograft envelope --report` from envelope.json: edit the code, not this file -->", "",
+             f"`{res['model']}` is `{env.get('source_model', '?')}` (the same weights) with "
+             + ", ".join(f"`{f}` held in [{a:g}, {b:g}]" for f, (a, b) in (env.get("ranges") or {}).items())
+             + f": the range its own robot ({on.get('robot', '?')}) fed it on {on.get('episodes', '?')} "
+             f"`{on.get('scenarios', '?')}` episodes ({on.get('ticks', '?')} ticks). Every rate below is from "
+             f"`{res['report_scenarios']}` episodes {res['report_indices']}"
+             + (f" (first {res['scenario_limit']} scenarios only)" if res["scenario_limit"] else "")
+             + f", {res['episodes_a_row']} a row, 95 % Wilson intervals; the controller-best and defined columns "
+             "are the same episodes' rows of the results file named.", ""]
+    cols = ["robot, adapter, mapper", "enveloped", "controller-best", "defined", "vs the Pioneer (enveloped)",
+            "failures (enveloped)", "passed the ball right / left"]
+    body = []
+    for r in res["rows"]:
+        gap = r["rate"] - pioneer["rate"]
+        verdict = "-" if r is pioneer else (f"{100 * gap:+.1f} points: " + ("within 5" if abs(gap) <= WITHIN
+                                                                                 else ("above" if gap > 0 else "below")))
+        fails = ", ".join(f"{k} {v}" for k, v in sorted(r["kinds"].items()) if k != "success") or "none"
+        cb = r["controller_best"]
+        body.append([r["label"], _pct(r), _pct(cb) + ("" if cb is None or cb["same_episodes"] else " (other episodes)"),
+                     _pct(r["defined"]), verdict, fails, f"{r['passed_right']} / {r['passed_left']}"])
+    lines += render(cols, body)
+    lines += ["", "Sources of the other columns: " + "; ".join(
+        sorted({f"`{r[c]['file']}`" for r in res["rows"] for c in ("controller_best", "defined") if r[c]})) + ".", ""]
+    return "\n".join(lines)
+
+
 def cmd_envelope(args) -> int:
     from services.learned import model_exists
+    if args.report:
+        if not model_exists(args.out):
+            print(f"robograft envelope --report: no enveloped model {args.out!r} to report on (make it first: "
+                  f"robograft envelope --out {args.out})", file=sys.stderr)
+            return 2
+        md = report(args.out, Path(args.report), args.report_limit, args.jobs, progress=not args.no_progress)
+        print(md.read_text())
+        print(f"wrote {md} and {md.with_suffix('.json')}")
+        return 0
     if args.controller == "defined" or not model_exists(args.controller):
         print(f"robograft envelope: --controller must be a learned model (models/NAME with .pt and .json), "
               f"not {args.controller!r}", file=sys.stderr)
@@ -144,5 +265,11 @@ def add_parser(sub) -> None:
     p.add_argument("--scenarios", default="combined_val", help="the validation set the range is measured on")
     p.add_argument("--indices", type=_indices, default="0,1,2", help="episode numbers of each scenario")
     p.add_argument("--limit", type=positive_int, default=None, help="the first N scenarios only (default: all)")
+    p.add_argument("--report", default=None, metavar="DIR",
+                   help="instead: run the enveloped model --out on the report episodes (combined_report) and write "
+                        "DIR/envelope.json and .md (default: none)")
+    p.add_argument("--report-limit", type=positive_int, default=None,
+                   help="--report: the first N report scenarios only (default: all 40)")
+    p.add_argument("--jobs", type=positive_int, default=2, help="--report: episode processes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_envelope)

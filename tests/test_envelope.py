@@ -110,3 +110,30 @@ def test_models_command_shows_the_envelope(tmp_path, capsys):
                      "measured_on": {"robot": "pioneer", "episodes": 60, "scenarios": "combined_val"}})
     assert main(["models", "--dir", str(tmp_path), "ctl"]) == 0
     assert "inputs held in: target.time [0.0, 0.3] (measured on the pioneer, 60 combined_val episodes)" in capsys.readouterr().out
+
+
+@pytest.mark.core
+def test_report_verdicts_are_computed_from_the_numbers():
+    from experiments.envelope import render_report
+
+    def row(label, k, n=200, before=None):
+        return {"label": label, "rate": k / n, "ci95": [0.0, 1.0], "episodes": n, "successes": k,
+                "kinds": {"success": k, "timeout": n - k}, "passed_right": k, "passed_left": 0,
+                "controller_best": before, "defined": None}
+    same = {"file": "a.json", "rate": 0.34, "ci95": [0.28, 0.41], "same_episodes": True}
+    other = dict(same, same_episodes=False)
+    res = {"model": "models/x-env", "envelope": {"ranges": {"target.time": [0, 0.3]}, "source_model": "models/x"},
+           "report_scenarios": "combined_report", "report_indices": [0], "scenario_limit": None, "episodes_a_row": 200,
+           "rows": [row("Pioneer", 116), row("Nao near", 110, before=same), row("Nao above", 134, before=other),
+                    row("Nao below", 20)]}
+    md = render_report(res)
+    assert "| Nao near | 55.0 % [0, 100] | 34.0 % [28, 41] | - | -3.0 points: within 5 |" in md
+    assert "+9.0 points: above" in md and "-48.0 points: below" in md
+    assert "34.0 % [28, 41] (other episodes)" in md
+    assert "`target.time` held in [0, 0.3]" in md
+
+
+def test_report_needs_the_enveloped_model(tmp_path, capsys):
+    assert main(["envelope", "--report", str(tmp_path), "--out", str(tmp_path / "none"), "--no-progress"]) == 2
+    assert "no enveloped model" in capsys.readouterr().err
+    assert not (tmp_path / "envelope.json").exists()
