@@ -124,6 +124,11 @@ def write_report(r: dict, docs_dir: Path) -> Path:
       f"({ex['nao']['total']} recorded) | the same | the same |")
     w(f"| `{cfg['val_scenarios']}`, episodes {cfg['val_indices']} | which method's mapper becomes "
       "`models/mapper-best` (closed-loop success, mean over the controllers) | any reported rate |")
+    for stem, e in (r.get("envelopes") or {}).items():
+        on = e["measured_on"]
+        w(f"| `{on['scenarios']}`, episodes {on['indices']}, on the Pioneer ({on['ticks']} ticks) | the input envelope of "
+          f"`{e['source']}`, migrated as `{stem}`: " + ", ".join(f"`{f}` in [{a:g}, {b:g}]" for f, (a, b) in e["ranges"].items())
+          + " | any reported rate |")
     w(f"| `{cfg['report_scenarios']}`, episodes {cfg['report_indices']} | every rate of table 5.4 | any choice |\n")
     w("The thesis collected 6,203 Pioneer and 5,770 Nao pairs; ours are the positions' shares of the same totals, "
       "a transition being two consecutive observations that both see the target. Splits are by episode, never by "

@@ -53,6 +53,9 @@ class MigrateConfig:
     """table 5.4 measures every learned method's chosen mapper (True), or only the best one
     beside the modelled mapper and the Pioneer (`--main-rows`: a third of the time)"""
     jobs: int = 2
+    envelope: bool = False
+    """each learned controller first gets its input envelope on the Pioneer (`robograft envelope`,
+    measured on val_scenarios episodes 0-2) and is migrated as that copy, <models-dir>/NAME-env"""
     explore: explore_mod.ExploreConfig = field(default_factory=explore_mod.ExploreConfig)
     mapper: mapper_mod.MapperConfig = field(default_factory=mapper_mod.MapperConfig)
 
@@ -196,6 +199,26 @@ def report_rows(cfg: MigrateConfig, adapter: str, best: str, candidates: dict) -
     return out
 
 
+ENVELOPE_INDICES = (0, 1, 2)
+"""the Pioneer's validation episodes an envelope is measured on (as `robograft envelope`)"""
+
+
+def envelope_controllers(cfg: MigrateConfig, models_dir: Path, progress: bool = True) -> tuple[MigrateConfig, dict]:
+    """cfg with each learned controller replaced by its enveloped copy in models_dir, and what
+    each envelope is; the defined controller is kept as it is."""
+    from experiments import envelope as envelope_mod
+    out, made = [], {}
+    for c in cfg.controllers:
+        if c == "defined":
+            out.append(c)
+            continue
+        env = envelope_mod.measure(c, cfg.val_scenarios, ENVELOPE_INDICES, cfg.scenario_limit, progress=progress)
+        stem = envelope_mod.write(c, models_dir / f"{Path(c).name}-env", env)
+        out.append(str(stem))
+        made[str(stem)] = {"source": c, "ranges": env["ranges"], "measured_on": env["measured_on"]}
+    return replace(cfg, controllers=tuple(out)), made
+
+
 def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, quick: bool = False,
         fresh: bool = False, progress: bool = True) -> dict:
     t0 = time.monotonic()
@@ -208,6 +231,10 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     ad = ensure_adapter(cfg, quick, rec_dir)
     adapter = ad["adapter"]
     stages["adapter_s"] = round(time.monotonic() - t0, 1)
+    envelopes = {}
+    if cfg.envelope:
+        cfg, envelopes = envelope_controllers(cfg, models_dir, progress)
+        stages["envelope_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
     ex = explore_both(cfg, adapter, rec_dir / "explore", fresh, progress)
     stages["explore_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
     P, N = explore_mod.load(ex["pioneer"]), explore_mod.load(ex["nao"])
@@ -240,6 +267,7 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     rpath = docs_dir / "chapter5.json"
     rows = report_rows(cfg, adapter, candidates[best_method], candidates)
     results = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "quick": quick, "adapter": ad,
+               "envelopes": envelopes,
                "exploration": {r: {k: ex[r].get(k) for k in ("total", "transitions", "rounds", "wall_s", "per_position",
                                                              "path", "reused")} for r in ex},
                "used": {"pioneer": len(P), "nao": len(N)},
@@ -274,7 +302,8 @@ def cmd_migrate(args) -> int:
     else:
         cfg = MigrateConfig(controllers=tuple(controllers))
         docs, models, rec = args.out_dir or "docs", args.models_dir or "models", args.recordings or "recordings/migrate"
-    cfg = replace(cfg, adapter=args.adapter, jobs=args.jobs, report_every_method=not args.main_rows)
+    cfg = replace(cfg, adapter=args.adapter, jobs=args.jobs, report_every_method=not args.main_rows,
+                  envelope=args.envelope)
     r = run(cfg, Path(docs), Path(models), Path(rec), quick=args.quick, fresh=args.fresh, progress=not args.no_progress)
     t = r["table_5_4"]
     b = r["best"]
@@ -304,6 +333,9 @@ def add_parser(sub) -> None:
     p.add_argument("--main-rows", action="store_true",
                    help="table 5.4 with the Pioneer, the best learned mapper and the modelled one only (not every "
                         "learned method's)")
+    p.add_argument("--envelope", action="store_true",
+                   help="migrate each learned controller as its enveloped copy (`robograft envelope`: inputs held in "
+                        "what the Pioneer fed it on validation episodes), written as <models-dir>/NAME-env")
     p.add_argument("--jobs", type=positive_int, default=2, help="processes for the closed-loop episodes")
     p.add_argument("--out-dir", default=None, help="where chapter5.md goes (default docs/, quick: recordings/quick/docs)")
     p.add_argument("--models-dir", default=None, help="where mapper-* go (default models/, quick: recordings/quick/models)")

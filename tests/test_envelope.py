@@ -137,3 +137,14 @@ def test_report_needs_the_enveloped_model(tmp_path, capsys):
     assert main(["envelope", "--report", str(tmp_path), "--out", str(tmp_path / "none"), "--no-progress"]) == 2
     assert "no enveloped model" in capsys.readouterr().err
     assert not (tmp_path / "envelope.json").exists()
+
+
+def test_migrate_envelope_stage_replaces_only_learned_controllers(tmp_path):
+    from experiments.migrate import MigrateConfig, envelope_controllers
+    cfg = MigrateConfig(controllers=(SRC, "defined"), scenario_limit=1)
+    new, made = envelope_controllers(cfg, tmp_path, progress=False)
+    assert new.controllers == (str(tmp_path / "controller-best-env"), "defined")
+    e = made[new.controllers[0]]
+    assert e["source"] == SRC and e["measured_on"]["scenarios"] == "combined_val"
+    assert set(e["ranges"]) == {"target.time", "obstacle.time"}
+    assert LearnedController(new.controllers[0]).envelope == {f: tuple(r) for f, r in e["ranges"].items()}
