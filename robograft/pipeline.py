@@ -15,6 +15,9 @@ models/NAME); None leaves it out (the controller then reads the Nao's own observ
 `mapper` is the action mapper: 'modelled' (the default: the Pioneer's fixed conversion, the
 Nao's hand-written baseline) or, on the Nao, a learned models/mapper-NAME, as the
 action_mapper service's `--model`.
+`settle` (a sim.episode.SettleConfig) runs every success on until the robot no longer moves,
+as the thesis timed table 3.2; the result's time_s and ticks stay the success judgement's and
+`settle` says when the robot came to rest and how (None without it).
 `command_source` replaces adapter, controller and mapper with any callable (observation,
 episode) -> API command.
 """
@@ -28,7 +31,7 @@ from services.adapter import Adapter
 from services.controller import make_controller
 from services.detector import Detector
 from services.gaze import Gaze, GazeConfig
-from sim.episode import Episode
+from sim.episode import Episode, SettleConfig
 from sim.robots import make_robot
 from sim.scenario import Scenario
 
@@ -45,20 +48,24 @@ class EpisodeResult:
     path: list = field(default_factory=list)
     steps: list = field(default_factory=list)  # (tick, obs, decision, cmd) when recorded
     heads: list = field(default_factory=list)  # (tick, joints, head_cmd) when recorded, robots with a head
+    settle: dict | None = None  # how a success came to rest (Pipeline(settle=...)); None without
 
     def to_dict(self) -> dict:
-        return {"scenario": self.scenario, "index": self.index, "seed": self.seed, "outcome": self.outcome,
-                "time_s": self.time_s, "ticks": self.ticks, "crash_with": self.crash_with}
+        d = {"scenario": self.scenario, "index": self.index, "seed": self.seed, "outcome": self.outcome,
+             "time_s": self.time_s, "ticks": self.ticks, "crash_with": self.crash_with}
+        if self.settle is not None:
+            d["settle"] = dict(self.settle)
+        return d
 
 
 class Pipeline:
     def __init__(self, robot: str = "pioneer", controller: str = "defined", behaviour: str = "combined",
                  gaze: GazeConfig | None = None,
                  command_source: Callable[[dict, Episode], dict] | None = None,
-                 adapter: str | None = "default", mapper: str = "modelled"):
+                 adapter: str | None = "default", mapper: str = "modelled", settle: SettleConfig | None = None):
         self.robot_kind = robot
         bot, cam = make_robot(robot)
-        self.episode = Episode(bot, cam)
+        self.episode = Episode(bot, cam, settle=settle)
         self.detector = Detector(robot)
         self.controller = make_controller(controller, behaviour)
         self.mapper = make_mapper(robot, mapper)
@@ -99,6 +106,7 @@ class Pipeline:
             if head is not None:
                 ep.robot.set_head(head["yaw"], head["pitch"])
             ep.step(cmd)
-        return EpisodeResult(scenario.name, index, ep.seed, ep.outcome, ep.t, ep.tick,
+        t, tick = (ep.success_t, ep.success_tick) if ep.success_t is not None else (ep.t, ep.tick)
+        return EpisodeResult(scenario.name, index, ep.seed, ep.outcome, t, tick,
                              getattr(ep, "crash_with", None) if ep.outcome == "crash" else None,
-                             list(ep.path), steps, heads)
+                             list(ep.path), steps, heads, ep.settle)

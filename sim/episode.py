@@ -9,6 +9,12 @@ Outcomes (the scenario file contract):
   timeout  none of those within the scenario's timeout_s.
 An exploration scenario (task "explore", thesis 5.3.3) never succeeds: the robot stops
 between random commands wherever it is; it ends lost, crashed or at its timeout.
+With a `SettleConfig` (off by default) a success does not end the episode at once: the robot
+is watched on for a fixed time, to see when it no longer moves (far slower than the judge's
+"stopped") and whether it stays so, as the thesis timed table 3.2 ("until the robot no longer
+moved in any observable fashion after the stopping criterion was reached", its 3.3.2 step 5).
+The outcome stays the success judgement's; `settle` says how the watch ended (`SETTLE_ENDS`).
+Every other measure leaves it off.
 The band is judged on a noise-free render of the target alone, through the Pioneer's
 camera and lens, so that the judge sees what a perfect detector would. On another robot
 the judge's camera is a virtual Pioneer camera at that robot's body pose: the task is the
@@ -26,6 +32,9 @@ from sim.scenario import Scenario
 from sim.world import World, WorldConfig
 
 OUTCOMES = ("success", "crash", "lost", "timeout")
+SETTLE_ENDS = ("still", "left band", "capped", "crash")
+"""how the watch after a success ended: at rest in the band; at rest out of it; still moving
+at its end; touched something during it"""
 
 
 @dataclass(frozen=True)
@@ -36,6 +45,33 @@ class JudgeConfig:
     lost_s: float = 2.0
 
 
+@dataclass(frozen=True)
+class SettleConfig:
+    """Watch the robot for `watch_s` after the success judgement (table 3.2 as the thesis timed
+    it: until it no longer moves). It moves while faster than `v_still` or `w_still`; its full
+    stop is the last tick it moved; it is at rest after `still_s` without moving. The watch
+    does not end at the first rest, so that a robot that sets off again is seen doing so.
+    Defaults: a tenth of the judge's 'stopped' (2 cm/s, 0.05 rad/s): 2 mm/s is 1.2 cm in 6 s,
+    0.005 rad/s 1.7 deg in 6 s."""
+    v_still: float = 0.002
+    """m/s"""
+    w_still: float = 0.005
+    """rad/s"""
+    still_s: float = 1.0
+    """s without moving that count as at rest"""
+    watch_s: float = 30.0
+    """s the robot is watched after the success judgement (a contact ends it sooner)"""
+
+    def __post_init__(self):
+        for name in ("v_still", "w_still", "still_s", "watch_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"SettleConfig.{name} must be a finite number > 0, got {v!r}")
+        if self.still_s > self.watch_s:
+            raise ValueError(f"SettleConfig.still_s ({self.still_s}) must not exceed watch_s ({self.watch_s}): "
+                             "the robot could never be seen at rest within the watch")
+
+
 def episode_seed(scenario: Scenario, index: int) -> int:
     """Episode `index` of a scenario is seeded from the scenario's seed and the index only."""
     return (int(scenario.seed) * 1_000_003 + int(index)) % (2**31)
@@ -43,8 +79,11 @@ def episode_seed(scenario: Scenario, index: int) -> int:
 
 class Episode:
     def __init__(self, robot, camera_cfg: CameraConfig, world_cfg: WorldConfig = WorldConfig(),
-                 judge: JudgeConfig = JudgeConfig()):
+                 judge: JudgeConfig = JudgeConfig(), settle: SettleConfig | None = None):
+        if settle is not None and not isinstance(settle, SettleConfig):
+            raise TypeError(f"settle must be a SettleConfig or None, got {type(settle).__name__}")
         self.robot = robot
+        self.settle_cfg = settle
         self.world = World(world_cfg)
         self.camera = Camera(camera_cfg)
         self.judge = judge
@@ -72,6 +111,12 @@ class Episode:
         self.tick, self.t, self.outcome = 0, 0.0, None
         self._stopped_for = 0.0
         self.path = [(x, y)]
+        # settling (SettleConfig): the success judgement's time, the last tick above the still
+        # speeds, ticks below them since, the band's first entry and the largest target fraction
+        # before the judgement
+        self.success_t, self.settle = None, None
+        self._moved_t, self._still_ticks, self._band_t, self._max_fraction = 0.0, 0, None, 0.0
+        self._first_rest_t = None
 
     def render(self, noise: bool = True, only: str | None = None) -> np.ndarray:
         return self.camera.render(self.robot.camera_pose(), self.world.background, self.world.objects, noise, only)
@@ -118,8 +163,17 @@ class Episode:
         self._judge()
         return applied
 
+    def _in_band(self, f: float) -> bool:
+        j = self.judge
+        return j.band[0] - j.band_tol <= f <= j.band[1] + j.band_tol
+
     def _judge(self) -> None:
         j = self.judge
+        if self.settle_cfg is not None:
+            self._track_settle()
+            if self.success_t is not None:
+                self._judge_settle()
+                return
         if self.world.contact is not None:
             self.outcome = "crash"
             self.crash_with = self.world.contact
@@ -132,14 +186,58 @@ class Episode:
         if ticks >= stop_ticks and (ticks - stop_ticks) % stop_ticks == 0:
             f = self.target_fraction()
             self.last_fraction = f
-            if self.scenario.task == "approach" and j.band[0] - j.band_tol <= f <= j.band[1] + j.band_tol:
-                self.outcome = "success"
+            if self.scenario.task == "approach" and self._in_band(f):
+                if self.settle_cfg is None:
+                    self.outcome = "success"
+                else:
+                    self.success_t, self.success_tick = self.t, self.tick
+                    self._success_pose = self.robot.pose()
+                    self._judge_settle()
                 return
             if f == 0.0 and ticks >= lost_ticks:
                 self.outcome = "lost"
                 return
         if self.t >= self.scenario.timeout_s - 1e-9:
             self.outcome = "timeout"
+
+    def _track_settle(self) -> None:
+        s = self.settle_cfg
+        if self.robot.moving(s.v_still, s.w_still):
+            self._moved_t, self._still_ticks = self.t, 0
+        else:
+            self._still_ticks += 1
+        f = self.target_fraction()
+        if self.success_t is None:  # the approach's overshoot; after the judgement, `end` says it
+            self._max_fraction = max(self._max_fraction, f)
+        if self._band_t is None and self._in_band(f):
+            self._band_t = self.t
+
+    def _judge_settle(self) -> None:
+        """After the success judgement: the first rest, then a contact or the end of the watch."""
+        s = self.settle_cfg
+        at_rest = self._still_ticks * self.cfg.dt >= s.still_s - 1e-9
+        if at_rest and self._first_rest_t is None:
+            self._first_rest_t = self._moved_t
+        if self.world.contact is not None:
+            self.crash_with = self.world.contact
+            self._end_settle("crash")
+        elif self.t - self.success_t >= s.watch_s - 1e-9:
+            self._end_settle("capped" if not at_rest else
+                             "still" if self._in_band(self.target_fraction()) else "left band")
+
+    def _end_settle(self, end: str) -> None:
+        p0, p = self._success_pose, self.robot.pose()
+        turn = (p["heading"] - p0["heading"] + math.pi) % (2 * math.pi) - math.pi
+        self.settle = {"end": end, "success_s": self.success_t, "band_s": self._band_t,
+                       "first_rest_s": self._first_rest_t,
+                       "still_s": self._moved_t if end in ("still", "left band") else None,
+                       "watched_s": round(self.t - self.success_t, 9), "fraction": self.target_fraction(),
+                       "max_fraction": self._max_fraction,
+                       "overshot": self._max_fraction > self.judge.band[1] + self.judge.band_tol,
+                       "drift_m": math.hypot(p["x"] - p0["x"], p["y"] - p0["y"]),
+                       "turn_deg": math.degrees(turn),
+                       "crash_with": self.world.contact if end == "crash" else None}
+        self.outcome = "success"
 
     def distance_to_target(self) -> float:
         cx, cy = self.robot.camera_pose()[:2]

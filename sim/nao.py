@@ -250,13 +250,14 @@ class Nao:
     def pose(self) -> dict:
         return body_pose(self.body)
 
-    def moving(self) -> bool:
-        # Judged on the step, not the instant: within a step the body speeds up and stops.
+    def moving(self, v: float = 0.02, w: float = 0.05) -> bool:
+        """Faster than `v` m/s or `w` rad/s over the current step. Judged on the step, not the
+        instant: within a step the body speeds up and stops."""
         if not self.stepping:
             return False
         T = self.cfg.step_s
         dx, dy, dth = self.step
-        return math.hypot(dx, dy) / T > 0.02 or abs(dth) / T > 0.05
+        return math.hypot(dx, dy) / T > v or abs(dth) / T > w
 
     def camera_pose(self) -> tuple:
         yaw, pitch, roll, pos = self._camera_frame()

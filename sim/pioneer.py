@@ -87,9 +87,10 @@ class Pioneer:
     def pose(self) -> dict:
         return body_pose(self.body)
 
-    def moving(self) -> bool:
+    def moving(self, v: float = 0.02, w: float = 0.05) -> bool:
+        """Faster than `v` m/s or `w` rad/s (the defaults are the success judge's 'stopped')."""
         b = self.body
-        return b.velocity.length > 0.02 or abs(b.angular_velocity) > 0.05
+        return b.velocity.length > v or abs(b.angular_velocity) > w
 
     def camera_pose(self) -> tuple:
         b, cfg = self.body, self.cfg
