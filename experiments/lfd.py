@@ -291,11 +291,12 @@ def val_plan_(b: "Budget") -> list:
     return _plan(VAL_SET, range(3), b.eval_timeout, index_major=True)[:b.val_episodes]
 
 
-def evaluate(controller: str, behaviour: str, plan: list, record: bool = False) -> list:
+def evaluate(controller: str, behaviour: str, plan: list, record: bool = False, settle=None) -> list:
     """Episodes of the in-process pipeline; `controller` is 'defined' or a model stem, loaded
-    through services.learned.LearnedController exactly as the controller service does."""
+    through services.learned.LearnedController exactly as the controller service does.
+    `settle` (sim.episode.SettleConfig): watch every success on (table 3.2 as the thesis timed it)."""
     from robograft.pipeline import Pipeline
-    pipe = Pipeline("pioneer", controller, behaviour)
+    pipe = Pipeline("pioneer", controller, behaviour, settle=settle)
     out = []
     for s, i in plan:
         out.append(pipe.run(s, i, record=record))
@@ -304,25 +305,41 @@ def evaluate(controller: str, behaviour: str, plan: list, record: bool = False) 
 
 
 def grid_times(results: list) -> dict:
-    """Per approach position: runs, successes, mean time of the successful runs."""
+    """Per approach position: runs, successes, their times (the success judgement's) and, when
+    they were watched on (`settle`), how each came to rest."""
     per: dict[str, list] = {}
     for r in results:
         per.setdefault(r.scenario, []).append(r)
     out = {}
     for name, rs in per.items():
-        ok = [r.time_s for r in rs if r.outcome == "success"]
-        out[name] = {"runs": len(rs), "ok": len(ok), "times": ok}
+        ok = [r for r in rs if r.outcome == "success"]
+        out[name] = {"runs": len(rs), "ok": len(ok), "times": [r.time_s for r in ok]}
+        if any(r.settle is not None for r in ok):
+            out[name]["settle"] = [r.settle for r in ok]
     return out
+
+
+def approach_grid(controller: str, b: "Budget") -> dict:
+    """Table 3.2's runs of one controller: every position, b.eval_runs episodes, each success
+    watched on until the robot no longer moves (WATCH)."""
+    plan = _plan("approach", range(APPROACH_EVAL_INDEX, APPROACH_EVAL_INDEX + b.eval_runs), b.eval_timeout)
+    return grid_times(evaluate(controller, "approach", plan, settle=watch_config(b.quick)))
+
+
+def watch_config(quick: bool = False):
+    """Table 3.2's watch after the success judgement: sim.episode.SettleConfig's defaults (--quick:
+    3 s, only to show the procedure runs)."""
+    from sim.episode import SettleConfig
+    return SettleConfig(watch_s=3.0) if quick else SettleConfig()
 
 
 # ---- the tasks (run in worker processes) ------------------------------------------------------
 def _task_defined(t: dict) -> dict:
     b: Budget = t["budget"]
-    grid = evaluate("defined", "approach", _plan("approach", range(APPROACH_EVAL_INDEX, APPROACH_EVAL_INDEX + b.eval_runs),
-                                                  b.eval_timeout))
+    grid = approach_grid("defined", b)
     comb = evaluate("defined", "combined", report_plan(b))
     av = _avoid_headings("defined")
-    return {"grid": grid_times(grid), "combined": [r.to_dict() for r in comb], "avoid_headings": av}
+    return {"grid": grid, "combined": [r.to_dict() for r in comb], "avoid_headings": av}
 
 
 def _avoid_headings(controller: str) -> list[float]:
@@ -345,9 +362,7 @@ def _task_approach(t: dict) -> dict:
     _tick(5)
     stem = Path(t["workdir"]) / f"approach-{t['arch']}{'-modern' if t['mode'] == 'modern' else ''}-s{t['seed']}"
     save(r.pop("policy"), stem, {"behaviour": "approach", "dataset": t["dataset"]})
-    grid = evaluate(str(stem), "approach",
-                    _plan("approach", range(APPROACH_EVAL_INDEX, APPROACH_EVAL_INDEX + b.eval_runs), b.eval_timeout))
-    return {**r, "stem": str(stem), "grid": grid_times(grid)}
+    return {**r, "stem": str(stem), "grid": approach_grid(str(stem), b)}
 
 
 def _task_avoid(t: dict) -> dict:
@@ -431,8 +446,7 @@ def _task_combined(t: dict) -> dict:
     stem, parts = _train_ext(t, a_train, t["a_test"], o_train, t["o_test"], b.epochs[parse_arch(t["arch_a"])[0]],
                              b.epochs["avoid"], "plain")
     # thesis 3.4.3: the extended nets rerun on the first experiment (approach grid)
-    grid = evaluate(parts["approach"]["stem"], "approach",
-                    _plan("approach", range(APPROACH_EVAL_INDEX, APPROACH_EVAL_INDEX + b.eval_runs), b.eval_timeout))
+    grid = approach_grid(parts["approach"]["stem"], b)
     res = [r.to_dict() for r in evaluate(stem, "combined", eval_plan)]
     val_res = [r.to_dict() for r in evaluate(stem, "combined", val_plan)]
     val = summarise(val_res)["all"]
@@ -459,7 +473,7 @@ def _task_combined(t: dict) -> dict:
                        "val_summary": val, "val_episodes": val_res,
                        "rollouts": str(path), "rollout_outcomes": outcomes,
                        "approach_train_samples": n_samples(a_train), "avoid_train_samples": n_samples(o_train)})
-    return {"seed": t["seed"], "arch_a": t["arch_a"], "arch_o": t["arch_o"], "grid": grid_times(grid),
+    return {"seed": t["seed"], "arch_a": t["arch_a"], "arch_o": t["arch_o"], "grid": grid,
             "stages": stages}
 
 
@@ -598,7 +612,54 @@ def run(out_dir: str | Path = "docs", models_dir: str | Path = "models", recordi
 def _dispatch(kv):
     kind, t = kv
     return {"defined": _task_defined, "approach": _task_approach, "avoid": _task_avoid,
-            "combined": _task_combined}[kind](t)
+            "combined": _task_combined, "grid": _task_grid}[kind](t)
+
+
+def _task_grid(t: dict) -> dict:
+    return approach_grid(t["controller"], t["budget"])
+
+
+def retime_3_2(models_dir: str | Path = "models", docs: str | Path = "docs", jobs: int = 1) -> dict:
+    """Table 3.2 timed as the thesis did, on the shipped nets (models/approach-*: seed 0 of each
+    net of the last full run), without training anything: every controller's runs from the 9
+    positions, each success watched on (watch_config). Writes docs/chapter3.md between its
+    table-3.2-watch markers and docs/chapter3.json (the tables, and the runs under
+    `table_3_2_watch`)."""
+    from experiments.select import patch
+    from experiments.tables import write_json
+    b = Budget.make(False, None)
+    models_dir, docs = Path(models_dir), Path(docs)
+    ctrls = [("defined", "defined", THESIS["3.2"]["defined"])]
+    for a in b.archs:
+        ctrls.append((label(a), str(models_dir / f"approach-{a}"), THESIS["3.2"].get(a)))
+    for a in b.modern:
+        ctrls.append((label(a) + " modern", str(models_dir / f"approach-{a}-modern"), None))
+    for ext in sorted(models_dir.glob("approach-ext-*.json")):
+        ctrls.append((f"{label(ext.stem[len('approach-ext-'):])} + time (extended)", str(ext.with_suffix("")), None))
+    # nets of the budget that the run which shipped the models did not have are left out, by name
+    missing = [n for n, c, _ in ctrls if c != "defined" and not Path(c + ".json").exists()]
+    ctrls = [(n, c, th) for n, c, th in ctrls if n not in missing]
+    if len(ctrls) == 1:
+        raise FileNotFoundError(f"no models/approach-* in {models_dir}: table 3.2 has nothing to set beside 'defined'")
+    for v in BLAS_ENV:
+        os.environ.setdefault(v, "1")
+    t0 = time.monotonic()
+    grids = run_tasks(_dispatch, [("grid", {"budget": b, "controller": c}) for _, c, _ in ctrls], jobs,
+                      "table 3.2 (watched)", 9 * b.eval_runs * len(ctrls))
+    cfg = dataclasses.asdict(watch_config())
+    R = {"when": time.strftime("%Y-%m-%d %H:%M"), "wall_s": round(time.monotonic() - t0, 1), "jobs": jobs,
+         "settle": cfg, "eval_runs": b.eval_runs, "not_shipped": missing,
+         "episodes": list(range(APPROACH_EVAL_INDEX, APPROACH_EVAL_INDEX + b.eval_runs)),
+         "controllers": [{"label": n, "controller": c, "thesis": th, "grid": g} for (n, c, th), g in zip(ctrls, grids)]}
+    note = (f"Re-run for issue 10 ({R['when']}, {R['wall_s'] / 60:.1f} min on {jobs} process"
+            f"{'es' if jobs > 1 else ''}; `robograft lfd --retime-3.2`) on the shipped nets, `models/approach-*`: seed 0 "
+            f"of each net of the run above, not retrained; {b.eval_runs} runs per position (the thesis's 4), the "
+            f"episodes {R['episodes'][0]}-{R['episodes'][-1]} of the table above, so the judge's times here are its "
+            "seed-0 runs'." + (f" Not shipped, so not here: {', '.join(missing)}." if missing else ""))
+    lines = watch_tables([(n, [g], th) for (n, _, th), g in zip(ctrls, grids)], cfg, note)
+    patch(docs / "chapter3.md", "table-3.2-watch", lines, WATCH_BEGIN, WATCH_END)
+    write_json(docs / "chapter3.md", {"table_3_2_watch": _jsonable(R)})
+    return R
 
 
 def _jsonable(o):
@@ -869,13 +930,20 @@ def write_doc(R: dict, out_dir: Path) -> Path:
         th = f" ({thesis[9]:.1f})" if thesis else ""
         avg = (f"{statistics.fmean(allt):.1f}" if allt else "-") + th
         w(f"| {name} | " + " | ".join(cells) + f" | {avg} | {ok}/{n} |")
-    row("defined", [R["defined"]["grid"]], THESIS["3.2"]["defined"])
-    for arch in b["archs"]:
-        row(label(arch), [r["grid"] for r in ap if r["arch"] == arch and r["mode"] == "thesis"], THESIS["3.2"].get(arch))
-    for arch in b["modern"]:
-        row(label(arch) + " modern", [r["grid"] for r in ap if r["arch"] == arch and r["mode"] == "modern"], None)
-    row(f"{label(R['arch_a'])} + time (extended)", [c["grid"] for c in R["combined"]], None)
+    rows_3_2 = ([("defined", [R["defined"]["grid"]], THESIS["3.2"]["defined"])]
+                + [(label(a), [r["grid"] for r in ap if r["arch"] == a and r["mode"] == "thesis"], THESIS["3.2"].get(a))
+                   for a in b["archs"]]
+                + [(label(a) + " modern", [r["grid"] for r in ap if r["arch"] == a and r["mode"] == "modern"], None)
+                   for a in b["modern"]]
+                + [(f"{label(R['arch_a'])} + time (extended)", [c["grid"] for c in R["combined"]], None)])
+    for name, grids, thesis in rows_3_2:
+        row(name, grids, thesis)
     w("")
+    if any("settle" in g.get(sc, {}) for _, grids, _ in rows_3_2 for g in grids for sc in POSITIONS):
+        w(WATCH_BEGIN.format(name="table-3.2-watch"))
+        L.extend(watch_tables(rows_3_2, dataclasses.asdict(watch_config(b["quick"])),
+                              f"The same runs ({b['eval_runs']} per position and seed)."))
+        w(WATCH_END.format(name="table-3.2-watch") + "\n")
     # ---- table 3.3
     w("## Table 3.3: avoid, test MSE\n")
     w(f"FFNNs on the obstacle's x, y, size, visible, {b['epochs']['avoid']} epochs. The forward output is always "
@@ -1001,6 +1069,141 @@ def write_doc(R: dict, out_dir: Path) -> Path:
 
 
 DISCUSSION_MARKER = "<<discussion>>"
+
+
+# ---- table 3.2 as the thesis timed it (issue 10) ------------------------------------------------
+WATCH_BEGIN = "<!-- lfd: {name} (written by `robograft lfd --retime-3.2` from docs/chapter3.json's table_3_2_watch) -->"
+WATCH_END = "<!-- /lfd: {name} -->"
+POSITIONS = [f"approach-{k}" for k in range(1, 10)]
+
+
+def _fmean(xs) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return statistics.fmean(xs) if xs else None
+
+
+def _s(x, nd=1) -> str:
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+def watch_stats(grids: list[dict]) -> dict:
+    """One controller's watched successes (grids of grid_times with `settle`), pooled."""
+    per = {sc: [st for g in grids for st in g.get(sc, {}).get("settle", [])] for sc in POSITIONS}
+    allst = [st for sc in POSITIONS for st in per[sc]]
+    ends = {e: sum(st["end"] == e for st in allst) for e in ("still", "left band", "capped", "crash")}
+    return {"runs": sum(g.get(sc, {}).get("runs", 0) for g in grids for sc in POSITIONS), "ok": len(allst),
+            "ends": ends,
+            "still_by_pos": {sc: _fmean(st["still_s"] for st in per[sc] if st["end"] == "still") for sc in POSITIONS},
+            "_still_runs": {sc: [st["still_s"] for st in per[sc] if st["end"] == "still"] for sc in POSITIONS},
+            "success_s": _fmean(st["success_s"] for st in allst),
+            "band_s": _fmean(st["band_s"] for st in allst),
+            "first_rest_s": _fmean(st["first_rest_s"] for st in allst),
+            "still_s": _fmean(st["still_s"] for st in allst if st["end"] == "still"),
+            "drift_cm": _fmean(100 * st["drift_m"] for st in allst),
+            "drift_max_cm": max((100 * st["drift_m"] for st in allst), default=None),
+            "overshot": sum(bool(st["overshot"]) for st in allst),
+            "row_success_s": [_fmean(st["success_s"] for sc in POSITIONS[3 * k:3 * k + 3] for st in per[sc])
+                              for k in range(3)]}
+
+
+def watch_tables(rows: list[tuple], cfg: dict, runs_note: str) -> list[str]:
+    """Table 3.2 timed as the thesis did (until the robot no longer moves), beside the success
+    judgement's time; `rows`: (label, grids, thesis's 10 values or None); `cfg`: the SettleConfig."""
+    from experiments.tables import render
+    st = [(name, watch_stats(grids), th) for name, grids, th in rows]
+    L = ["### Table 3.2b: time until the robot no longer moves (issue 10)", "",
+         f"{runs_note} Every success is watched on for {cfg['watch_s']:g} s after the success judgement (the "
+         f"judge: 1 s below 2 cm/s and 0.05 rad/s in the band); the robot *moves* while faster than "
+         f"{1000 * cfg['v_still']:g} mm/s or {cfg['w_still']:g} rad/s, its full stop is the last tick it moved, and "
+         f"it is *at rest* once it has not moved for {cfg['still_s']:g} s (sim/episode.py, `SettleConfig`). The "
+         "thesis timed its runs \"until a full stop ... when the robot no longer moved in any observable fashion "
+         "after the stopping criterion was reached\" (its 3.3.2, step 5). Cells: mean time of the full stop over "
+         "the runs at rest in the band at the end of the watch; in brackets the thesis.", ""]
+    cells = []
+    for name, x, th in st:
+        c = [name] + [_s(x["still_by_pos"][sc]) + (f" ({th[j]:.1f})" if th else "") for j, sc in enumerate(POSITIONS)]
+        c += [_s(x["still_s"]) + (f" ({th[9]:.1f})" if th else ""), f"{x['ends']['still']}/{x['ok']}"]
+        cells.append(c)
+    L += render(["controller"] + [f"a-{k} (pos {10 - k})" for k in range(1, 10)] + ["average", "at rest in band"],
+                cells)
+    L += ["", "How the watched runs ended, and the times beside each other (means over the successful runs; *no "
+          "longer moves* over those at rest in the band). *Overshot*: on the way in, before the judgement, the "
+          "target covered more than the band (+ tolerance) at some tick.", ""]
+    L += render(["controller", "successes", "entered the band (s)", "stopped in band: the judge (s)",
+                 "first at rest (s)", "no longer moves (s)",
+                 "at rest in band / at rest out of it / moving at the end / crashed", "moved after the judgement, mean / max (cm)",
+                 "overshot", "thesis"],
+                [[name, f"{x['ok']}/{x['runs']}", _s(x["band_s"]), _s(x["success_s"]), _s(x["first_rest_s"]),
+                  _s(x["still_s"]), " / ".join(str(x["ends"][e]) for e in ("still", "left band", "capped", "crash")),
+                  f"{_s(x['drift_cm'])} / {_s(x['drift_max_cm'])}", x["overshot"], _s(th[9]) if th else ""]
+                 for name, x, th in st])
+    L += [""] + watch_discussion(st, cfg)
+    return L
+
+
+def watch_discussion(st: list[tuple], cfg: dict) -> list[str]:
+    """Why ours is faster, and what the watch tells apart: every number from `st`."""
+    d = next(x for name, x, _ in st if name == "defined")
+    rs = d["row_success_s"]
+    if None in rs or None in (d["band_s"], d["success_s"], d["still_s"]) or rs[0] <= rs[2]:
+        return [f"* The defined controller's runs were too few to compare with the thesis's ({d['ok']} successes, "
+                f"{d['ends']['still']} at rest in the band)."]
+    th = THESIS["3.2"]["defined"]
+    th_rows = [statistics.fmean(th[3 * k:3 * k + 3]) for k in range(3)]
+    ours_step = (rs[0] - rs[2]) / 2
+    th_step = (th_rows[0] - th_rows[2]) / 2
+    ratio = th_step / ours_step
+    travel_at_thesis_pace = d["band_s"] * ratio
+    gap = th[9] - d["success_s"]
+    speed_part = d["band_s"] * (ratio - 1)
+    rest_ours = d["success_s"] - d["band_s"]
+    out = [f"* **Why ours is about {th[9] / d['success_s']:.0f}x faster** (defined controller, these runs): the "
+           f"thesis's times grow by {th_step:.1f} s from one row of the grid to the next (rows 35 cm apart, its 3.3.2: "
+           f"{0.35 / th_step:.3f} m/s over the grid), ours by {ours_step:.1f} s ({0.35 / ours_step:.2f} m/s, the "
+           f"commanded 0.3 m/s): its robot covered the grid {ratio:.1f}x slower than ours, although its 3.3.2 gives "
+           f"the same \"approximately 0.3m/s\". Ours takes {d['band_s']:.1f} s on average to enter the band and "
+           f"{rest_ours:.1f} s more to the success judgement (braking, then the judge's 1 s at rest). At the thesis's "
+           f"pace our runs' way to the band would take {travel_at_thesis_pace:.1f} s: of the {gap:.1f} s between its "
+           f"{th[9]:.1f} s and our {d['success_s']:.1f} s, the pace accounts for {speed_part:.1f} s "
+           f"({speed_part / gap:.0%}) and {gap - speed_part:.1f} s ({(gap - speed_part) / gap:.0%}) is left for what "
+           f"the simulation does not have: the real robot's start-up (its 3.3.2: \"time to get control architecture, "
+           f"camera initialization and initial detections and robot movements started up\") and a stop judged by "
+           f"eye; {th[9] - travel_at_thesis_pace:.1f} s of the thesis's time is outside the way to the band, against "
+           f"our {rest_ours:.1f} s. (This assumes its rows stood as far from the band as ours; the pace does not "
+           "depend on it.) Watching for the full stop does not close the gap: the defined controller's full stop "
+           f"comes on average {abs(d['still_s'] - d['success_s']):.1f} s "
+           f"{'before' if d['still_s'] < d['success_s'] else 'after'} the judgement (which waits 1 s at rest)."]
+    nets = [(name, x) for name, x, _ in st if name != "defined"]
+    judged = [x["success_s"] for _, x in nets if x["success_s"] is not None]
+    rest = [(name, x) for name, x in nets if x["still_s"] is not None]
+    if not nets or not rest:
+        return out
+    # run-to-run spread of the full stop around its controller's position mean, pooled
+    dev = [t - x["still_by_pos"][sc] for _, x, _ in st for sc, ts in x["_still_runs"].items() for t in ts]
+    sd = statistics.pstdev(dev) if len(dev) > 1 else 0.0
+    n_min = min(x["ends"]["still"] for _, x in rest)
+    span = max(x["still_s"] for _, x in rest) - min(x["still_s"] for _, x in rest)
+    noise = 2 * math.sqrt(2) * sd / math.sqrt(max(1, n_min))
+    settled = sorted(nets, key=lambda nx: (nx[1]["ends"]["still"] / max(1, nx[1]["ok"]), nx[0]), reverse=True)
+    moved_on = {e: sum(x["ends"][e] for _, x in nets) for e in ("left band", "capped", "crash")}
+    out.append(f"* **What the watch tells apart.** By the success judgement the nets' averages span "
+               f"{min(judged):.1f}-{max(judged):.1f} s (defined {d['success_s']:.1f} s); by the full stop, over the "
+               f"runs at rest in the band, {min(x['still_s'] for _, x in rest):.1f}-"
+               f"{max(x['still_s'] for _, x in rest):.1f} s (defined {_s(d['still_s'])} s). One run's full stop "
+               f"lies {sd:.2f} s (sd) from its position's mean, so two averages of {n_min} runs differ by up to "
+               f"about {noise:.2f} s by chance alone: the nets' full stops are "
+               + ("within that: the times alone cannot tell the nets apart. " if span <= noise else
+                  f"{span:.2f} s apart, more than that. ")
+               + f"How the runs end after the judgement: at rest in the band at the end of the {cfg['watch_s']:g}-s "
+               "watch, " + ", ".join(f"{name} {x['ends']['still']}/{x['ok']}" for name, x in settled)
+               + f" (defined {d['ends']['still']}/{d['ok']})"
+               + ("." if not any(moved_on.values()) else
+                  f"; the other runs stopped out of the band ({moved_on['left band']}), were still moving at the end "
+                  f"({moved_on['capped']}) or drove into the target ({moved_on['crash']}). The judge's 'stopped' "
+                  "(below 2 cm/s) counts a robot that creeps on as stopped: a net whose output is not exactly zero in "
+                  "the band, or whose state changes while its input does not (RNN, ESN), creeps on after it. The "
+                  "full stops depend on the two speeds that count as moving (a tenth of the judge's here)."))
+    return out
 
 
 def _esn_sentence(R: dict) -> str:
@@ -1200,6 +1403,11 @@ def cmd_lfd(args) -> int:
     base = QUICK_DIR if args.quick else "."
     args.out_dir = args.out_dir or str(Path(base) / "docs")
     args.models_dir = args.models_dir or str(Path(base) / "models")
+    if args.retime_3_2:
+        R = retime_3_2(args.models_dir, args.out_dir, args.jobs)
+        print(f"table 3.2 (watched): {Path(args.out_dir) / 'chapter3.md'}, chapter3.json; "
+              f"{len(R['controllers'])} controllers, {R['wall_s'] / 60:.1f} min")
+        return 0
     if args.rewrite_doc:
         R = json.loads((Path(args.recordings) / "lfd-results.json").read_text())
         print(f"chapter 3: {write_doc(R, Path(args.out_dir))} (rewritten from {args.recordings}/lfd-results.json)")
@@ -1232,4 +1440,7 @@ def add_parser(sub) -> None:
     p.add_argument("--listen", default=None, help="endpoint of the stacks' router (default: a free local port)")
     p.add_argument("--rewrite-doc", action="store_true",
                    help="only rewrite chapter3.md (and figures) from the last run's lfd-results.json")
+    p.add_argument("--retime-3.2", dest="retime_3_2", action="store_true",
+                   help="only re-run table 3.2 on the shipped models, timed until the robot no longer moves (issue "
+                        "10), and write it into chapter3.md/.json; nothing is trained")
     p.set_defaults(fn=cmd_lfd)

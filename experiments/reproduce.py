@@ -117,10 +117,37 @@ def rows_from(docs: Path) -> list[list[str]]:
     d_avg = cell(t, "defined", "average").split()[0]
     avgs = {r[0]: _num(r[t["columns"].index("average")]) for r in t["rows"]}
     quick = min((k for k in avgs if k != "defined"), key=avgs.get)
-    out.append(["Table 3.2", THESIS["3.2"], f"defined {d_avg} s; quickest {quick} {avgs[quick]:.1f} s; nets "
-                f"{min(avgs.values()):.1f}-{max(avgs.values()):.1f} s (ok: {cell(t, 'defined', 'ok')} defined)",
-                "about 4x faster for every controller: no robot start-up, episodes end 1 s after the stop; the table "
-                "cannot tell the nets apart (issue 10 item 2 open)", "chapter3.json"])
+    ours = (f"defined {d_avg} s; quickest {quick} {avgs[quick]:.1f} s; nets "
+            f"{min(avgs.values()):.1f}-{max(avgs.values()):.1f} s (ok: {cell(t, 'defined', 'ok')} defined)")
+    why = ("about 4x faster for every controller: no robot start-up, episodes end 1 s after the stop; the table "
+           "cannot tell the nets apart")
+    src = "chapter3.json"
+    if any(k.startswith("Table 3.2b") for k in c3):
+        # the watch after the judgement (issue 10): the defined row's steps between the grid's rows, ours
+        # against the thesis's (in brackets), and how the nets' runs ended
+        pos = [c for c in t["columns"] if c.startswith("a-")]
+        ours_th = [(_num(c.split()[0]), _num(c.split("(")[1])) for c in (cell(t, "defined", p) for p in pos)]
+        step = [(sum(x[k] for x in ours_th[:3]) - sum(x[k] for x in ours_th[6:])) / 6 for k in (0, 1)]
+        w = table(c3, "Table 3.2b")
+        s2 = next(v for k, v in c3.items() if k.startswith("Table 3.2b") and "successes" in v["columns"])
+        jr = s2["columns"].index("at rest in band / at rest out of it / moving at the end / crashed")
+        rest = {r[0]: (int(r[jr].split(" / ")[0]), _num(r[1].split("/")[0])) for r in s2["rows"]}
+        nets = {k: v for k, v in rest.items() if k != "defined"}
+        full = [_num(r[w["columns"].index("average")].split()[0]) for r in w["rows"]
+                if r[0] != "defined" and r[w["columns"].index("average")].split()[0] != "-"]
+        ours += (f"; watched on until the robot no longer moves (table 3.2b, seed 0): defined "
+                 f"{cell(w, 'defined', 'average').split()[0]} s, nets {min(full):.1f}-{max(full):.1f} s over the runs "
+                 f"at rest in the band; at rest in the band at the end: "
+                 f"{sum(1 for a, n in nets.values() if a == n)} of {len(nets)} nets in every run, "
+                 f"{sum(1 for a, n in nets.values() if a == 0)} in none")
+        every, none = sum(1 for a, n in nets.values() if a == n), sum(1 for a, n in nets.values() if a == 0)
+        why = (f"ours about {_num(THESIS['3.2'].split()[1]) / _num(d_avg):.0f}x faster: the thesis's robot took "
+               f"{step[1]:.1f} s per 35-cm row of the grid, ours {step[0]:.1f} s ({step[1] / step[0]:.1f}x slower "
+               "over the same ground, at the same nominal 0.3 m/s), and ours has no start-up; "
+               + ("how the watch after the judgement ends tells the nets apart (some at rest in every run, some in "
+                  "none: nets that creep on after the judge's 'stopped', 2 cm/s)" if every and none else
+                  "the watch after the judgement does not separate the nets either"))
+    out.append(["Table 3.2", THESIS["3.2"], ours, why, src])
     t = table(c3, "Table 3.3")
     net, v = _best(t, "test MSE (mean ± sd)", tie="min")
     out.append(["Table 3.3", THESIS["3.3"], f"{net} {v} (sd over seeds)",

@@ -428,9 +428,9 @@ def table_migration(R: dict, ch5: dict | None = None) -> list[str]:
     return lines
 
 
-def patch(doc: Path, name: str, lines: list[str]) -> None:
+def patch(doc: Path, name: str, lines: list[str], begin: str = BEGIN, end: str = END) -> None:
     """Put `lines` between the doc's markers for `name` (the markers must be there)."""
-    b, e = BEGIN.format(name=name), END.format(name=name)
+    b, e = begin.format(name=name), end.format(name=name)
     text = Path(doc).read_text()
     if b not in text or e not in text:
         raise ValueError(f"{doc}: no markers for {name!r} ({b} ... {e})")
