@@ -906,6 +906,13 @@ def write_doc(R: dict, out_dir: Path) -> Path:
         w("| " + " | ".join(n for n, _ in row) + " |")
         w("|" + "---|" * len(row))
         w("| " + " | ".join(f"![{n}](figures/{f})" for n, f in row) + " |\n")
+    # table 3.1 at the thesis's volume (`robograft lfd --thesis-volume`), kept across a rewrite
+    from experiments import volume
+    w(volume.BEGIN.format(name=volume.SECTION))
+    tv = volume.from_extra(out_dir)
+    if tv:
+        L.extend(volume.section(tv))
+    w(volume.END.format(name=volume.SECTION) + "\n")
     # ---- table 3.2
     w("## Table 3.2: time to completion from the 9 positions\n")
     w(f"Mean time (s) of the successful runs, {b['eval_runs']} runs per position and seed "
@@ -1408,6 +1415,17 @@ def cmd_lfd(args) -> int:
         print(f"table 3.2 (watched): {Path(args.out_dir) / 'chapter3.md'}, chapter3.json; "
               f"{len(R['controllers'])} controllers, {R['wall_s'] / 60:.1f} min")
         return 0
+    if args.thesis_volume:
+        from experiments import volume
+        R = volume.run(Path(args.recordings), Path(args.out_dir), args.seeds or 3, args.recurrent_seeds, args.jobs,
+                       args.listen)
+        v = R["datasets"]["volume"]
+        print(f"table 3.1 at the thesis's volume: {v['runs_per_position']} runs per position, {v['demonstrations']} "
+              f"demonstrations, {v['pairs']} pairs; {Path(args.out_dir) / 'chapter3-extra.json'} "
+              f"({volume.KEY}), chapter3.md (table 3.1b); {R['wall_s'] / 60:.1f} min")
+        for a, n in R["nets"].items():
+            print(f"  {n['label']:<10} {volume._pm(n['volume']):<26} 5 runs: {volume._pm(n['control'])}")
+        return 0
     if args.rewrite_doc:
         R = json.loads((Path(args.recordings) / "lfd-results.json").read_text())
         print(f"chapter 3: {write_doc(R, Path(args.out_dir))} (rewritten from {args.recordings}/lfd-results.json)")
@@ -1443,4 +1461,10 @@ def add_parser(sub) -> None:
     p.add_argument("--retime-3.2", dest="retime_3_2", action="store_true",
                    help="only re-run table 3.2 on the shipped models, timed until the robot no longer moves (issue "
                         "10), and write it into chapter3.md/.json; nothing is trained")
+    p.add_argument("--thesis-volume", action="store_true",
+                   help="only table 3.1 on approach demonstrations at the thesis's volume (8,254 pairs, as many runs "
+                        "per position as that takes; issue 10), written to chapter3-extra.json and chapter3.md's "
+                        "table 3.1b; nothing shipped is replaced")
+    p.add_argument("--recurrent-seeds", type=positive_int, default=1,
+                   help="with --thesis-volume: seeds of the RNN/ESN rows (default 1; --seeds for the others, default 3)")
     p.set_defaults(fn=cmd_lfd)

@@ -87,6 +87,35 @@ def _mesn_vs_esn(ex: dict) -> str:
         f"{m['label']} {m['test_mse']:.4f} against {e['label']} {e['test_mse']:.4f}" for e, m in pairs))
 
 
+def _thesis_volume(docs: Path, ratio: float) -> tuple[str, str]:
+    """Table 3.1 at the thesis's volume (docs/chapter3-extra.json, `robograft lfd --thesis-volume`):
+    the 'ours' clause and the 'why' clause (`ratio`: the thesis's lowest MSE over chapter 3's), or
+    two empty strings."""
+    from experiments.volume import from_extra
+    R = from_extra(docs)
+    if not R:
+        return "", ""
+    d, c, nets = R["datasets"]["volume"], R["datasets"]["control"], R["nets"]
+    th = [a for a in nets if nets[a]["thesis"] is not None]
+    best = min(th, key=lambda a: nets[a]["volume"]["test_mse"])
+    b = nets[best]["volume"]
+    rec = [nets[a]["volume"]["test_mse"] for a in nets if a.startswith(("rnn", "esn", "mesn"))]
+    ff = sorted({len(n["volume"]["per_seed"]) for a, n in nets.items() if not a.startswith(("rnn", "esn", "mesn"))})
+    rs = sorted({len(n["volume"]["per_seed"]) for a, n in nets.items() if a.startswith(("rnn", "esn", "mesn"))})
+    ours = (f"; at the thesis's volume ({d['runs_per_position']} runs a position, {d['pairs']:,} pairs; "
+            f"chapter3-extra.json, {'/'.join(map(str, ff))} seeds, recurrent {'/'.join(map(str, rs))}): "
+            f"{nets[best]['label']} {b['test_mse']:.4f}"
+            + (f" ± {b['sd']:.4f}" if b["sd"] is not None else "") + f", recurrent {min(rec):.4f}-{max(rec):.4f}")
+    thesis_best = min(nets[a]["thesis"] for a in th)
+    r_vol = thesis_best / b["test_mse"]
+    same = nets[best]["control"]["test_mse"]
+    k = d["pairs"] / c["pairs"]
+    why = (f"; {'not for want of pairs: ' if r_vol > ratio else ''}with {k:.1f}x the pairs (the thesis's "
+           f"volume) {r_vol:.1f}x smaller ({nets[best]['label']} {same:.4f} on the 5 runs, {b['test_mse']:.4f} "
+           "at the thesis's volume, the same code)")
+    return ours, why
+
+
 def rows_from(docs: Path) -> list[list[str]]:
     """The reproduction table's rows: item, thesis, ours (with its interval), where / why they differ, source."""
     docs = Path(docs)
@@ -104,9 +133,10 @@ def rows_from(docs: Path) -> list[list[str]]:
     extra = ("; beyond the run (chapter3-extra.json, seed 0): " + ", ".join(
         f"{v['label']} {v['test_mse']:.4f} ({v['reached_band']}/{v['runs']} reach the band)" for v in ex.values())
         if ex else "")
+    vol, vol_why = _thesis_volume(docs, ratio)
     out.append(["Table 3.1", THESIS["3.1"], f"{net} {v} (sd over seeds); recurrent "
-                f"{min(_num(r[1]) for r in rnn):.4f}-{max(_num(r[1]) for r in rnn):.4f}" + extra,
-                f"errors {ratio:.1f}x smaller (probably the steady simulated blob: less sensor noise); in chapter 3's "
+                f"{min(_num(r[1]) for r in rnn):.4f}-{max(_num(r[1]) for r in rnn):.4f}" + vol + extra,
+                f"errors {ratio:.1f}x smaller (probably the steady simulated blob: less sensor noise){vol_why}; in chapter 3's "
                 "run the ESN's annealing kept its first reservoir and the mESN's parts started from the ESN's, so "
                 "mESN = ESN" + _mesn_vs_esn(ex) + "; the thesis's mRNNs never reached the target, " + (
                     "ours reach the band from " + ", ".join(f"{v['label']} {v['reached_band']} of {v['runs']}"

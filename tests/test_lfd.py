@@ -181,6 +181,8 @@ def test_lfd_quick_runs_end_to_end(tmp_path):
     doc = (tmp_path / "docs" / "chapter3.md").read_text()
     for t in ("Table 3.1", "Table 3.2", "Table 3.3", "Table 3.4", "DAgger", "thesis"):
         assert t in doc
+    # the markers `lfd --thesis-volume` writes table 3.1b between (empty: no chapter3-extra.json there)
+    assert "<!-- lfd: table-3.1-volume" in doc and "<!-- /lfd: table-3.1-volume -->" in doc
     assert (tmp_path / "docs" / "figures" / "ch3-approach-ffnn-5.png").exists()
     ctl = LearnedController(tmp_path / "models" / "controller-best")
     assert ctl.fields[0].startswith("target.") and ctl.fields[-1].startswith("obstacle.")
