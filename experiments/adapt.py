@@ -67,6 +67,8 @@ class AdaptConfig:
     start (x0.99 an epoch) and the test error has settled"""
     modern: bool = True
     modern_size: int = 10
+    modern_epochs: int = 500
+    """the modern net's cap (Adam stops earlier, 20 epochs without a lower validation error)"""
     seed: int = 0
     workers: int = 2
     """training processes (spawned): the nets are independent"""
@@ -78,7 +80,13 @@ class AdaptConfig:
     """the first N scenarios of combined_report only (quick runs); None: all 40"""
 
 
-QUICK = AdaptConfig(epochs=60, both_epochs=30, controller_epochs=40, migration_runs=1, migration_scenarios=9)
+QUICK = AdaptConfig(epochs=60, both_epochs=30, modern_epochs=60, controller_epochs=40, migration_runs=1,
+                    migration_scenarios=3)
+"""minutes, not the thesis's budget: `robograft adapt --quick` and `robograft reproduce --quick`.
+The modern net stops at 60 epochs as the thesis-mode ones do (before, its full cap of 500: the
+early stop came after 85-210 epochs and it was most of the quick training time), and the
+migration table has 3 combined starts, not 9 (72 in-process episodes were a third of the quick
+run; `robograft select` re-measures those rows on report seeds anyway)."""
 
 
 # ---- datasets ---------------------------------------------------------------------------------
@@ -135,7 +143,8 @@ def train_all(cal_by_obj: dict, cfg: AdaptConfig, models_dir: Path, recordings: 
                          "save": str(models_dir / f"adapter-{obj}-{h}")})
         if cfg.modern:
             jobs.append({**common, "name": f"modern-{obj}-{cfg.modern_size}",
-                         "config": {"family": "ffnn", "mode": "modern", "hidden": cfg.modern_size, "epochs": 500,
+                         "config": {"family": "ffnn", "mode": "modern", "hidden": cfg.modern_size,
+                                    "epochs": cfg.modern_epochs,
                                     "seed": cfg.seed, "progress": False, "val_demos": 3},
                          "save": str(scratch_dir / f"modern-{obj}-{cfg.modern_size}") if scratch_dir else None})
     if len(cal_by_obj) == 2 and cfg.both_size:
@@ -792,10 +801,15 @@ def write_report(r: dict, path: Path) -> Path:
               "narrower image shows 35-50 %, farther away. The episode's judge (sim/episode.py) scores the approach "
               "band through a virtual Pioneer camera at the robot's body pose, whatever the body.", ""]
     moves = r.get("migration")
+    from experiments.select import placeholder
+    L += ["## The migration in closed loop (beyond chapter 4): the combined task on the Nao", "",
+          "controller-best and adapter-best chosen on `combined_val`, every row on `combined_report` "
+          "(`robograft select`, docs/selection.json; the Nao's rows from `robograft migrate`'s table 5.4):", "",
+          *placeholder("migration"), ""]
     if moves:
         n_runs = r.get("config", {}).get("migration_runs", "?")
-        L += ["## The migration in closed loop (beyond chapter 4): the combined task on the Nao", "",
-              f"The Pioneer's combined controllers (approach + avoid with memory, 3.3) on the combined set "
+        L += [f"This run's own rows: the Pioneer's combined controllers (approach + avoid with memory, 3.3) on the "
+              "combined set "
               f"(sim/scenarios/combined_report.json: the ball between start and notebook, 40 starts and ball positions "
               f"no model was chosen on), {n_runs} seeded episodes per scenario, in-process, the gaze moving the Nao's head and the modelled action mapper acting; the "
               "Pioneer's own runs beside them. Success with its 95 % Wilson interval; crash, lost and timeout "

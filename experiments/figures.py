@@ -75,9 +75,9 @@ def _demo_range(spec: str) -> tuple[float, dict]:
     return m["y"], {k: [round(m[k] - 2 * sd[k], 4), round(m[k] + 2 * sd[k], 4)] for k in ("x", "size")}
 
 
-def figure_3_3(out: Path, models: Path, n: int = 41) -> dict:
+def figure_3_3(out: Path, models: Path, n: int = 41, model: str = APPROACH_MODEL) -> dict:
     xs, sizes = np.linspace(-1, 1, n), np.linspace(0.0, 0.6, n)
-    spec = str(models / Path(APPROACH_MODEL).name)
+    spec = str(models / Path(model).name)
     y, covered = _demo_range(spec)
     d = force_grid("defined", "approach", "target", xs, sizes, y)
     lr = force_grid(spec, "approach", "target", xs, sizes, y)
@@ -96,10 +96,10 @@ def figure_3_3(out: Path, models: Path, n: int = 41) -> dict:
             "mean_abs_diff": {k: float(np.abs(d[k] - lr[k]).mean()) for k in ("forward", "turn")}}
 
 
-def figure_3_4(out: Path, models: Path, n: int = 41) -> dict:
+def figure_3_4(out: Path, models: Path, n: int = 41, model: str = AVOID_MODEL) -> dict:
     # the ball takes at most about 1 % of the image (models/avoid-*.json: size 0.0018 on average)
     xs, sizes = np.linspace(-1, 1, n), np.linspace(0.0, 0.012, n)
-    spec = str(models / Path(AVOID_MODEL).name)
+    spec = str(models / Path(model).name)
     y, covered = _demo_range(spec)
     d = force_grid("defined", "avoid", "obstacle", xs, sizes, y)
     lr = force_grid(spec, "avoid", "obstacle", xs, sizes, y)
@@ -243,11 +243,14 @@ def figure_anneal(out: Path, epochs: int = 1000, hidden: int = 100, seed: int = 
                 1 for k in range(len(acc)) if acc[k] and better[k] and cs[k] < res.select[k]))}
 
 
-def make_all(docs: Path = Path("docs"), models: Path = Path("models"), n: int = 41, anneal: int = 1000) -> dict:
-    """Every figure; `anneal`: the ESN's annealing epochs (0: no annealing figure)."""
+def make_all(docs: Path = Path("docs"), models: Path = Path("models"), n: int = 41, anneal: int = 1000,
+             approach: str = APPROACH_MODEL, avoid: str = AVOID_MODEL) -> dict:
+    """Every figure; `anneal`: the ESN's annealing epochs (0: no annealing figure); `approach`,
+    `avoid`: the learned models of figures 3.3 and 3.4, by name in `models` (a quick lfd run
+    trains neither mFFNN-10h nor FFNN-20h: `robograft reproduce --quick` gives its -best)."""
     figs = docs / "figures"
-    out = {"3.3": figure_3_3(figs / "fig3.3-approach-forces.png", models, n),
-           "3.4": figure_3_4(figs / "fig3.4-avoid-turn.png", models, n),
+    out = {"3.3": figure_3_3(figs / "fig3.3-approach-forces.png", models, n, approach),
+           "3.4": figure_3_4(figs / "fig3.4-avoid-turn.png", models, n, avoid),
            "4.2": figure_4_2(figs / "fig4.2-views.png")}
     if anneal:
         out["anneal"] = figure_anneal(figs / "fig3.8e-anneal.png", epochs=anneal)

@@ -903,6 +903,10 @@ def write_doc(R: dict, out_dir: Path) -> Path:
     w("| " + " | ".join(f"![avoid FFNN-{s}h](figures/ch3-avoid-ffnn-{s}.png)" for s in b["avoid_sizes"]) + " |\n")
     # ---- table 3.4
     w("## Table 3.4: combined behaviour, success rate\n")
+    from experiments.select import placeholder
+    w("Chosen on `combined_val`, reported on `combined_report` (`robograft select`, docs/selection.json):\n")
+    w("\n".join(placeholder("table-3.4")) + "\n")
+    w("This run's own table 3.4:\n")
     C = R["combined"]
     n_ep = b["combined_episodes"]
     dres = R["defined"]["combined"]

@@ -11,10 +11,17 @@ a progress display and the total time; then docs/reproduction.md itself.
   6. figures    figures 3.3, 3.4, 4.2 and the ESN's annealing search     (docs/figures.json)
   7. report     docs/reproduction.md from the files above (`--report-only` does only this)
 
-`--quick` runs every stage at its quick budget under recordings/quick/ (the shipped docs/ and
-models/ are not touched). `--smoke` runs the in-process stages (select, figures, report) on a
-minimal budget into a scratch directory: what the test suite runs (stages 1, 2 and 4 have
-their own quick tests: tests/test_lfd.py, tests/test_migrate.py).
+`--quick` runs every stage at its quick budget with everything under one root (recordings/quick/,
+or --scratch): docs/, models/ and each stage's caches (lfd/, calibration/, select/, migrate/);
+the shipped docs/ and models/ are not touched, and migrate carries the controller-best and
+adapter-best this run made. The quick budgets: `lfd --quick`, `adapt --quick` (its modern net
+capped at 60 epochs and its migration table on 3 starts since 2026-12), `select --smoke`,
+`migrate --quick`, figures on a 41 x 41 grid with QUICK_ANNEAL annealing epochs. About 2-3
+minutes on 2 shared cores (docs/benchmarks.md, section 7). The test suite runs it once
+(tests/conftest.py, `reproduce_quick`: tests/test_lfd.py, test_migrate.py and
+test_reproduction.py assert on its outputs; `pytest -m 'not reproduce'` leaves it out).
+`--smoke` runs the in-process stages (select, figures, report) on a minimal budget into a
+scratch directory, from the shipped models (seconds).
 
 docs/reproduction.md is generated only from the results files, so it cannot drift from them;
 tests/test_reproduction.py regenerates it and compares.
@@ -115,10 +122,13 @@ def rows_from(docs: Path) -> list[list[str]]:
                 "chapter3.json" + (", chapter3-extra.json" if ex else "")])
     t = table(c3, "Table 3.2")
     d_avg = cell(t, "defined", "average").split()[0]
-    avgs = {r[0]: _num(r[t["columns"].index("average")]) for r in t["rows"]}
+    j = t["columns"].index("average")
+    avgs = {r[0]: _num(r[j]) for r in t["rows"] if r[j] not in ("", "-")}
+    never = [r[0] for r in t["rows"] if r[j] in ("", "-")]  # no successful run: no time
     quick = min((k for k in avgs if k != "defined"), key=avgs.get)
     out.append(["Table 3.2", THESIS["3.2"], f"defined {d_avg} s; quickest {quick} {avgs[quick]:.1f} s; nets "
-                f"{min(avgs.values()):.1f}-{max(avgs.values()):.1f} s (ok: {cell(t, 'defined', 'ok')} defined)",
+                f"{min(avgs.values()):.1f}-{max(avgs.values()):.1f} s (ok: {cell(t, 'defined', 'ok')} defined)"
+                + (f"; no successful run: {', '.join(never)}" if never else ""),
                 "about 4x faster for every controller: no robot start-up, episodes end 1 s after the stop; the table "
                 "cannot tell the nets apart (issue 10 item 2 open)", "chapter3.json"])
     t = table(c3, "Table 3.3")
@@ -290,6 +300,11 @@ def write(docs: Path) -> Path:
 
 
 BUDGET_HEADING = "## 7. `robograft reproduce`"
+QUICK_ROOT = "recordings/quick"
+QUICK_ANNEAL = 20
+"""the ESN's annealing epochs of figure 3.8e in a --quick run (1000 at the full budget; 50 before
+2026-12: each epoch is a least-squares readout fit, 0.1 s here, most of the quick figures stage)"""
+SMOKE_ROOT = "recordings/reproduce-smoke"
 
 
 # ---- the whole run ------------------------------------------------------------------------------
@@ -298,12 +313,20 @@ def stages(mode: str, docs: Path, models: Path, rec: Path) -> list[tuple[str, li
     if mode == "smoke":
         return [("select", None), ("figures", None), ("report", None)]
     q = ["--quick"] if mode == "quick" else []
-    return [("lfd", ["lfd", *q, "--reuse-demos", "--out-dir", str(docs), "--models-dir", str(models)]),
-            ("adapt", ["adapt", *q, "--out-dir", str(docs), "--models", str(models)]),
+    # Every path is given, so that a run reads and writes only docs, models and rec (a --quick
+    # run: its own root); at the full budget they are each stage's defaults. migrate carries
+    # the controller and adapter the stages before made (select's choice at the full budget)
+    # and the defined controller beside it, as its full run does by default.
+    return [("lfd", ["lfd", *q, "--reuse-demos", "--out-dir", str(docs), "--models-dir", str(models),
+                     "--recordings", str(rec / "lfd")]),
+            ("adapt", ["adapt", *q, "--out-dir", str(docs), "--models", str(models),
+                       "--calibration", str(rec / "calibration")]),
             ("select", ["select", *(["--smoke"] if mode == "quick" else []), "--models-dir", str(models),
                         "--out", str(docs / "selection.json"), "--recordings", str(rec / "select"), "--no-progress",
                         "--no-identity", "--no-nao-report"]),
-            ("migrate", ["migrate", *q, "--out-dir", str(docs), "--models-dir", str(models), "--no-progress"]),
+            ("migrate", ["migrate", *q, "--controller", str(models / "controller-best"), "--also", "defined",
+                         "--adapter", str(models / "adapter-best"), "--out-dir", str(docs), "--models-dir", str(models),
+                         "--recordings", str(rec / "migrate"), "--no-progress"]),
             ("patch-docs", ["select", "--patch-docs", "--out", str(docs / "selection.json")]),
             ("figures", None), ("report", None)]
 
@@ -329,8 +352,9 @@ def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True) -
             sel.run(sel.SMOKE, models, docs / "selection.json", rec / "select", progress=False, ship_models=False)
         elif name == "figures":
             from experiments.figures import make_all
+            names = {"approach": "approach-best", "avoid": "avoid-best"} if mode == "quick" else {}
             make_all(docs, models, n=5 if mode == "smoke" else 41, anneal=0 if mode == "smoke" else
-                     (50 if mode == "quick" else 1000))
+                     (QUICK_ANNEAL if mode == "quick" else 1000), **names)
         elif name == "report":
             write(docs)
         times[name] = round(time.monotonic() - t, 1)
@@ -352,16 +376,18 @@ def cmd_reproduce(args) -> int:
     mode = "smoke" if args.smoke else ("quick" if args.quick else "full")
     if mode == "smoke":
         # the in-process stages on the shipped models, into a scratch copy of the results files
-        scratch = Path(args.scratch)
+        scratch = Path(args.scratch or SMOKE_ROOT)
         (scratch / "docs" / "figures").mkdir(parents=True, exist_ok=True)
         for s in SOURCES[:3]:
             shutil.copyfile(docs / s, scratch / "docs" / s)
         docs = scratch / "docs"
-    elif mode == "quick":
-        docs, models = Path("recordings/quick/docs"), Path("recordings/quick/models")
+    rec = Path(args.recordings)
+    if mode == "quick":  # everything under one root: docs/, models/ and the stages' caches
+        rec = Path(args.scratch or QUICK_ROOT)
+        docs, models = rec / "docs", rec / "models"
         docs.mkdir(parents=True, exist_ok=True)
         models.mkdir(parents=True, exist_ok=True)
-    r = run(mode, docs, models, Path(args.recordings), progress=not args.no_progress)
+    r = run(mode, docs, models, rec, progress=not args.no_progress)
     (docs / "reproduce-timing.json").write_text(json.dumps({"mode": mode, **r}, indent=1) + "\n")
     print(f"reproduction: {docs / 'reproduction.md'}; total {r['total_s']:.0f} s "
           f"({', '.join(f'{k} {v:.0f} s' for k, v in r['stages'].items())})")
@@ -378,7 +404,9 @@ def add_parser(sub) -> None:
     p.add_argument("--out-dir", default="docs", help="where the results files and the page go (default docs)")
     p.add_argument("--models-dir", default="models", help="where the stages' models go (default models)")
     p.add_argument("--recordings", default="recordings", help="where stage caches go (default recordings)")
-    p.add_argument("--scratch", default="recordings/reproduce-smoke", help="--smoke's output directory")
+    p.add_argument("--scratch", default=None,
+                   help=f"--smoke's output directory (default {SMOKE_ROOT}); --quick's root, where its docs/, models/ "
+                        f"and the stages' caches go (default {QUICK_ROOT})")
     p.add_argument("--no-progress", action="store_true", help="no progress display (logs and CI)")
     p.set_defaults(fn=cmd_reproduce)
 

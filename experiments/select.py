@@ -428,6 +428,14 @@ def table_migration(R: dict, ch5: dict | None = None) -> list[str]:
     return lines
 
 
+def placeholder(name: str) -> list[str]:
+    """The markers for `name` around a line saying nothing was measured yet: what `robograft lfd`
+    (table-3.4) and `robograft adapt` (migration) write, so that `--patch-docs` can fill them in
+    a chapter they have just written (`robograft reproduce` runs it right after them)."""
+    return [BEGIN.format(name=name), "*Not measured yet: `robograft select`, then `robograft select --patch-docs`.*",
+            END.format(name=name)]
+
+
 def patch(doc: Path, name: str, lines: list[str]) -> None:
     """Put `lines` between the doc's markers for `name` (the markers must be there)."""
     b, e = BEGIN.format(name=name), END.format(name=name)

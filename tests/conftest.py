@@ -1,4 +1,5 @@
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -60,12 +61,46 @@ def start_tapped(st, make_tap):
 def pytest_configure(config):
     config.addinivalue_line("markers", "bus: starts a router, services or stacks as real processes (slower)")
     config.addinivalue_line("markers", "core: pure cores, nets and files, no bus: `pytest -m core` runs them alone in seconds")
+    config.addinivalue_line("markers", "reproduce: reads the one `robograft reproduce --quick` run of the session (the "
+                                       "fixture `reproduce_quick`, a few minutes): `-m 'not reproduce'` leaves it out")
+
+
+def shipped_files() -> dict:
+    """Every file under docs/ and models/ with its size, mtime and hash."""
+    import hashlib
+    return {str(p.relative_to(ROOT)): (p.stat().st_size, p.stat().st_mtime_ns,
+                                       hashlib.sha256(p.read_bytes()).hexdigest())
+            for d in ("docs", "models") for p in sorted((ROOT / d).rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="session")
+def reproduce_quick(tmp_path_factory):
+    """`robograft reproduce --quick` once for the session, its root in a temporary directory and
+    run from an empty one (a path a stage did not get from reproduce would land there): the
+    per-stage quick tests (tests/test_lfd.py, test_migrate.py) and tests/test_reproduction.py
+    assert on its outputs instead of running their stage again. Returns the root, that working
+    directory, the process's result and docs/ and models/ as they were before it."""
+    import subprocess
+    from types import SimpleNamespace
+    base = tmp_path_factory.mktemp("reproduce-quick")
+    root, cwd = base / "quick", base / "cwd"
+    cwd.mkdir()
+    before = shipped_files()
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    r = subprocess.run([sys.executable, "-m", "robograft.cli", "reproduce", "--quick", "--scratch", str(root),
+                        "--no-progress"], capture_output=True, text=True, timeout=1000, env=env, cwd=cwd)
+    return SimpleNamespace(root=root, docs=root / "docs", models=root / "models", cwd=cwd, result=r,
+                           shipped_before=before)
 
 
 def pytest_collection_modifyitems(config, items):
     """A test marked `bus` (or taking the `endpoint` fixture) is a bus test; every other test
     is a core test. `_markers_hold` below fails a core test that takes a port after all."""
     for item in items:
+        if "reproduce_quick" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.reproduce)
+            item.add_marker(pytest.mark.bus)  # its stages record demonstrations and explorations over the bus
+            item.add_marker(pytest.mark.timeout(1200))  # the run is in the first such test's setup
         if "endpoint" in getattr(item, "fixturenames", ()) or item.get_closest_marker("bus"):
             item.add_marker(pytest.mark.bus)
         else:

@@ -172,19 +172,19 @@ def test_presenter_overrides_only_inside_its_windows():
     assert all(c["v"] == 0.0 and c["w"] == pytest.approx(0.3) for c in cmds[10:20])
 
 
-def test_lfd_quick_runs_end_to_end(tmp_path):
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    r = subprocess.run([sys.executable, "-m", "robograft.cli", "lfd", "--quick", "--out-dir", str(tmp_path / "docs"),
-                        "--models-dir", str(tmp_path / "models"), "--recordings", str(tmp_path / "rec")],
-                       capture_output=True, text=True, timeout=240, env=env, cwd=tmp_path)
+def test_lfd_quick_runs_end_to_end(reproduce_quick):
+    """`robograft lfd --quick`, as stage 1 of the session's `robograft reproduce --quick`
+    (tests/conftest.py): the stages after it only add to chapter3.md (table 3.4's rows from
+    select) and leave controller-best as lfd saved it (a quick select ships nothing)."""
+    r, docs, models = reproduce_quick.result, reproduce_quick.docs, reproduce_quick.models
     assert r.returncode == 0, r.stderr[-3000:]
-    doc = (tmp_path / "docs" / "chapter3.md").read_text()
+    doc = (docs / "chapter3.md").read_text()
     for t in ("Table 3.1", "Table 3.2", "Table 3.3", "Table 3.4", "DAgger", "thesis"):
         assert t in doc
-    assert (tmp_path / "docs" / "figures" / "ch3-approach-ffnn-5.png").exists()
-    ctl = LearnedController(tmp_path / "models" / "controller-best")
+    assert (docs / "figures" / "ch3-approach-ffnn-5.png").exists()
+    ctl = LearnedController(models / "controller-best")
     assert ctl.fields[0].startswith("target.") and ctl.fields[-1].startswith("obstacle.")
-    meta = json.loads((tmp_path / "models" / "controller-best.json").read_text())
+    meta = json.loads((models / "controller-best.json").read_text())
     assert meta["family"] == "sum" and meta["recordings"]
-    results = json.loads((tmp_path / "rec" / "lfd-results.json").read_text())
+    results = json.loads((reproduce_quick.root / "lfd" / "lfd-results.json").read_text())
     assert results["bus_check"]["identical"] == results["bus_check"]["episodes"] > 0

@@ -1,6 +1,6 @@
-"""`robograft migrate --quick`: the whole chapter 5 pipeline from nothing but an existing
-controller and the shipped adapter — exploration of both robots over the bus, every mapper,
-the choice on validation starts, table 5.4 on report starts, the report and its figures."""
+"""`robograft migrate --quick`: the whole chapter 5 pipeline from an existing controller and
+adapter — exploration of both robots over the bus, every mapper, the choice on validation
+starts, table 5.4 on report starts, the report and its figures."""
 from __future__ import annotations
 
 import json
@@ -8,20 +8,21 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import ROOT
+from tests.conftest import shipped_files
 
 pytestmark = pytest.mark.bus  # the explorations run real stacks
 
 
-def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(tmp_path):
-    from robograft.cli import main
+def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(reproduce_quick):
+    """Stage 4 of the session's `robograft reproduce --quick` (tests/conftest.py): `migrate
+    --quick` of the controller-best and adapter-best the stages before made, with the defined
+    controller beside it (`--also defined`, as a full migrate does by default)."""
     from services.action_mapper import NaoLearnedMapper
-    shipped = {p: p.stat().st_mtime for p in list((ROOT / "models").glob("*")) + list((ROOT / "docs").glob("*.md"))}
-    docs, models, rec = tmp_path / "docs", tmp_path / "models", tmp_path / "rec"
-    rc = main(["migrate", "--quick", "--controller", "defined", "--out-dir", str(docs), "--models-dir", str(models),
-               "--recordings", str(rec), "--no-progress"])
-    assert rc == 0
+    docs, models = reproduce_quick.docs, reproduce_quick.models
+    assert reproduce_quick.result.returncode == 0, reproduce_quick.result.stderr[-3000:]
     r = json.loads((docs / "chapter5.json").read_text())
+    assert r["config"]["controllers"] == [str(models / "controller-best"), "defined"]
+    assert r["adapter"]["adapter"] == str(models / "adapter-best") and not r["adapter"]["made"]
     # Both explorations went over the bus into MCAP files and gave transitions.
     for robot in ("pioneer", "nao"):
         assert r["used"][robot] > 60
@@ -51,7 +52,7 @@ def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(tmp_pa
     for png in ("ch5-fig5.2-forward-model.png", "ch5-fig5.3-euclid.png", "ch5-fig5.4-product.png", "ch5-table5.4.png"):
         assert (docs / "figures" / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # A quick run never writes over the shipped models and reports.
-    assert {p: p.stat().st_mtime for p in shipped} == shipped
+    assert shipped_files() == reproduce_quick.shipped_before
 
 
 def test_table_rows_are_measured_once_and_main_rows_leave_out_the_other_methods():

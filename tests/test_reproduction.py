@@ -1,6 +1,7 @@
 """docs/reproduction.md is generated from the results files only (issue 10 item 5): regenerating
 it gives the committed page; `robograft reproduce --smoke` runs the in-process stages on a
-minimal budget and writes the page, its timing and every thesis item."""
+minimal budget and writes the page, its timing and every thesis item; `robograft reproduce
+--quick` runs every stage into its own root."""
 from __future__ import annotations
 
 import json
@@ -42,3 +43,48 @@ def test_reproduce_smoke_runs_every_in_process_stage(tmp_path):
         assert (docs / "figures" / f).stat().st_size > 1000
     # the shipped models were not touched by a smoke run
     assert "selected_on" in json.loads((ROOT / "models" / "controller-best.json").read_text())
+
+
+def test_reproduce_quick_runs_every_stage_into_its_own_root(reproduce_quick):
+    """The session's `robograft reproduce --quick` (tests/conftest.py): every stage ran, every
+    results file is there and parses, the page is the one its results files give, select's
+    rows went into chapters 3 and 4, and nothing was written outside its root (docs/ and
+    models/ included). Stages 1 and 4 are checked further by tests/test_lfd.py and
+    tests/test_migrate.py; how long it took goes to docs/benchmarks.md, not here."""
+    from experiments.reproduce import SOURCES, build
+    from experiments.select import placeholder
+    from experiments.tables import parse
+    from tests.conftest import shipped_files
+    q = reproduce_quick
+    assert q.result.returncode == 0, q.result.stderr[-3000:]
+    docs = q.docs
+    timing = json.loads((docs / "reproduce-timing.json").read_text())
+    assert timing["mode"] == "quick"
+    assert list(timing["stages"]) == ["lfd", "adapt", "select", "migrate", "patch-docs", "figures", "report"]
+    for name in SOURCES:
+        assert json.loads((docs / name).read_text()), name
+    for n in (3, 4):
+        md = (docs / f"chapter{n}.md").read_text()
+        assert json.loads((docs / f"chapter{n}.json").read_text())["tables"] == parse(md)
+        # patch-docs filled the block lfd (table 3.4) and adapt (the migration rows) left for it
+        assert placeholder("x")[1] not in md and "controller-best" in md.split("<!-- select:")[1]
+    md4 = (docs / "chapter4.md").read_text()
+    for t in ("Table 4.1", "Table 4.2", "Table 4.3", "Figure 4.3"):
+        assert f"## {t}" in md4
+    assert (q.models / "adapter-best.pt").exists() and (q.models / "adapter-best.json").exists()
+    assert "Table 5.4" in (docs / "chapter5.md").read_text()
+    sel = json.loads((docs / "selection.json").read_text())
+    assert set(sel["report"]) >= {"pioneer | defined", "pioneer | controller-best"}
+    figs = json.loads((docs / "figures.json").read_text())
+    assert (figs["3.3"]["model"], figs["3.4"]["model"]) == ("approach-best", "avoid-best")
+    for f in ("fig3.3-approach-forces.png", "fig3.4-avoid-turn.png", "fig4.2-views.png", "fig3.8e-anneal.png",
+              "ch4-error-landscape.png", "ch4-training.png"):
+        assert (docs / "figures" / f).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", f
+    page = (docs / "reproduction.md").read_text()
+    first_cells = [line.split("|")[1].strip() for line in page.splitlines() if line.startswith("| ") and "---" not in line]
+    assert first_cells[1:] == ITEMS
+    assert build(docs) == page
+    # Only under its root: every stage was given its paths (a default would land in the empty cwd).
+    assert sorted(p.name for p in q.root.iterdir()) == ["calibration", "docs", "lfd", "migrate", "models", "select"]
+    assert list(q.cwd.iterdir()) == []
+    assert shipped_files() == q.shipped_before
