@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import sys
@@ -331,18 +332,27 @@ def stages(mode: str, docs: Path, models: Path, rec: Path) -> list[tuple[str, li
             ("figures", None), ("report", None)]
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its children that have ended (a stage's worker pools
+    and stacks end with it): steadier than wall time on a shared machine."""
+    import resource
+    return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF),
+                                                 resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
 def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True) -> dict:
     from tqdm import tqdm
 
     from robograft.cli import main as cli_main
     plan = stages(mode, docs, models, rec)
+    load0 = [round(x, 2) for x in os.getloadavg()]  # the machine may be shared: say how busy it was
     t0 = time.monotonic()
-    times = {}
+    times, cpu = {}, {}
     bar = tqdm(total=len(plan), desc="reproduce", unit="stage", file=sys.stderr, disable=not progress,
                dynamic_ncols=True)
     for name, argv in plan:
         bar.set_postfix_str(name)
-        t = time.monotonic()
+        t, c = time.monotonic(), _cpu_s()
         if argv is not None:
             rc = cli_main(argv)
             if rc:
@@ -358,10 +368,13 @@ def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True) -
         elif name == "report":
             write(docs)
         times[name] = round(time.monotonic() - t, 1)
+        cpu[name] = round(_cpu_s() - c, 1)
         print(f"reproduce: {name} done in {times[name]:.1f} s ({time.monotonic() - t0:.0f} s so far)", file=sys.stderr)
         bar.update()
     bar.close()
-    return {"stages": times, "total_s": round(time.monotonic() - t0, 1)}
+    return {"stages": times, "total_s": round(time.monotonic() - t0, 1), "cpu_s": cpu, "cores": os.cpu_count(),
+            "load_average_1_5_15_min": {"start": load0, "end": [round(x, 2) for x in os.getloadavg()]},
+            "created": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
 def cmd_reproduce(args) -> int:
@@ -414,7 +427,8 @@ def add_parser(sub) -> None:
 def budget_lines(docs: Path = Path("docs")) -> list[str]:
     """docs/benchmarks.md's section on `robograft reproduce` at the thesis's budgets: the measured
     total when a full run wrote docs/reproduce-timing.json, else the sum of the stages' own
-    recorded wall times (each measured in its own run), said to be that."""
+    recorded wall times (each measured in its own run), said to be that; then `--quick`'s
+    measured runs (quick_lines)."""
     docs = Path(docs)
     L = [BUDGET_HEADING + ": chapters 3-5 at the thesis's budgets (target 60 min on 2 cores)", ""]
     tp = docs / "reproduce-timing.json"
@@ -422,7 +436,55 @@ def budget_lines(docs: Path = Path("docs")) -> list[str]:
         r = json.loads(tp.read_text())
         L.append(f"Measured end to end: **{r['total_s'] / 60:.1f} min** ("
                  + ", ".join(f"{k} {v / 60:.1f} min" for k, v in r["stages"].items()) + ").")
-        return L + [""]
+        return L + [""] + quick_lines(docs)
+    return _estimate_lines(docs, L) + quick_lines(docs)
+
+
+QUICK_TIMING = "reproduce-quick-timing.json"
+"""docs/ file of measured `reproduce --quick` runs: {"runs": [their reproduce-timing.json],
+"before": the last run before a change, with what it was}; copied in by hand (a quick run
+writes nothing into docs/)"""
+
+
+def quick_lines(docs: Path) -> list[str]:
+    """The subsection on `robograft reproduce --quick`, from docs/reproduce-quick-timing.json."""
+    p = Path(docs) / QUICK_TIMING
+    if not p.exists():
+        return []
+    q = json.loads(p.read_text())
+    runs, before = q["runs"], q.get("before")
+    L = ["### `robograft reproduce --quick`: every stage at its quick budget (target 5 min on 2 cores)", ""]
+    totals = [r["total_s"] for r in runs]
+    load = "; ".join(f"{r['load_average_1_5_15_min']['start'][0]:.1f} -> {r['load_average_1_5_15_min']['end'][0]:.1f}"
+                     for r in runs)
+    L.append(f"{len(runs)} runs ({', '.join(r['created'] for r in runs)}; commit {q['commit']}) on "
+             f"{runs[0]['cores']} cores shared with other sessions (1-min load average at start -> end of each run: "
+             f"{load}; 2.0 would be the cores full): **{min(totals):.0f}-{max(totals):.0f} s**, "
+             f"target {'met' if max(totals) <= 300 else 'missed'}. Wall times are noisy here; CPU seconds "
+             "(the process and its ended children: worker pools, stacks) vary less. The test suite runs it once "
+             "(tests/conftest.py, `reproduce_quick`).")
+    L.append("")
+    cols = ["stage"] + [f"run {i + 1}: wall / CPU" for i in range(len(runs))]
+    if before:
+        cols.append(f"before ({before['commit']}): wall")
+    rows = []
+    for st in runs[0]["stages"]:
+        row = [st] + [f"{r['stages'][st]:.1f} s / " + (f"{r['cpu_s'][st]:.1f} s" if "cpu_s" in r else "-")
+                      for r in runs]
+        if before:
+            row.append(f"{before['stages'][st]:.1f} s" if st in before["stages"] else "-")
+        rows.append(row)
+    rows.append(["**total**"] + [f"**{r['total_s']:.0f} s** / " + (f"{sum(r['cpu_s'].values()):.0f} s" if "cpu_s" in r
+                                                                     else "-") for r in runs]
+                + ([f"{before['total_s']:.0f} s ({before['what']})"] if before else []))
+    L += render(cols, rows)
+    if q.get("note"):
+        L += ["", q["note"]]
+    return L + [""]
+
+
+def _estimate_lines(docs: Path, L: list[str]) -> list[str]:
+    """L and the sum of the stages' own recorded wall times, each from the run that wrote its results."""
     rows, total = [], 0.0
 
     def add(stage, s, how):

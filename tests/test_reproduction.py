@@ -19,6 +19,15 @@ def test_reproduction_page_is_the_results_files():
         "docs/reproduction.md differs from its results files: run `robograft reproduce --report-only`"
 
 
+def test_benchmarks_section_7_is_its_results_files():
+    """docs/benchmarks.md's section on `robograft reproduce` (full budget, then --quick's measured
+    runs from docs/reproduce-quick-timing.json) is what budget_lines gives, as `make bench` and
+    `robograft reproduce` write it."""
+    from experiments.reproduce import BUDGET_HEADING, budget_lines
+    text = (ROOT / "docs" / "benchmarks.md").read_text()
+    assert BUDGET_HEADING + text.split(BUDGET_HEADING, 1)[1] == "\n".join(budget_lines(ROOT / "docs")) + "\n"
+
+
 def test_chapter_json_twins_match_their_reports():
     from experiments.tables import parse
     for n in (3, 4):
