@@ -11,10 +11,17 @@ a progress display and the total time; then docs/reproduction.md itself.
   6. figures    figures 3.3, 3.4, 4.2 and the ESN's annealing search     (docs/figures.json)
   7. report     docs/reproduction.md from the files above (`--report-only` does only this)
 
-`--quick` runs every stage at its quick budget under recordings/quick/ (the shipped docs/ and
-models/ are not touched). `--smoke` runs the in-process stages (select, figures, report) on a
-minimal budget into a scratch directory: what the test suite runs (stages 1, 2 and 4 have
-their own quick tests: tests/test_lfd.py, tests/test_migrate.py).
+`--quick` runs every stage at its quick budget with everything under one root (recordings/quick/,
+or --scratch): docs/, models/ and each stage's caches (lfd/, calibration/, select/, migrate/);
+the shipped docs/ and models/ are not touched, and migrate carries the controller-best and
+adapter-best this run made. The quick budgets: `lfd --quick`, `adapt --quick` (its modern net
+capped at 60 epochs and its migration table on 3 starts since 2026-12), `select --smoke`,
+`migrate --quick`, figures on a 41 x 41 grid with QUICK_ANNEAL annealing epochs. About 2-3
+minutes on 2 shared cores (docs/benchmarks.md, section 7). The test suite runs it once
+(tests/conftest.py, `reproduce_quick`: tests/test_lfd.py, test_migrate.py and
+test_reproduction.py assert on its outputs; `pytest -m 'not reproduce'` leaves it out).
+`--smoke` runs the in-process stages (select, figures, report) on a minimal budget into a
+scratch directory, from the shipped models (seconds).
 
 docs/reproduction.md is generated only from the results files, so it cannot drift from them;
 tests/test_reproduction.py regenerates it and compares.
@@ -23,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import sys
@@ -145,10 +153,13 @@ def rows_from(docs: Path) -> list[list[str]]:
                 "chapter3.json" + (", chapter3-extra.json" if ex else "")])
     t = table(c3, "Table 3.2")
     d_avg = cell(t, "defined", "average").split()[0]
-    avgs = {r[0]: _num(r[t["columns"].index("average")]) for r in t["rows"]}
+    j = t["columns"].index("average")
+    avgs = {r[0]: _num(r[j]) for r in t["rows"] if r[j] not in ("", "-")}
+    never = [r[0] for r in t["rows"] if r[j] in ("", "-")]  # no successful run: no time
     quick = min((k for k in avgs if k != "defined"), key=avgs.get)
     ours = (f"defined {d_avg} s; quickest {quick} {avgs[quick]:.1f} s; nets "
-            f"{min(avgs.values()):.1f}-{max(avgs.values()):.1f} s (ok: {cell(t, 'defined', 'ok')} defined)")
+            f"{min(avgs.values()):.1f}-{max(avgs.values()):.1f} s (ok: {cell(t, 'defined', 'ok')} defined)"
+            + (f"; no successful run: {', '.join(never)}" if never else ""))
     why = ("about 4x faster for every controller: no robot start-up, episodes end 1 s after the stop; the table "
            "cannot tell the nets apart")
     src = "chapter3.json"
@@ -347,6 +358,11 @@ def write(docs: Path) -> Path:
 
 
 BUDGET_HEADING = "## 7. `robograft reproduce`"
+QUICK_ROOT = "recordings/quick"
+QUICK_ANNEAL = 20
+"""the ESN's annealing epochs of figure 3.8e in a --quick run (1000 at the full budget; 50 before
+2026-12: each epoch is a least-squares readout fit, 0.1 s here, most of the quick figures stage)"""
+SMOKE_ROOT = "recordings/reproduce-smoke"
 
 
 # ---- the whole run ------------------------------------------------------------------------------
@@ -355,14 +371,30 @@ def stages(mode: str, docs: Path, models: Path, rec: Path) -> list[tuple[str, li
     if mode == "smoke":
         return [("select", None), ("figures", None), ("report", None)]
     q = ["--quick"] if mode == "quick" else []
-    return [("lfd", ["lfd", *q, "--reuse-demos", "--out-dir", str(docs), "--models-dir", str(models)]),
-            ("adapt", ["adapt", *q, "--out-dir", str(docs), "--models", str(models)]),
+    # Every path is given, so that a run reads and writes only docs, models and rec (a --quick
+    # run: its own root); at the full budget they are each stage's defaults. migrate carries
+    # the controller and adapter the stages before made (select's choice at the full budget)
+    # and the defined controller beside it, as its full run does by default.
+    return [("lfd", ["lfd", *q, "--reuse-demos", "--out-dir", str(docs), "--models-dir", str(models),
+                     "--recordings", str(rec / "lfd")]),
+            ("adapt", ["adapt", *q, "--out-dir", str(docs), "--models", str(models),
+                       "--calibration", str(rec / "calibration")]),
             ("select", ["select", *(["--smoke"] if mode == "quick" else []), "--models-dir", str(models),
                         "--out", str(docs / "selection.json"), "--recordings", str(rec / "select"), "--no-progress",
                         "--no-identity", "--no-nao-report"]),
-            ("migrate", ["migrate", *q, "--out-dir", str(docs), "--models-dir", str(models), "--no-progress"]),
+            ("migrate", ["migrate", *q, "--controller", str(models / "controller-best"), "--also", "defined",
+                         "--adapter", str(models / "adapter-best"), "--out-dir", str(docs), "--models-dir", str(models),
+                         "--recordings", str(rec / "migrate"), "--no-progress"]),
             ("patch-docs", ["select", "--patch-docs", "--out", str(docs / "selection.json")]),
             ("figures", None), ("report", None)]
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process and of its children that have ended (a stage's worker pools
+    and stacks end with it): steadier than wall time on a shared machine."""
+    import resource
+    return sum(r.ru_utime + r.ru_stime for r in (resource.getrusage(resource.RUSAGE_SELF),
+                                                 resource.getrusage(resource.RUSAGE_CHILDREN)))
 
 
 def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True) -> dict:
@@ -370,13 +402,14 @@ def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True) -
 
     from robograft.cli import main as cli_main
     plan = stages(mode, docs, models, rec)
+    load0 = [round(x, 2) for x in os.getloadavg()]  # the machine may be shared: say how busy it was
     t0 = time.monotonic()
-    times = {}
+    times, cpu = {}, {}
     bar = tqdm(total=len(plan), desc="reproduce", unit="stage", file=sys.stderr, disable=not progress,
                dynamic_ncols=True)
     for name, argv in plan:
         bar.set_postfix_str(name)
-        t = time.monotonic()
+        t, c = time.monotonic(), _cpu_s()
         if argv is not None:
             rc = cli_main(argv)
             if rc:
@@ -386,15 +419,19 @@ def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True) -
             sel.run(sel.SMOKE, models, docs / "selection.json", rec / "select", progress=False, ship_models=False)
         elif name == "figures":
             from experiments.figures import make_all
+            names = {"approach": "approach-best", "avoid": "avoid-best"} if mode == "quick" else {}
             make_all(docs, models, n=5 if mode == "smoke" else 41, anneal=0 if mode == "smoke" else
-                     (50 if mode == "quick" else 1000))
+                     (QUICK_ANNEAL if mode == "quick" else 1000), **names)
         elif name == "report":
             write(docs)
         times[name] = round(time.monotonic() - t, 1)
+        cpu[name] = round(_cpu_s() - c, 1)
         print(f"reproduce: {name} done in {times[name]:.1f} s ({time.monotonic() - t0:.0f} s so far)", file=sys.stderr)
         bar.update()
     bar.close()
-    return {"stages": times, "total_s": round(time.monotonic() - t0, 1)}
+    return {"stages": times, "total_s": round(time.monotonic() - t0, 1), "cpu_s": cpu, "cores": os.cpu_count(),
+            "load_average_1_5_15_min": {"start": load0, "end": [round(x, 2) for x in os.getloadavg()]},
+            "created": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
 def cmd_reproduce(args) -> int:
@@ -409,16 +446,18 @@ def cmd_reproduce(args) -> int:
     mode = "smoke" if args.smoke else ("quick" if args.quick else "full")
     if mode == "smoke":
         # the in-process stages on the shipped models, into a scratch copy of the results files
-        scratch = Path(args.scratch)
+        scratch = Path(args.scratch or SMOKE_ROOT)
         (scratch / "docs" / "figures").mkdir(parents=True, exist_ok=True)
         for s in SOURCES[:3]:
             shutil.copyfile(docs / s, scratch / "docs" / s)
         docs = scratch / "docs"
-    elif mode == "quick":
-        docs, models = Path("recordings/quick/docs"), Path("recordings/quick/models")
+    rec = Path(args.recordings)
+    if mode == "quick":  # everything under one root: docs/, models/ and the stages' caches
+        rec = Path(args.scratch or QUICK_ROOT)
+        docs, models = rec / "docs", rec / "models"
         docs.mkdir(parents=True, exist_ok=True)
         models.mkdir(parents=True, exist_ok=True)
-    r = run(mode, docs, models, Path(args.recordings), progress=not args.no_progress)
+    r = run(mode, docs, models, rec, progress=not args.no_progress)
     (docs / "reproduce-timing.json").write_text(json.dumps({"mode": mode, **r}, indent=1) + "\n")
     print(f"reproduction: {docs / 'reproduction.md'}; total {r['total_s']:.0f} s "
           f"({', '.join(f'{k} {v:.0f} s' for k, v in r['stages'].items())})")
@@ -435,7 +474,9 @@ def add_parser(sub) -> None:
     p.add_argument("--out-dir", default="docs", help="where the results files and the page go (default docs)")
     p.add_argument("--models-dir", default="models", help="where the stages' models go (default models)")
     p.add_argument("--recordings", default="recordings", help="where stage caches go (default recordings)")
-    p.add_argument("--scratch", default="recordings/reproduce-smoke", help="--smoke's output directory")
+    p.add_argument("--scratch", default=None,
+                   help=f"--smoke's output directory (default {SMOKE_ROOT}); --quick's root, where its docs/, models/ "
+                        f"and the stages' caches go (default {QUICK_ROOT})")
     p.add_argument("--no-progress", action="store_true", help="no progress display (logs and CI)")
     p.set_defaults(fn=cmd_reproduce)
 
@@ -443,7 +484,8 @@ def add_parser(sub) -> None:
 def budget_lines(docs: Path = Path("docs")) -> list[str]:
     """docs/benchmarks.md's section on `robograft reproduce` at the thesis's budgets: the measured
     total when a full run wrote docs/reproduce-timing.json, else the sum of the stages' own
-    recorded wall times (each measured in its own run), said to be that."""
+    recorded wall times (each measured in its own run), said to be that; then `--quick`'s
+    measured runs (quick_lines)."""
     docs = Path(docs)
     L = [BUDGET_HEADING + ": chapters 3-5 at the thesis's budgets (target 60 min on 2 cores)", ""]
     tp = docs / "reproduce-timing.json"
@@ -451,7 +493,55 @@ def budget_lines(docs: Path = Path("docs")) -> list[str]:
         r = json.loads(tp.read_text())
         L.append(f"Measured end to end: **{r['total_s'] / 60:.1f} min** ("
                  + ", ".join(f"{k} {v / 60:.1f} min" for k, v in r["stages"].items()) + ").")
-        return L + [""]
+        return L + [""] + quick_lines(docs)
+    return _estimate_lines(docs, L) + quick_lines(docs)
+
+
+QUICK_TIMING = "reproduce-quick-timing.json"
+"""docs/ file of measured `reproduce --quick` runs: {"runs": [their reproduce-timing.json],
+"before": the last run before a change, with what it was}; copied in by hand (a quick run
+writes nothing into docs/)"""
+
+
+def quick_lines(docs: Path) -> list[str]:
+    """The subsection on `robograft reproduce --quick`, from docs/reproduce-quick-timing.json."""
+    p = Path(docs) / QUICK_TIMING
+    if not p.exists():
+        return []
+    q = json.loads(p.read_text())
+    runs, before = q["runs"], q.get("before")
+    L = ["### `robograft reproduce --quick`: every stage at its quick budget (target 5 min on 2 cores)", ""]
+    totals = [r["total_s"] for r in runs]
+    load = "; ".join(f"{r['load_average_1_5_15_min']['start'][0]:.1f} -> {r['load_average_1_5_15_min']['end'][0]:.1f}"
+                     for r in runs)
+    L.append(f"{len(runs)} runs ({', '.join(r['created'] for r in runs)}; commit {q['commit']}) on "
+             f"{runs[0]['cores']} cores shared with other sessions (1-min load average at start -> end of each run: "
+             f"{load}; 2.0 would be the cores full): **{min(totals):.0f}-{max(totals):.0f} s**, "
+             f"target {'met' if max(totals) <= 300 else 'missed'}. Wall times are noisy here; CPU seconds "
+             "(the process and its ended children: worker pools, stacks) vary less. The test suite runs it once "
+             "(tests/conftest.py, `reproduce_quick`).")
+    L.append("")
+    cols = ["stage"] + [f"run {i + 1}: wall / CPU" for i in range(len(runs))]
+    if before:
+        cols.append(f"before ({before['commit']}): wall")
+    rows = []
+    for st in runs[0]["stages"]:
+        row = [st] + [f"{r['stages'][st]:.1f} s / " + (f"{r['cpu_s'][st]:.1f} s" if "cpu_s" in r else "-")
+                      for r in runs]
+        if before:
+            row.append(f"{before['stages'][st]:.1f} s" if st in before["stages"] else "-")
+        rows.append(row)
+    rows.append(["**total**"] + [f"**{r['total_s']:.0f} s** / " + (f"{sum(r['cpu_s'].values()):.0f} s" if "cpu_s" in r
+                                                                     else "-") for r in runs]
+                + ([f"{before['total_s']:.0f} s ({before['what']})"] if before else []))
+    L += render(cols, rows)
+    if q.get("note"):
+        L += ["", q["note"]]
+    return L + [""]
+
+
+def _estimate_lines(docs: Path, L: list[str]) -> list[str]:
+    """L and the sum of the stages' own recorded wall times, each from the run that wrote its results."""
     rows, total = [], 0.0
 
     def add(stage, s, how):
