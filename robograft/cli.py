@@ -244,10 +244,27 @@ def cmd_demo(args) -> int:
     rc = cmd_up(ns) or rc
     if rc == INTERRUPTED:
         return rc
-    learned = Path("models/controller-best")
-    if learned.with_suffix(".json").exists() and learned.with_suffix(".pt").exists():
+    def have(*stems):
+        return all(Path(m).with_suffix(suf).exists() for m in stems for suf in (".json", ".pt"))
+    learned, wide = Path("models/controller-best-env"), Path("models/adapter-wide")
+    if have(learned, wide):
+        # What validation chose (docs/migrations.md, last section): the learned controller held
+        # in its envelope, the wide learned adapter, and the modelled mapper (no learned mapper
+        # carried both controllers better through it on validation).
+        print(f"\nrobograft demo, part 3: the learned migration — the controller learned from demonstration on the\n"
+              f"Pioneer, its inputs held where the Pioneer fed it ({learned}, approach + avoid, chapter 3), on the\n"
+              f"Nao through the wide learned adapter ({wide}, beyond chapter 4) and the modelled mapper, which\n"
+              "validation chose over the learned ones through that adapter; on the combined set (the ball between\n"
+              "the Nao and the notebook). docs/migrations.md measures it: 68.5 % of 200 report episodes, the\n"
+              "Pioneer 58 %.\n")
+        ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
+                                listen=args.listen, behaviour="combined", policy=str(learned), run_dir=None,
+                                adapter=str(wide), mapper="modelled")
+        rc = cmd_up(ns) or rc
+    elif have("models/controller-best"):
+        learned = Path("models/controller-best")
         mapper = Path("models/mapper-best")
-        has_mapper = mapper.with_suffix(".json").exists() and mapper.with_suffix(".pt").exists()
+        has_mapper = have(mapper)
         print(f"\nrobograft demo, part 3: the learned migration — the controller learned from demonstration on the\n"
               f"Pioneer ({learned}, approach + avoid, chapter 3) on the Nao through the learned adapter (chapter 4)\n"
               + (f"and the action mapper learned from both robots' exploration ({mapper}, chapter 5),\n"
