@@ -78,6 +78,10 @@ class AdaptConfig:
     """seeded episodes per combined scenario and (robot, adapter, controller) in the migration table"""
     migration_scenarios: int | None = None
     """the first N scenarios of combined_report only (quick runs); None: all 40"""
+    chapter_report: bool = True
+    """False: stop once models/adapter-best is saved (no tables 4.1-4.3, figures, closed loop
+    or migration table, no chapter4.md): what `robograft migrate` needs when it makes the
+    adapter itself"""
 
 
 QUICK = AdaptConfig(epochs=60, both_epochs=30, modern_epochs=60, controller_epochs=40, migration_runs=1,
@@ -591,6 +595,9 @@ def run(cfg: AdaptConfig, ccfg, calibration_dir: Path, models_dir: Path, out_dir
             "recordings": [str(f) for f in files.values()], "time_passes_through": True,
             "note": "one net trained on both objects' calibration data, applied to each object"})
         nets[f"adapter-both-{cfg.both_size}"] = load_policy(models_dir / f"adapter-both-{cfg.both_size}")
+    if not cfg.chapter_report:
+        timing["total_s"] = round(time.monotonic() - t_start, 1)
+        return {"adapter": str(models_dir / "adapter-best"), "best": best, "timing": timing, "counts": counts}
 
     # Table 4.1: test MSE per object and adapter.
     geo, ident = GeometricAdapter(), IdentityAdapter()

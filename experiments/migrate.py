@@ -83,7 +83,10 @@ def ensure_adapter(cfg: MigrateConfig, quick: bool, work: Path) -> dict:
     print(f"migrate: no adapter {cfg.adapter}: calibrating and training one first (robograft calibrate, adapt)",
           file=sys.stderr)
     models = work / "adapter-models"
-    adapt_mod.run(adapt_mod.QUICK if quick else adapt_mod.AdaptConfig(), cal_mod.QUICK if quick else cal_mod.CalibrationConfig(),
+    # Only the adapter: chapter 4's own tables and closed-loop runs are `robograft adapt`'s (and
+    # took most of this stage: 800 episodes of its migration table).
+    acfg = replace(adapt_mod.QUICK if quick else adapt_mod.AdaptConfig(), chapter_report=False)
+    adapt_mod.run(acfg, cal_mod.QUICK if quick else cal_mod.CalibrationConfig(),
                   work / "calibration", models, work / "adapter-docs")
     return {"adapter": str(models / "adapter-best"), "made": True}
 
