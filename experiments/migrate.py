@@ -71,7 +71,7 @@ def _exists(stem: str) -> bool:
     return model_exists(stem)
 
 
-def ensure_adapter(cfg: MigrateConfig, quick: bool, work: Path) -> dict:
+def ensure_adapter(cfg: MigrateConfig, quick: bool, work: Path, progress: bool = True) -> dict:
     if cfg.adapter in ("geometric", "identity") or _exists(cfg.adapter):
         meta = {}
         if _exists(cfg.adapter):
@@ -87,7 +87,7 @@ def ensure_adapter(cfg: MigrateConfig, quick: bool, work: Path) -> dict:
     # took most of this stage: 800 episodes of its migration table).
     acfg = replace(adapt_mod.QUICK if quick else adapt_mod.AdaptConfig(), chapter_report=False)
     adapt_mod.run(acfg, cal_mod.QUICK if quick else cal_mod.CalibrationConfig(),
-                  work / "calibration", models, work / "adapter-docs")
+                  work / "calibration", models, work / "adapter-docs", progress=progress)
     return {"adapter": str(models / "adapter-best"), "made": True}
 
 
@@ -231,7 +231,7 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
         if c != "defined" and not _exists(c):
             raise FileNotFoundError(f"no controller {c!r}: expected {c}.pt and {c}.json "
                                     "(make one with `robograft lfd`, or migrate `--controller defined`)")
-    ad = ensure_adapter(cfg, quick, rec_dir)
+    ad = ensure_adapter(cfg, quick, rec_dir, progress)
     adapter = ad["adapter"]
     stages["adapter_s"] = round(time.monotonic() - t0, 1)
     envelopes = {}
