@@ -23,7 +23,6 @@ Results go to `--json` (default docs/migrations/adapter-wide.json).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -72,13 +71,13 @@ def train_candidate(cal, hidden: int, seed: int, out_stem: Path, calibration: st
 
 
 def validate(adapter: str, controllers, jobs: int, limit: int | None, progress: bool) -> dict:
-    from experiments.evaluate import Row, plan, run_row
+    from experiments.evaluate import Row, plan, row_summary, run_row
     tasks = plan(VAL_SCENARIOS, VAL_INDICES, limit)
     out = {}
     for c in controllers:
         eps = run_row(Row("nao", c, adapter, "modelled"), tasks, jobs, progress, f"val {Path(adapter).name} {Path(c).name}")
-        out[c] = {"successes": sum(e["outcome"] == "success" for e in eps), "episodes": len(eps)}
-    out["mean_rate"] = float(np.mean([v["successes"] / v["episodes"] for v in out.values()]))
+        out[c] = row_summary(eps)
+    out["mean_rate"] = float(np.mean([out[c]["rate"] for c in controllers]))
     return out
 
 
@@ -114,23 +113,6 @@ def run(hidden, seeds, controllers, calibration: str, work: Path, out: Path, jso
     return res
 
 
-def _ints(s: str) -> list[int]:
-    try:
-        v = [int(x) for x in s.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"comma-separated whole numbers are needed, not {s!r}") from None
-    if not v or any(x < 0 for x in v):
-        raise argparse.ArgumentTypeError(f"whole numbers >= 0 are needed, not {s!r}")
-    return v
-
-
-def _sizes(s: str) -> list[int]:
-    v = _ints(s)
-    if any(x < 1 or x > 1024 for x in v):
-        raise argparse.ArgumentTypeError(f"hidden sizes are 1-1024, not {s!r}")
-    return v
-
-
 def cmd_adapt_wide(args) -> int:
     if not Path(args.calibration).exists():
         print(f"robograft adapt-wide: no calibration {args.calibration} (make it with "
@@ -151,10 +133,10 @@ def cmd_adapt_wide(args) -> int:
 
 
 def add_parser(sub) -> None:
-    from robograft.options import positive_int
+    from robograft.options import int_list, positive_int
     p = sub.add_parser("adapt-wide", help="a wider learned target adapter (beyond chapter 4), chosen on combined_val")
-    p.add_argument("--hidden", type=_sizes, default=[32, 64], help="comma-separated hidden sizes of the candidates")
-    p.add_argument("--seeds", type=_ints, default=[0, 1], help="comma-separated training seeds")
+    p.add_argument("--hidden", type=int_list(1, 1024), default="32,64", help="comma-separated hidden sizes of the candidates")
+    p.add_argument("--seeds", type=int_list(), default="0,1", help="comma-separated training seeds")
     p.add_argument("--controllers", default=",".join(CONTROLLERS),
                    help="comma-separated controllers whose mean validation success chooses")
     p.add_argument("--calibration", default="recordings/calibration/calibration-target.mcap",

@@ -44,11 +44,12 @@ def measure(controller: str, scenarios: str = "combined_val", indices=(0, 1, 2),
         raise ValueError(f"--quantile must be in (0.5, 1], not {quantile!r}")
     pipe = Pipeline(robot, controller, "combined", adapter=None if robot == "pioneer" else "default")
     names = [f for f in pipe.controller.fields if fields == "all" or f.endswith(".time")]
+    where = [(f.partition(".")[0], f.partition(".")[2]) for f in names]
     seen: list[list[float]] = []
     inner = pipe.controller.step
 
     def step(obs):
-        seen.append([float(obs[f.partition(".")[0]][f.partition(".")[2]]) for f in names])
+        seen.append([float(obs[obj][name]) for obj, name in where])
         return inner(obs)
     pipe.controller.step = step
     tasks = [(s, i) for s in scenario.load(scenarios)[:limit] for i in indices]
@@ -111,18 +112,6 @@ WITHIN = 0.05
 """issue 8's bar: the Nao within 5 points of the Pioneer on the same controller"""
 
 
-def _summary(eps: list[dict]) -> dict:
-    from robograft.evaluation import wilson
-    n, k = len(eps), sum(e["outcome"] == "success" for e in eps)
-    kinds: dict[str, int] = {}
-    for e in eps:
-        key = e["outcome"] + (f": {e['crash_with']}" if e.get("crash_with") else "")
-        kinds[key] = kinds.get(key, 0) + 1
-    sides = {s: sum(e["outcome"] == "success" and e.get("ball_side") == s for e in eps) for s in ("right", "left")}
-    return {"episodes": n, "successes": k, "rate": k / n if n else float("nan"), "ci95": list(wilson(k, n)),
-            "kinds": kinds, "passed_right": sides["right"], "passed_left": sides["left"]}
-
-
 def _earlier(ref: tuple, plan_ident: list) -> dict | None:
     f, key = ref
     try:
@@ -141,7 +130,7 @@ def _earlier(ref: tuple, plan_ident: list) -> dict | None:
 def report(model: str, out_dir: Path, limit: int | None = None, jobs: int = 2, progress: bool = True) -> Path:
     """The enveloped controller on REPORT_ROWS over combined_report; writes envelope.json and
     envelope.md (rendered from it) in out_dir."""
-    from experiments.evaluate import Row, plan, run_row
+    from experiments.evaluate import Row, plan, row_summary, run_row
     tasks = plan(REPORT_SCENARIOS, REPORT_INDICES, limit)
     ident = [REPORT_SCENARIOS, list(REPORT_INDICES), limit]
     meta = json.loads(Path(model).with_suffix(".json").read_text())
@@ -150,7 +139,7 @@ def report(model: str, out_dir: Path, limit: int | None = None, jobs: int = 2, p
         row = Row(robot, model, adapter, mapper)
         eps = run_row(row, tasks, jobs, progress, f"{label[:40]}")
         rows.append({"label": label, "row": {"robot": robot, "controller": model, "adapter": adapter, "mapper": mapper},
-                     **_summary(eps), "controller_best": _earlier(before, ident), "defined": _earlier(defined, ident)})
+                     **row_summary(eps), "controller_best": _earlier(before, ident), "defined": _earlier(defined, ident)})
     res = {"model": model, "envelope": meta.get("input_envelope"), "report_scenarios": REPORT_SCENARIOS,
            "report_indices": list(REPORT_INDICES), "scenario_limit": limit, "episodes_a_row": len(tasks),
            "rows": rows, "wall_s": round(time.monotonic() - t0, 1), "created": time.strftime("%Y-%m-%d %H:%M:%S")}
@@ -190,7 +179,7 @@ def render_report(res: dict) -> str:
         gap = r["rate"] - pioneer["rate"]
         verdict = "-" if r is pioneer else (f"{100 * gap:+.1f} points: " + ("within 5" if abs(gap) <= WITHIN
                                                                                  else ("above" if gap > 0 else "below")))
-        fails = ", ".join(f"{k} {v}" for k, v in sorted(r["kinds"].items()) if k != "success") or "none"
+        fails = ", ".join(f"{k} {v}" for k, v in sorted(r["kinds"].items()) if k != "success" and v) or "none"
         cb = r["controller_best"]
         body.append([r["label"], _pct(r), _pct(cb) + ("" if cb is None or cb["same_episodes"] else " (other episodes)"),
                      _pct(r["defined"]), verdict, fails, f"{r['passed_right']} / {r['passed_left']}"])
@@ -220,9 +209,8 @@ def cmd_envelope(args) -> int:
         print(f"robograft envelope: --out {out} is the controller itself: write the enveloped copy under "
               "another name", file=sys.stderr)
         return 2
-    indices = tuple(int(i) for i in args.indices.split(","))
     t0 = time.monotonic()
-    env = measure(args.controller, args.scenarios, indices, args.limit, args.fields, args.quantile,
+    env = measure(args.controller, args.scenarios, args.indices, args.limit, args.fields, args.quantile,
                   progress=not args.no_progress)
     out = write(args.controller, args.out, env)
     m = env["measured_on"]
@@ -243,18 +231,8 @@ def _quantile(s: str) -> float:
     return q
 
 
-def _indices(s: str) -> str:
-    try:
-        vals = [int(i) for i in s.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"comma-separated episode numbers are needed, not {s!r}") from None
-    if any(v < 0 for v in vals):
-        raise argparse.ArgumentTypeError(f"episode numbers are >= 0, not {s!r}")
-    return s
-
-
 def add_parser(sub) -> None:
-    from robograft.options import positive_int
+    from robograft.options import int_list, positive_int
     p = sub.add_parser("envelope", help="a learned controller whose inputs are held in the range its own robot fed it "
                                         "(measured on validation episodes)")
     p.add_argument("--controller", default="models/controller-best", help="the learned controller (models/NAME)")
@@ -263,7 +241,7 @@ def add_parser(sub) -> None:
                    help="'time': bound the memory inputs (*.time) only; 'all': every input")
     p.add_argument("--quantile", type=_quantile, default=1.0, help="range from quantile 1-q to q (1.0: min to max)")
     p.add_argument("--scenarios", default="combined_val", help="the validation set the range is measured on")
-    p.add_argument("--indices", type=_indices, default="0,1,2", help="episode numbers of each scenario")
+    p.add_argument("--indices", type=int_list(), default="0,1,2", help="episode numbers of each scenario")
     p.add_argument("--limit", type=positive_int, default=None, help="the first N scenarios only (default: all)")
     p.add_argument("--report", default=None, metavar="DIR",
                    help="instead: run the enveloped model --out on the report episodes (combined_report) and write "

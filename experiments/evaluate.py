@@ -91,3 +91,19 @@ def run_row(row: Row, tasks: list, jobs: int = 2, progress: bool = True, desc: s
                 bar.update(1)
     bar.close()
     return out
+
+
+def row_summary(eps: list[dict]) -> dict:
+    """robograft.evaluation's summary of a row's episodes (run_row's), with the crash kinds and
+    the side the ball was passed on."""
+    from robograft.evaluation import summarise
+    allr = summarise(eps)["all"] if eps else {"episodes": 0, "successes": 0, "rate": 0.0, "ci95": [0.0, 1.0],
+                                              "mean_time_s": None, "outcomes": {}}
+    crash = [e.get("crash_with") for e in eps if e["outcome"] == "crash"]
+    o = allr["outcomes"]
+    kinds = {"success": allr["successes"], "crash: ball": crash.count("obstacle"), "crash: notebook": crash.count("target"),
+             "crash: other": sum(c not in ("obstacle", "target") for c in crash),
+             "lost": o.get("lost", 0), "timeout": o.get("timeout", 0)}
+    sides = [e.get("ball_side") for e in eps if e["outcome"] == "success" and e.get("ball_side")]
+    return {k: allr[k] for k in ("episodes", "successes", "rate", "ci95", "mean_time_s")} | {
+        "kinds": kinds, "passed_right": sides.count("right"), "passed_left": sides.count("left")}

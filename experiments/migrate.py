@@ -26,7 +26,7 @@ from pathlib import Path
 
 from experiments import explore as explore_mod
 from experiments import mapper as mapper_mod
-from experiments.evaluate import Row, plan, run_row
+from experiments.evaluate import Row, plan, row_summary, run_row
 
 THESIS_5_4 = {"pioneer_defined": (0.81, 30), "pioneer_learned": (0.87, 30), "nao_learned": (0.78, 23)}
 THESIS_5_1 = {5: 0.000439, 10: 0.000452, 20: 0.000394, 50: 0.000415, 100: 0.000406, 200: 0.000423}
@@ -108,21 +108,6 @@ def explore_both(cfg: MigrateConfig, adapter: str, rec_dir: Path, fresh: bool, p
     return out
 
 
-def _rate(eps: list[dict]) -> dict:
-    """robograft.evaluation's summary of a row, with the crash kinds and the ball side."""
-    from robograft.evaluation import summarise
-    allr = summarise(eps)["all"] if eps else {"episodes": 0, "successes": 0, "rate": 0.0, "ci95": [0.0, 1.0],
-                                              "mean_time_s": None, "outcomes": {}}
-    crash = [e.get("crash_with") for e in eps if e["outcome"] == "crash"]
-    o = allr["outcomes"]
-    kinds = {"success": allr["successes"], "crash: ball": crash.count("obstacle"), "crash: notebook": crash.count("target"),
-             "crash: other": sum(c not in ("obstacle", "target") for c in crash),
-             "lost": o.get("lost", 0), "timeout": o.get("timeout", 0)}
-    sides = [e.get("ball_side") for e in eps if e["outcome"] == "success" and e.get("ball_side")]
-    return {k: allr[k] for k in ("episodes", "successes", "rate", "ci95", "mean_time_s")} | {
-        "kinds": kinds, "passed_right": sides.count("right"), "passed_left": sides.count("left")}
-
-
 def validate(cfg: MigrateConfig, adapter: str, candidates: dict, progress: bool) -> dict:
     """Closed-loop success of each candidate mapper on the validation starts, per controller."""
     tasks = plan(cfg.val_scenarios, cfg.val_indices, cfg.scenario_limit)
@@ -131,7 +116,7 @@ def validate(cfg: MigrateConfig, adapter: str, candidates: dict, progress: bool)
         out[method] = {"model": stem}
         for c in cfg.controllers:
             eps = run_row(Row("nao", c, adapter, stem), tasks, cfg.jobs, progress, f"val {method} {Path(c).name}")
-            out[method][c] = _rate(eps)
+            out[method][c] = row_summary(eps)
         out[method]["mean_rate"] = sum(out[method][c]["rate"] for c in cfg.controllers) / len(cfg.controllers)
     return out
 
@@ -281,7 +266,7 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     from experiments.chapter5_report import write_report
     for name, row in rows:
         eps = _cached_row(cache, row, tasks, cfg, progress, name)
-        table[name] = {"row": asdict(row), "label": row.label(), **_rate(eps)}
+        table[name] = {"row": asdict(row), "label": row.label(), **row_summary(eps)}
         print(f"migrate: {name:<28} {table[name]['successes']:>4}/{table[name]['episodes']} "
               f"({100 * table[name]['rate']:.0f} %)", file=sys.stderr)
         # The results and the report after every row: an interrupted run leaves both, with the

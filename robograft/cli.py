@@ -244,8 +244,10 @@ def cmd_demo(args) -> int:
     rc = cmd_up(ns) or rc
     if rc == INTERRUPTED:
         return rc
+    from services.learned import model_exists
+
     def have(*stems):
-        return all(Path(m).with_suffix(suf).exists() for m in stems for suf in (".json", ".pt"))
+        return all(model_exists(m) for m in stems)
     learned, wide = Path("models/controller-best-env"), Path("models/adapter-wide")
     if have(learned, wide):
         # What validation chose (docs/migrations.md, last section): the learned controller held
@@ -277,7 +279,7 @@ def cmd_demo(args) -> int:
     if rc == INTERRUPTED:
         return rc
     memory, via = Path("models/adapter-memory"), Path("models/mapper-via-memory")
-    if all(m.with_suffix(suf).exists() for m in (memory, via) for suf in (".json", ".pt")):
+    if have(memory, via):
         print(f"\nrobograft demo, part 4: both sides learned around the Pioneer's own controller — the defined\n"
               f"controller on the Nao through the adapter that learns visibility and memory ({memory}, chapter 4)\n"
               f"and the action mapper learned from both robots' exploration through it ({via}, chapter 5),\n"

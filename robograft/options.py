@@ -31,6 +31,20 @@ def positive_float(text: str) -> float:
     return v
 
 
+def int_list(lo: int = 0, hi: int | None = None):
+    """argparse type factory: comma-separated whole numbers in [lo, hi] (`--seeds 0,1`), as a tuple."""
+    def parse(text: str) -> tuple[int, ...]:
+        try:
+            vals = tuple(int(x) for x in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated whole numbers, got {text!r}") from None
+        if any(v < lo or (hi is not None and v > hi) for v in vals):
+            raise argparse.ArgumentTypeError(f"expected whole numbers from {lo}" + (f" to {hi}" if hi is not None else "")
+                                             + f", got {text!r}")
+        return vals
+    return parse
+
+
 def subparsers_of(parser: argparse.ArgumentParser):
     """(command path, parser) for `parser` and every subcommand below it."""
     stack = [((), parser)]

@@ -65,6 +65,19 @@ def pytest_configure(config):
                                        "fixture `reproduce_quick`, a few minutes): `-m 'not reproduce'` leaves it out")
 
 
+@pytest.fixture
+def option_error(capsys):
+    """Run the CLI with a bad option value: it must exit 2 naming the option."""
+    from robograft.cli import main
+
+    def check(argv: list[str], flag: str) -> None:
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        assert e.value.code == 2
+        assert flag in capsys.readouterr().err
+    return check
+
+
 def shipped_files() -> dict:
     """Every file under docs/ and models/ with its size, mtime and hash."""
     import hashlib

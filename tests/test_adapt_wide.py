@@ -38,8 +38,5 @@ def test_unknown_controller_is_refused(tmp_path, capsys):
 
 @pytest.mark.parametrize("flag, value", [("--hidden", "0"), ("--hidden", "x"), ("--hidden", "2000"),
                                          ("--seeds", "-1"), ("--seeds", "a,b"), ("--limit", "0")])
-def test_option_errors_name_the_option(capsys, flag, value):
-    with pytest.raises(SystemExit) as e:
-        main(["adapt-wide", flag, value])
-    assert e.value.code == 2
-    assert flag in capsys.readouterr().err
+def test_option_errors_name_the_option(option_error, flag, value):
+    option_error(["adapt-wide", flag, value], flag)

@@ -98,11 +98,8 @@ def test_envelope_command_will_not_overwrite_its_source(tmp_path, capsys):
 
 @pytest.mark.parametrize("flag, value", [("--quantile", "0.3"), ("--quantile", "nan"), ("--quantile", "x"),
                                          ("--indices", "a,b"), ("--indices", "-1"), ("--fields", "some")])
-def test_envelope_command_option_errors_name_the_option(capsys, flag, value):
-    with pytest.raises(SystemExit) as e:
-        main(["envelope", flag, value])
-    assert e.value.code == 2
-    assert flag in capsys.readouterr().err
+def test_envelope_command_option_errors_name_the_option(option_error, flag, value):
+    option_error(["envelope", flag, value], flag)
 
 
 def test_models_command_shows_the_envelope(tmp_path, capsys):
@@ -148,3 +145,21 @@ def test_migrate_envelope_stage_replaces_only_learned_controllers(tmp_path):
     assert e["source"] == SRC and e["measured_on"]["scenarios"] == "combined_val"
     assert set(e["ranges"]) == {"target.time", "obstacle.time"}
     assert LearnedController(new.controllers[0]).envelope == {f: tuple(r) for f, r in e["ranges"].items()}
+
+
+def test_envelope_command_into_an_unwritable_dir_fails_cleanly(tmp_path, capsys):
+    import os
+    if os.geteuid() == 0:
+        # root ignores directory permissions: a file where the directory should be fails alike
+        blocked = tmp_path / "file"
+        blocked.write_text("not a directory")
+        out = blocked / "ctl-env"
+    else:
+        d = tmp_path / "ro"
+        d.mkdir()
+        d.chmod(0o500)
+        out = d / "ctl-env"
+    rc = main(["envelope", "--controller", SRC, "--out", str(out), "--limit", "1", "--indices", "0", "--no-progress"])
+    assert rc != 0
+    assert str(out.parent) in capsys.readouterr().err
+    assert not out.with_suffix(".json").exists()
