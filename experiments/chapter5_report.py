@@ -16,7 +16,15 @@ THESIS_5_3 = {"2": 0.2615, "5": 0.2600, "7": 0.2602}
 THESIS_5_4 = {"pioneer_defined": ("81 %", 30), "pioneer_learned": ("87 %", 30), "nao_learned_best": ("78 %", 23)}
 METHOD_NAMES = {"model": "model-based (5.3.1)", "euclid": "Euclidean matching (5.3.2 a)",
                 "product": "product matching (5.3.2 b)", "effect": "effect matching (ours)",
-                "linear": "linear effect matching (ours)"}
+                "linear": "linear effect matching (ours)", "reach": "reach matching (ours)"}
+
+
+def _size_label(m: dict, meth: str, size) -> str:
+    """How a chosen candidate of a method is named: its hidden units, 'linear', or what reach matching matched."""
+    comps = m[meth]["sizes"][str(size)].get("components")
+    if comps:
+        return ", ".join(comps)
+    return f"{size}h" if size else "linear"
 
 
 def _save(fig: Figure, path: Path) -> Path:
@@ -100,7 +108,9 @@ def _f(x, nd=4) -> str:
 def _gap(a: dict, b: dict, target: bool = True) -> str:
     d = 100 * (b["rate"] - a["rate"])
     overlap = not (a["ci95"][1] < b["ci95"][0] or b["ci95"][1] < a["ci95"][0])
-    where = f"{'within' if abs(d) <= 5 else 'outside'} the 5-point target; " if target else ""
+    # The target is the Pioneer's skill carried: at most 5 points below it (above it is carried too).
+    where = ("" if not target else "the target met: at least as well as the Pioneer; " if d >= 0 else
+             f"{'within' if d >= -5 else 'outside'} the 5-point target; ")
     return f"{d:+.0f} points ({where}the intervals {'overlap' if overlap else 'do not overlap'})"
 
 
@@ -199,6 +209,27 @@ def write_report(r: dict, docs_dir: Path) -> Path:
               f"moves x {abs(BN[0][2] / BP[0][1]):.2f} times as much as the Pioneer's turn"
               + (": a mapper learned from these changes can find turning, but hardly forward.\n"
                  if BN[2][0] == 0 or abs(BP[2][0] / BN[2][0]) > 10 else ".\n"))
+    rc = m.get("reach")
+    if rc:
+        cmR = rc.get("change_models", {})
+        w("\n### Reach matching (ours)\n")
+        w("The same linear effect models, each robot's in units of its own reach: the largest change one unit of "
+          "any one of its actions makes on that component over 1 s. A decision then asks the Nao for the same share "
+          "of what it can do, instead of the Pioneer's change, which its slower walk cannot make. Which components "
+          "are matched is the candidate; both are compared in closed loop on the validation starts (below), since "
+          "their errors (all three components, reach units, test episodes) measure the same thing but say little "
+          "about stopping in the band.\n")
+        w("| | reach x | reach y | reach size |\n|---|---|---|---|")
+        for robot in ("pioneer", "nao"):
+            w(f"| {robot} | " + " | ".join(f"{v:.4f}" for v in cmR.get(robot, {}).get("reach", [])) + " |")
+        w("\n| components matched | A: the Nao's forward; strafe; turn, each (per unit of decision forward, per unit of turn) "
+          "| test error | validation error |\n"
+          "|---|---|---|---|")
+        for h, v in rc["sizes"].items():
+            A = v.get("A") or []
+            w(f"| {', '.join(v.get('components', []))} | " + "; ".join("(" + ", ".join(f"{a:+.2f}" for a in row) + ")"
+                                                              for row in A) +
+              f" | {_f(v.get('test'))} | {_f(v.get('val'))} |")
     w(f"\nTraining curves: ![training]({rel['curves']})\n")
     w("## What each chosen mapper does\n")
     w("API command (forward, strafe, turn) for a few decisions; the modelled mapper is forward -> forward, "
@@ -211,12 +242,13 @@ def write_report(r: dict, docs_dir: Path) -> Path:
         b = m[meth]["sizes"][str(size)]["behaviour"]
         cells = {tuple(x[:2]): x[2:] for x in b["forward"] + b["turn"]}
         pick = [(0.0, 0.0), (0.5, 0.0), (1.0, 0.0), (0.3, -1.0), (0.3, 1.0)]
-        w(f"| {METHOD_NAMES[meth]}, {f'{size}h' if size else 'linear'} | " + " | ".join(
+        w(f"| {METHOD_NAMES[meth]}, {_size_label(m, meth, size)} | " + " | ".join(
             "(" + ", ".join(f"{v:+.2f}" for v in cells[p]) + ")" if p in cells else "-" for p in pick) + " |")
     w("\n## Choosing mapper-best (validation starts, never reported)\n")
     ctrls = cfg["controllers"]
     w(("Every size of every method" if cfg.get("validate_all_sizes") else
-       "Each method's size chosen by its validation error") + ", with each controller, beside the modelled "
+       "Each method's size chosen by its validation error (reach matching: each of its component sets)") +
+      ", with each controller, beside the modelled "
       "mapper; the best learned mapper is the method's with the highest mean success.\n")
     w("| mapper | " + " | ".join(f"`{c}`" for c in ctrls) + " | mean |\n|---|" + "---|" * (len(ctrls) + 1))
     for name, v in r["validation"].items():

@@ -22,6 +22,13 @@ action a decision (forward, turn), the Nao's an API command (forward, strafe, tu
                        both sides (the thesis matched noisy single samples, or predicted the
                        next observation, where the action's effect is a small change on top of
                        an identity the net must also learn).
+  linear (ours)        each robot's linear effect over 1 s (least squares on action, observation),
+                       c = A d the least-effort solution of B_nao A = B_pioneer in the Pioneer's units.
+  reach (ours)         the same linear effects, each robot's in units of its own reach (the largest
+                       change any one unit action makes on that component): a decision asks the Nao
+                       for the same share of what it can do, not for the Pioneer's change, which its
+                       slower walk cannot make. The components matched (x, size | x, y, size) are
+                       chosen in closed loop on the validation starts.
 
 Splits are by episode, never by sample: 45 % training, 15 % validation (which epoch and which
 size is kept), 40 % test (the tables' errors, never used for a choice). Which mapper is
@@ -523,6 +530,56 @@ def linear_effect(pioneer, nao, cfg: MapperConfig) -> dict:
             "A": A.tolist()}
 
 
+REACH_SETS = {2: (0, 2), 3: (0, 1, 2)}
+"""reach matching: the observation components matched, keyed by how many (x, size | x, y, size)"""
+COMPONENTS = ("x", "y", "size")
+
+
+def reach(B: np.ndarray) -> np.ndarray:
+    """A robot's reach on each component of the change: the largest change one unit of any one
+    of its actions makes there over the effect horizon (rows of B: x, y, size)."""
+    return np.maximum(np.abs(B).max(1), 1e-9)
+
+
+def reach_effect(pioneer, nao, cfg: MapperConfig) -> dict:
+    """Reach matching (ours): each robot's linear effects (`linear_effects`) in units of its own
+    reach, and c = A d the least-effort solution of B_nao A = B_pioneer on the matched components.
+
+    `linear` asks the Nao for the Pioneer's change in the Pioneer's units: the Nao's walk
+    cannot make it, so the least-squares answer spends its commands on the components it can
+    move (strafe for y). Here a decision asks the Nao for the same share of what it can do:
+    the Pioneer's full forward (all of its size reach) becomes as much of the Nao's size reach,
+    whatever the two speeds. Which components are matched is a candidate (REACH_SETS), chosen
+    in closed loop on the validation starts (experiments/migrate.py), like a size; the errors
+    here are on all three components, in each robot's reach units, so they compare."""
+    tr_p, va_p, te_p = split_by_episode(pioneer.episode, cfg.split, cfg.seed)
+    tr_n, _, _ = split_by_episode(nao.episode, cfg.split, cfg.seed)
+    P = linear_effects(pioneer.take(tr_p), cfg.effect_horizon)
+    N = linear_effects(nao.take(tr_n), cfg.effect_horizon)
+    RP, RN = reach(P["B"]), reach(N["B"])
+    BP, BN = P["B"] / RP[:, None], N["B"] / RN[:, None]
+
+    def err(A, idx):  # the Nao's change under A d against the Pioneer's observed one, reach units
+        if len(idx) == 0:
+            return float("nan")
+        w = pioneer.take(idx).horizon(cfg.effect_horizon)
+        obs = (w.o2 - w.o)[:, :3] / RP
+        pred = (BN @ np.clip(A @ w.a.T, -1, 1)).T
+        return float(np.mean((pred - obs) ** 2))
+    out = {}
+    for k, comps in REACH_SETS.items():
+        bn, bp = BN[list(comps)], BP[list(comps)]
+        G = bn.T @ bn
+        A = np.linalg.solve(G + cfg.effort * np.trace(G) / len(G) * np.eye(len(G)), bn.T @ bp)  # (3 x 2)
+        out[k] = {"state": {"out.weight": A, "out.bias": np.zeros(3)}, "epoch": 0, "A": A.tolist(),
+                  "components": [COMPONENTS[i] for i in comps],
+                  "train": err(A, tr_p), "val": err(A, va_p), "test": err(A, te_p)}
+    return {"results": out, "history": {}, "chosen": min(out, key=lambda k: out[k]["val"]), "linear_map": True,
+            "dnorm": Normalization(np.zeros(2), np.ones(2), np.zeros(3), np.ones(3), 1e-2),
+            "change_models": {"pioneer": {"r2_train": P["r2"], "windows": P["n"], "B": P["B"].tolist(), "reach": RP.tolist()},
+                              "nao": {"r2_train": N["r2"], "windows": N["n"], "B": N["B"].tolist(), "reach": RN.tolist()}}}
+
+
 def describe(stem: str | Path) -> dict:
     """What a saved mapper does on a grid of decisions: its mean API command per decision."""
     from learning.policy import load_policy
@@ -536,7 +593,7 @@ def config_dict(cfg: MapperConfig) -> dict:
 
 
 # ---- all of chapter 5's mappers from one pair of explorations -----------------------------------
-METHODS = ("model", "euclid", "product", "effect", "linear")
+METHODS = ("model", "euclid", "product", "effect", "linear", "reach")
 
 
 def train_all(pioneer, nao, cfg: MapperConfig, models_dir: Path, sources: dict, progress: bool = True) -> dict:
@@ -565,6 +622,7 @@ def train_all(pioneer, nao, cfg: MapperConfig, models_dir: Path, sources: dict, 
         bar.update(1)
     runs["effect"] = effect_converter(pioneer, nao, cfg)
     runs["linear"] = linear_effect(pioneer, nao, cfg)
+    runs["reach"] = reach_effect(pioneer, nao, cfg)
     bar.update(1)
     bar.close()
     for method, r in runs.items():
@@ -572,15 +630,18 @@ def train_all(pioneer, nao, cfg: MapperConfig, models_dir: Path, sources: dict, 
         for h, res in r["results"].items():
             stem = models_dir / f"mapper-{method}-{h}"
             norm = r.get("norm") or r["dnorm"]
-            meta = {"mapper": {"method": method, "hidden": h, "thesis": {"model": "5.3.1", "euclid": "5.3.2 (a)",
-                                                                          "product": "5.3.2 (b)", "effect": "beyond",
-                                                                          "linear": "beyond"}[method],
+            hidden = 0 if r.get("linear_map") else h
+            meta = {"mapper": {"method": method, "hidden": hidden, "thesis": {"model": "5.3.1", "euclid": "5.3.2 (a)",
+                                                                               "product": "5.3.2 (b)"}.get(method, "beyond"),
                                "epoch_selected_on": "validation episodes of the exploration (15 %)",
                                "errors": {k: res.get(k) for k in ("train", "val", "test", "train_raw", "val_raw", "test_raw")},
                                "exploration": sources, "config": config_dict(cfg)}}
-            save_mapper(stem, res["state"], h, norm, meta)
+            if "components" in res:
+                meta["mapper"]["components_matched"] = res["components"]
+            save_mapper(stem, res["state"], hidden, norm, meta)
             entry["sizes"][str(h)] = {"model": str(stem), "epoch": res["epoch"],
-                                      **{k: res.get(k) for k in ("train", "val", "test", "train_raw", "val_raw", "test_raw")
+                                      **{k: res.get(k) for k in ("train", "val", "test", "train_raw", "val_raw", "test_raw",
+                                                                 "components", "A")
                                          if res.get(k) is not None},
                                       "behaviour": describe(stem)}
         for k in ("kept", "of", "match"):

@@ -187,6 +187,9 @@ def report_rows(cfg: MigrateConfig, adapter: str, best: str, candidates: dict) -
     return out
 
 
+CLOSED_LOOP_ONLY = ("reach",)
+"""methods whose candidates are always compared in closed loop (their errors match different things)"""
+
 ENVELOPE_INDICES = (0, 1, 2)
 """the Pioneer's validation episodes an envelope is measured on (as `robograft envelope`)"""
 
@@ -232,8 +235,9 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     # Every size of every method in closed loop on the validation starts: within a method the
     # size that carries the controller best (ties: the lower validation error), then the best
     # method. An error on held-out transitions says little about stopping in the band.
+    # Reach matching's candidates differ in what they match, not in size: always in closed loop.
     every = {f"{m}-{h}": v["model"] for m in mapper_mod.METHODS for h, v in trained[m]["sizes"].items()
-             if cfg.validate_all_sizes or int(h) == int(trained[m]["chosen"])}
+             if cfg.validate_all_sizes or m in CLOSED_LOOP_ONLY or int(h) == int(trained[m]["chosen"])}
     val = validate(cfg, adapter, every, progress)
     candidates, per_method = {}, {}
     for m in mapper_mod.METHODS:

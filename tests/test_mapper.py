@@ -141,3 +141,65 @@ def test_a_saved_mapper_loads_torch_free_with_the_nao_api_fields(tmp_path):
     assert y.shape == (3,) and np.all(np.isfinite(y))
     b = mapper.describe(stem)
     assert len(b["forward"]) == 4 and all(len(row) == 5 for row in b["forward"] + b["turn"])
+
+
+def _held_runs(B: np.ndarray, n_eps: int, seed: int) -> Transitions:
+    """Transitions of a robot whose view changes by B a over every 10 ticks an action a is held
+    (per tick B a / 10), 8 held actions an episode."""
+    rng = np.random.default_rng(seed)
+    o, o2, a, ep, tick, held = [], [], [], [], [], []
+    for e in range(n_eps):
+        cur = rng.uniform(-0.5, 0.5, 4)
+        cur[3] = 1.0
+        t = 0
+        for _ in range(8):
+            act = rng.standard_normal(B.shape[1])
+            for k in range(10):
+                o.append(cur.copy())
+                cur[:3] += B @ act / 10
+                o2.append(cur.copy())
+                a.append(act)
+                ep.append(e)
+                tick.append(t)
+                held.append(k)
+                t += 1
+    return _tr(o, a, ep, tick, held, o2)
+
+
+def test_reach_matching_asks_a_slower_robot_for_the_same_share_of_what_it_can_do():
+    # The Pioneer: forward grows the size by 0.05 a second and moves y, turn moves x by 0.6.
+    BP = np.array([[0.0, 0.6], [0.08, 0.0], [0.05, 0.0]])
+    # The Nao: a walk five times slower (size 0.01), a turn half as fast (x 0.3), and y moved
+    # only by strafing. Matching in the Pioneer's units saturates: forward would be 5.
+    BN = np.array([[0.0, 0.0, 0.3], [0.0, 0.02, 0.0], [0.01, 0.0, 0.0]])
+    P, N = _held_runs(BP, 40, 0), _held_runs(BN, 40, 1)
+    P.robot = "pioneer"
+    r = mapper.reach_effect(P, N, mapper.MapperConfig())
+    xs, xys = (np.array(r["results"][k]["A"]) for k in (2, 3))
+    assert r["results"][2]["components"] == ["x", "size"] and r["results"][3]["components"] == ["x", "y", "size"]
+    assert np.allclose(r["change_models"]["nao"]["reach"], [0.3, 0.02, 0.01], atol=1e-3)
+    # x and size matched: full forward -> full forward, full turn -> full turn, no strafe
+    # (the least-effort ridge shrinks each a little)
+    assert np.allclose(xs, [[1, 0], [0, 0], [0, 1]], atol=0.1), xs
+    # y matched too: forward also strafes, as much of the Nao's y reach as the Pioneer's
+    assert xys[1, 0] > 0.8 and np.allclose(xys[[0, 2]], [[1, 0], [0, 1]], atol=0.1), xys
+    # errors are in reach units over all three components: the set that matches y has less
+    assert r["results"][3]["test"] < r["results"][2]["test"]
+    # the linear mapper in the Pioneer's units asks the impossible: forward saturated, and y by strafing
+    lin = np.array(mapper.linear_effect(P, N, mapper.MapperConfig())["A"])
+    assert lin[0, 0] > 2
+
+
+def test_reach_mappers_save_as_linear_maps_that_say_what_they_matched(tmp_path):
+    from learning.policy import load_policy
+    BP = np.array([[0.0, 0.6], [0.08, 0.0], [0.05, 0.0]])
+    BN = np.array([[0.0, 0.0, 0.3], [0.0, 0.02, 0.0], [0.01, 0.0, 0.0]])
+    P, N = _held_runs(BP, 30, 2), _held_runs(BN, 30, 3)
+    r = mapper.reach_effect(P, N, mapper.MapperConfig())
+    res = r["results"][2]
+    stem = tmp_path / "mapper-reach-2"
+    mapper.save_mapper(stem, res["state"], 0, r["dnorm"], {"mapper": {"method": "reach", "components_matched": res["components"]}})
+    pol = load_policy(stem)
+    assert pol.input_fields == list(mapper.DEC) and pol.output_fields == list(mapper.API)
+    assert np.allclose(pol.step(np.array([1.0, 0.0])), np.array(res["A"])[:, 0], atol=1e-6)
+    assert json.loads(stem.with_suffix(".json").read_text())["mapper"]["components_matched"] == ["x", "size"]

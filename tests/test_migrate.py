@@ -28,7 +28,7 @@ def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(reprod
         assert r["used"][robot] > 60
         assert all(Path(x["mcap"]).exists() for x in r["exploration"][robot]["rounds"])
     # Every method made a model; mapper-best says what chose it, and that it is not the report set.
-    assert set(r["candidates"]) == {"model", "euclid", "product", "effect", "linear"}
+    assert set(r["candidates"]) == {"model", "euclid", "product", "effect", "linear", "reach"}
     assert "modelled" in r["validation"], "the modelled mapper is validated beside the learned ones"
     best = r["best"]
     assert best["ships"] == ((models / "mapper-best.json").exists() and (models / "mapper-best.pt").exists())
