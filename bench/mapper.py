@@ -7,7 +7,8 @@ Times `NaoLearnedMapper.step` (the action_mapper service's whole per-sample work
 decode/encode) over a few thousand decisions, for a mapper trained here on synthetic
 exploration-like pairs (ffnn-10, the trainer's default size: the cost does not depend on what
 it learned) and saved and loaded the way `models/mapper-*` are; the modelled baseline beside it
-for scale. Target: median <= 50 us per step.
+for scale, and the shipped learned mappers (models/mapper-via-*). Target: median <= 50 us per
+step, for the slowest of them.
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import numpy as np
 from bench.stats import summary_us
 
 TARGET_US = 50.0
+SHIPPED = ("mapper-via-wide", "mapper-via-geometric", "mapper-via-memory")
 
 
 def _train(stem: Path, hidden: int = 10) -> Path:
@@ -63,8 +65,15 @@ def bench_mapper(steps: int = 5000) -> dict:
     out = {"name": "mapper", "learned": _time(learned, decisions, steps),
            "modelled": _time(NaoModelledMapper(), decisions, steps),
            "model": f"ffnn-{learned.policy.arch['n_hidden']} trained on synthetic pairs", "target_us": TARGET_US}
-    out["us_per_step_learned"] = out["learned"]["p50_us"]
-    out["meets_target"] = out["learned"]["p50_us"] <= TARGET_US
+    # The shipped learned mappers beside it, each as the service loads it (a linear reach map,
+    # an FFNN effect converter): what a user's stack runs.
+    from services.learned import model_exists
+    shipped = {name: _time(NaoLearnedMapper(f"models/{name}"), decisions, steps)
+               for name in SHIPPED if model_exists(f"models/{name}")}
+    if shipped:
+        out["shipped"] = shipped
+    out["us_per_step_learned"] = max([out["learned"]["p50_us"]] + [v["p50_us"] for v in shipped.values()])
+    out["meets_target"] = out["us_per_step_learned"] <= TARGET_US
     return out
 
 

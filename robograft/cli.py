@@ -220,6 +220,21 @@ def cmd_eval(args) -> int:
     return INTERRUPTED if interrupted else 0
 
 
+VIA_WIDE_RESULTS = Path("docs/migrations/via-wide/chapter5.json")
+
+
+def _measured_line(results: Path, nao_row: str, pioneer_row: str) -> str:
+    """' <results> measures it: N % of M report episodes, the Pioneer K %.' read from a migrate
+    results file; '' when the file or a row is missing (the demo still runs)."""
+    try:
+        t = json.loads(Path(results).read_text())["table_5_4"]
+        nao, pio = t[nao_row], t[pioneer_row]
+        return (f" {results.parent}/chapter5.md measures it: {100 * nao['rate']:.1f} % of {nao['episodes']} "
+                f"report episodes, the Pioneer {100 * pio['rate']:.1f} %.")
+    except (OSError, ValueError, KeyError, TypeError):
+        return ""
+
+
 def cmd_demo(args) -> int:
     """The main job as it stands: the Pioneer's controllers on the Pioneer, then moved onto
     the Nao through its input adapter."""
@@ -248,20 +263,19 @@ def cmd_demo(args) -> int:
 
     def have(*stems):
         return all(model_exists(m) for m in stems)
-    learned, wide = Path("models/controller-best-env"), Path("models/adapter-wide")
-    if have(learned, wide):
+    learned, wide, reach = Path("models/controller-best-env"), Path("models/adapter-wide"), Path("models/mapper-via-wide")
+    if have(learned, wide, reach):
         # What validation chose (docs/migrations.md, last section): the learned controller held
-        # in its envelope, the wide learned adapter, and the modelled mapper (no learned mapper
-        # carried both controllers better through it on validation).
+        # in its envelope, the wide learned adapter, and the mapper learned through it by reach
+        # matching; the rates are read from that run's results.
         print(f"\nrobograft demo, part 3: the learned migration — the controller learned from demonstration on the\n"
               f"Pioneer, its inputs held where the Pioneer fed it ({learned}, approach + avoid, chapter 3), on the\n"
-              f"Nao through the wide learned adapter ({wide}, beyond chapter 4) and the modelled mapper, which\n"
-              "validation chose over the learned ones through that adapter; on the combined set (the ball between\n"
-              "the Nao and the notebook). docs/migrations.md measures it: 68.5 % of 200 report episodes, the\n"
-              "Pioneer 58 %.\n")
+              f"Nao through the wide learned adapter ({wide}, beyond chapter 4) and the action mapper learned from\n"
+              f"both robots' random exploration ({reach}, reach matching, beyond chapter 5); on the combined set\n"
+              f"(the ball between the Nao and the notebook).{_measured_line(VIA_WIDE_RESULTS, 'nao_learned_best', 'pioneer_learned')}\n")
         ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
                                 listen=args.listen, behaviour="combined", policy=str(learned), run_dir=None,
-                                adapter=str(wide), mapper="modelled")
+                                adapter=str(wide), mapper=str(reach))
         rc = cmd_up(ns) or rc
     elif have("models/controller-best"):
         learned = Path("models/controller-best")
@@ -283,7 +297,7 @@ def cmd_demo(args) -> int:
         print(f"\nrobograft demo, part 4: both sides learned around the Pioneer's own controller — the defined\n"
               f"controller on the Nao through the adapter that learns visibility and memory ({memory}, chapter 4)\n"
               f"and the action mapper learned from both robots' exploration through it ({via}, chapter 5),\n"
-              "on the combined set. docs/migrations.md measures it: 49 % of 200 report episodes, the Pioneer 53.5 %.\n")
+              f"on the combined set.{_measured_line(Path('docs/migrations/via-memory/chapter5.json'), 'nao_defined_best', 'pioneer_defined')}\n")
         ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
                                 listen=args.listen, behaviour="combined", policy="defined", run_dir=None,
                                 adapter=str(memory), mapper=str(via))

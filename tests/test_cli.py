@@ -378,3 +378,21 @@ def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, 
     assert sum(e["event"] == "episode_end" for e in events) == n
     (end,) = [e for e in events if e["event"] == "run_end"]  # the simulator's, before it: not "finished"
     assert end["text"].startswith("run stopped: ") and end["text"].endswith(" of 30 episode(s)")
+
+
+def test_the_demo_reads_its_measured_rates_from_the_results_file_or_says_nothing(tmp_path):
+    from robograft.cli import _measured_line
+    res = tmp_path / "chapter5.json"
+    res.write_text(json.dumps({"table_5_4": {"nao_learned_best": {"rate": 0.87, "episodes": 200},
+                                             "pioneer_learned": {"rate": 0.58, "episodes": 200}}}))
+    line = _measured_line(res, "nao_learned_best", "pioneer_learned")
+    assert "87.0 % of 200 report episodes" in line and "the Pioneer 58.0 %" in line and str(tmp_path) in line
+    # a missing file, a broken one, a missing row or a row without a rate: no claim, and no crash
+    assert _measured_line(tmp_path / "absent.json", "nao_learned_best", "pioneer_learned") == ""
+    res.write_text("{not json")
+    assert _measured_line(res, "nao_learned_best", "pioneer_learned") == ""
+    res.write_text(json.dumps({"table_5_4": {"pioneer_learned": {"rate": 0.58, "episodes": 200}}}))
+    assert _measured_line(res, "nao_learned_best", "pioneer_learned") == ""
+    res.write_text(json.dumps({"table_5_4": {"nao_learned_best": {"rate": None, "episodes": 200},
+                                             "pioneer_learned": {"rate": 0.58, "episodes": 200}}}))
+    assert _measured_line(res, "nao_learned_best", "pioneer_learned") == ""
