@@ -63,6 +63,8 @@ THESIS = {
     "fig 5.4": "product matching: pairs above the mean kept (4,473 pairs)",
 }
 
+VIA_WIDE = "migrations/via-wide/chapter5.json"
+"""the migration through adapter-wide (docs/migrations.md): table 5.4's row beyond the thesis's set-up"""
 SOURCES = ("chapter3.json", "chapter4.json", "chapter5.json", "selection.json", "figures.json")
 """the results files the page is made from (and docs/chapter3-extra.json when there is one)"""
 
@@ -270,11 +272,24 @@ def rows_from(docs: Path) -> list[list[str]]:
     t5 = c5["table_5_4"]
     nb = t5.get("nao_learned_best")
     nm = t5.get("nao_learned_modelled_mapper")
-    out.append(["Table 5.4", THESIS["5.4"], f"Pioneer defined {_rate(t5['pioneer_defined'])}; learned "
-                f"{_rate(t5['pioneer_learned'])}; Nao learned, learned mapper {_rate(nb)}; Nao learned, modelled "
-                f"mapper {_rate(nm)}",
-                "no learned mapper carried the controller as well as the modelled one on validation; 200 episodes a "
-                "row on combined_report", "chapter5.json"])
+    ours = (f"Pioneer defined {_rate(t5['pioneer_defined'])}; learned {_rate(t5['pioneer_learned'])}; Nao learned, "
+            f"learned mapper {_rate(nb)}; Nao learned, modelled mapper {_rate(nm)}")
+    why = (("a learned mapper" if c5["best"].get("ships", True) else "no learned mapper") +
+           " carried the controllers at least as well as the modelled one on validation; "
+           f"{nb['episodes'] if nb else '-'} episodes a row on {c5['config']['report_scenarios']}")
+    src = "chapter5.json"
+    wide = docs / VIA_WIDE
+    if wide.exists():  # the migration beyond the thesis's set-up (docs/migrations.md), when it was run
+        w5 = json.loads(wide.read_text())
+        wt, wb = w5["table_5_4"], w5["best"]
+        lb, db = wt.get("nao_learned_best"), wt.get("nao_defined_best")
+        ours += (f"; through `{Path(w5['adapter']['adapter']).name}` and the learned mapper validation chose there "
+                 f"(`{Path(wb['model']).name}`): Nao learned {_rate(lb)}, Nao defined {_rate(db)}")
+        why += (f"; through `{Path(w5['adapter']['adapter']).name}` the learned mapper "
+                + ("was chosen over" if wb.get("ships") else "lost to") + " the modelled one on validation "
+                f"({100 * w5['per_method'][wb['method']]['mean_rate']:.0f} % against {100 * wb['modelled_val']:.0f} %)")
+        src += f", {VIA_WIDE}"
+    out.append(["Table 5.4", THESIS["5.4"], ours, why, src])
     # ---- figures
     f3, f4 = figs["3.3"], figs["3.4"]
     out.append(["Figure 3.3", THESIS["fig 3.3"], f"[figure](figures/{f3['png']}): defined vs {f3['model']}, mean "
