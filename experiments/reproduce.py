@@ -579,8 +579,12 @@ def _estimate_lines(docs: Path, L: list[str]) -> list[str]:
     add("select", st, "docs/selection.json's run (with the Nao's report rows, which `reproduce` leaves to migrate)"
         if st else "not timed: the recorded run was stopped and its results rebuilt from the rows it had measured")
     c5 = load("chapter5.json")
-    add("migrate (chapter 5)", c5.get("wall_s"), "docs/chapter5.md's run (explorations reused; recording them took "
-        "8.6 min more)")
+    ex = c5.get("exploration", {})
+    reused = any(v.get("reused") for v in ex.values())
+    rec_s = sum(v.get("wall_s") or 0 for v in ex.values())
+    add("migrate (chapter 5)", None if c5.get("wall_s") is None else c5["wall_s"] + (rec_s if reused else 0),
+        f"docs/chapter5.md's run (explorations reused: the {rec_s / 60:.1f} min their recording took added)" if reused
+        else "docs/chapter5.md's run, explorations included")
     L.append("**Not measured end to end** (the machine was shared by six sessions while this was written, load "
              "average 15-22 on 2 cores). The stages' own wall times, each from the run that wrote its results:")
     L.append("")
