@@ -66,7 +66,8 @@ def _valid_input(robot: str, topic: str, d: dict) -> bool:
 CONTROLLERS = ["defined"] + [m for m in ("models/controller-best", "models/controller-best-env") if model_exists(m)]
 ADAPTERS = ["geometric", "identity"] + [m for m in ("models/adapter-best", "models/adapter-memory", "models/adapter-wide")
                                         if model_exists(m)]
-MAPPERS = ["modelled"] + [m for m in ("models/mapper-effect-7", "models/mapper-linear-0") if model_exists(m)]
+MAPPERS = ["modelled"] + [m for m in ("models/mapper-effect-7", "models/mapper-linear-0", "models/mapper-via-wide")
+                          if model_exists(m)]
 
 
 @pytest.mark.parametrize("spec", CONTROLLERS)

@@ -266,7 +266,7 @@ def test_a_nao_run_with_the_learned_mapper_over_the_bus_equals_in_process(mapper
     assert any(abs(c["strafe"]) > 1e-3 for c in cmds.values())  # the learned mapper acted, not the baseline
 
 
-@pytest.mark.parametrize("via", ["memory", "geometric"])
+@pytest.mark.parametrize("via", ["memory", "geometric", "wide"])
 def test_the_shipped_mappers_learned_through_another_adapter_say_what_chose_them_and_drive_forward(via):
     """models/mapper-via-<adapter> (docs/migrations.md): chosen in closed loop on combined_val
     through the adapter they were explored with, never on the report episodes; forward asks the
@@ -276,7 +276,7 @@ def test_the_shipped_mappers_learned_through_another_adapter_say_what_chose_them
     m = make_mapper("nao", f"models/mapper-via-{via}")
     sel = json.loads(Path(f"models/mapper-via-{via}.json").read_text())["selected_on"]
     assert sel["scenarios"] == "combined_val" and sel["never_used_for"].endswith("(combined_report)")
-    assert sel["adapter"] == {"memory": "models/adapter-memory", "geometric": "geometric"}[via]
+    assert sel["adapter"] == {"memory": "models/adapter-memory", "geometric": "geometric", "wide": "models/adapter-wide"}[via]
     chosen = [r for k, r in sel["rates"].items() if k.startswith(sel["chosen"] + "-")]
     assert chosen and chosen[0] >= sel["rates"]["modelled"]  # it ships only if it carries them as well
     fwd = m.step({"forward": 1.0, "turn": 0.0})

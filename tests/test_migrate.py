@@ -30,6 +30,12 @@ def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(reprod
     # Every method made a model; mapper-best says what chose it, and that it is not the report set.
     assert set(r["candidates"]) == {"model", "euclid", "product", "effect", "linear", "reach"}
     assert "modelled" in r["validation"], "the modelled mapper is validated beside the learned ones"
+    # reach matching's two component sets are both validated in closed loop, and each saved
+    # model says what it matched
+    assert {"reach-2", "reach-3"} <= set(r["validation"])
+    for k, comps in (("2", ["x", "size"]), ("3", ["x", "y", "size"])):
+        meta = json.loads(Path(r["mappers"]["reach"]["sizes"][k]["model"]).with_suffix(".json").read_text())
+        assert meta["mapper"]["components_matched"] == comps and meta["family"] == "linear"
     best = r["best"]
     assert best["ships"] == ((models / "mapper-best.json").exists() and (models / "mapper-best.pt").exists())
     if best["ships"]:
