@@ -722,6 +722,8 @@ def ship_models(approach: list, avoid: list, combined: list, models_dir: Path) -
     best = max(cands, key=lambda x: (x[0], x[1], -x[2]))[3]
     out["controller-best"] = _copy_model(best["stem"], models_dir / "controller-best")
     out["controller-best-from"] = Path(best["stem"]).name
+    # ... and by its own name, which `robograft select` compares again beside the others
+    out[Path(best["stem"]).name] = _copy_model(best["stem"], models_dir / Path(best["stem"]).name)
     from sim import scenario as scenario_mod
     from sim.episode import episode_seed
     meta_p = models_dir / "controller-best.json"

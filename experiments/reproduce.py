@@ -412,14 +412,53 @@ def _cpu_s() -> float:
                                                  resource.getrusage(resource.RUSAGE_CHILDREN)))
 
 
-def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True) -> dict:
+TIMING = "reproduce-timing.json"
+
+
+def carried_stages(docs: Path, mode: str, start: str) -> dict:
+    """For `--from START`: the stages before START as the last run into `docs` timed them
+    (docs/reproduce-timing.json, written after every stage), so the total covers every stage.
+    Refuses, naming what is missing, when that run did not time them all at this budget."""
+    names = [n for n, _ in stages(mode, docs, docs, docs)]
+    if start not in names:
+        raise SystemExit(f"reproduce --from: unknown stage {start!r}; stages: {', '.join(names)}")
+    before = names[:names.index(start)]
+    p = Path(docs) / TIMING
+    try:
+        prev = json.loads(p.read_text())
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"reproduce --from {start}: no timing of the stages before it in {p} ({e})") from None
+    got = prev.get("stages") if isinstance(prev, dict) and prev.get("mode") == mode else None
+    missing = [n for n in before if not isinstance((got or {}).get(n), (int, float))]
+    if missing:
+        raise SystemExit(f"reproduce --from {start}: {p} has no {mode} timing of stage(s) {', '.join(missing)}")
+    return {"stages": {n: got[n] for n in before}, "cpu_s": {n: (prev.get("cpu_s") or {}).get(n) for n in before},
+            "created": prev.get("created"), "load_average_1_5_15_min": prev.get("load_average_1_5_15_min")}
+
+
+def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True, start: str | None = None) -> dict:
+    """Every stage in order (from `start`, with the earlier stages' times carried from the last
+    run's timing file); docs/reproduce-timing.json is written after every stage, so a run that
+    fails or is stopped leaves what it timed (`partial`)."""
     from tqdm import tqdm
 
     from robograft.cli import main as cli_main
     plan = stages(mode, docs, models, rec)
+    carried = carried_stages(docs, mode, start) if start else None
+    if start:
+        plan = plan[[n for n, _ in plan].index(start):]
     load0 = [round(x, 2) for x in os.getloadavg()]  # the machine may be shared: say how busy it was
     t0 = time.monotonic()
-    times, cpu = {}, {}
+    times, cpu = dict(carried["stages"]) if carried else {}, dict(carried["cpu_s"]) if carried else {}
+
+    def result(partial: bool) -> dict:
+        out = {"stages": times, "total_s": round(sum(times.values()), 1), "cpu_s": cpu, "cores": os.cpu_count(),
+               "load_average_1_5_15_min": {"start": load0, "end": [round(x, 2) for x in os.getloadavg()]},
+               "created": time.strftime("%Y-%m-%d %H:%M:%S"), "partial": partial}
+        if carried:
+            out["carried"] = {"stages": list(carried["stages"]), "from_run": carried["created"],
+                              "load_average_1_5_15_min": carried["load_average_1_5_15_min"]}
+        return out
     bar = tqdm(total=len(plan), desc="reproduce", unit="stage", file=sys.stderr, disable=not progress,
                dynamic_ncols=True)
     for name, argv in plan:
@@ -442,11 +481,10 @@ def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True) -
         times[name] = round(time.monotonic() - t, 1)
         cpu[name] = round(_cpu_s() - c, 1)
         print(f"reproduce: {name} done in {times[name]:.1f} s ({time.monotonic() - t0:.0f} s so far)", file=sys.stderr)
+        (Path(docs) / TIMING).write_text(json.dumps({"mode": mode, **result(partial=True)}, indent=1) + "\n")
         bar.update()
     bar.close()
-    return {"stages": times, "total_s": round(time.monotonic() - t0, 1), "cpu_s": cpu, "cores": os.cpu_count(),
-            "load_average_1_5_15_min": {"start": load0, "end": [round(x, 2) for x in os.getloadavg()]},
-            "created": time.strftime("%Y-%m-%d %H:%M:%S")}
+    return result(partial=False)
 
 
 def cmd_reproduce(args) -> int:
@@ -472,8 +510,8 @@ def cmd_reproduce(args) -> int:
         docs, models = rec / "docs", rec / "models"
         docs.mkdir(parents=True, exist_ok=True)
         models.mkdir(parents=True, exist_ok=True)
-    r = run(mode, docs, models, rec, progress=not args.no_progress)
-    (docs / "reproduce-timing.json").write_text(json.dumps({"mode": mode, **r}, indent=1) + "\n")
+    r = run(mode, docs, models, rec, progress=not args.no_progress, start=args.start)
+    (docs / TIMING).write_text(json.dumps({"mode": mode, **r}, indent=1) + "\n")
     print(f"reproduction: {docs / 'reproduction.md'}; total {r['total_s']:.0f} s "
           f"({', '.join(f'{k} {v:.0f} s' for k, v in r['stages'].items())})")
     return 0
@@ -493,6 +531,10 @@ def add_parser(sub) -> None:
                    help=f"--smoke's output directory (default {SMOKE_ROOT}); --quick's root, where its docs/, models/ "
                         f"and the stages' caches go (default {QUICK_ROOT})")
     p.add_argument("--no-progress", action="store_true", help="no progress display (logs and CI)")
+    p.add_argument("--from", dest="start", default=None, metavar="STAGE",
+                   help="resume at STAGE (lfd, adapt, select, migrate, patch-docs, figures, report), keeping the "
+                        "earlier stages' outputs and their times from the last run's reproduce-timing.json "
+                        "(default: every stage)")
     p.set_defaults(fn=cmd_reproduce)
 
 
@@ -503,11 +545,20 @@ def budget_lines(docs: Path = Path("docs")) -> list[str]:
     measured runs (quick_lines)."""
     docs = Path(docs)
     L = [BUDGET_HEADING + ": chapters 3-5 at the thesis's budgets (target 60 min on 2 cores)", ""]
-    tp = docs / "reproduce-timing.json"
-    if tp.exists() and json.loads(tp.read_text()).get("mode") == "full":
+    tp = docs / TIMING
+    if tp.exists() and json.loads(tp.read_text()).get("mode") == "full" and not json.loads(tp.read_text()).get("partial"):
         r = json.loads(tp.read_text())
-        L.append(f"Measured end to end: **{r['total_s'] / 60:.1f} min** ("
-                 + ", ".join(f"{k} {v / 60:.1f} min" for k, v in r["stages"].items()) + ").")
+        met = "met" if r["total_s"] <= 3600 else "missed"
+        L.append(f"Measured: **{r['total_s'] / 60:.1f} min**, target {met} ("
+                 + ", ".join(f"{k} {v / 60:.1f} min" for k, v in r["stages"].items()) + f"; {r['cores']} cores, "
+                 f"1-min load average {r['load_average_1_5_15_min']['start'][0]:.1f} -> "
+                 f"{r['load_average_1_5_15_min']['end'][0]:.1f}, created {r['created']}).")
+        if r.get("carried"):
+            c = r["carried"]
+            L.append("")
+            L.append(f"Stage(s) {', '.join(c['stages'])} were timed by the run of {c['from_run']} and carried into "
+                     f"this one (`reproduce --from {next(k for k in r['stages'] if k not in c['stages'])}`); the total "
+                     "is the sum of every stage's wall time.")
         return L + [""] + quick_lines(docs)
     return _estimate_lines(docs, L) + quick_lines(docs)
 

@@ -32,16 +32,18 @@ from pathlib import Path
 
 from experiments.evaluate import Row, plan, run_row
 
-CONTROLLERS = ("models/combined-learned", "models/combined-dagger", "models/combined-dagger2-s1")
-"""the combined controllers `robograft lfd` kept: plain seed 0, DAgger (3 iterations) seed 0,
-and DAgger 2 iterations seed 1 (the one the old selection on the reported episodes chose)"""
+CONTROLLERS = ("models/combined-learned", "models/combined-dagger")
+"""the combined controllers `robograft lfd` keeps by name: plain seed 0 and DAgger (3 iterations)
+seed 0; beside them the one lfd made controller-best from (`lfd_choice`; in the shipped run
+combined-dagger2-s1, the one the old selection on the reported episodes chose too)"""
 ADAPTER_PAIRS = ((10, 5), (5, 5), (10, 10))
 """(target hidden units, obstacle hidden units): the first is what table 4.1's test MSE chose"""
 
 
 @dataclass(frozen=True)
 class SelectConfig:
-    controllers: tuple = CONTROLLERS
+    controllers: tuple = ()
+    """the candidates; () = CONTROLLERS and the controller lfd chose (`with_candidates`)"""
     adapter_pairs: tuple = ADAPTER_PAIRS
     val_scenarios: str = "combined_val"
     val_indices: tuple = (0, 1, 2)
@@ -68,6 +70,27 @@ class SelectConfig:
 SMOKE = SelectConfig(controllers=CONTROLLERS[:1], adapter_pairs=ADAPTER_PAIRS[:1], val_indices=(0,),
                      adapter_val_indices=(0,), report_indices=(0,), scenario_limit=1, timeout_s=3.0,
                      nao_identity=False, nao_geometric=False, jobs=1)
+
+
+def lfd_choice(models_dir: Path) -> str | None:
+    """models/NAME of the combined controller that models_dir/controller-best was copied from
+    (its `selected_on.chosen`, written by `robograft lfd` or by an earlier select), when that
+    model is in models_dir by its own name; None otherwise."""
+    try:
+        name = json.loads((Path(models_dir) / "controller-best.json").read_text())["selected_on"]["chosen"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if not isinstance(name, str) or "/" in name or not (Path(models_dir) / name).with_suffix(".pt").exists():
+        return None
+    return f"models/{name}"
+
+
+def with_candidates(cfg: SelectConfig, models_dir: Path) -> SelectConfig:
+    """cfg with its candidate controllers resolved: CONTROLLERS and lfd's choice when none are given."""
+    if cfg.controllers:
+        return cfg
+    extra = lfd_choice(models_dir)
+    return replace(cfg, controllers=CONTROLLERS + ((extra,) if extra and extra not in CONTROLLERS else ()))
 
 
 def episode_seeds(scenarios: str, indices, limit: int | None = None) -> list[int]:
@@ -186,6 +209,7 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
         on_stage=None) -> dict:
     t0 = time.monotonic()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    cfg = with_candidates(cfg, models_dir)
     rows = Rows(cache / "rows", cfg, progress)
     R: dict = {"config": asdict(cfg), "validation": {}, "report": {}, "chosen": {}, "timing": {}}
     if out.exists() and not cfg.scenario_limit:
@@ -294,6 +318,7 @@ def cmd_select(args) -> int:
     if args.cached_only:
         cfg = replace(cfg, cached_only=True)
     models = Path(args.models_dir)
+    cfg = with_candidates(cfg, models)
     missing = [c for c in cfg.controllers if not (models / Path(c).name).with_suffix(".pt").exists()]
     if missing:
         print(f"select: no model {', '.join(missing)} in {models}/ (run `robograft lfd` first)", file=sys.stderr)

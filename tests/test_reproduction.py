@@ -97,3 +97,38 @@ def test_reproduce_quick_runs_every_stage_into_its_own_root(reproduce_quick):
     assert sorted(p.name for p in q.root.iterdir()) == ["calibration", "docs", "lfd", "migrate", "models", "select"]
     assert list(q.cwd.iterdir()) == []
     assert shipped_files() == q.shipped_before
+
+
+def test_reproduce_from_a_stage_carries_the_earlier_stages_times_and_refuses_without_them(tmp_path):
+    """`reproduce --from STAGE` resumes a run that failed or was stopped: the stages before it
+    keep their outputs and the times the last run wrote after each stage; without those times
+    (or at another budget) it refuses, naming the file and the stages."""
+    import pytest
+
+    from robograft.cli import main
+    args = ["reproduce", "--smoke", "--scratch", str(tmp_path), "--recordings", str(tmp_path / "rec"), "--no-progress"]
+    with pytest.raises(SystemExit, match="no timing of the stages before it"):
+        main(args + ["--from", "figures"])
+    with pytest.raises(SystemExit, match="unknown stage 'bogus'; stages: select, figures, report"):
+        main(args + ["--from", "bogus"])
+    assert main(args) == 0
+    timing = tmp_path / "docs" / "reproduce-timing.json"
+    first = json.loads(timing.read_text())
+    assert first["partial"] is False and "carried" not in first
+    assert main(args + ["--from", "figures"]) == 0
+    again = json.loads(timing.read_text())
+    assert list(again["stages"]) == ["select", "figures", "report"]
+    assert again["stages"]["select"] == first["stages"]["select"]  # carried, not re-run
+    assert again["carried"] == {"stages": ["select"], "from_run": first["created"],
+                                "load_average_1_5_15_min": first["load_average_1_5_15_min"]}
+    assert again["total_s"] == round(sum(again["stages"].values()), 1)
+    # a timing file of another budget, or one that lacks a stage, is not carried
+    timing.write_text(json.dumps({**first, "mode": "quick"}))
+    with pytest.raises(SystemExit, match="has no smoke timing of stage"):
+        main(args + ["--from", "figures"])
+    timing.write_text(json.dumps({**first, "stages": {"figures": 1.0}}))
+    with pytest.raises(SystemExit, match=r"has no smoke timing of stage\(s\) select"):
+        main(args + ["--from", "report"])
+    timing.write_text("{not json")
+    with pytest.raises(SystemExit, match="no timing of the stages before it"):
+        main(args + ["--from", "figures"])

@@ -42,3 +42,30 @@ def test_shipped_choices_record_what_chose_them():
         report = json.loads((ROOT / "docs" / "selection.json").read_text())["report_plan"]
         assert not set(sel["episode_seeds"]) & set(report["episode_seeds"])
         assert len(report["episode_seeds"]) >= 200
+
+
+def test_select_compares_the_controller_lfd_chose_beside_the_ones_it_keeps_by_name(tmp_path):
+    """A fresh `robograft lfd` may choose another combined controller than the shipped run did
+    (combined-dagger2-s0, not -s1): select's candidates follow what lfd chose, by the name
+    controller-best.json says it was copied from, when that model is there."""
+    from experiments.select import CONTROLLERS, SelectConfig, with_candidates
+
+    def meta(chosen):
+        (tmp_path / "controller-best.json").write_text(json.dumps({"selected_on": {"chosen": chosen}}))
+    assert with_candidates(SelectConfig(), tmp_path).controllers == CONTROLLERS  # no controller-best at all
+    meta("combined-dagger2-s0")
+    assert with_candidates(SelectConfig(), tmp_path).controllers == CONTROLLERS  # named, but not there
+    (tmp_path / "combined-dagger2-s0.pt").write_bytes(b"")
+    assert with_candidates(SelectConfig(), tmp_path).controllers == CONTROLLERS + ("models/combined-dagger2-s0",)
+    meta("combined-learned")  # already a candidate: not twice
+    assert with_candidates(SelectConfig(), tmp_path).controllers == CONTROLLERS
+    for bad in ("../combined-dagger2-s0", 7, None):  # a path out of the models directory, or not a name
+        meta(bad)
+        assert with_candidates(SelectConfig(), tmp_path).controllers == CONTROLLERS
+    (tmp_path / "controller-best.json").write_text("{broken")
+    assert with_candidates(SelectConfig(), tmp_path).controllers == CONTROLLERS
+    given = SelectConfig(controllers=("models/x",))
+    assert with_candidates(given, tmp_path) is given
+    # the shipped models: the three the shipped selection compared
+    from tests.conftest import ROOT
+    assert with_candidates(SelectConfig(), ROOT / "models").controllers == CONTROLLERS + ("models/combined-dagger2-s1",)
