@@ -454,7 +454,8 @@ def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True, s
     def result(partial: bool) -> dict:
         out = {"stages": times, "total_s": round(sum(times.values()), 1), "cpu_s": cpu, "cores": os.cpu_count(),
                "load_average_1_5_15_min": {"start": load0, "end": [round(x, 2) for x in os.getloadavg()]},
-               "created": time.strftime("%Y-%m-%d %H:%M:%S"), "partial": partial}
+               "created": time.strftime("%Y-%m-%d %H:%M:%S"), "partial": partial,
+               "out": {"docs": str(docs), "models": str(models), "recordings": str(rec)}}
         if carried:
             out["carried"] = {"stages": list(carried["stages"]), "from_run": carried["created"],
                               "load_average_1_5_15_min": carried["load_average_1_5_15_min"]}
@@ -553,6 +554,12 @@ def budget_lines(docs: Path = Path("docs")) -> list[str]:
                  + ", ".join(f"{k} {v / 60:.1f} min" for k, v in r["stages"].items()) + f"; {r['cores']} cores, "
                  f"1-min load average {r['load_average_1_5_15_min']['start'][0]:.1f} -> "
                  f"{r['load_average_1_5_15_min']['end'][0]:.1f}, created {r['created']}).")
+        if r.get("out"):
+            o = r["out"]
+            L.append("")
+            L.append(f"It wrote its results to `{o['docs']}`, its models to `{o['models']}` and its caches to "
+                     f"`{o['recordings']}`" + (" (a scratch root: the shipped docs/ and models/ were not rewritten)."
+                                              if o["docs"] != "docs" else "."))
         if r.get("carried"):
             c = r["carried"]
             L.append("")
