@@ -44,7 +44,14 @@ def held_out(positions, seed: int, n: int = 2) -> list[int]:
     return sorted(int(p) for p in np.random.default_rng(seed).choice(pool, n, replace=False))
 
 
-def train_candidate(cal, hidden: int, seed: int, out_stem: Path, calibration: str) -> dict:
+def obstacle_net(incumbent: str) -> Path:
+    """The obstacle net the incumbent adapter carries (its `.json` parts), beside it by name."""
+    meta = json.loads(Path(incumbent).with_suffix(".json").read_text())
+    name = ((meta.get("parts") or {}).get("obstacle") or {}).get("from", "adapter-obstacle-5")
+    return Path(incumbent).parent / Path(str(name)).name
+
+
+def train_candidate(cal, hidden: int, seed: int, out_stem: Path, calibration: str, incumbent: str = INCUMBENT) -> dict:
     from experiments.adapt import combine, demos
     from learning.policy import load_policy, save_policy
     from learning.train import TrainConfig, train_policy
@@ -58,13 +65,14 @@ def train_candidate(cal, hidden: int, seed: int, out_stem: Path, calibration: st
                        config=cfg, recordings=[calibration])
     pol = res.policy
     pol.meta["name"] = f"adapter-target-wide-{hidden}-s{seed}"
-    obstacle = load_policy(Path(INCUMBENT).parent / "adapter-obstacle-5")
+    obs_stem = obstacle_net(incumbent)
+    obstacle = load_policy(obs_stem)
     out_stem.parent.mkdir(parents=True, exist_ok=True)
-    base = json.loads(Path(INCUMBENT).with_suffix(".json").read_text())
+    base = json.loads(Path(incumbent).with_suffix(".json").read_text())
     save_policy(combine({"target": (pol, "target"), "obstacle": (obstacle, "obstacle")}, out_stem.name), out_stem,
                 meta_extra={"recordings": base.get("recordings", []), "time_passes_through": True,
                             "note": f"target: modern FFNN {hidden}h seed {seed} (robograft adapt-wide); "
-                                    "obstacle: adapter-obstacle-5 (adapter-best's)"})
+                                    f"obstacle: {obs_stem.name} ({Path(incumbent).name}'s)"})
     return {"stem": str(out_stem), "hidden": hidden, "seed": seed, "held_out": hold, "best_epoch": res.best_epoch,
             "train_mse": pol.meta["train_mse"], "val_mse": pol.meta.get("val_mse"), "test_mse": pol.meta["test_mse"],
             "seconds": round(time.monotonic() - t0, 1)}
@@ -82,16 +90,17 @@ def validate(adapter: str, controllers, jobs: int, limit: int | None, progress: 
 
 
 def run(hidden, seeds, controllers, calibration: str, work: Path, out: Path, json_path: Path, jobs: int = 2,
-        limit: int | None = None, progress: bool = True) -> dict:
+        limit: int | None = None, progress: bool = True, incumbent: str = INCUMBENT) -> dict:
     from experiments.calibrate import load_calibration
     from experiments.select import ship
     t0 = time.monotonic()
     cal = load_calibration(calibration)
-    cands = [train_candidate(cal, h, s, work / f"adapter-wide-{h}-s{s}", calibration) for h in hidden for s in seeds]
+    cands = [train_candidate(cal, h, s, work / f"adapter-wide-{h}-s{s}", calibration, incumbent)
+             for h in hidden for s in seeds]
     for c in cands:
         print(f"adapt-wide: {Path(c['stem']).name}: test MSE {c['test_mse']:.5f} (epoch {c['best_epoch']}, "
               f"{c['seconds']:.0f} s)", file=sys.stderr)
-    val = {INCUMBENT: validate(INCUMBENT, controllers, jobs, limit, progress)}
+    val = {incumbent: validate(incumbent, controllers, jobs, limit, progress)}
     for c in cands:
         val[c["stem"]] = validate(c["stem"], controllers, jobs, limit, progress)
         print(f"adapt-wide: {Path(c['stem']).name}: validation " + ", ".join(
@@ -101,7 +110,7 @@ def run(hidden, seeds, controllers, calibration: str, work: Path, out: Path, jso
     selected_on = {"scenarios": VAL_SCENARIOS, "indices": list(VAL_INDICES), "scenario_limit": limit,
                    "metric": "mean success over " + ", ".join(controllers) + " (Nao, modelled mapper)",
                    "value": val[best]["mean_rate"], "candidates": {Path(k).name: v["mean_rate"] for k, v in val.items()},
-                   "incumbent": {"model": INCUMBENT, "value": val[INCUMBENT]["mean_rate"]},
+                   "incumbent": {"model": incumbent, "value": val[incumbent]["mean_rate"]},
                    "never_used_for": "any reported rate (combined_report)"}
     out.parent.mkdir(parents=True, exist_ok=True)
     ship(best, out, selected_on)

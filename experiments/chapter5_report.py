@@ -139,6 +139,12 @@ def write_report(r: dict, docs_dir: Path) -> Path:
         w(f"| `{on['scenarios']}`, episodes {on['indices']}, on the Pioneer ({on['ticks']} ticks) | the input envelope of "
           f"`{e['source']}`, migrated as `{stem}`: " + ", ".join(f"`{f}` in [{a:g}, {b:g}]" for f, (a, b) in e["ranges"].items())
           + " | any reported rate |")
+    wd = r["adapter"].get("widened")
+    if wd:
+        so = wd["selected_on"]
+        w(f"| `{so['scenarios']}`, episodes {so['indices']} | which adapter the Nao explores and runs through (`--wide`): "
+          + ", ".join(f"`{k}` {100 * v:.0f} %" for k, v in so["candidates"].items())
+          + f" mean success with the controllers and the modelled mapper; chosen `{wd['chosen']}` | any reported rate |")
     w(f"| `{cfg['report_scenarios']}`, episodes {cfg['report_indices']} | every rate of table 5.4 | any choice |\n")
     w("The thesis collected 6,203 Pioneer and 5,770 Nao pairs; ours are the positions' shares of the same totals, "
       "a transition being two consecutive observations that both see the target. Splits are by episode, never by "

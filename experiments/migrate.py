@@ -56,6 +56,12 @@ class MigrateConfig:
     envelope: bool = False
     """each learned controller first gets its input envelope on the Pioneer (`robograft envelope`,
     measured on val_scenarios episodes 0-2) and is migrated as that copy, <models-dir>/NAME-env"""
+    wide: bool = False
+    """after the adapter (made or given), `robograft adapt-wide`'s wider target nets are trained
+    on its calibration and validated with the migrated controllers beside it; the Nao explores
+    and runs through whichever validates best (docs/migrations.md)"""
+    wide_hidden: tuple = (32, 64)
+    wide_seeds: tuple = (0, 1)
     explore: explore_mod.ExploreConfig = field(default_factory=explore_mod.ExploreConfig)
     mapper: mapper_mod.MapperConfig = field(default_factory=mapper_mod.MapperConfig)
 
@@ -63,7 +69,34 @@ class MigrateConfig:
 def quick_config(controllers) -> MigrateConfig:
     return MigrateConfig(controllers=tuple(controllers), val_scenarios="combined_val", val_indices=(0,),
                          report_scenarios="combined_report", report_indices=(0,), scenario_limit=1,
-                         explore=explore_mod.QUICK, mapper=mapper_mod.QUICK)
+                         explore=explore_mod.QUICK, mapper=mapper_mod.QUICK, wide_hidden=(32,), wide_seeds=(0,))
+
+
+DEFAULT_CALIBRATION = Path("recordings/calibration/calibration-target.mcap")
+"""the target's calibration `robograft calibrate` writes: --wide trains on it when migrate did not calibrate"""
+
+
+def widen_adapter(cfg: MigrateConfig, ad: dict, work: Path, progress: bool = True) -> dict:
+    """`--wide`: adapt-wide's candidates beside ad's adapter (the incumbent), all validated with
+    cfg's controllers on the validation starts; ad with the adapter that validated best (ties:
+    the incumbent) and what chose it."""
+    from experiments import adapt_wide
+    if not _exists(ad["adapter"]):
+        raise ValueError(f"migrate --wide widens a learned adapter (models/NAME); {ad['adapter']!r} is not one")
+    cal = work / "calibration" / "calibration-target.mcap" if ad["made"] else DEFAULT_CALIBRATION
+    if not cal.exists():
+        raise FileNotFoundError(f"migrate --wide: no target calibration {cal} (make it with "
+                                "`robograft calibrate --objects target`, or let migrate make the adapter)")
+    r = adapt_wide.run(cfg.wide_hidden, cfg.wide_seeds, cfg.controllers, str(cal), work / "adapt-wide",
+                       work / "adapter-models" / "adapter-wide", work / "adapt-wide" / "adapter-wide.json", cfg.jobs,
+                       cfg.scenario_limit, progress=progress, incumbent=ad["adapter"])
+    inc = r["selected_on"]["incumbent"]["value"]
+    wins = r["selected_on"]["value"] > inc
+    chosen = r["shipped_as"] if wins else ad["adapter"]
+    print(f"migrate: --wide: {Path(chosen).name} ({100 * max(inc, r['selected_on']['value']):.0f} % on validation; "
+          f"incumbent {Path(ad['adapter']).name} {100 * inc:.0f} %)", file=sys.stderr)
+    return {**ad, "adapter": chosen, "widened": {"incumbent": ad["adapter"], "chosen": Path(chosen).name,
+                                                 "selected_on": r["selected_on"], "results": str(work / "adapt-wide" / "adapter-wide.json")}}
 
 
 def _exists(stem: str) -> bool:
@@ -226,6 +259,10 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     if cfg.envelope:
         cfg, envelopes = envelope_controllers(cfg, models_dir, progress)
         stages["envelope_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
+    if cfg.wide:  # validated with the controllers as they migrate (their enveloped copies)
+        ad = widen_adapter(cfg, ad, rec_dir, progress)
+        adapter = ad["adapter"]
+        stages["wide_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
     ex = explore_both(cfg, adapter, rec_dir / "explore", fresh, progress)
     stages["explore_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
     P, N = explore_mod.load(ex["pioneer"]), explore_mod.load(ex["nao"])
@@ -295,7 +332,7 @@ def cmd_migrate(args) -> int:
         cfg = MigrateConfig(controllers=tuple(controllers))
         docs, models, rec = args.out_dir or "docs", args.models_dir or "models", args.recordings or "recordings/migrate"
     cfg = replace(cfg, adapter=args.adapter, jobs=args.jobs, report_every_method=not args.main_rows,
-                  envelope=args.envelope)
+                  envelope=args.envelope, wide=args.wide)
     r = run(cfg, Path(docs), Path(models), Path(rec), quick=args.quick, fresh=args.fresh, progress=not args.no_progress)
     t = r["table_5_4"]
     b = r["best"]
@@ -328,6 +365,9 @@ def add_parser(sub) -> None:
     p.add_argument("--envelope", action="store_true",
                    help="migrate each learned controller as its enveloped copy (`robograft envelope`: inputs held in "
                         "what the Pioneer fed it on validation episodes), written as <models-dir>/NAME-env")
+    p.add_argument("--wide", action="store_true",
+                   help="also train `robograft adapt-wide`'s wider target nets on the adapter's calibration and let "
+                        "validation choose between them and the adapter (docs/migrations.md)")
     p.add_argument("--jobs", type=positive_int, default=2, help="processes for the closed-loop episodes")
     p.add_argument("--out-dir", default=None, help="where chapter5.md goes (default docs/, quick: recordings/quick/docs)")
     p.add_argument("--models-dir", default=None, help="where mapper-* go (default models/, quick: recordings/quick/models)")

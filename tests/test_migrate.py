@@ -75,3 +75,27 @@ def test_table_rows_are_measured_once_and_main_rows_leave_out_the_other_methods(
     assert len(rows) == len(set(rows)) == 6
     assert Row("nao", "models/controller-best", "geometric", "modelled") in rows
     assert not any(r.mapper in (cands["model"], cands["linear"]) for r in rows)
+
+
+def test_migrate_wide_refuses_what_it_cannot_widen_naming_it(tmp_path, monkeypatch):
+    """`migrate --wide` trains wider target nets on the adapter's calibration: a hand-written
+    adapter cannot be widened, and a given learned adapter needs the target's calibration."""
+    from experiments import migrate
+    cfg = migrate.MigrateConfig(controllers=("defined",), wide=True)
+    with pytest.raises(ValueError, match="widens a learned adapter.*'geometric' is not one"):
+        migrate.widen_adapter(cfg, {"adapter": "geometric", "made": False}, tmp_path, progress=False)
+    monkeypatch.setattr(migrate, "DEFAULT_CALIBRATION", tmp_path / "none" / "calibration-target.mcap")
+    with pytest.raises(FileNotFoundError, match="no target calibration .*none/calibration-target.mcap"):
+        migrate.widen_adapter(cfg, {"adapter": "models/adapter-best", "made": False}, tmp_path, progress=False)
+    # a made adapter's calibration is the one migrate recorded, under its recordings
+    with pytest.raises(FileNotFoundError, match=f"no target calibration {tmp_path}/calibration/calibration-target.mcap"):
+        migrate.widen_adapter(cfg, {"adapter": "models/adapter-best", "made": True}, tmp_path, progress=False)
+
+
+def test_adapt_wide_takes_the_obstacle_net_the_incumbent_carries(tmp_path):
+    from experiments.adapt_wide import obstacle_net
+    assert obstacle_net("models/adapter-best") == Path("models/adapter-obstacle-5")  # its parts say so
+    (tmp_path / "adapter-x.json").write_text(json.dumps({"parts": {"obstacle": {"from": "adapter-obstacle-10"}}}))
+    assert obstacle_net(str(tmp_path / "adapter-x")) == tmp_path / "adapter-obstacle-10"
+    (tmp_path / "adapter-x.json").write_text(json.dumps({"parts": {"obstacle": {"from": "../../etc/adapter-obstacle-7"}}}))
+    assert obstacle_net(str(tmp_path / "adapter-x")) == tmp_path / "adapter-obstacle-7"  # by name, beside it
