@@ -19,6 +19,13 @@ METHOD_NAMES = {"model": "model-based (5.3.1)", "euclid": "Euclidean matching (5
                 "linear": "linear effect matching (ours)", "reach": "reach matching (ours)"}
 
 
+def _robot_rows(w, cm: dict, key: str, fmt: str, lead=lambda c: "") -> None:
+    """One table row per robot: its change model's `key` values, each formatted by `fmt`."""
+    for robot in ("pioneer", "nao"):
+        c = cm.get(robot, {})
+        w(f"| {robot} | {lead(c)}" + " | ".join(format(v, fmt) for v in c.get(key, [])) + " |")
+
+
 def _size_label(m: dict, meth: str, size) -> str:
     """How a chosen candidate of a method is named: its hidden units, 'linear', or what reach matching matched."""
     comps = m[meth]["sizes"][str(size)].get("components")
@@ -199,9 +206,7 @@ def write_report(r: dict, docs_dir: Path) -> Path:
           "its change the Nao's actions explain (R^2 below: where the Nao's view moves for other reasons, as y does "
           "while its head follows the target, an effect cannot be matched by acting).\n")
         w("| | windows | R^2 x | R^2 y | R^2 size |\n|---|---|---|---|---|")
-        for robot in ("pioneer", "nao"):
-            c = cmL.get(robot, {})
-            w(f"| {robot} | {c.get('windows', '-')} | " + " | ".join(f"{v:.2f}" for v in c.get("r2_train", [])) + " |")
+        _robot_rows(w, cmL, "r2_train", ".2f", lambda c: f"{c.get('windows', '-')} | ")
         A = lin["sizes"]["0"]
         w(f"\nTest error (weighted change error, test episodes): {_f(A.get('test'))}.\n")
         BP, BN = cmL.get("pioneer", {}).get("B"), cmL.get("nao", {}).get("B")
@@ -226,8 +231,7 @@ def write_report(r: dict, docs_dir: Path) -> Path:
           "their errors (all three components, reach units, test episodes) measure the same thing but say little "
           "about stopping in the band.\n")
         w("| | reach x | reach y | reach size |\n|---|---|---|---|")
-        for robot in ("pioneer", "nao"):
-            w(f"| {robot} | " + " | ".join(f"{v:.4f}" for v in cmR.get(robot, {}).get("reach", [])) + " |")
+        _robot_rows(w, cmR, "reach", ".4f")
         w("\n| components matched | A: the Nao's forward; strafe; turn, each (per unit of decision forward, per unit of turn) "
           "| test error | validation error |\n"
           "|---|---|---|---|")

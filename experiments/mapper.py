@@ -495,16 +495,33 @@ def linear_effects(tr, h: int) -> dict:
     return {"B": coef[:w.a.shape[1]].T, "n": len(w), "r2": r2, "spread": d.std(0), "windows": w}
 
 
+IDENTITY_DNORM = Normalization(np.zeros(2), np.ones(2), np.zeros(3), np.ones(3), 1e-2)
+"""the linear mappers' normalisation: none (decision and command in their own units)"""
+
+
+def _effect_pair(pioneer, nao, cfg: MapperConfig) -> tuple:
+    """The Pioneer's split by episode (train, validation, test) and both robots' linear effect
+    models, each fitted on its own training episodes only."""
+    tr_p, va_p, te_p = split_by_episode(pioneer.episode, cfg.split, cfg.seed)
+    tr_n, _, _ = split_by_episode(nao.episode, cfg.split, cfg.seed)
+    return ((tr_p, va_p, te_p), linear_effects(pioneer.take(tr_p), cfg.effect_horizon),
+            linear_effects(nao.take(tr_n), cfg.effect_horizon))
+
+
+def _change_models(P: dict, N: dict, **extra) -> dict:
+    """What the report shows of both robots' linear effect models."""
+    return {name: {"r2_train": M["r2"], "windows": M["n"], "B": M["B"].tolist(),
+                   **{k: v[i].tolist() for k, v in extra.items()}}
+            for i, (name, M) in enumerate((("pioneer", P), ("nao", N)))}
+
+
 def linear_effect(pioneer, nao, cfg: MapperConfig) -> dict:
     """Linear effect matching (ours): c = A d with A the least-effort solution of
     B_nao A = B_pioneer (weighted, see below), from each robot's linear effect
     model (`linear_effects`, fitted on the training episodes only). Zero decision, zero
     command; a decision component drives the Nao's actuators in proportion to how much each
     reproduces its effect."""
-    tr_p, va_p, te_p = split_by_episode(pioneer.episode, cfg.split, cfg.seed)
-    tr_n, _, _ = split_by_episode(nao.episode, cfg.split, cfg.seed)
-    P = linear_effects(pioneer.take(tr_p), cfg.effect_horizon)
-    N = linear_effects(nao.take(tr_n), cfg.effect_horizon)
+    (tr_p, va_p, te_p), P, N = _effect_pair(pioneer, nao, cfg)
     # Each component in units of its spread on the Pioneer, and weighted by how much of its
     # change the Nao's own actions explain (R^2): where the Nao's view moves for other reasons
     # (y: its head pitches to follow the target), an effect there cannot be matched by acting.
@@ -523,11 +540,8 @@ def linear_effect(pioneer, nao, cfg: MapperConfig) -> dict:
         return float(np.mean(((pred - obs) @ Wt) ** 2))
     res = {"state": {"out.weight": A, "out.bias": np.zeros(3)}, "epoch": 0,
            "train": err(tr_p), "val": err(va_p), "test": err(te_p)}
-    return {"results": {0: res}, "history": {}, "chosen": 0,
-            "dnorm": Normalization(np.zeros(2), np.ones(2), np.zeros(3), np.ones(3), 1e-2),
-            "change_models": {"pioneer": {"r2_train": P["r2"], "windows": P["n"], "B": P["B"].tolist()},
-                              "nao": {"r2_train": N["r2"], "windows": N["n"], "B": N["B"].tolist()}},
-            "A": A.tolist()}
+    return {"results": {0: res}, "history": {}, "chosen": 0, "dnorm": IDENTITY_DNORM,
+            "change_models": _change_models(P, N), "A": A.tolist()}
 
 
 REACH_SETS = {2: (0, 2), 3: (0, 1, 2)}
@@ -552,10 +566,7 @@ def reach_effect(pioneer, nao, cfg: MapperConfig) -> dict:
     whatever the two speeds. Which components are matched is a candidate (REACH_SETS), chosen
     in closed loop on the validation starts (experiments/migrate.py), like a size; the errors
     here are on all three components, in each robot's reach units, so they compare."""
-    tr_p, va_p, te_p = split_by_episode(pioneer.episode, cfg.split, cfg.seed)
-    tr_n, _, _ = split_by_episode(nao.episode, cfg.split, cfg.seed)
-    P = linear_effects(pioneer.take(tr_p), cfg.effect_horizon)
-    N = linear_effects(nao.take(tr_n), cfg.effect_horizon)
+    (tr_p, va_p, te_p), P, N = _effect_pair(pioneer, nao, cfg)
     RP, RN = reach(P["B"]), reach(N["B"])
     BP, BN = P["B"] / RP[:, None], N["B"] / RN[:, None]
 
@@ -575,9 +586,7 @@ def reach_effect(pioneer, nao, cfg: MapperConfig) -> dict:
                   "components": [COMPONENTS[i] for i in comps],
                   "train": err(A, tr_p), "val": err(A, va_p), "test": err(A, te_p)}
     return {"results": out, "history": {}, "chosen": min(out, key=lambda k: out[k]["val"]), "linear_map": True,
-            "dnorm": Normalization(np.zeros(2), np.ones(2), np.zeros(3), np.ones(3), 1e-2),
-            "change_models": {"pioneer": {"r2_train": P["r2"], "windows": P["n"], "B": P["B"].tolist(), "reach": RP.tolist()},
-                              "nao": {"r2_train": N["r2"], "windows": N["n"], "B": N["B"].tolist(), "reach": RN.tolist()}}}
+            "dnorm": IDENTITY_DNORM, "change_models": _change_models(P, N, reach=(RP, RN))}
 
 
 def describe(stem: str | Path) -> dict:

@@ -87,8 +87,9 @@ def widen_adapter(cfg: MigrateConfig, ad: dict, work: Path, progress: bool = Tru
     if not cal.exists():
         raise FileNotFoundError(f"migrate --wide: no target calibration {cal} (make it with "
                                 "`robograft calibrate --objects target`, or let migrate make the adapter)")
-    r = adapt_wide.run(cfg.wide_hidden, cfg.wide_seeds, cfg.controllers, str(cal), work / "adapt-wide",
-                       work / "adapter-models" / "adapter-wide", work / "adapt-wide" / "adapter-wide.json", cfg.jobs,
+    results = work / "adapt-wide" / "adapter-wide.json"
+    r = adapt_wide.run(cfg.wide_hidden, cfg.wide_seeds, cfg.controllers, str(cal), results.parent,
+                       work / "adapter-models" / "adapter-wide", results, cfg.jobs,
                        cfg.scenario_limit, progress=progress, incumbent=ad["adapter"])
     inc = r["selected_on"]["incumbent"]["value"]
     wins = r["selected_on"]["value"] > inc
@@ -96,7 +97,7 @@ def widen_adapter(cfg: MigrateConfig, ad: dict, work: Path, progress: bool = Tru
     print(f"migrate: --wide: {Path(chosen).name} ({100 * max(inc, r['selected_on']['value']):.0f} % on validation; "
           f"incumbent {Path(ad['adapter']).name} {100 * inc:.0f} %)", file=sys.stderr)
     return {**ad, "adapter": chosen, "widened": {"incumbent": ad["adapter"], "chosen": Path(chosen).name,
-                                                 "selected_on": r["selected_on"], "results": str(work / "adapt-wide" / "adapter-wide.json")}}
+                                                 "selected_on": r["selected_on"], "results": str(results)}}
 
 
 def _exists(stem: str) -> bool:
