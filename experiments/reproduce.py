@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import shutil
@@ -415,6 +416,23 @@ def _cpu_s() -> float:
 TIMING = "reproduce-timing.json"
 
 
+def _seconds(v) -> bool:
+    """A stage time as a timing file must hold it: a finite, non-negative number (not a bool)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
+
+
+def write_timing(docs: Path, data: dict) -> bool:
+    """docs/reproduce-timing.json; on a full disk or an unwritable place it says so and returns
+    False (the stages' own results are already written: a timing file is not worth a run)."""
+    p = Path(docs) / TIMING
+    try:
+        p.write_text(json.dumps(data, indent=1) + "\n")
+        return True
+    except OSError as e:
+        print(f"reproduce: could not write {p}: {e}", file=sys.stderr)
+        return False
+
+
 def carried_stages(docs: Path, mode: str, start: str) -> dict:
     """For `--from START`: the stages before START as the last run into `docs` timed them
     (docs/reproduce-timing.json, written after every stage), so the total covers every stage.
@@ -429,7 +447,7 @@ def carried_stages(docs: Path, mode: str, start: str) -> dict:
     except (OSError, ValueError) as e:
         raise SystemExit(f"reproduce --from {start}: no timing of the stages before it in {p} ({e})") from None
     got = prev.get("stages") if isinstance(prev, dict) and prev.get("mode") == mode else None
-    missing = [n for n in before if not isinstance((got or {}).get(n), (int, float))]
+    missing = [n for n in before if not _seconds((got or {}).get(n))]
     if missing:
         raise SystemExit(f"reproduce --from {start}: {p} has no {mode} timing of stage(s) {', '.join(missing)}")
     return {"stages": {n: got[n] for n in before}, "cpu_s": {n: (prev.get("cpu_s") or {}).get(n) for n in before},
@@ -482,7 +500,7 @@ def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True, s
         times[name] = round(time.monotonic() - t, 1)
         cpu[name] = round(_cpu_s() - c, 1)
         print(f"reproduce: {name} done in {times[name]:.1f} s ({time.monotonic() - t0:.0f} s so far)", file=sys.stderr)
-        (Path(docs) / TIMING).write_text(json.dumps({"mode": mode, **result(partial=True)}, indent=1) + "\n")
+        write_timing(docs, {"mode": mode, **result(partial=True)})
         bar.update()
     bar.close()
     return result(partial=False)
@@ -512,7 +530,8 @@ def cmd_reproduce(args) -> int:
         docs.mkdir(parents=True, exist_ok=True)
         models.mkdir(parents=True, exist_ok=True)
     r = run(mode, docs, models, rec, progress=not args.no_progress, start=args.start)
-    (docs / TIMING).write_text(json.dumps({"mode": mode, **r}, indent=1) + "\n")
+    if not write_timing(docs, {"mode": mode, **r}):
+        return 1
     print(f"reproduction: {docs / 'reproduction.md'}; total {r['total_s']:.0f} s "
           f"({', '.join(f'{k} {v:.0f} s' for k, v in r['stages'].items())})")
     return 0
@@ -547,8 +566,8 @@ def budget_lines(docs: Path = Path("docs")) -> list[str]:
     docs = Path(docs)
     L = [BUDGET_HEADING + ": chapters 3-5 at the thesis's budgets (target 60 min on 2 cores)", ""]
     tp = docs / TIMING
-    if tp.exists() and json.loads(tp.read_text()).get("mode") == "full" and not json.loads(tp.read_text()).get("partial"):
-        r = json.loads(tp.read_text())
+    r = json.loads(tp.read_text()) if tp.exists() else {}
+    if r.get("mode") == "full" and not r.get("partial"):
         met = "met" if r["total_s"] <= 3600 else "missed"
         L.append(f"Measured: **{r['total_s'] / 60:.1f} min**, target {met} ("
                  + ", ".join(f"{k} {v / 60:.1f} min" for k, v in r["stages"].items()) + f"; {r['cores']} cores, "

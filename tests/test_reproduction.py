@@ -132,3 +132,27 @@ def test_reproduce_from_a_stage_carries_the_earlier_stages_times_and_refuses_wit
     timing.write_text("{not json")
     with pytest.raises(SystemExit, match="no timing of the stages before it"):
         main(args + ["--from", "figures"])
+
+
+def test_reproduce_timing_refuses_absurd_carried_times_and_survives_an_unwritable_file(tmp_path, capsys):
+    """A carried stage time must be a finite, non-negative number; a timing file that cannot be
+    written (a full disk, a directory in its place) is said, naming it, and the run's page and
+    results stay written."""
+    import pytest
+
+    from robograft.cli import main
+    args = ["reproduce", "--smoke", "--scratch", str(tmp_path), "--recordings", str(tmp_path / "rec"), "--no-progress"]
+    assert main(args) == 0
+    timing = tmp_path / "docs" / "reproduce-timing.json"
+    first = json.loads(timing.read_text())
+    for bad in (True, -1.0, float("nan"), float("inf"), "52"):
+        timing.write_text(json.dumps({**first, "stages": {**first["stages"], "select": bad}}))
+        with pytest.raises(SystemExit, match=r"has no smoke timing of stage\(s\) select"):
+            main(args + ["--from", "figures"])
+    timing.unlink()
+    timing.mkdir()  # the file cannot be written: as on a full disk, open() fails
+    (tmp_path / "docs" / "reproduction.md").unlink()
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert f"could not write {timing}" in err
+    assert (tmp_path / "docs" / "reproduction.md").exists() and (tmp_path / "docs" / "selection.json").exists()
