@@ -745,17 +745,12 @@ def bench_dora(ctx: Ctx) -> None:
 
 
 # ---- the Pioneer stack ------------------------------------------------------------------------
-PEER_ARGS = ["--mode", "peer", "--listen", PEER_LISTEN]
-SERVICES = ("recorder", "detector", "controller", "action_mapper", "simulator")
-
-
 def _stack(ctx: Ctx, mode: str, session_mode: str, episodes: int, tag: str):
     from robograft.launcher import Stack, free_endpoint
-    extra = {s: list(PEER_ARGS) for s in SERVICES} if session_mode == "peer" else {}
     run_dir = ctx.tmp / f"stack-{tag}-{len(list(ctx.tmp.glob('stack-*')))}"
     return Stack("pioneer", endpoint=free_endpoint(), rerun="off", run_dir=run_dir, quiet=True,
                  params={"scenarios": "approach", "episodes": episodes, "mode": mode, "behaviour": "combined",
-                         "policy": "defined"}, extra_args=extra)
+                         "policy": "defined"}, session_mode=session_mode)
 
 
 class _Observer:
@@ -1407,11 +1402,13 @@ def write_report(ctx: Ctx, path: Path) -> str:
         fr = d.get("frame", {})
         if _ok(fr) and an.get("best_frame"):
             best = _exp(ctx, "transport frame")[an["best_frame"]]
-            cl = _exp(ctx, "transport frame").get("client")
+            tf = _exp(ctx, "transport frame")
+            hops = [("a local stack's default (`auto`: peer) hop", tf.get("peer")),
+                    ("the client/router hop (secure or multi-host stacks)", tf.get("client"))]
             w(f"Frame: best zenoh path `{an['best_frame']}` {best['lat']['p50']:.0f} µs vs dora "
               f"{fr['lat']['p50']:.0f} µs p50 -> beats dora: **{verdict(best['lat']['p50'] <= fr['lat']['p50'])}**"
-              + (f"; the default client/router hop {cl['lat']['p50']:.0f} µs -> "
-                 f"**{verdict(cl['lat']['p50'] <= fr['lat']['p50'])}**" if _ok(cl) else "")
+              + "".join(f"; {what} {h['lat']['p50']:.0f} µs -> **{verdict(h['lat']['p50'] <= fr['lat']['p50'])}**"
+                        for what, h in hops if _ok(h))
               + f" (the brief's reference: dora ~{DORA_FRAME_REF_US:.0f} µs, router hop ~570 µs).")
             w("")
 
@@ -1434,9 +1431,9 @@ def write_report(ctx: Ctx, path: Path) -> str:
     w("## 4. Pioneer stack, realtime: frame-to-command latency")
     w("")
     w("`robograft.launcher.Stack` (scenarios approach, 1 episode, mode realtime, behaviour combined, policy "
-      "defined, rerun off) on a router port of its own; `peer`: every service gets `--mode peer --listen "
-      f"{PEER_LISTEN}` (the launcher's `extra_args`). This process subscribes to `rg/pioneer/camera`, `obs`, "
-      "`decision` and `cmd` with a session of its own (client, or peer for the peer stack, like a service), "
+      "defined, rerun off) on a router port of its own, with `session_mode` `client` or `peer` (every service "
+      f"`--mode peer --listen {PEER_LISTEN}`; `peer` is what the default, `auto`, gives a stack on loopback). "
+      "This process subscribes to `rg/pioneer/camera`, `obs`, `decision` and `cmd` with a session of its own (client, or peer for the peer stack, like a service), "
       "attached before the simulator starts, and pairs arrivals by (episode, tick): **frame->cmd = camera "
       "arrival here -> cmd arrival here**, which approximates simulator publish -> simulator receive (the "
       "observer's legs are hops like the simulator's). The recorder is part of the stack and receives every "

@@ -52,7 +52,7 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     # With --connect there is no embedded router: --listen is where the part's peers listen.
     st = Stack(args.stack, endpoint=(None if connect else args.listen) or DEFAULT_ENDPOINT, params=params,
                rerun=args.rerun, record=getattr(args, "record", "all"), run_dir=getattr(args, "run_dir", None),
-               extra_args=getattr(args, "extra_args", None) or {}, session_mode=getattr(args, "session", "client"),
+               extra_args=getattr(args, "extra_args", None) or {}, session_mode=getattr(args, "session", "auto"),
                connect=connect, only=getattr(args, "only", None), peer_listen=args.listen if connect else None,
                secure=getattr(args, "secure", False), insecure=getattr(args, "insecure", False),
                router_access=getattr(args, "access", None), tls=getattr(args, "tls", None))
@@ -315,8 +315,10 @@ def add_run_args(p, mode_default="lockstep"):
     p.add_argument("--listen", default=None,
                    help=f"endpoint of the embedded router, tcp/HOST:PORT (default {DEFAULT_ENDPOINT}); with --connect, "
                         "where peer sessions listen (e.g. tcp/192.0.2.3:0)")
-    p.add_argument("--session", choices=("client", "peer"), default="client",
-                   help="services' zenoh sessions: through the router (client) or linked directly (peer)")
+    p.add_argument("--session", choices=("auto", "client", "peer"), default="auto",
+                   help="services' zenoh sessions: through the router (client) or linked directly (peer); auto "
+                        "(default): peer for a stack on this host alone, client with --secure, --tls, --access, "
+                        "--connect or a --listen beyond loopback")
     p.add_argument("--secure", action="store_true",
                    help="user/password and ACL on the embedded router: only the simulator puts sensors, only the "
                         "action mapper cmd, only the launcher @ctl; observers read with <run>/access/observer.json5 "

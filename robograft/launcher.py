@@ -178,6 +178,15 @@ def swap_request(spec: dict, payload: bytes) -> tuple[str, list[str], float]:
     return service, args, float(timeout)
 
 
+SESSION_MODES = ("auto", "client", "peer")
+
+
+def auto_session(st) -> str:
+    """What `session_mode='auto'` means for stack `st` (see Stack.session_mode)."""
+    local = not (st.secure or st.insecure or st.connect or st.router_access or st.tls)
+    return "peer" if local and access.is_loopback(st.endpoint) else "client"
+
+
 @dataclass
 class Stack:
     stack: str = "pioneer"
@@ -190,10 +199,13 @@ class Stack:
     run_dir: Path | None = None
     extra_args: dict = field(default_factory=dict)  # service name -> extra CLI args
     quiet: bool = False
-    session_mode: str = "client"
-    """zenoh session of every service: 'client' (through the embedded router) or 'peer'
-    (direct links between services, the router still their gossip point; the faster frame
-    path in docs/benchmarks.md)"""
+    session_mode: str = "auto"
+    """zenoh session of every service: 'client' (through the embedded router), 'peer' (direct
+    links between services, the router still their gossip point: the faster path in
+    docs/benchmarks.md, sections 2, 4 and 5) or 'auto': peer for a stack on this host alone
+    (the embedded router on loopback), client where the router guards access (`secure`,
+    `router_access`), links are TLS, or the stack spans hosts (`connect`, a router endpoint
+    beyond loopback): peers link past the router's ACL and listen where other hosts reach them."""
     connect: str | None = None
     """a router elsewhere (`robograft router`) to run against, instead of the embedded one:
     the stack, or the part of it in `only`, spans hosts (robograft/hosts.py)"""
@@ -220,8 +232,10 @@ class Stack:
     every session of this launcher uses (RG_ZENOH_TLS for the services)"""
 
     def __post_init__(self):
-        if self.session_mode not in ("client", "peer"):
-            raise StackError(f"session_mode must be 'client' or 'peer', not {self.session_mode!r}")
+        if self.session_mode not in SESSION_MODES:
+            raise StackError(f"session_mode must be one of {', '.join(SESSION_MODES)}, not {self.session_mode!r}")
+        if self.session_mode == "auto":
+            self.session_mode = auto_session(self)
         if self.secure and (self.session_mode == "peer" or self.connect):
             raise StackError("--secure protects the embedded router; peer sessions link past it and a router "
                              "elsewhere has its own access (run client sessions on the embedded router; against "
@@ -234,7 +248,7 @@ class Stack:
             # Measured with zenoh 1.10.2: a peer's TLS link to a peer it learns of through the router
             # fails the name check (BadCertificate) though the certificate names the address dialled.
             raise StackError(f"--tls {self.tls} with --session peer: zenoh's TLS links between peers fail its name "
-                             "check here; run client sessions (the default) over TLS")
+                             "check here; run client sessions (what --session auto gives with --tls) over TLS")
         try:
             if not self.connect:
                 access.check_listen(self.endpoint, self.secure, self.insecure)

@@ -152,12 +152,14 @@ def test_every_service_counted_its_traffic(run):
         assert not s["rejected"], s
 
 
-def test_a_stack_of_peer_sessions_runs_the_same_episode(tmp_path):
+def test_a_stack_of_client_sessions_runs_the_same_episode(tmp_path):
+    """The other session mode: every sample through the router (the default, `auto`, gives
+    a stack on loopback peer sessions, so the rest of this suite runs on those)."""
     from tests.conftest import free_port
     scen = write_scenarios(tmp_path / "one.json", ["approach-5"])
     st = Stack("pioneer", endpoint=f"tcp/127.0.0.1:{free_port()}", rerun="off", run_dir=tmp_path / "run", quiet=True,
                params={"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "behaviour": "approach",
-                       "policy": "defined"}, session_mode="peer")
+                       "policy": "defined"}, session_mode="client")
     try:
         st.start()
         results = st.run_episodes(timeout=120)
@@ -165,11 +167,31 @@ def test_a_stack_of_peer_sessions_runs_the_same_episode(tmp_path):
     finally:
         st.stop()
     assert {s["service"]: s["session"] for s in status} == {
-        s: "peer" for s in ("simulator", "detector", "controller", "action_mapper", "recorder")}
+        s: "client" for s in ("simulator", "detector", "controller", "action_mapper", "recorder")}
     local = Pipeline("pioneer", "defined", "approach").run(scenario_mod.load(scen)[0], 0)
     assert [(r["outcome"], r["ticks"]) for r in results] == [(local.outcome, local.ticks)]
-    with pytest.raises(Exception, match="session_mode must be 'client' or 'peer'"):
+    with pytest.raises(Exception, match="session_mode must be one of auto, client, peer"):
         Stack("pioneer", session_mode="p2p")
+
+
+def test_the_default_session_is_peer_only_for_a_stack_on_this_host_alone(run, tmp_path):
+    """`auto`: peer sessions where nothing guards the router and no other host takes part;
+    client sessions where the router's ACL, TLS or other hosts are involved."""
+    assert {s["service"]: s["session"] for s in run["status"]} == {
+        s: "peer" for s in ("simulator", "detector", "controller", "action_mapper", "recorder")}
+    from robograft.launcher import auto_session
+
+    class S:
+        secure = insecure = False
+        connect = router_access = tls = None
+        endpoint = "tcp/127.0.0.1:7447"
+    assert auto_session(S) == "peer"
+    for attr, v in (("secure", True), ("insecure", True), ("connect", "tcp/192.0.2.1:7447"),
+                    ("router_access", tmp_path), ("tls", tmp_path), ("endpoint", "tcp/0.0.0.0:7447")):
+        s = type("S2", (S,), {attr: v})
+        assert auto_session(s) == "client", attr
+    assert Stack("pioneer", secure=True).session_mode == "client"
+    assert Stack("pioneer").session_mode == "peer"
 
 
 def test_late_commands_and_resent_frames_keep_the_run_identical_to_in_process(tmp_path, endpoint):

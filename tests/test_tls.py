@@ -214,7 +214,7 @@ def test_tls_flags_and_endpoints_go_together(cli, certs, tmp_path):
                         (["up", "pioneer", "--connect", "tls/127.0.0.1:7"], "give --tls DIR"),
                         (["router", "--listen", "tls/127.0.0.1:7"], "give --tls DIR"),
                         (["up", "pioneer", "--connect", "tls/127.0.0.1:7", "--tls", certs / "sim", "--session", "peer"],
-                         "run client sessions (the default) over TLS"),
+                         "run client sessions (what --session auto gives with --tls) over TLS"),
                         (["router", "--listen", "tcp/127.0.0.1:7", "--tls", certs / "router"], "no tls/HOST:PORT")):
         rc, _, err = cli(*argv, *(["--rerun", "off", "--run-dir", tmp_path / "run"] if argv[0] == "up" else []))
         assert rc == 2 and words in err and "Traceback" not in err, (argv, err)
