@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
+import msgspec
 import numpy as np
 
 from bench.stats import stats_us
@@ -753,6 +754,15 @@ def _stack(ctx: Ctx, mode: str, session_mode: str, episodes: int, tag: str):
                          "policy": "defined"}, session_mode=session_mode)
 
 
+class _TickOf(msgspec.Struct):
+    """What the observer reads of a sample: msgspec skips the rest (a frame's pixels unread)."""
+    episode: int
+    tick: int
+
+
+_TICK_OF = msgspec.msgpack.Decoder(_TickOf)
+
+
 class _Observer:
     """Arrival times here of every tick on the pipeline's keys: where a tick's time goes.
 
@@ -784,8 +794,8 @@ class _Observer:
     def _on(self, store: dict):
         def cb(s):
             t = time.monotonic_ns()
-            h = msgpack.unpackb(s.payload.to_bytes(), raw=False)
-            k = (h["episode"], h["tick"])
+            h = _TICK_OF.decode(s.payload.to_bytes())
+            k = (h.episode, h.tick)
             with self.lock:
                 store.setdefault(k, t)
         return cb

@@ -46,7 +46,13 @@ reads a field it does not declare, and the whole-sample limit bounds what they c
 
 Handlers get plain dicts (`d["target"]["x"]`): after the typed decode has validated the
 bytes, the same bytes are decoded again untyped, which is faster than converting the
-Structs to builtins and keeps unknown fields (see bench/run.py codec_costs).
+Structs to builtins and keeps unknown fields (see bench/run.py codec_costs). A camera
+frame is the exception: its dict is built from the validated Struct, in the order the
+fields came, with unknown fields decoded on their own. Its `data` is then a read-only
+`memoryview` of the received bytes, not a copy: the untyped decode would copy every pixel
+once more (230 KB a frame; measured in docs/benchmarks.md, section 2). A memoryview reads
+like bytes (`len`, `==`, `np.frombuffer`, msgpack packs it as bin); `bytes(d["data"])`
+where a copy must outlive the payload.
 """
 import math
 import re
@@ -128,8 +134,8 @@ class Image(Header):
     width: _int(1, MAX_IMAGE_SIDE)
     height: _int(1, MAX_IMAGE_SIDE)
     encoding: Literal["bgr8"]
-    # A view into the received buffer: validating a frame copies none of its pixels (the
-    # handler's dict holds them as bytes).
+    # A view into the received buffer: validating a frame copies none of its pixels, and
+    # the handler's dict holds the same view (decode, `_frame_dict`).
     data: Annotated[memoryview, Meta(max_length=MAX_FRAME_BYTES)]
     camera_pose: Annotated[list[_range(-1e6, 1e6)], Meta(min_length=6, max_length=6)]
 
@@ -293,7 +299,7 @@ def sample_type_for_key(key: str):
 
 class _KeyCodec:
     """What decoding one key needs, built once per key."""
-    __slots__ = ("decoder", "expect", "max_bytes")
+    __slots__ = ("decoder", "expect", "max_bytes", "frame")
 
     def __init__(self, key: str):
         t = sample_type_for_key(key)
@@ -301,11 +307,21 @@ class _KeyCodec:
         # decoded on its own would take a sample without its tag.
         self.expect = t if t in OBSERVATIONS.values() else None
         self.decoder = msgspec.msgpack.Decoder(Observation if self.expect else t)
-        self.max_bytes = MAX_CAMERA_SAMPLE_BYTES if t is Image else MAX_SAMPLE_BYTES
+        self.frame = t is Image
+        self.max_bytes = MAX_CAMERA_SAMPLE_BYTES if self.frame else MAX_SAMPLE_BYTES
 
 
 _CODECS: dict = {}
 _PLAIN = msgspec.msgpack.Decoder()
+_FIELDS_RAW = msgspec.msgpack.Decoder(dict[str, msgspec.Raw])  # a map's values as views, nothing decoded
+_IMAGE_FIELDS = frozenset(Image.__struct_fields__)
+
+
+def _frame_dict(s: "Image", payload) -> dict:
+    """The dict of a validated frame without a second copy of its pixels: the declared fields
+    from the Struct (`data` the view into `payload`), unknown ones decoded on their own, in
+    the order they were sent (a later duplicate of a declared key is the value validated)."""
+    return {k: getattr(s, k) if k in _IMAGE_FIELDS else _PLAIN.decode(r) for k, r in _FIELDS_RAW.decode(payload).items()}
 
 
 def _codec(key: str) -> _KeyCodec:
@@ -375,7 +391,7 @@ def decode(key: str, payload) -> dict:
         raise DecodeError(key, None, f"{len(payload)} bytes: over the {c.max_bytes}-byte limit of a sample on this key")
     try:
         s = c.decoder.decode(payload)
-        d = _PLAIN.decode(payload)
+        d = _frame_dict(s, payload) if c.frame else _PLAIN.decode(payload)
     except msgspec.ValidationError as e:
         raise _error(key, e, payload) from None
     except msgspec.DecodeError as e:

@@ -165,7 +165,10 @@ def main(argv=None) -> int:
         if has_head:
             joints = core.joints()
             pub_joints.put({"yaw": float(joints["yaw"]), "pitch": float(joints["pitch"])}, t, k, ep)
-        pub_cam.put({"width": w, "height": h, "encoding": "bgr8", "data": img.tobytes(),
+        # The pixels go to the encoder as a view of the rendered array: no copy before the
+        # one into the sample (a render is a new array, and a retry re-sends this same one).
+        data = img.data if img.flags.c_contiguous else img.tobytes()
+        pub_cam.put({"width": w, "height": h, "encoding": "bgr8", "data": data,
                      "camera_pose": [float(a) for a in cam_pose]}, t, k, ep)
         pub_pose.put({k_: float(v) for k_, v in pose.items()}, t, k, ep)
         rr = svc.rerun

@@ -153,6 +153,31 @@ def test_unknown_fields_are_ignored_and_passed_through():
     assert e.value.field is None
 
 
+def test_a_frame_reaches_its_handler_without_a_copy_of_its_pixels():
+    """A frame's dict holds a read-only view of the received bytes, reads like the bytes the
+    untyped decode gave (same fields, same order, unknown ones passed through), and is what a
+    handler re-publishes: encoding it gives the same sample."""
+    k = key("pioneer", "camera")
+    pix = np.arange(4 * 3 * 3, dtype=np.uint8)
+    d = {"probe": {"i": 3}, **VALID[k], "width": 4, "height": 3, "data": pix.tobytes(), "t_ns": 2**63 + 5}
+    b = msgpack.packb(d, use_bin_type=True)
+    got = decode(k, b)
+    assert isinstance(got["data"], memoryview) and got["data"].readonly and got["data"].obj is b
+    assert got == d == msgpack.unpackb(b, raw=False) and list(got) == list(d)
+    assert (np.frombuffer(got["data"], np.uint8) == pix).all()
+    assert decode(k, encode(k, got)) == d and msgpack.unpackb(encode(k, got), raw=False) == d
+    # A declared key sent twice (a hand-made map): every value is validated, the last one is
+    # handed on, as the untyped decode did.
+    body = msgpack.packb(VALID[k], use_bin_type=True)
+    assert body[0] == 0x80 | len(VALID[k])  # a fixmap: its entry count is in the first byte
+
+    def twice(pose):
+        return bytes([body[0] + 1]) + body[1:] + msgpack.packb("camera_pose") + msgpack.packb(pose)
+    assert decode(k, twice([1.0] * 6))["camera_pose"] == [1.0] * 6
+    with pytest.raises(DecodeError, match="camera_pose"):
+        decode(k, twice([1e7] * 6))
+
+
 # ---- bad input: malformed, wrong type, missing -------------------------------------------------
 def _mutated(k, mutate):
     d = valid_samples()[k]
