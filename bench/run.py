@@ -46,6 +46,7 @@ import msgspec
 import numpy as np
 
 from bench.stats import stats_us
+from bus_schema import key
 from robograft.supervisor import stop_group
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -62,8 +63,8 @@ DORA_FRAME_REF_US = 400.0  # what dora was seen to do on this kind of machine (t
 # The two payloads, real sample types: name -> (a key it is valid on, the key a relay
 # re-publishes it on, seconds between two samples of an experiment).
 PAYLOADS = {
-    "small": ("rg/bench/obs", "rg/bench/obs_as/pioneer", 0.002),
-    "frame": ("rg/bench/camera", "rg/bench-out/camera", 0.004),
+    "small": (key("bench", "obs"), key("bench", "obs_as", "pioneer"), 0.002),
+    "frame": (key("bench", "camera"), key("bench-out", "camera"), 0.004),
 }
 
 
@@ -491,13 +492,13 @@ def variant(name: str, payload: str, mode: str = "client", express: bool = False
     """
     robot = f"bench-{name}"
     topic = "obs" if payload == "small" else "camera"
-    pub = f"rg/{robot}/{topic}"
+    pub = key(robot, topic)
     sub, relay_robot = pub, None
     if via:
         if payload == "small":
-            sub, relay_robot = f"rg/{robot}/obs_as/pioneer", robot
+            sub, relay_robot = key(robot, "obs_as", "pioneer"), robot
         else:
-            sub, relay_robot = f"rg/{robot}-out/camera", f"{robot}-out"
+            sub, relay_robot = key(f"{robot}-out", "camera"), f"{robot}-out"
     return {"name": name, "payload": payload, "mode": mode, "express": express, "shm": shm, "cfg": list(cfg),
             "via": via, "pub": pub, "sub": sub, "relay_robot": relay_robot}
 
@@ -788,7 +789,7 @@ class _Observer:
         listen = [PEER_LISTEN] if self.mode == "peer" else None
         self.session = zenoh.open(zenoh_config(self.mode, [self.endpoint], listen))
         for topic in self.TOPICS:
-            self.subs.append(self.session.declare_subscriber(f"rg/{self.robot}/{topic}", self._on(self.t[topic])))
+            self.subs.append(self.session.declare_subscriber(key(self.robot, topic), self._on(self.t[topic])))
         time.sleep(0.3)  # declarations propagate asynchronously
 
     def _on(self, store: dict):
@@ -1029,9 +1030,9 @@ def _inner(pipe, scenario) -> dict:
     hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
     masks = []
     for name, cr in getattr(det.profile, "colours", {}).items():
-        key = f"  inRange mask, {name} ({len(cr.boxes)} box{'es' if len(cr.boxes) > 1 else ''})"
-        steps.append((key, lambda cr=cr: _median_us(lambda: cr.mask(hsv))))
-        masks.append(key)
+        label = f"  inRange mask, {name} ({len(cr.boxes)} box{'es' if len(cr.boxes) > 1 else ''})"
+        steps.append((label, lambda cr=cr: _median_us(lambda: cr.mask(hsv))))
+        masks.append(label)
     for name, fn in steps:
         try:
             out[name] = fn()

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bench.stats import summary_us
+from bus_schema import ctl_key, key
 
 
 def _obs(rng) -> dict:
@@ -107,14 +108,14 @@ def bench_swaps(model: str, swaps: int = 4, tmp: Path | None = None) -> dict:
     try:
         st.start()
         client = zenoh.open(zenoh_config("client", connect=[st.endpoint]))
-        sub = client.declare_subscriber("rg/nao/obs_as/pioneer", on_adapted)
+        sub = client.declare_subscriber(key("nao", "obs_as", "pioneer"), on_adapted)
         with cond:
             cond.wait_for(lambda: first_from, 30)
         for k in range(swaps):
             spec = model if k % 2 == 0 else "geometric"
             req = {"service": "adapter", "model": spec, "args": [], "timeout": 30.0}
             t0 = time.monotonic()
-            replies = list(client.get("rg/nao/@ctl/swap", payload=msgpack.packb(req), timeout=45))
+            replies = list(client.get(ctl_key("nao", "swap"), payload=msgpack.packb(req), timeout=45))
             t_reply = time.monotonic()
             res = msgpack.unpackb(replies[0].ok.payload.to_bytes(), raw=False)
             if not res.get("ok"):

@@ -14,13 +14,18 @@ from bus_schema.keys import (  # noqa: F401
     alive_pattern,
     ctl_key,
     data_pattern,
+    data_topic,
     health_key,
     health_pattern,
     key,
     parse_key,
     parse_key_or_none,
+    plane_pattern,
+    rebase,
+    robot_kind,
     status_key,
     status_pattern,
+    topic_pattern,
 )
 from bus_schema.samples import (  # noqa: F401
     SCHEMA_VERSION,

@@ -19,6 +19,7 @@ import re
 ROOT = "rg"
 TOPICS = ("camera", "joints", "pose", "obs", "obs_as", "decision", "cmd", "head_cmd", "events")
 CTL_VERBS = ("swap",)
+PLANES = ("alive", "status", "health", "active", "ctl")
 # The router a service, the CLI and the launcher use when not told otherwise.
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LAUNCHER_SOURCE = "launcher/launcher"
@@ -56,6 +57,12 @@ def key(robot: str, topic: str, kind: str | None = None) -> str:
     return f"{ROOT}/{robot}/{topic}"
 
 
+def robot_kind(robot: str) -> str:
+    """The robot kind a robot instance name implies: the name without its trailing digits
+    (rg/nao2/... is a nao, rg/pioneer/... a pioneer)."""
+    return _check_name("robot", robot).rstrip("0123456789")
+
+
 def alive_key(robot: str, service: str, instance: str) -> str:
     return f"{ROOT}/{_check_name('robot', robot)}/@alive/{_check_name('service', service)}/{_check_name('instance', instance)}"
 
@@ -84,6 +91,22 @@ def ctl_key(robot: str, verb: str) -> str:
 def data_pattern(robot: str = ANY) -> str:
     """Every data key of `robot` (never the '@' control plane)."""
     return f"{ROOT}/{_check_part('robot', robot)}/**"
+
+
+def topic_pattern(robot: str, topic: str) -> str:
+    """The key of `topic` for `robot` as a pattern: obs_as covers every kind (`obs_as/**`)."""
+    if topic == "obs_as":
+        return f"{ROOT}/{_check_part('robot', robot)}/obs_as/**"
+    if topic not in TOPICS:
+        raise KeyError_(f"unknown topic {topic!r}; known: {', '.join(TOPICS)}")
+    return f"{ROOT}/{_check_part('robot', robot)}/{topic}"
+
+
+def plane_pattern(robot: str, plane: str) -> str:
+    """Everything under one control plane of `robot` (`rg/<robot>/@ctl/**`): ACL rules."""
+    if plane not in PLANES:
+        raise KeyError_(f"unknown control plane {plane!r}; known: {', '.join(PLANES)}")
+    return f"{ROOT}/{_check_part('robot', robot)}/@{plane}/**"
 
 
 def alive_pattern(robot: str = ANY, service: str = ANY, instance: str = ANY) -> str:
@@ -128,6 +151,22 @@ def parse_key(k: str) -> dict:
         return {"robot": robot, "topic": rest[0], "kind": None}
     raise KeyError_(f"key {k!r}: unknown topic {'/'.join(rest)!r}; known: {', '.join(TOPICS)}"
                     f" (or @alive, @status, @health, @active, @ctl/{'|'.join(CTL_VERBS)})")
+
+
+def data_topic(k: str) -> str:
+    """The topic part of a data key, kind included: 'camera', 'obs_as/pioneer'."""
+    p = parse_key(k)
+    if "topic" not in p:
+        raise KeyError_(f"key {k!r} is a control key, not a data key")
+    return p["topic"] + (f"/{p['kind']}" if p["kind"] else "")
+
+
+def rebase(k: str, robot: str) -> str:
+    """Data key `k` under another robot name: rg/nao/obs -> rg/<robot>/obs."""
+    p = parse_key(k)
+    if "topic" not in p:
+        raise KeyError_(f"key {k!r} is a control key, not a data key")
+    return key(robot, p["topic"], p["kind"])
 
 
 def parse_key_or_none(k: str) -> dict | None:

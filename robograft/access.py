@@ -34,6 +34,7 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
+from bus_schema import plane_pattern, topic_pattern
 from services.runtime import AUTH_ENV as ENV  # the variable naming a process's credentials file
 SENSORS = ("camera", "pose", "joints")
 OBSERVER = "observer"
@@ -76,7 +77,7 @@ def _rule(rid: str, messages: list[str], keys: list[str]) -> dict:
 
 
 OWNERS = {"camera": ("simulator",), "pose": ("simulator",), "joints": ("simulator",), "obs": ("detector",),
-          "obs_as/**": ("adapter",), "decision": ("controller", "explorer"), "head_cmd": ("gaze",),
+          "obs_as": ("adapter",), "decision": ("controller", "explorer"), "head_cmd": ("gaze",),
           "cmd": ("action_mapper", "explorer")}
 """who may put each data key of a robot (the explorer of `robograft explore` stands in for the
 controller, or for the controller and mapper); events stay open to the services (a fault is any
@@ -118,14 +119,14 @@ def acl_of(layout: Layout) -> dict:
     everyone = sorted(layout.users())
     rules, who = [], {}
     for robot in sorted(layout.stacks):
-        r, pre = f"rg/{robot}", f"{robot}:" if layout.per_robot else ""
+        pre = f"{robot}:" if layout.per_robot else ""
         others = lambda owners: [u for u in everyone if u not in {layout.user(robot, o) for o in owners}]  # noqa: E731
         for topic, owners in OWNERS.items():
-            rid = f"{pre}put-{topic.split('/')[0]}"
-            rules.append(_rule(rid, ["put", "delete"], [f"{r}/{topic}"]))
+            rid = f"{pre}put-{topic}"
+            rules.append(_rule(rid, ["put", "delete"], [topic_pattern(robot, topic)]))
             who[rid] = others(owners)
-        rules += [_rule(f"{pre}control", ["query"], [f"{r}/@ctl/**", f"{r}/@status/**"]),
-                  _rule(f"{pre}control-queryable", ["declare_queryable"], [f"{r}/@ctl/**"])]
+        rules += [_rule(f"{pre}control", ["query"], [plane_pattern(robot, "ctl"), plane_pattern(robot, "status")]),
+                  _rule(f"{pre}control-queryable", ["declare_queryable"], [plane_pattern(robot, "ctl")])]
         who[f"{pre}control"] = who[f"{pre}control-queryable"] = others((LAUNCHER,))
     rules.append(_rule("read-only", ["put", "delete", "query", "declare_queryable", "liveliness_token"], ["**"]))
     who["read-only"] = [OBSERVER]

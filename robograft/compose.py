@@ -20,6 +20,7 @@ from pathlib import Path
 
 import yaml
 
+from bus_schema import robot_kind
 from robograft.launcher import load_stack
 
 ROUTER_PORT = 7447
@@ -66,7 +67,7 @@ def up_command(stack: str, connect: str, only, run: dict, run_dir: str, listen: 
 
 
 def _is_nao(stack: str) -> bool:
-    return Path(stack).stem.rstrip("0123456789") == "nao"
+    return robot_kind(Path(stack).stem) == "nao"
 
 
 def _var(name: str, default: str) -> str:

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from bus_schema import DEFAULT_ENDPOINT, DecodeError, alive_pattern, encode, key, parse_key_or_none
+from bus_schema import (DEFAULT_ENDPOINT, DecodeError, alive_pattern, data_topic, encode, key, parse_key_or_none,
+                        rebase)
 from services.runtime import zenoh_config
 
 DEFAULT_KEYS = ("joints", "camera", "pose", "events")
@@ -68,15 +69,13 @@ def load(path, keys=DEFAULT_KEYS, robot_as: str | None = None, start: float = 0.
     in recorded order."""
     from services.recorder import read_messages
     robot = recording_robot(path)
-    full = [k if k.startswith("rg/") else key(robot, *k.split("/", 1)) for k in keys]
-    prefix = f"rg/{robot}/"
+    full = [k if parse_key_or_none(k) else key(robot, *k.split("/", 1)) for k in keys]
     out = []
     for k, d, _ in read_messages(path, topics=full):
         stamp = d.get("stamp")
         if not isinstance(stamp, (int, float)) or stamp < start:
             continue
-        topic = k[len(prefix):] if k.startswith(prefix) else k
-        out.append(Sample(f"rg/{robot_as}/{topic}" if robot_as else k, topic, d))
+        out.append(Sample(rebase(k, robot_as) if robot_as else k, data_topic(k), d))
     if not out:
         raise ReplayError(f"{path}: no samples of {', '.join(full)} at or after sim time {start:g} s")
     return out

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import math
 
+from bus_schema import robot_kind
+
 # Per-episode path colours (Rerun's default palette is per entity; these repeat every 10).
 PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
            (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
@@ -162,7 +164,7 @@ def blueprint(robot: str, kind: str | None = None, services=()):
     Bottom, full width: the run's text log.
     """
     import rerun.blueprint as rrb
-    kind = kind or robot.rstrip("0123456789")
+    kind = kind or robot_kind(robot)
     services = set(services) or {"detector", "adapter", "gaze", "controller", "action_mapper"}
     scenes = rrb.Horizontal(
         rrb.Spatial2DView(name=f"{robot} camera and detections", origin=f"/{robot}/camera"),

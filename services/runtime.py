@@ -29,6 +29,7 @@ import msgpack
 import zenoh
 
 from bus_schema import DEFAULT_ENDPOINT, DecodeError, active_key, alive_key, decode, encode, header, key, status_key
+from bus_schema import robot_kind as bus_robot_kind
 from services import health
 
 log = logging.getLogger("robograft")
@@ -62,7 +63,7 @@ def add_common_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
 def robot_kind(args) -> str:
     """The robot kind: the service's `--kind` when it has one and it is given, else the robot
     instance name without its trailing digits (rg/nao2/... is a nao)."""
-    return getattr(args, "kind", None) or args.robot.rstrip("0123456789")
+    return getattr(args, "kind", None) or bus_robot_kind(args.robot)
 
 
 AUTH_ENV = "RG_ZENOH_AUTH"

@@ -40,6 +40,21 @@ def test_keys_round_trip():
         key("nao", "obs_as")
 
 
+def test_kinds_topics_and_acl_patterns():
+    from bus_schema import data_topic, plane_pattern, rebase, robot_kind, topic_pattern
+    assert [robot_kind(r) for r in ("nao", "nao2", "pioneer", "pioneer10", "bench-3")] == [
+        "nao", "nao", "pioneer", "pioneer", "bench-"]
+    assert topic_pattern("nao", "obs_as") == "rg/nao/obs_as/**" and topic_pattern("nao", "cmd") == "rg/nao/cmd"
+    assert plane_pattern("nao2", "ctl") == "rg/nao2/@ctl/**"
+    assert data_topic("rg/nao/obs_as/pioneer") == "obs_as/pioneer" and data_topic("rg/nao/camera") == "camera"
+    assert rebase("rg/nao/obs_as/pioneer", "nao2") == "rg/nao2/obs_as/pioneer"
+    for bad in (lambda: robot_kind("no/slash"), lambda: topic_pattern("nao", "wheels"),
+                lambda: plane_pattern("nao", "admin"), lambda: data_topic("rg/nao/@ctl/swap"),
+                lambda: rebase("rg/nao/camera", "x y"), lambda: rebase(alive_key("nao", "gaze", "g"), "nao2")):
+        with pytest.raises(KeyError_):
+            bad()
+
+
 def test_control_plane_keys_and_patterns():
     assert ctl_key("nao", "swap") == "rg/nao/@ctl/swap"
     assert parse_key(ctl_key("nao", "swap")) == {"robot": "nao", "plane": "ctl", "verb": "swap"}

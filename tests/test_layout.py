@@ -51,3 +51,33 @@ def test_every_procedure_command_is_declared_and_loads():
     assert {"demos", "lfd", "calibrate", "adapt"} <= names
     sub = next(a for a in build_parser()._actions if a.dest == "cmd")
     assert names <= set(sub.choices)
+
+
+def spelled_keys(path: Path) -> list[tuple[int, str]]:
+    """String literals (not docstrings) and f-strings of `path` that begin a bus key, `rg/...`."""
+    tree = ast.parse(path.read_text(), str(path))
+    docs = {id(n.value) for n in ast.walk(tree) if isinstance(n, ast.Expr) and isinstance(n.value, ast.Constant)}
+    out = []
+    for n in ast.walk(tree):
+        if isinstance(n, ast.JoinedStr):
+            first = n.values[0] if n.values else None
+            if isinstance(first, ast.Constant) and isinstance(first.value, str) and first.value.startswith("rg/"):
+                out.append((n.lineno, first.value))
+        elif isinstance(n, ast.Constant) and isinstance(n.value, str) and id(n) not in docs \
+                and n.value.startswith("rg/"):
+            out.append((n.lineno, n.value))
+    return out
+
+
+def test_keys_are_built_by_bus_schema_only():
+    """Every key, data and control plane alike, comes from bus_schema's builders: no other
+    package spells one (its parts would drift from the one parser)."""
+    wrong = {}
+    for package in sorted(set(ALLOWED) - {"bus_schema"}):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            if hits := spelled_keys(path):
+                wrong[str(path.relative_to(ROOT))] = hits
+    assert not wrong, f"keys spelled outside bus_schema: {wrong}"
+    # the check sees what it looks for
+    probe = ROOT / "tests" / "plain_client.py"
+    assert spelled_keys(probe), "plain_client.py spells its keys by hand (it has none of our code): the check must see them"
