@@ -82,6 +82,264 @@ class SimulatorCore:
         return self.episode.robot.set_head(head_cmd["yaw"], head_cmd["pitch"])
 
 
+STOPPED = {"v": 0.0, "w": 0.0, "forward": 0.0, "strafe": 0.0, "turn": 0.0}
+"""The command of a robot told to stand still (either kind reads its own fields)."""
+
+
+class SimulatorService:
+    """The simulator on the bus: the core's ticks published, commands taken, the two modes'
+    loops (`run_lockstep`, `run_realtime`), holds while a required service is down, and the
+    run's events. `main` declares it; `body` is what the shell runs."""
+
+    def __init__(self, svc, core: SimulatorCore, args, awaited: set):
+        from services.health import Presence
+        self.svc, self.core, self.args, self.awaited = svc, core, args, awaited
+        self.has_head = core.joints() is not None
+        self.pub_cam, self.pub_pose, self.pub_ev = svc.publisher("camera"), svc.publisher("pose"), svc.publisher("events")
+        self.pub_joints = svc.publisher("joints") if self.has_head else None
+        self.cond = threading.Condition()
+        self.latest = {"cmd": None, "wall": 0.0, "head_cmd": None}
+        self.counters = {"cmd_timeouts": 0, "stale_stops": 0, "holds": 0, "held_ticks": 0}
+        self.per_episode = {"cmd_timeouts": 0, "holds": 0}  # reset at each episode_start, sent in its episode_end
+        self.rendered = {"tick": None}
+        svc.config["await"] = sorted(awaited)
+        svc.config["counters"] = self.counters
+        self.presence = Presence(svc.session, svc.robot, args.require.split(","), on_change=self.wake)
+        svc.on_stop.append(self.stop_robot)
+        svc.subscribe("cmd", self.on_cmd)
+        if self.has_head:
+            svc.subscribe("head_cmd", self.on_head_cmd)
+
+    # ---- inputs ------------------------------------------------------------------------
+    def on_cmd(self, d):
+        with self.cond:
+            if d["kind"] != self.core.kind:
+                raise ValueError(f"command for robot kind {d['kind']!r}, this simulator drives a {self.core.kind}")
+            self.latest["cmd"], self.latest["wall"] = d, time.monotonic()
+            self.cond.notify_all()
+
+    def on_head_cmd(self, d):
+        with self.cond:
+            self.latest["head_cmd"] = d
+            self.cond.notify_all()
+
+    def wake(self):
+        with self.cond:
+            self.cond.notify_all()
+
+    def apply_head(self, tick: int | None = None, episode: int | None = None):
+        """Apply the latest head command (of this tick, when one is given) before stepping."""
+        with self.cond:
+            h = self.latest["head_cmd"]
+        if h is None or h["episode"] != self.core.k or (tick is not None and (h["tick"], h["episode"]) != (tick, episode)):
+            return
+        self.core.apply_head(h)
+
+    def stop_robot(self):
+        self.core.episode.robot.stop()
+
+    # ---- outputs -----------------------------------------------------------------------
+    def event(self, name: str, text: str, **data):
+        core, rr = self.core, self.svc.rerun
+        self.pub_ev.put({"event": name, "text": text, "data": data}, core.stamp, core.run_tick, max(core.k, 0))
+        rr.time(core.run_tick, core.stamp, max(core.k, 0))
+        rr.text(f"{self.svc.robot}/events", text, event_level(name, data))
+
+    def publish_frame(self):
+        # One render per tick: a lockstep retry re-sends the same frame. Rendering draws the
+        # camera noise from the episode's generator, so a second render would change every
+        # later frame, and a run over the bus would part from the same run in-process
+        # whenever a command is late (a busy machine, a viewer warming up).
+        core, rendered = self.core, self.rendered
+        key = (core.k, core.run_tick)
+        if rendered["tick"] != key:
+            rendered["tick"], rendered["frame"] = key, core.frame()
+        img, cam_pose, pose = rendered["frame"]
+        h, w = img.shape[:2]
+        t, k, ep = core.stamp, core.run_tick, core.k
+        if self.has_head:
+            joints = core.joints()
+            self.pub_joints.put({"yaw": float(joints["yaw"]), "pitch": float(joints["pitch"])}, t, k, ep)
+        # The pixels go to the encoder as a view of the rendered array: no copy before the
+        # one into the sample (a render is a new array, and a retry re-sends this same one).
+        data = img.data if img.flags.c_contiguous else img.tobytes()
+        self.pub_cam.put({"width": w, "height": h, "encoding": "bgr8", "data": data,
+                          "camera_pose": [float(a) for a in cam_pose]}, t, k, ep)
+        self.pub_pose.put({k_: float(v) for k_, v in pose.items()}, t, k, ep)
+        rr = self.svc.rerun
+        if rr.on:
+            rr.time(k, t, ep)
+            rerun_view.log_pose(rr.rr, rr.log, self.svc.robot, ep, pose, cam_pose, core.episode.camera.cfg.hfov_deg,
+                                core.episode.path)
+            rr.scalars(f"{self.svc.robot}/pose", pose)
+            if self.has_head:
+                rr.scalars(f"{self.svc.robot}/joints", joints)
+
+    def log_scene(self):
+        rr, core = self.svc.rerun, self.core
+        if not rr.on:
+            return
+        rr.time(core.run_tick, core.stamp, core.k)
+        rerun_view.log_scene(rr.rr, rr.log, core.episode.world)
+        rerun_view.start_path(rr.rr, rr.log)
+
+    # ---- waiting -----------------------------------------------------------------------
+    def wait_for_cmd(self, tick: int, episode: int, early: bool = False):
+        """The command of `tick`, or None after the timeout (`early`: or as soon as a required
+        service is down)."""
+        deadline = time.monotonic() + self.args.cmd_timeout
+        with self.cond:
+            while True:
+                c, h = self.latest["cmd"], self.latest["head_cmd"]
+                head_ok = "head_cmd" not in self.awaited or (h is not None and h["tick"] == tick
+                                                            and h["episode"] == episode)
+                if c is not None and c["tick"] == tick and c["episode"] == episode and head_ok:
+                    return c
+                if early and self.presence.missing():
+                    return None
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return None
+                self.cond.wait(left)
+
+    def wait_required(self, timeout: float) -> bool:
+        """Until every required service holds a liveliness token; False after `timeout` or on stop."""
+        t_end = time.monotonic() + timeout
+        with self.cond:
+            while self.presence.missing():
+                left = t_end - time.monotonic()
+                if left <= 0 or self.svc.stop_event.is_set():
+                    return False
+                self.cond.wait(min(left, 0.2))  # woken by the liveliness subscriber; the stop is checked too
+        return True
+
+    def hold(self, tick: int, until: float) -> None:
+        """Hold `tick` while a required service is down (the launcher restarts it), until
+        `until` at most: no frame is sent meanwhile, and none of the tick's tries is used up."""
+        down, t0 = self.presence.missing(), time.monotonic()
+        self.counters["holds"] += 1
+        self.per_episode["holds"] += 1
+        self.event("hold", f"tick {tick} held: {', '.join(down)} down", tick=tick, services=down)
+        back = self.wait_required(until - t0)
+        held = time.monotonic() - t0
+        if back:
+            self.event("resume", f"tick {tick} resumed: {', '.join(down)} back after {held:.2f} s", tick=tick,
+                       services=down, held_s=held)
+        elif not self.svc.stop_event.is_set():
+            self.event("fault", f"tick {tick}: {', '.join(self.presence.missing())} still down after {held:.0f} s: "
+                                "going on without", tick=tick, services=self.presence.missing())
+
+    # ---- episodes and the two modes ----------------------------------------------------
+    def start_episode(self):
+        """The episode core.next_episode() has set up: its scene logged, its counters reset, its
+        episode_start sent."""
+        core = self.core
+        s, i = core.plan[core.k]
+        self.log_scene()
+        self.per_episode.update(cmd_timeouts=0, holds=0)
+        self.event("episode_start", f"episode {core.k}: {s.name} #{i} (seed {core.episode.seed})",
+                   scenario=s.name, index=i, seed=core.episode.seed, episode=core.k)
+        return core.episode
+
+    def end_episode(self):
+        core = self.core
+        ep = core.episode
+        s, i = core.plan[core.k]
+        self.publish_frame()  # the final pose, so the path on the timeline ends where the robot did
+        if self.svc.rerun.on:
+            rerun_view.end_path(self.svc.rerun.rr, self.svc.rerun.log, core.k, ep.path)
+        extra = {"crash_with": getattr(ep, "crash_with", None)} if ep.outcome == "crash" else {}
+        self.event("episode_end", f"episode {core.k}: {s.name} #{i} -> {ep.outcome} after {ep.t:.1f} s",
+                   scenario=s.name, index=i, seed=ep.seed, episode=core.k, outcome=ep.outcome, time_s=ep.t,
+                   ticks=ep.tick, **self.per_episode, **extra)
+
+    def lockstep_command(self):
+        """Tick core.run_tick's frame sent (again, up to --retries times; held while a required
+        service is down) until its command comes: the command, or None (stop or timeout)."""
+        core, args, stop = self.core, self.args, self.svc.stop_event
+        cmd, tries, hold_until = None, 0, None
+        while tries <= args.retries and not stop.is_set():
+            holding = hold_until is None or time.monotonic() < hold_until
+            if holding and self.presence.missing():
+                if hold_until is None:
+                    hold_until = time.monotonic() + args.hold_s
+                    self.counters["held_ticks"] += 1
+                self.hold(core.run_tick, hold_until)
+                continue  # then the frame again, to the service that is back
+            self.publish_frame()
+            cmd = self.wait_for_cmd(core.run_tick, core.k, early=holding)
+            if cmd is not None:
+                break
+            if not (holding and self.presence.missing()):
+                tries += 1  # a hold uses up none of the tick's tries
+        return cmd
+
+    def run_lockstep(self):
+        core, stop = self.core, self.svc.stop_event
+        while not stop.is_set() and core.next_episode():
+            ep = self.start_episode()
+            while ep.outcome is None and not stop.is_set():
+                cmd = self.lockstep_command()
+                if stop.is_set() and cmd is None:
+                    break
+                if cmd is None:
+                    self.counters["cmd_timeouts"] += 1
+                    self.per_episode["cmd_timeouts"] += 1
+                    what = "command" if not self.awaited else "command and head command"
+                    self.event("cmd_timeout", f"no {what} for tick {core.run_tick} after {1 + self.args.retries} "
+                                              "tries: robot stopped", tick=core.run_tick)
+                    cmd = dict(STOPPED)
+                elif self.has_head and self.awaited:
+                    self.apply_head(core.run_tick, core.k)
+                elif self.has_head:
+                    self.apply_head()
+                core.step(cmd)
+            if ep.outcome is not None:
+                self.end_episode()
+
+    def run_realtime(self):
+        core, args, stop = self.core, self.args, self.svc.stop_event
+        period = 1.0 / (args.rate or (1.0 / core.dt))
+        while not stop.is_set() and core.next_episode():
+            ep = self.start_episode()
+            t_next = time.monotonic()
+            while ep.outcome is None and not stop.is_set():
+                self.publish_frame()
+                t_next += period
+                stop.wait(max(0.0, t_next - time.monotonic()))
+                with self.cond:
+                    c, age = self.latest["cmd"], time.monotonic() - self.latest["wall"]
+                down = self.presence.missing()
+                if down:  # a service is being restarted: the robot stands still meanwhile
+                    self.counters["held_ticks"] += 1
+                if c is None or age > args.deadline or c["episode"] != core.k or down:
+                    if c is not None and age > args.deadline:
+                        self.counters["stale_stops"] += 1
+                    c = dict(STOPPED)
+                if self.has_head:
+                    self.apply_head()
+                core.step(c)
+            if ep.outcome is not None:
+                self.end_episode()
+
+    def body(self) -> int:
+        args, core, stop = self.args, self.core, self.svc.stop_event
+        if not self.wait_required(args.start_timeout):
+            if stop.is_set():
+                return 0
+            self.event("fault", f"required services not alive after {args.start_timeout} s: {args.require}")
+            return 2
+        (self.run_lockstep if args.sim_mode == "lockstep" else self.run_realtime)()
+        done = max(0, min(core.k, len(core.plan)))
+        if done < len(core.plan):  # told to stop (Ctrl-C at the launcher): say so, not "finished"
+            self.event("run_end", f"run stopped: {done} of {len(core.plan)} episode(s)", episodes=done)
+        else:
+            self.event("run_end", f"run finished: {done} episode(s)", episodes=done)
+        # Stay up until told to stop, so late status queries still find the counters.
+        stop.wait()
+        return 0
+
+
 def main(argv=None) -> int:
     from services import runtime
 
@@ -107,243 +365,14 @@ def main(argv=None) -> int:
     kind = runtime.robot_kind(args)
     scenarios = scenario_mod.load(args.scenarios)
     core = SimulatorCore(kind, scenarios, args.episodes)
-    has_head = core.joints() is not None
     awaited = {a for a in args.await_.split(",") if a}
     if awaited - {"head_cmd"}:
         p.error(f"--await {args.await_!r}: only head_cmd can be awaited besides cmd")
-    if awaited and not has_head:
+    if awaited and core.joints() is None:
         p.error(f"--await head_cmd: a {kind} has no head")
     svc = runtime.Service("simulator", args, {"kind": kind, "mode": args.sim_mode, "scenarios": args.scenarios,
                                               "episodes": args.episodes})
-    pub_cam, pub_pose, pub_ev = svc.publisher("camera"), svc.publisher("pose"), svc.publisher("events")
-    pub_joints = svc.publisher("joints") if has_head else None
-    cond = threading.Condition()
-    latest = {"cmd": None, "wall": 0.0, "head_cmd": None}
-    counters = {"cmd_timeouts": 0, "stale_stops": 0, "holds": 0, "held_ticks": 0}
-    per_episode = {"cmd_timeouts": 0, "holds": 0}  # reset at each episode_start, sent in its episode_end
-    svc.config["await"] = sorted(awaited)
-    svc.config["counters"] = counters
-
-    def on_cmd(d):
-        with cond:
-            if d["kind"] != kind:
-                raise ValueError(f"command for robot kind {d['kind']!r}, this simulator drives a {kind}")
-            latest["cmd"], latest["wall"] = d, time.monotonic()
-            cond.notify_all()
-
-    def on_head_cmd(d):
-        with cond:
-            latest["head_cmd"] = d
-            cond.notify_all()
-
-    def apply_head(tick: int | None = None, episode: int | None = None):
-        """Apply the latest head command (of this tick, when one is given) before stepping."""
-        with cond:
-            h = latest["head_cmd"]
-        if h is None or h["episode"] != core.k or (tick is not None and (h["tick"], h["episode"]) != (tick, episode)):
-            return
-        core.apply_head(h)
-
-    def event(name: str, text: str, **data):
-        pub_ev.put({"event": name, "text": text, "data": data}, core.stamp, core.run_tick, max(core.k, 0))
-        svc.rerun.time(core.run_tick, core.stamp, max(core.k, 0))
-        svc.rerun.text(f"{svc.robot}/events", text, event_level(name, data))
-
-    rendered = {"tick": None}
-
-    def publish_frame():
-        # One render per tick: a lockstep retry re-sends the same frame. Rendering draws the
-        # camera noise from the episode's generator, so a second render would change every
-        # later frame, and a run over the bus would part from the same run in-process
-        # whenever a command is late (a busy machine, a viewer warming up).
-        key = (core.k, core.run_tick)
-        if rendered["tick"] != key:
-            rendered["tick"], rendered["frame"] = key, core.frame()
-        img, cam_pose, pose = rendered["frame"]
-        h, w = img.shape[:2]
-        t, k, ep = core.stamp, core.run_tick, core.k
-        if has_head:
-            joints = core.joints()
-            pub_joints.put({"yaw": float(joints["yaw"]), "pitch": float(joints["pitch"])}, t, k, ep)
-        # The pixels go to the encoder as a view of the rendered array: no copy before the
-        # one into the sample (a render is a new array, and a retry re-sends this same one).
-        data = img.data if img.flags.c_contiguous else img.tobytes()
-        pub_cam.put({"width": w, "height": h, "encoding": "bgr8", "data": data,
-                     "camera_pose": [float(a) for a in cam_pose]}, t, k, ep)
-        pub_pose.put({k_: float(v) for k_, v in pose.items()}, t, k, ep)
-        rr = svc.rerun
-        if rr.on:
-            rr.time(k, t, ep)
-            rerun_view.log_pose(rr.rr, rr.log, svc.robot, ep, pose, cam_pose, core.episode.camera.cfg.hfov_deg,
-                                core.episode.path)
-            rr.scalars(f"{svc.robot}/pose", pose)
-            if has_head:
-                rr.scalars(f"{svc.robot}/joints", joints)
-
-    def log_scene():
-        rr = svc.rerun
-        if not rr.on:
-            return
-        rr.time(core.run_tick, core.stamp, core.k)
-        rerun_view.log_scene(rr.rr, rr.log, core.episode.world)
-        rerun_view.start_path(rr.rr, rr.log)
-
-    def wake():
-        with cond:
-            cond.notify_all()
-
-    from services.health import Presence
-    presence = Presence(svc.session, svc.robot, args.require.split(","), on_change=wake)
-
-    def wait_for_cmd(tick: int, episode: int, early: bool = False):
-        """The command of `tick`, or None after the timeout (`early`: or as soon as a required
-        service is down)."""
-        deadline = time.monotonic() + args.cmd_timeout
-        with cond:
-            while True:
-                c, h = latest["cmd"], latest["head_cmd"]
-                head_ok = "head_cmd" not in awaited or (h is not None and h["tick"] == tick and h["episode"] == episode)
-                if c is not None and c["tick"] == tick and c["episode"] == episode and head_ok:
-                    return c
-                if early and presence.missing():
-                    return None
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    return None
-                cond.wait(left)
-
-    def wait_required(timeout: float) -> bool:
-        """Until every required service holds a liveliness token; False after `timeout` or on stop."""
-        t_end = time.monotonic() + timeout
-        with cond:
-            while presence.missing():
-                left = t_end - time.monotonic()
-                if left <= 0 or svc.stop_event.is_set():
-                    return False
-                cond.wait(min(left, 0.2))  # woken by the liveliness subscriber; the stop is checked too
-        return True
-
-    def hold(tick: int, until: float) -> None:
-        """Hold `tick` while a required service is down (the launcher restarts it), until
-        `until` at most: no frame is sent meanwhile, and none of the tick's tries is used up."""
-        down, t0 = presence.missing(), time.monotonic()
-        counters["holds"] += 1
-        per_episode["holds"] += 1
-        event("hold", f"tick {tick} held: {', '.join(down)} down", tick=tick, services=down)
-        back = wait_required(until - t0)
-        held = time.monotonic() - t0
-        if back:
-            event("resume", f"tick {tick} resumed: {', '.join(down)} back after {held:.2f} s", tick=tick,
-                  services=down, held_s=held)
-        elif not svc.stop_event.is_set():
-            event("fault", f"tick {tick}: {', '.join(presence.missing())} still down after {held:.0f} s: "
-                           "going on without", tick=tick, services=presence.missing())
-
-    def start_episode():
-        """The episode core.next_episode() has set up: its scene logged, its counters reset, its
-        episode_start sent."""
-        s, i = core.plan[core.k]
-        log_scene()
-        per_episode.update(cmd_timeouts=0, holds=0)
-        event("episode_start", f"episode {core.k}: {s.name} #{i} (seed {core.episode.seed})",
-              scenario=s.name, index=i, seed=core.episode.seed, episode=core.k)
-        return core.episode
-
-    def run_lockstep():
-        while not svc.stop_event.is_set() and core.next_episode():
-            ep = start_episode()
-            while ep.outcome is None and not svc.stop_event.is_set():
-                cmd, tries, hold_until = None, 0, None
-                while tries <= args.retries and not svc.stop_event.is_set():
-                    holding = hold_until is None or time.monotonic() < hold_until
-                    if holding and presence.missing():
-                        if hold_until is None:
-                            hold_until = time.monotonic() + args.hold_s
-                            counters["held_ticks"] += 1
-                        hold(core.run_tick, hold_until)
-                        continue  # then the frame again, to the service that is back
-                    publish_frame()
-                    cmd = wait_for_cmd(core.run_tick, core.k, early=holding)
-                    if cmd is not None:
-                        break
-                    if not (holding and presence.missing()):
-                        tries += 1  # a hold uses up none of the tick's tries
-                if svc.stop_event.is_set() and cmd is None:
-                    break
-                if cmd is None:
-                    counters["cmd_timeouts"] += 1
-                    per_episode["cmd_timeouts"] += 1
-                    what = "command" if not awaited else "command and head command"
-                    event("cmd_timeout", f"no {what} for tick {core.run_tick} after {1 + args.retries} tries: robot stopped",
-                          tick=core.run_tick)
-                    cmd = {"v": 0.0, "w": 0.0, "forward": 0.0, "strafe": 0.0, "turn": 0.0}
-                elif has_head and awaited:
-                    apply_head(core.run_tick, core.k)
-                elif has_head:
-                    apply_head()
-                core.step(cmd)
-            if ep.outcome is not None:
-                end_episode()
-
-    def end_episode():
-        ep = core.episode
-        s, i = core.plan[core.k]
-        publish_frame()  # the final pose, so the path on the timeline ends where the robot did
-        if svc.rerun.on:
-            rerun_view.end_path(svc.rerun.rr, svc.rerun.log, core.k, ep.path)
-        extra = {"crash_with": getattr(ep, "crash_with", None)} if ep.outcome == "crash" else {}
-        event("episode_end", f"episode {core.k}: {s.name} #{i} -> {ep.outcome} after {ep.t:.1f} s",
-              scenario=s.name, index=i, seed=ep.seed, episode=core.k, outcome=ep.outcome, time_s=ep.t,
-              ticks=ep.tick, **per_episode, **extra)
-
-    def run_realtime():
-        period = 1.0 / (args.rate or (1.0 / core.dt))
-        while not svc.stop_event.is_set() and core.next_episode():
-            ep = start_episode()
-            t_next = time.monotonic()
-            while ep.outcome is None and not svc.stop_event.is_set():
-                publish_frame()
-                t_next += period
-                svc.stop_event.wait(max(0.0, t_next - time.monotonic()))
-                with cond:
-                    c, age = latest["cmd"], time.monotonic() - latest["wall"]
-                down = presence.missing()
-                if down:  # a service is being restarted: the robot stands still meanwhile
-                    counters["held_ticks"] += 1
-                if c is None or age > args.deadline or c["episode"] != core.k or down:
-                    if c is not None and age > args.deadline:
-                        counters["stale_stops"] += 1
-                    c = {"v": 0.0, "w": 0.0, "forward": 0.0, "strafe": 0.0, "turn": 0.0}
-                if has_head:
-                    apply_head()
-                core.step(c)
-            if ep.outcome is not None:
-                end_episode()
-
-    def body():
-        if not wait_required(args.start_timeout):
-            if svc.stop_event.is_set():
-                return 0
-            event("fault", f"required services not alive after {args.start_timeout} s: {args.require}")
-            return 2
-        (run_lockstep if args.sim_mode == "lockstep" else run_realtime)()
-        done = max(0, min(core.k, len(core.plan)))
-        if done < len(core.plan):  # told to stop (Ctrl-C at the launcher): say so, not "finished"
-            event("run_end", f"run stopped: {done} of {len(core.plan)} episode(s)", episodes=done)
-        else:
-            event("run_end", f"run finished: {done} episode(s)", episodes=done)
-        # Stay up until told to stop, so late status queries still find the counters.
-        svc.stop_event.wait()
-        return 0
-
-    def stop_robot():
-        core.episode.robot.stop()
-
-    svc.on_stop.append(stop_robot)
-    svc.subscribe("cmd", on_cmd)
-    if has_head:
-        svc.subscribe("head_cmd", on_head_cmd)
-    return svc.run(body)
+    return svc.run(SimulatorService(svc, core, args, awaited).body)
 
 
 if __name__ == "__main__":
