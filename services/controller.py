@@ -106,7 +106,7 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(prog="robograft-controller", description=__doc__.split("\n")[0])
     runtime.add_common_args(p)
-    p.add_argument("--behaviour", choices=BEHAVIOURS, default="combined",
+    p.add_argument("--behaviour", choices=BEHAVIOURS, default=ControllerConfig.behaviour,
                    help="the defined controller's behaviour (thesis 3.3.2)")
     p.add_argument("--policy", default="defined", help="'defined' or models/NAME (a learned controller)")
     p.add_argument("--input", default="obs", help="observation topic: 'obs' or 'obs_as/pioneer' (adapted)")
