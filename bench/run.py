@@ -81,13 +81,14 @@ class BenchConfig:
     realtime_s: float = 25.0  # cap on each realtime stack run (10 ticks/s)
     lockstep_episodes: int = 1  # per lockstep run (the approach set: 9 episodes, ~390 ticks)
     lockstep_reps: int = 3  # lockstep runs per session mode, alternating client / peer
+    service_reps: int = 3  # rounds of the service-hop experiments (one after another); the verdict is the median
     skip: frozenset = frozenset()
     quick: bool = False
     wait_quiet_s: float = 30.0  # total time the run may wait for other processes to go quiet
 
     @classmethod
     def quick_config(cls, skip=frozenset()) -> "BenchConfig":
-        return cls(n_small=60, n_frame=40, warmup=20, realtime_s=8.0, lockstep_reps=1, skip=skip, quick=True,
+        return cls(n_small=60, n_frame=40, warmup=20, realtime_s=8.0, lockstep_reps=1, service_reps=1, skip=skip, quick=True,
                    wait_quiet_s=0.0)
 
 
@@ -634,18 +635,27 @@ def experiments() -> list[tuple[str, str, list[dict]]]:
 
 
 def bench_zenoh(ctx: Ctx) -> None:
-    """Sections 1 and 2: raw hops, the frame-path alternatives, the service relay."""
+    """Sections 1 and 2: raw hops, the frame-path alternatives, the service relay.
+
+    The service experiments run `service_reps` rounds, one round after another (a ratio near
+    the target moves by 0.2-0.4x from one run to the next here); `experiments` keeps the
+    first round of each, `experiment_runs` every round."""
     ctx.results["codec"] = codec_costs(ctx)
     exps = ctx.results.setdefault("experiments", {})
+    runs = ctx.results.setdefault("experiment_runs", {})
     plan = experiments()
-    for i, (title, payload, variants) in enumerate(plan, 1):
+    rounds = [(r, *x) for r in range(ctx.cfg.service_reps) for x in plan if r == 0 or x[0].startswith("service")]
+    for i, (rep, title, payload, variants) in enumerate(rounds, 1):
         note_load(ctx, title)
-        log(f"[zenoh {i}/{len(plan)}] {title}: {', '.join(v['name'] for v in variants)} (interleaved)")
+        log(f"[zenoh {i}/{len(rounds)}] {title}{f' (round {rep + 1})' if rep else ''}: "
+            f"{', '.join(v['name'] for v in variants)} (interleaved)")
         try:
-            exps[title] = experiment(ctx, title, payload, variants)
+            res = experiment(ctx, title, payload, variants)
         except BenchError as e:
             log(f"  {title} FAILED: {e}")
-            exps[title] = {"error": str(e).splitlines()[0]}
+            res = {"error": str(e).splitlines()[0]}
+        runs.setdefault(title, []).append(res)
+        exps.setdefault(title, res)
 
 
 # ---- dora ---------------------------------------------------------------------------------
@@ -1181,31 +1191,52 @@ def _ok(v: dict | None) -> bool:
     return bool(v and v.get("lat", {}).get("n"))
 
 
+def _service_row(title: str, ex: dict, direct: str, svc: str, bare: str | None, express: bool) -> dict | None:
+    """One round's service-hop figures: the chain through `svc` against the `direct` path."""
+    raw, chain, rr = ex.get(direct), ex.get(svc), ex.get(bare) if bare else None
+    if not (_ok(raw) and _ok(chain)):
+        return None
+    # Sample i of the chain minus sample i of the direct path: sent one period apart,
+    # in the same round, so the pair saw the same machine.
+    hop = stats_us([chain["by_i"][i] - raw["by_i"][i] for i in chain["by_i"] if i in raw["by_i"]])
+    e = {"experiment": title, "payload": chain["payload"], "mode": chain["mode"], "express": express,
+         "raw": raw["lat"], "chain": chain["lat"], "hop": hop,
+         "delivered": (chain["delivered"], chain["expected"]), "rejected": chain.get("relay_rejected")}
+    e["ratio"] = hop["p50"] / raw["lat"]["p50"]
+    e["ok"] = e["ratio"] <= SERVICE_RATIO_TARGET
+    if _ok(rr):
+        e["bare_chain"] = rr["lat"]
+        e["bare_hop"] = stats_us([rr["by_i"][i] - raw["by_i"][i] for i in rr["by_i"] if i in raw["by_i"]])
+        e["bare_ratio"] = e["bare_hop"]["p50"] / raw["lat"]["p50"]
+        e["shell_cost_p50"] = chain["lat"]["p50"] - rr["lat"]["p50"]
+        e["chain_ratio"] = chain["lat"]["p50"] / rr["lat"]["p50"]
+    return e
+
+
+def _rounds(e: dict) -> str:
+    rs = e.get("round_ratios", [])
+    return f" ({', '.join(f'{r:.2f}' for r in rs)})" if len(rs) > 1 else ""
+
+
+def _service_rounds(ctx: Ctx, title: str) -> list[dict]:
+    runs = ctx.results.get("experiment_runs", {}).get(title) or [_exp(ctx, title)]
+    return [r for r in runs if "error" not in r]
+
+
 def analyse(ctx: Ctx) -> dict:
-    """Ratios and verdicts, from figures measured in this run (within one interleaved experiment)."""
+    """Ratios and verdicts, from figures measured in this run (within one interleaved experiment).
+
+    A service hop's row is its median round by ratio, with every round's ratio beside it."""
     a = {"service": []}
     for title in ("service small client", "service small peer", "service frame client", "service frame peer"):
-        ex = _exp(ctx, title)
         for direct, svc, bare, express in (("direct", "service", "bare-relay", False),
                                            ("direct-express", "service-express", None, True)):
-            raw, chain, rr = ex.get(direct), ex.get(svc), ex.get(bare) if bare else None
-            if not (_ok(raw) and _ok(chain)):
-                continue
-            # Sample i of the chain minus sample i of the direct path: sent one period apart,
-            # in the same round, so the pair saw the same machine.
-            hop = stats_us([chain["by_i"][i] - raw["by_i"][i] for i in chain["by_i"] if i in raw["by_i"]])
-            e = {"experiment": title, "payload": chain["payload"], "mode": chain["mode"], "express": express,
-                 "raw": raw["lat"], "chain": chain["lat"], "hop": hop,
-                 "delivered": (chain["delivered"], chain["expected"]), "rejected": chain.get("relay_rejected")}
-            e["ratio"] = hop["p50"] / raw["lat"]["p50"]
-            e["ok"] = e["ratio"] <= SERVICE_RATIO_TARGET
-            if _ok(rr):
-                e["bare_chain"] = rr["lat"]
-                e["bare_hop"] = stats_us([rr["by_i"][i] - raw["by_i"][i] for i in rr["by_i"] if i in raw["by_i"]])
-                e["bare_ratio"] = e["bare_hop"]["p50"] / raw["lat"]["p50"]
-                e["shell_cost_p50"] = chain["lat"]["p50"] - rr["lat"]["p50"]
-                e["chain_ratio"] = chain["lat"]["p50"] / rr["lat"]["p50"]
-            a["service"].append(e)
+            rows = [e for ex in _service_rounds(ctx, title)
+                    if (e := _service_row(title, ex, direct, svc, bare, express)) is not None]
+            if rows:
+                med = dict(sorted(rows, key=lambda e: e["ratio"])[(len(rows) - 1) // 2])
+                med["round_ratios"] = [e["ratio"] for e in rows]
+                a["service"].append(med)
     for payload in ("small", "frame"):
         ex = {k: v for k, v in _exp(ctx, f"transport {payload}").items() if _ok(v)}
         if not ex:
@@ -1356,21 +1387,25 @@ def write_report(ctx: Ctx, path: Path) -> str:
       "of the direct path (sent one period apart in the same round), i.e. what one service in a path adds: "
       f"its shell plus its outgoing hop. Target: service hop p50 <= {SERVICE_RATIO_TARGET}x direct hop p50, "
       "same payload. *service / bare chain* isolates the shell: what decode + validate + encode + a new `put` "
-      "cost over forwarding the payload as it came.")
+      "cost over forwarding the payload as it came. "
+      f"**Rounds:** the service experiments run {ctx.cfg.service_reps} time(s), one round after another; a row is "
+      "the median round by ratio, with every round's ratio in brackets in the order they ran (on this machine one "
+      "run's ratio moves by 0.2-0.4x from the next's, the bare relay's too).")
     w("")
     w("| payload, sessions | direct hop | service chain | service hop p50 / p99 (n) | ratio | target | "
       "bare-relay chain | bare hop ratio | service / bare chain | delivered, rejected |")
     w("|---|---|---|---|---|---|---|---|---|---|")
     for e in an.get("service", []):
         w(f"| {e['payload']}, {e['mode']}{', express publishers' if e['express'] else ''} | {fmt_us(e['raw'])} | "
-          f"{fmt_us(e['chain'])} | {fmt_us(e['hop'])} | **{e['ratio']:.2f}x** | "
+          f"{fmt_us(e['chain'])} | {fmt_us(e['hop'])} | **{e['ratio']:.2f}x**{_rounds(e)} | "
           f"<= {SERVICE_RATIO_TARGET}x **{verdict(e['ok'])}** | {fmt_us(e.get('bare_chain'))} | "
           + (f"{e['bare_ratio']:.2f}x | {e['chain_ratio']:.2f}x (+{e['shell_cost_p50']:.0f} µs) | "
              if "bare_ratio" in e else "— | — | ")
           + f"{e['delivered'][0]}/{e['delivered'][1]}, {e['rejected']} |")
-    for title, ex in R.get("experiments", {}).items():
-        if title.startswith("service") and "error" in ex:
-            w(f"| {title} | error: {ex['error']} | | | | | | | | |")
+    for title, rs in (R.get("experiment_runs") or {k: [v] for k, v in R.get("experiments", {}).items()}).items():
+        for n, ex in enumerate(rs, 1):
+            if title.startswith("service") and "error" in ex:
+                w(f"| {title} (round {n}) | error: {ex['error']} | | | | | | | | |")
     w("")
     codec = R.get("codec")
     if codec:
@@ -1558,7 +1593,7 @@ def summary_lines(ctx: Ctx) -> list[str]:
                 out.append(f"{payload} {k:<20} {fmt_us(v['lat'])} µs")
     for e in an.get("service", []):
         out.append(f"service hop {e['payload']} {e['mode']}{' express' if e['express'] else ''}: "
-                   f"{e['hop']['p50']:.0f} µs = {e['ratio']:.2f}x direct (<= {SERVICE_RATIO_TARGET}x "
+                   f"{e['hop']['p50']:.0f} µs = {e['ratio']:.2f}x direct{_rounds(e)} (<= {SERVICE_RATIO_TARGET}x "
                    f"{verdict(e['ok'])})")
     d = R.get("dora", {})
     if "error" in d:

@@ -34,3 +34,26 @@ def test_service_relay_hop_delivers_every_sample(tmp_path, endpoint):
     ctx.results["experiments"] = {"service small client": res}
     (hop,) = bench.analyse(ctx)["service"]
     assert math.isfinite(hop["ratio"]) and "bare_chain" not in hop  # no bare relay ran: no figure for it
+
+
+def test_a_service_hop_row_is_its_median_round():
+    """Three rounds of one experiment: the row is the round whose ratio is the median, and
+    it carries every round's ratio in the order they ran."""
+    from bench import run as bench
+
+    def lat(p50):
+        return {"p50": p50, "p99": p50 * 2, "mean": p50, "n": 3}
+
+    def rnd(direct_us, chain_us):
+        def v(name, us):
+            return {"name": name, "payload": "small", "mode": "peer", "lat": lat(us), "delivered": 3, "expected": 3,
+                    "by_i": {i: us * 1000 for i in range(3)}}  # ns, as the receiver records them
+        return {"direct": v("direct", direct_us), "service": v("service", chain_us)}
+    cfg = bench.BenchConfig(skip=frozenset())
+    ctx = bench.Ctx(cfg, None, None)
+    # hops: 150, 120 and 300 µs over a 100 µs direct hop -> ratios 1.5, 1.2, 3.0
+    ctx.results["experiment_runs"] = {"service small peer": [rnd(100, 250), rnd(100, 220), rnd(100, 400)]}
+    (row,) = bench.analyse(ctx)["service"]
+    assert row["round_ratios"] == [1.5, 1.2, 3.0]
+    assert row["ratio"] == 1.5 and not row["ok"]
+    assert bench._rounds(row) == " (1.50, 1.20, 3.00)"
