@@ -33,7 +33,7 @@ import zenoh
 from bus_schema import (DEFAULT_ENDPOINT, LAUNCHER_SOURCE, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
                         key, parse_key_or_none, status_key, status_pattern)
 from robograft import access, hosts, supervisor
-from services.runtime import TLS_ENV, query_status, zenoh_config
+from services.runtime import RERUN_URL, TLS_ENV, query_status, zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
 STACK_DIR = ROOT / "stacks"
@@ -194,7 +194,7 @@ class Stack:
     endpoint: str = DEFAULT_ENDPOINT
     params: dict = field(default_factory=dict)
     rerun: str = "off"  # off | save | connect
-    rerun_url: str = "rerun+http://127.0.0.1:9876/proxy"
+    rerun_url: str = RERUN_URL
     record: str = "all"  # all | no-camera | none: what the MCAP and .rrd keep (services.runtime --record)
     run_dir: Path | None = None
     extra_args: dict = field(default_factory=dict)  # service name -> extra CLI args

@@ -134,10 +134,10 @@ def main(argv=None) -> int:
 
     p = argparse.ArgumentParser(prog="robograft-gaze", description=__doc__.split("\n")[0])
     runtime.add_common_args(p)
-    p.add_argument("--track", default="target", choices=("target", "obstacle"), help="the object the head follows")
+    p.add_argument("--track", default=GazeConfig.track, choices=("target", "obstacle"), help="the object the head follows")
     p.add_argument("--gain", type=float, default=GazeConfig.gain,
                    help="the share of the object's angular offset the head target moves each observation (default %(default)s)")
-    p.add_argument("--lost", choices=LOST_MODES, default="hold", help="what the head does once the object is lost")
+    p.add_argument("--lost", choices=LOST_MODES, default=GazeConfig.lost, help="what the head does once the object is lost")
     p.add_argument("--lost-after", type=float, default=GazeConfig.lost_after_s,
                    help="seconds out of view before the object counts as lost (default %(default)s)")
     args = p.parse_args(argv)

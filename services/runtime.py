@@ -33,6 +33,7 @@ from bus_schema import robot_kind as bus_robot_kind
 from services import health
 
 log = logging.getLogger("robograft")
+RERUN_URL = "rerun+http://127.0.0.1:9876/proxy"  # the viewer of --rerun connect: a Rerun viewer on this host
 
 
 def add_common_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -47,7 +48,7 @@ def add_common_args(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     r = p.add_argument_group("rerun")
     r.add_argument("--rerun", choices=("off", "save", "connect"), default="off")
     r.add_argument("--rerun-dir", default="recordings/run", help="where --rerun save writes <service>-<instance>.rrd")
-    r.add_argument("--rerun-url", default="rerun+http://127.0.0.1:9876/proxy", help="viewer for --rerun connect")
+    r.add_argument("--rerun-url", default=RERUN_URL, help="viewer for --rerun connect")
     r.add_argument("--recording-id", default=None, help="shared by every service of a run: one timeline")
     r.add_argument("--record", choices=("all", "no-camera", "none"), default="all",
                    help="what the recordings (MCAP and .rrd) keep: all, all but the camera frames, or nothing "
