@@ -61,10 +61,13 @@ def _hostile(rng: random.Random, n: int) -> tuple[str, bytes]:
     return k, msgpack.packb([1, 2, 3])
 
 
+EPISODES = 3
+
+
 def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
     scen = write_scenarios(tmp_path / "one.json", ["approach-5"])
     st = Stack("pioneer", endpoint=endpoint, rerun="off", run_dir=tmp_path / "run", quiet=True,
-               params={"scenarios": str(scen), "episodes": 2, "mode": "lockstep", "behaviour": "approach",
+               params={"scenarios": str(scen), "episodes": EPISODES, "mode": "lockstep", "behaviour": "approach",
                        "policy": "defined"})
     stop, sent = threading.Event(), {"n": 0}
     session = {}
@@ -86,7 +89,8 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
     try:
         st.start(before_simulator=attach)
         # Memory at the end of each episode, the flood going on throughout: what grew in the first
-        # (imports, first frames, caches filling) must not go on growing in the second.
+        # (imports, first frames, caches filling) must not go on growing in the later ones (two
+        # of them: one short episode at peer sessions' pace can end before 500 samples come).
         snaps = []
         results = st.run_episodes(on_episode=lambda d: snaps.append(
             ({p.name: _rss_kb(p.popen.pid) for p in st.procs.values() if p.popen.poll() is None}, sent["n"])),
@@ -105,7 +109,7 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
         paths = st.stop()
     assert sent["n"] > 2000, f"only {sent['n']} hostile samples were sent: the test did not test"
     s = scenario_mod.load(str(scen))[0]
-    local = [Pipeline("pioneer", "defined", "approach").run(s, i) for i in range(2)]
+    local = [Pipeline("pioneer", "defined", "approach").run(s, i) for i in range(EPISODES)]
     assert [(r["outcome"], r["ticks"]) for r in results] == [(p.outcome, p.ticks) for p in local]
     assert all(alive.values()), alive
     assert set(status) >= {"detector", "controller", "action_mapper", "simulator", "recorder"}, sorted(status)
@@ -114,10 +118,11 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
         done = status[svc].get("config", {}).get("recording", {}).get("records", 0) if svc == "recorder" \
             else status[svc]["processed"]
         assert done > 0, status[svc]
-    (rss0, n0), (rss1, n1) = snaps
-    assert n1 - n0 > 500, "the flood stopped before the second episode: the memory check did not check"
+    (rss0, n0), (rss1, n1) = snaps[0], snaps[-1]
+    assert len(snaps) == EPISODES
+    assert n1 - n0 > 500, "the flood stopped after the first episode: the memory check did not check"
     grown = {k: rss1[k] - rss0[k] for k in rss1 if k in rss0}
-    assert all(g < 20_000 for g in grown.values()), f"RSS grew in the second episode (kB): {grown}"
+    assert all(g < 20_000 for g in grown.values()), f"RSS grew after the first episode (kB): {grown}"
     cmds: dict[int, set] = {}
     with open(paths["mcap"], "rb") as f:
         for _, ch, m in make_reader(f).iter_messages():  # the whole file reads back
