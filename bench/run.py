@@ -1218,6 +1218,17 @@ def _rounds(e: dict) -> str:
     return f" ({', '.join(f'{r:.2f}' for r in rs)})" if len(rs) > 1 else ""
 
 
+def _round_spread(an: dict) -> str:
+    """How far one row's rounds lie apart in this run, the widest row named: computed, not said."""
+    rows = [e for e in an.get("service", []) if len(e.get("round_ratios", [])) > 1]
+    if not rows:
+        return ""
+    e = max(rows, key=lambda e: max(e["round_ratios"]) - min(e["round_ratios"]))
+    spread = max(e["round_ratios"]) - min(e["round_ratios"])
+    return (f" In this run the rounds of one row lie up to {spread:.2f}x apart ({e['payload']}, {e['mode']}"
+            f"{', express' if e['express'] else ''}).")
+
+
 def _service_rounds(ctx: Ctx, title: str) -> list[dict]:
     runs = ctx.results.get("experiment_runs", {}).get(title) or [_exp(ctx, title)]
     return [r for r in runs if "error" not in r]
@@ -1389,8 +1400,7 @@ def write_report(ctx: Ctx, path: Path) -> str:
       "same payload. *service / bare chain* isolates the shell: what decode + validate + encode + a new `put` "
       "cost over forwarding the payload as it came. "
       f"**Rounds:** the service experiments run {ctx.cfg.service_reps} time(s), one round after another; a row is "
-      "the median round by ratio, with every round's ratio in brackets in the order they ran (on this machine one "
-      "run's ratio moves by 0.2-0.4x from the next's, the bare relay's too).")
+      f"the median round by ratio, with every round's ratio in brackets in the order they ran.{_round_spread(an)}")
     w("")
     w("| payload, sessions | direct hop | service chain | service hop p50 / p99 (n) | ratio | target | "
       "bare-relay chain | bare hop ratio | service / bare chain | delivered, rejected |")

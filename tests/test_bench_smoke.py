@@ -57,3 +57,5 @@ def test_a_service_hop_row_is_its_median_round():
     assert row["round_ratios"] == [1.5, 1.2, 3.0]
     assert row["ratio"] == 1.5 and not row["ok"]
     assert bench._rounds(row) == " (1.50, 1.20, 3.00)"
+    assert bench._round_spread({"service": [row]}) == " In this run the rounds of one row lie up to 1.80x apart (small, peer)."
+    assert bench._round_spread({"service": [dict(row, round_ratios=[1.5])]}) == ""  # one round: nothing to say
