@@ -570,13 +570,19 @@ def reach_effect(pioneer, nao, cfg: MapperConfig) -> dict:
     RP, RN = reach(P["B"]), reach(N["B"])
     BP, BN = P["B"] / RP[:, None], N["B"] / RN[:, None]
 
-    def err(A, idx):  # the Nao's change under A d against the Pioneer's observed one, reach units
-        if len(idx) == 0:
+    # Each split's windows once (the Pioneer's decisions and its observed change, reach units),
+    # for every component set below.
+    splits = {}
+    for name, idx in (("train", tr_p), ("val", va_p), ("test", te_p)):
+        if len(idx):
+            w = pioneer.take(idx).horizon(cfg.effect_horizon)
+            splits[name] = (w.a.T, (w.o2 - w.o)[:, :3] / RP)
+
+    def err(A, split):  # the Nao's change under A d against the Pioneer's observed one, reach units
+        if split not in splits:
             return float("nan")
-        w = pioneer.take(idx).horizon(cfg.effect_horizon)
-        obs = (w.o2 - w.o)[:, :3] / RP
-        pred = (BN @ np.clip(A @ w.a.T, -1, 1)).T
-        return float(np.mean((pred - obs) ** 2))
+        a, obs = splits[split]
+        return float(np.mean(((BN @ np.clip(A @ a, -1, 1)).T - obs) ** 2))
     out = {}
     for k, comps in REACH_SETS.items():
         bn, bp = BN[list(comps)], BP[list(comps)]
@@ -584,7 +590,7 @@ def reach_effect(pioneer, nao, cfg: MapperConfig) -> dict:
         A = np.linalg.solve(G + cfg.effort * np.trace(G) / len(G) * np.eye(len(G)), bn.T @ bp)  # (3 x 2)
         out[k] = {"state": {"out.weight": A, "out.bias": np.zeros(3)}, "epoch": 0, "A": A.tolist(),
                   "components": [COMPONENTS[i] for i in comps],
-                  "train": err(A, tr_p), "val": err(A, va_p), "test": err(A, te_p)}
+                  **{s: err(A, s) for s in ("train", "val", "test")}}
     return {"results": out, "history": {}, "chosen": min(out, key=lambda k: out[k]["val"]), "linear_map": True,
             "dnorm": IDENTITY_DNORM, "change_models": _change_models(P, N, reach=(RP, RN))}
 

@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 from experiments.tables import cell, render, table
+from robograft.cli import VIA_WIDE_RESULTS
 
 THESIS = {
     "3.1": "FFNN-10h 0.0033 (smallest; FFNNs 0.0033-0.0037, RNN-5/10h 0.023/0.045, mESN-100h 0.042)",
@@ -64,8 +65,8 @@ THESIS = {
     "fig 5.4": "product matching: pairs above the mean kept (4,473 pairs)",
 }
 
-VIA_WIDE = "migrations/via-wide/chapter5.json"
-"""the migration through adapter-wide (docs/migrations.md): table 5.4's row beyond the thesis's set-up"""
+VIA_WIDE = VIA_WIDE_RESULTS.relative_to("docs").as_posix()
+"""the migration through adapter-wide (docs/migrations.md), below docs/: table 5.4's row beyond the thesis's set-up"""
 SOURCES = ("chapter3.json", "chapter4.json", "chapter5.json", "selection.json", "figures.json")
 """the results files the page is made from (and docs/chapter3-extra.json when there is one)"""
 
@@ -374,6 +375,7 @@ def write(docs: Path) -> Path:
 
 
 BUDGET_HEADING = "## 7. `robograft reproduce`"
+TARGET_S = 3600  # the whole reproduction at the thesis's budgets, on 2 cores
 QUICK_ROOT = "recordings/quick"
 QUICK_ANNEAL = 20
 """the ESN's annealing epochs of figure 3.8e in a --quick run (1000 at the full budget; 50 before
@@ -564,11 +566,11 @@ def budget_lines(docs: Path = Path("docs")) -> list[str]:
     recorded wall times (each measured in its own run), said to be that; then `--quick`'s
     measured runs (quick_lines)."""
     docs = Path(docs)
-    L = [BUDGET_HEADING + ": chapters 3-5 at the thesis's budgets (target 60 min on 2 cores)", ""]
+    L = [BUDGET_HEADING + f": chapters 3-5 at the thesis's budgets (target {TARGET_S // 60} min on 2 cores)", ""]
     tp = docs / TIMING
     r = json.loads(tp.read_text()) if tp.exists() else {}
     if r.get("mode") == "full" and not r.get("partial"):
-        met = "met" if r["total_s"] <= 3600 else "missed"
+        met = "met" if r["total_s"] <= TARGET_S else "missed"
         L.append(f"Measured: **{r['total_s'] / 60:.1f} min**, target {met} ("
                  + ", ".join(f"{k} {v / 60:.1f} min" for k, v in r["stages"].items()) + f"; {r['cores']} cores, "
                  f"1-min load average {r['load_average_1_5_15_min']['start'][0]:.1f} -> "
@@ -666,10 +668,10 @@ def _estimate_lines(docs: Path, L: list[str]) -> list[str]:
              "average 15-22 on 2 cores). The stages' own wall times, each from the run that wrote its results:")
     L.append("")
     L += render(["stage", "wall", "from"], rows)
-    L += ["", f"Sum of the recorded stages: {total / 60:.0f} min against the 60 min target: **missed** by this "
+    L += ["", f"Sum of the recorded stages: {total / 60:.0f} min against the {TARGET_S // 60} min target: **missed** by this "
           "estimate (select's run measured the Nao's report rows too, which `reproduce` leaves to migrate's table "
           "5.4; calibration and the nets added to lfd's budget since are not in it). The closed-loop evaluations "
           "(200 episodes a row, the Nao's several times the Pioneer's per episode) are most of it, under a load "
-          "that slowed every stage." if total > 3600 else
-          f"Sum of the recorded stages: {total / 60:.0f} min (target 60).", ""]
+          "that slowed every stage." if total > TARGET_S else
+          f"Sum of the recorded stages: {total / 60:.0f} min (target {TARGET_S // 60}).", ""]
     return L

@@ -221,6 +221,7 @@ def cmd_eval(args) -> int:
 
 
 VIA_WIDE_RESULTS = Path("docs/migrations/via-wide/chapter5.json")
+"""the migration through adapter-wide with the mapper learned there: what demo part 3 runs and cites"""
 
 
 def _measured_line(results: Path, nao_row: str, pioneer_row: str) -> str:
