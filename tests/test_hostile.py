@@ -30,10 +30,14 @@ TOPICS = ("camera", "pose", "obs", "decision", "cmd", "events")
 
 
 def _rss_kb(pid: int) -> int:
+    """A process's private resident memory (RssAnon, kB): what a leak grows. Not VmRSS, which
+    also counts the zenoh shared-memory pools a process has mapped (16 MB each, RssShmem): a
+    service maps a sender's pool the first time a large sample comes to it through one, a jump
+    of 16 MB bounded by the pools, whatever the flood."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith("RssAnon:"):
             return int(line.split()[1])
-    return 0
+    raise AssertionError(f"/proc/{pid}/status has no RssAnon line")
 
 
 def _hostile(rng: random.Random, n: int) -> tuple[str, bytes]:
@@ -122,7 +126,7 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
     assert len(snaps) == EPISODES
     assert n1 - n0 > 500, "the flood stopped after the first episode: the memory check did not check"
     grown = {k: rss1[k] - rss0[k] for k in rss1 if k in rss0}
-    assert all(g < 20_000 for g in grown.values()), f"RSS grew after the first episode (kB): {grown}"
+    assert all(g < 20_000 for g in grown.values()), f"private memory (RssAnon) grew after the first episode (kB): {grown}"
     cmds: dict[int, set] = {}
     with open(paths["mcap"], "rb") as f:
         for _, ch, m in make_reader(f).iter_messages():  # the whole file reads back
