@@ -1,8 +1,8 @@
 """The layout's one dependency rule: imports only point down the floors of the house.
 
-    bus_schema, sim   ->  learning  ->  services  ->  robograft  ->  experiments  ->  bench
+    userfile  ->  bus_schema, sim   ->  learning  ->  services  ->  robograft  ->  experiments  ->  bench
 
-(README, "Layout"). Every import of every module is read from its source, lazy ones inside
+(README, "Layout"): `userfile` (refusing unknown keys in a user's files) is the ground floor. Every import of every module is read from its source, lazy ones inside
 functions included, so an arrow upwards cannot hide in a function body.
 """
 from __future__ import annotations
@@ -14,13 +14,14 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 ALLOWED = {
-    "bus_schema": set(),
-    "sim": set(),
-    "learning": {"bus_schema"},
-    "services": {"bus_schema", "sim", "learning"},
-    "robograft": {"bus_schema", "sim", "learning", "services"},
-    "experiments": {"bus_schema", "sim", "learning", "services", "robograft"},
-    "bench": {"bus_schema", "sim", "learning", "services", "robograft", "experiments"},
+    "userfile": set(),
+    "bus_schema": {"userfile"},
+    "sim": {"userfile"},
+    "learning": {"userfile", "bus_schema"},
+    "services": {"userfile", "bus_schema", "sim", "learning"},
+    "robograft": {"userfile", "bus_schema", "sim", "learning", "services"},
+    "experiments": {"userfile", "bus_schema", "sim", "learning", "services", "robograft"},
+    "bench": {"userfile", "bus_schema", "sim", "learning", "services", "robograft", "experiments"},
 }
 
 
