@@ -33,6 +33,7 @@ import numpy as np
 
 from learning.data import Normalization
 from learning.ptfile import read_state_dict
+from userfile import refuse_unknown
 
 FORMAT_VERSION = 1
 FAMILIES = ("ffnn", "mffnn", "rnn", "esn", "linear")
@@ -392,6 +393,17 @@ def _paths(path_stem: str | Path) -> tuple[Path, Path, str]:
 
 _CORE_KEYS = ("format", "family", "arch", "input_fields", "output_fields", "normalization",
               "weights_sha256")
+# What else a model's .json may hold: the provenance its procedure wrote (training run, data,
+# selection, envelope). A key outside these is refused at save and at load (userfile), so a
+# typo in a hand-edited model file is named, never silently carried along; a procedure that
+# writes a new key declares it here.
+PROVENANCE_KEYS = ("approach_test_mse", "avoid_test_mse", "behaviour", "best_epochs", "dagger_round", "dataset",
+                   "demos", "extended", "family_of_parts", "hidden", "history", "input_envelope", "kind",
+                   "mapper", "name", "note", "object", "parts", "per_object", "recordings", "relabel", "seed",
+                   "selected_from", "selected_on", "stage", "test_mse", "time_passes_through", "train_mse",
+                   "training", "val_mse", "variant", "visibility")
+MODEL_KEYS = _CORE_KEYS + PROVENANCE_KEYS
+PART_KEYS = ("family", "arch", "input_fields", "output_fields", "normalization", "meta")  # a composite's parts
 
 
 def save_policy(policy: Policy, path_stem: str | Path, meta_extra: dict[str, Any] | None = None
@@ -419,6 +431,7 @@ def save_policy(policy: Policy, path_stem: str | Path, meta_extra: dict[str, Any
     import torch  # only to write: a service that loads a model never imports it (~1.4 s)
     torch.save({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in state.items()}, pt)
     meta = {**policy.meta, **meta_extra}
+    refuse_unknown(meta, MODEL_KEYS, f"model {js}: metadata")
     meta.update(format=FORMAT_VERSION, family=policy.family, arch=policy.arch,
                 input_fields=policy.input_fields, output_fields=policy.output_fields,
                 normalization=norm,
@@ -450,7 +463,13 @@ def load_policy(path_stem: str | Path, *, expect_inputs: Sequence[str] | None = 
     for p in (pt, js):
         if not p.exists():
             raise FileNotFoundError(f"model {name}: {p} does not exist")
-    meta = json.loads(js.read_text())
+    try:
+        meta = json.loads(js.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"model {name}: {js} is not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise ValueError(f"model {name}: {js} holds {type(meta).__name__}, not a map of the model's fields")
+    refuse_unknown(meta, MODEL_KEYS, str(js))
     if meta.get("format") != FORMAT_VERSION:
         raise ValueError(f"model {name}: format {meta.get('format')!r}, this code reads "
                          f"{FORMAT_VERSION}")
@@ -465,6 +484,7 @@ def load_policy(path_stem: str | Path, *, expect_inputs: Sequence[str] | None = 
     if meta["family"] in COMPOSITES:
         parts = []
         for i, d in enumerate(rest.pop("parts")):
+            refuse_unknown(d, PART_KEYS, f"{js}: parts[{i}]")
             prefix = f"parts.{i}."
             parts.append(make_policy(d["family"], d["arch"],
                                      {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)},

@@ -21,6 +21,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from userfile import UnknownKeyError, refuse_unknown
+
 CMD_FIELDS = {"pioneer": ("v", "w"), "nao": ("forward", "strafe", "turn")}
 
 
@@ -75,7 +77,13 @@ def load_script(kind: str, path: str) -> list[DriveStep]:
     out = []
     for i, st in enumerate(steps):
         where = f"--script {path}: step {i}"
-        if not isinstance(st, dict) or set(st) != {"cmd", "seconds"}:
+        if not isinstance(st, dict):
+            raise DriveError(f"{where}: expected {{\"cmd\": [...], \"seconds\": s}}, got {st!r}")
+        try:
+            refuse_unknown(st, ("cmd", "seconds"), where)
+        except UnknownKeyError as e:
+            raise DriveError(str(e)) from None
+        if set(st) != {"cmd", "seconds"}:
             raise DriveError(f"{where}: expected {{\"cmd\": [...], \"seconds\": s}}, got {st!r}")
         s = st["seconds"]
         if not isinstance(s, (int, float)) or isinstance(s, bool) or not 0 <= s < 3600:

@@ -34,6 +34,7 @@ from bus_schema import (DEFAULT_ENDPOINT, LAUNCHER_SOURCE, active_key, active_pa
                         key, parse_key_or_none, status_key, status_pattern)
 from robograft import access, hosts, supervisor
 from services.runtime import RERUN_URL, TLS_ENV, query_status, zenoh_config
+from userfile import UnknownKeyError, refuse_unknown
 
 ROOT = Path(__file__).resolve().parent.parent
 STACK_DIR = ROOT / "stacks"
@@ -54,6 +55,14 @@ def free_endpoint(host: str = "127.0.0.1") -> str:
 
 class StackError(RuntimeError):
     pass
+
+
+class StackKeyError(UnknownKeyError, StackError):
+    """A key a stack file does not have (`restrat: never` would otherwise run as if unwritten)."""
+
+
+STACK_KEYS = ("robot", "defaults", "services")
+SERVICE_KEYS = ("name", "module", "args", "model_arg", "restart", "deadline_s")
 
 
 class RecordingIncomplete(StackError):
@@ -116,12 +125,19 @@ def load_stack(name_or_path: str) -> dict:
     if not p.exists():
         known = ", ".join(sorted(q.stem for q in STACK_DIR.glob("*.yaml")))
         raise StackError(f"no stack {name_or_path!r} (known: {known})")
-    d = yaml.safe_load(p.read_text())
+    try:
+        d = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise StackError(f"{p}: not valid YAML ({e})") from None
     if not isinstance(d, dict) or "services" not in d:
         raise StackError(f"{p}: expected a map with 'services'")
-    for s in d["services"]:
-        if "name" not in s or "module" not in s:
+    refuse_unknown(d, STACK_KEYS, str(p), StackKeyError)
+    if not isinstance(d["services"], list):
+        raise StackError(f"{p}: 'services' must be a list of services (got {d['services']!r})")
+    for i, s in enumerate(d["services"]):
+        if not isinstance(s, dict) or "name" not in s or "module" not in s:
             raise StackError(f"{p}: every service needs 'name' and 'module' (got {s!r})")
+        refuse_unknown(s, SERVICE_KEYS, f"{p}: services[{i}] ({s['name']})", StackKeyError)
     try:
         supervisor.check_stack(d, str(p))
     except ValueError as e:

@@ -44,6 +44,7 @@ import time
 from dataclasses import dataclass, field, fields
 
 from bus_schema import DecodeError, decode_heartbeat, health_pattern, parse_key_or_none
+from userfile import refuse_unknown
 
 POLICIES = ("never", "on-failure", "always")
 MAX_BACKOFF_S = 10.0
@@ -77,10 +78,7 @@ class RestartPolicy:
             raise ValueError(f"{where}: service {name}: 'restart' must be one of {', '.join(POLICIES)} or a map "
                              f"with policy, backoff_s, limit, window_s (got {spec!r})")
         known = {f.name for f in fields(cls)} - {"deadline_s"}
-        unknown = sorted(set(spec) - known)
-        if unknown:
-            raise ValueError(f"{where}: service {name}: unknown restart field(s) {', '.join(unknown)} "
-                             f"(known: {', '.join(sorted(known))})")
+        refuse_unknown(spec, known, f"{where}: service {name}: restart")
         vals = dict(spec)
         if "deadline_s" in svc:
             vals["deadline_s"] = svc["deadline_s"]

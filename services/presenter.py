@@ -28,6 +28,7 @@ from pathlib import Path
 from services.action_mapper import make_mapper
 from sim.scenario import SCENARIO_DIR
 from sim.world import WorldConfig
+from userfile import refuse_unknown
 
 
 class Presenter:
@@ -52,11 +53,16 @@ class Presenter:
         return cmd
 
 
+WINDOW_KEYS = ("from", "to", "v", "w")
+
+
 def check_script(script, where: str) -> list[dict]:
     if not isinstance(script, list):
         raise ValueError(f"{where}: presenter script must be a list of windows, got {script!r}")
     for w in script:
-        if not isinstance(w, dict) or not {"from", "to"} <= set(w) or not set(w) <= {"from", "to", "v", "w"}:
+        if isinstance(w, dict):
+            refuse_unknown(w, WINDOW_KEYS, f"{where}: presenter window")
+        if not isinstance(w, dict) or not {"from", "to"} <= set(w):
             raise ValueError(f"{where}: window {w!r} needs from, to and optionally v, w")
         if not 0 <= w["from"] < w["to"]:
             raise ValueError(f"{where}: window {w!r} needs 0 <= from < to")

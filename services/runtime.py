@@ -31,6 +31,7 @@ import zenoh
 from bus_schema import DEFAULT_ENDPOINT, DecodeError, active_key, alive_key, decode, encode, header, key, status_key
 from bus_schema import robot_kind as bus_robot_kind
 from services import health
+from userfile import refuse_unknown
 
 log = logging.getLogger("robograft")
 RERUN_URL = "rerun+http://127.0.0.1:9876/proxy"  # the viewer of --rerun connect: a Rerun viewer on this host
@@ -93,6 +94,7 @@ def session_credentials(path=None) -> dict | None:
         raise ValueError(f"{where}: cannot read the credentials (not JSON: {e})") from None
     if not (isinstance(d, dict) and isinstance(d.get("user"), str) and isinstance(d.get("password"), str)):
         raise ValueError(f"{where}: expected {{\"user\": ..., \"password\": ...}}")
+    refuse_unknown(d, ("user", "password"), where)
     return {"user": d["user"], "password": d["password"]}
 
 

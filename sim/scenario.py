@@ -6,7 +6,9 @@ target heading is the direction its face points. Optional per scenario: "start_j
 seeded episodes of one scenario sample the neighbourhood of its start. "task": "approach"
 (the default: success is stopping in the approach band) or "explore" (random exploration,
 thesis 5.3.3: an episode never succeeds; it ends when the target is lost, on a crash, or at
-its timeout, i.e. when enough data is in).
+its timeout, i.e. when enough data is in). "presenter": the scripted pushes of
+services/presenter.py (demonstration sets). Any other key is refused (userfile), so a typo
+such as "obstacles" cannot run a scenario without its ball.
 """
 from __future__ import annotations
 
@@ -14,6 +16,8 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+
+from userfile import UnknownKeyError, refuse_unknown
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 
@@ -25,6 +29,14 @@ START_MARGIN = 0.25  # m: a robot's centre this far inside the walls (the Pionee
 
 class ScenarioError(ValueError):
     pass
+
+
+class ScenarioKeyError(UnknownKeyError, ScenarioError):
+    """A key a scenario file does not have."""
+
+
+FILE_KEYS = ("scenarios",)
+SCENARIO_KEYS = ("name", "start", "target", "obstacle", "seed", "timeout_s", "start_jitter", "task", "presenter")
 
 
 @dataclass(frozen=True)
@@ -70,11 +82,13 @@ def check_inside(where: str, xy, margin: float = 0.0, arena: tuple = ARENA) -> N
 def parse(d: dict, source: str = "<dict>") -> list[Scenario]:
     if not isinstance(d, dict) or not isinstance(d.get("scenarios"), list) or not d["scenarios"]:
         raise ScenarioError(f"{source}: expected {{\"scenarios\": [...]}} with at least one scenario")
+    refuse_unknown(d, FILE_KEYS, source, ScenarioKeyError)
     out = []
     for i, s in enumerate(d["scenarios"]):
         where = f"{source}: scenarios[{i}]"
         if not isinstance(s, dict):
             raise ScenarioError(f"{where}: expected an object, got {type(s).__name__}")
+        refuse_unknown(s, SCENARIO_KEYS, where, ScenarioKeyError)
         missing = {"name", "start", "target", "seed", "timeout_s"} - set(s)
         if missing:
             raise ScenarioError(f"{where}: missing {sorted(missing)}")

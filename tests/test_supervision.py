@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -71,12 +72,12 @@ def test_restart_policies_are_read_with_errors_naming_service_and_field(tmp_path
     assert (p.policy, p.backoff_s, p.limit, p.deadline_s) == ("never", 1.0, 0, 2.0)
     assert [RestartPolicy(backoff_s=0.2).backoff(n) for n in (0, 1, 2, 10)] == [0.2, 0.4, 0.8, 10.0]
     for entry, msg in (({"restart": "sometimes"}, "restart policy 'sometimes' is not one of never, on-failure, always"),
-                       ({"restart": {"limits": 2}}, "unknown restart field(s) limits"),
+                       ({"restart": {"limits": 2}}, "restart: unknown key 'limits' (did you mean 'limit'?); known keys: limit, "),
                        ({"restart": {"limit": -1}}, "restart limit must be an integer >= 0"),
                        ({"restart": {"backoff_s": "soon"}}, "backoff_s must be a number of seconds"),
                        ({"deadline_s": 0}, "deadline_s must be a number of seconds > 0"),
                        ({"restart": 3}, "'restart' must be one of")):
-        with pytest.raises(ValueError, match="s.yaml: service ctl: " + msg.replace("(", r"\(").replace(")", r"\)")):
+        with pytest.raises(ValueError, match="s.yaml: service ctl: " + re.escape(msg)):
             RestartPolicy.of({"name": "ctl", **entry}, "s.yaml")
     with pytest.raises(StackError, match="service controller: restart policy 'maybe'"):
         Stack(str(_stack_file(tmp_path / "bad.yaml", controller={"restart": "maybe"})))

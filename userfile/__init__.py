@@ -5,8 +5,10 @@ A typo'd key that is silently dropped runs a different experiment from the one w
 (`"obstacles": [0.8, 0]` ran with no ball and reported success). So every loader of a user's
 file goes through this module, which sits below every floor (it imports nothing of ours):
 
-* ``refuse_unknown(d, known, where)`` -- raise :class:`UnknownKeyError` if the map ``d`` has a
-  key outside ``known``. For loaders that check their values by hand.
+* ``refuse_unknown(d, known, where, error=UnknownKeyError)`` -- raise ``error`` if the map ``d``
+  has a key outside ``known``. For loaders that check their values by hand. ``error`` lets a
+  loader raise its own type too (``class MyKeyError(UnknownKeyError, MyFormatError)``), so its
+  callers' ``except MyFormatError`` still catches it.
 * ``convert(obj, Type, where)`` -- an already parsed document (``json.loads``, ``yaml.safe_load``)
   into ``Type``, a ``msgspec.Struct`` declared with ``forbid_unknown_fields=True``; nested Structs,
   lists and optionals of them are checked at every depth. Any decode error becomes a
@@ -55,12 +57,13 @@ def closest_first(key: str, known: Iterable[str]) -> list[str]:
     return sorted(set(known), key=lambda k: (-likeness(k), k))
 
 
-def refuse_unknown(d: Mapping, known: Iterable[str], where: str) -> None:
-    """Raise UnknownKeyError for the first key of ``d`` (in sorted order) not in ``known``."""
+def refuse_unknown(d: Mapping, known: Iterable[str], where: str, error: type = UnknownKeyError) -> None:
+    """Raise ``error`` (UnknownKeyError or a subclass) for the first key of ``d`` (in sorted
+    order) not in ``known``."""
     known = set(known)
     unknown = sorted((str(k) for k in d if k not in known))
     if unknown:
-        raise UnknownKeyError(where, unknown[0], known)
+        raise error(where, unknown[0], known)
 
 
 _STEP = re.compile(r"\.([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]|\[(\"(?:[^\"\\]|\\.)*\")\]|\[([^\]]*)\]")
