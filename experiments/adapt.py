@@ -1,7 +1,7 @@
 """`robograft adapt`: thesis chapter 4's measurements — learned adapters, and the Pioneer's
 controller on the Nao's eyes.
 
-  robograft adapt [--quick] [--out-dir docs] [--calibration recordings/calibration] [--models models]
+  robograft adapt [--quick] [--out-dir docs] [--calibration recordings/calibration] [--models-dir models]
 
 1. The calibration (experiments/calibrate.py, 4.3.2) is read from its MCAP files, recorded
    first when they are missing (or with --recalibrate).
@@ -907,21 +907,21 @@ def cmd_adapt(args) -> int:
     # A quick run never writes over the shipped docs/ and models/ unless told to.
     base = Path(cal_mod.QUICK_DIR) if args.quick else Path(".")
     args.out_dir = args.out_dir or str(base / "docs")
-    args.models = args.models or str(base / "models")
+    args.models_dir = args.models_dir or str(base / "models")
     cfg = QUICK if args.quick else AdaptConfig()
     if args.epochs:
         cfg = dataclasses.replace(cfg, epochs=args.epochs)
-    if args.workers:
-        cfg = dataclasses.replace(cfg, workers=args.workers)
+    if args.jobs:
+        cfg = dataclasses.replace(cfg, workers=args.jobs)
     ccfg = cal_mod.QUICK if args.quick else cal_mod.CalibrationConfig()
     cal_dir = Path(args.calibration or cal_mod.calibration_dir(args.quick))
-    r = run(cfg, ccfg, cal_dir, Path(args.models), Path(args.out_dir), recalibrate=args.recalibrate,
+    r = run(cfg, ccfg, cal_dir, Path(args.models_dir), Path(args.out_dir), recalibrate=args.recalibrate,
             thesis_path=Path(args.thesis) if args.thesis else None, train=not args.evaluate_only)
     print(f"report: {Path(args.out_dir) / 'chapter4.md'}")
     for f in r["figures"]:
         print(f"figure: {f}")
-    print(f"models: {args.models}/adapter-* (best: target FFNN-{r['best_size']['target']}h, "
-          f"obstacle FFNN-{r['best_size']['obstacle']}h -> {args.models}/adapter-best)")
+    print(f"models: {args.models_dir}/adapter-* (best: target FFNN-{r['best_size']['target']}h, "
+          f"obstacle FFNN-{r['best_size']['obstacle']}h -> {args.models_dir}/adapter-best)")
     print(f"wall: {r['timing']}")
     return 0
 
@@ -935,11 +935,11 @@ def add_parser(sub) -> None:
                    help="where chapter4.md and figures/ch4-*.png go (default docs; --quick recordings/quick/docs)")
     p.add_argument("--calibration", default=None, help="calibration directory (default recordings/calibration[-quick])")
     p.add_argument("--recalibrate", action="store_true", help="record the calibration again even if its files exist")
-    p.add_argument("--models", default=None,
+    p.add_argument("--models-dir", default=None,
                    help="where adapter-* are saved and learned controllers looked for (default models; "
                         "--quick recordings/quick/models, where `robograft lfd --quick` puts its controllers)")
     p.add_argument("--epochs", type=positive_int, default=None, help="adapter epochs (default 1000, quick 60)")
-    p.add_argument("--workers", type=positive_int, default=None, help="training processes (default 2)")
+    p.add_argument("--jobs", type=positive_int, default=None, help="training processes (default 2)")
     p.add_argument("--thesis", default=None, help="thesis.txt to read tables 4.1-4.3 from")
     p.add_argument("--evaluate-only", action="store_true",
                    help="use the nets an earlier run saved (models/adapter-*, <calibration>/nets/) instead of training")

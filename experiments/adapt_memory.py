@@ -615,7 +615,7 @@ def cmd_adapt_memory(args) -> int:
         cfg = replace(cfg, seeds=tuple(int(s) for s in args.seeds.split(",")))
     cfg = replace(cfg, jobs=args.jobs)
     calib = Path(args.calibration or cal_mod.calibration_dir(args.quick))
-    R = run(cfg, calib, Path(args.models), Path(args.out_dir), args.quick)
+    R = run(cfg, calib, Path(args.models_dir), Path(args.out_dir), args.quick)
     if not args.quick:
         write_docs(R, Path(args.out_dir))
     print(f"chosen on {cfg.val_scenarios}: {R['chosen']['from']} -> {R['chosen']['path']}")
@@ -634,7 +634,7 @@ def add_parser(sub) -> None:
     p.add_argument("--hidden", default=None, help="comma-separated RNN sizes (default 10,20)")
     p.add_argument("--seeds", default=None, help="comma-separated training seeds (default 0)")
     p.add_argument("--calibration", default=None, help="calibration dir (default recordings/calibration)")
-    p.add_argument("--models", default="models", help="where models/adapter-memory goes")
+    p.add_argument("--models-dir", default="models", help="where models/adapter-memory goes")
     p.add_argument("--out-dir", default="docs", help="where chapter4-memory.json and the figure go")
     p.add_argument("--jobs", type=int, default=2, help="processes for training and episodes")
     p.add_argument("--report-only", action="store_true", help="measure nothing: rewrite the section of "

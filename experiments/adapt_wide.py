@@ -133,7 +133,7 @@ def cmd_adapt_wide(args) -> int:
             print(f"robograft adapt-wide: no controller {c!r} (models/NAME with .pt and .json, or 'defined')",
                   file=sys.stderr)
             return 2
-    r = run(args.hidden, args.seeds, tuple(args.controllers.split(",")), args.calibration, Path(args.work),
+    r = run(args.hidden, args.seeds, tuple(args.controllers.split(",")), args.calibration, Path(args.recordings),
             Path(args.out), Path(args.json), args.jobs, args.limit, progress=not args.no_progress)
     print(f"chosen: {r['chosen']} (validation mean {100 * r['selected_on']['value']:.1f} %; incumbent "
           f"{INCUMBENT} {100 * r['selected_on']['incumbent']['value']:.1f} %) -> {r['shipped_as']}; "
@@ -150,7 +150,7 @@ def add_parser(sub) -> None:
                    help="comma-separated controllers whose mean validation success chooses")
     p.add_argument("--calibration", default="recordings/calibration/calibration-target.mcap",
                    help="the target's calibration (robograft calibrate)")
-    p.add_argument("--work", default="recordings/adapt-wide", help="where the candidates go")
+    p.add_argument("--recordings", default="recordings/adapt-wide", help="where the candidates go")
     p.add_argument("--out", default="models/adapter-wide", help="where the chosen adapter goes")
     p.add_argument("--json", default="docs/migrations/adapter-wide.json", help="the results file")
     p.add_argument("--limit", type=positive_int, default=None, help="the first N validation scenarios only (smoke)")

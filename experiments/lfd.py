@@ -1061,7 +1061,7 @@ def write_doc(R: dict, out_dir: Path) -> Path:
       "It is one `sum` composite: the approach and the avoid net, each on its own fields, outputs added.")
     w("* `models/combined-learned` (seed 0, demonstrations only), `models/combined-dagger` (seed 0, last DAgger "
       "iteration), and the extended parts of the former.")
-    w("* Drop-in: `robograft up pioneer --policy models/controller-best --scenarios combined --behaviour combined`,"
+    w("* Drop-in: `robograft up pioneer --controller models/controller-best --scenarios combined --behaviour combined`,"
       " `robograft eval --controller models/controller-best --scenarios combined --in-process`.\n")
     w("## Where the simulation differs from the thesis, and why\n")
     w(DISCUSSION_MARKER)
@@ -1455,7 +1455,7 @@ def add_parser(sub) -> None:
     p.add_argument("--quick", action="store_true", help="tiny budget (1 run per position, 5 epochs, 10 eval episodes)")
     p.add_argument("--seeds", type=positive_int, default=None, help="seeds per net (default 3; --quick 1)")
     p.add_argument("--jobs", type=positive_int, default=2, help="worker processes for training and evaluation")
-    p.add_argument("--out-dir", "--docs", dest="out_dir", default=None,
+    p.add_argument("--out-dir", default=None,
                    help=f"where chapter3.md and figures/ go (default docs; --quick {QUICK_DIR}/docs)")
     p.add_argument("--models-dir", default=None,
                    help=f"where the trained models go (default models; --quick {QUICK_DIR}/models)")

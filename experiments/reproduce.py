@@ -395,7 +395,7 @@ def stages(mode: str, docs: Path, models: Path, rec: Path) -> list[tuple[str, li
     # and the defined controller beside it, as its full run does by default.
     return [("lfd", ["lfd", *q, "--reuse-demos", "--out-dir", str(docs), "--models-dir", str(models),
                      "--recordings", str(rec / "lfd")]),
-            ("adapt", ["adapt", *q, "--out-dir", str(docs), "--models", str(models),
+            ("adapt", ["adapt", *q, "--out-dir", str(docs), "--models-dir", str(models),
                        "--calibration", str(rec / "calibration")]),
             ("select", ["select", *(["--smoke"] if mode == "quick" else []), "--models-dir", str(models),
                         "--out", str(docs / "selection.json"), "--recordings", str(rec / "select"), "--no-progress",

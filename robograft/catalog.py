@@ -105,13 +105,13 @@ def models(models_dir: Path = Path("models")) -> dict[str, dict]:
 
 def cmd_models(args) -> int:
     from robograft.errors import UsageError
-    found = models(Path(args.dir))
+    found = models(Path(args.models_dir))
     if args.name:
         name = Path(args.name).name.removesuffix(".json").removesuffix(".pt")
         if name not in found:
-            raise UsageError(f"no model {args.name!r} in {args.dir}/ ({len(found)} there: `robograft models` lists them)")
+            raise UsageError(f"no model {args.name!r} in {args.models_dir}/ ({len(found)} there: `robograft models` lists them)")
         d = found[name]
-        print(f"{args.dir}/{name}: {d['kind']}, {d['net']}, behaviour {d['behaviour']}")
+        print(f"{args.models_dir}/{name}: {d['kind']}, {d['net']}, behaviour {d['behaviour']}")
         print(f"  inputs  ({len(d['inputs'])}): {', '.join(d['inputs'])}")
         print(f"  outputs ({len(d['outputs'])}): {', '.join(d['outputs'])}")
         print(f"  trained on: {d['trained_on']}")
@@ -123,16 +123,16 @@ def cmd_models(args) -> int:
     if args.kind:
         found = {k: v for k, v in found.items() if v["kind"] == args.kind}
     if not found:
-        print(f"no models in {args.dir}/" + (f" of kind {args.kind}" if args.kind else ""))
+        print(f"no models in {args.models_dir}/" + (f" of kind {args.kind}" if args.kind else ""))
         return 0
-    w = max(len(f"{args.dir}/{name}") for name in found)
+    w = max(len(f"{args.models_dir}/{name}") for name in found)
     print(f"{'model':<{w}} {'kind':<10} {'net':<10} {'behaviour':<9} {'in':>3} {'out':>3} {'test err':>9}  "
           f"trained on / selected on")
     for name, d in found.items():
         err = "-" if d["test_error"] is None else f"{d['test_error']:.4g}"
-        print(f"{args.dir + '/' + name:<{w}} {d['kind']:<10} {d['net']:<10} {d['behaviour']:<9} {len(d['inputs']):>3} "
+        print(f"{args.models_dir + '/' + name:<{w}} {d['kind']:<10} {d['net']:<10} {d['behaviour']:<9} {len(d['inputs']):>3} "
               f"{len(d['outputs']):>3} {err:>9}  {d['trained_on']} / {d['selected_on']}")
-    print(f"{len(found)} models; `robograft models NAME` shows one's fields. Use one with --policy, --controller, "
+    print(f"{len(found)} models; `robograft models NAME` shows one's fields. Use one with --controller, "
           "--adapter or --mapper models/NAME")
     return 0
 
@@ -202,7 +202,7 @@ def add_parsers(subparsers) -> None:
     m.add_argument("name", nargs="?", default=None, help="one model's details (its fields)")
     m.add_argument("--kind", choices=("controller", "adapter", "mapper"), default=None,
                    help="only models of this kind; default: all")
-    m.add_argument("--dir", default="models", help="where the models are")
+    m.add_argument("--models-dir", default="models", help="where the models are")
     m.set_defaults(fn=cmd_models)
     s = subparsers.add_parser("scenarios", help="list the shipped scenario sets with their counts and tasks")
     s.set_defaults(fn=cmd_scenarios)

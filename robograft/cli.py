@@ -19,6 +19,7 @@ The thesis's procedures (experiments/, found through entry points):
 from __future__ import annotations
 
 import argparse
+import difflib
 import json
 import os
 import sys
@@ -47,7 +48,7 @@ def _scenario_count(name: str) -> int:
 def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     from robograft.launcher import RecordingIncomplete, Stack
     params = {"episodes": args.episodes, "scenarios": args.scenarios, "mode": args.mode,
-              "behaviour": getattr(args, "behaviour", "combined"), "policy": getattr(args, "policy", "defined")}
+              "behaviour": getattr(args, "behaviour", "combined"), "policy": getattr(args, "controller", "defined")}
     connect = getattr(args, "connect", None)
     # With --connect there is no embedded router: --listen is where the part's peers listen.
     st = Stack(args.stack, endpoint=(None if connect else args.listen) or DEFAULT_ENDPOINT, params=params,
@@ -145,7 +146,7 @@ def cmd_up(args) -> int:
     args.stack = args.stack_name
     if Path(args.stack).stem != "nao" and getattr(args, "mapper", None):
         return _no_mapper("up", Path(args.stack).stem)
-    check_run_args(args, args.stack, args.policy)
+    check_run_args(args, args.stack, args.controller)
     if Path(args.stack).stem == "nao":
         args.extra_args = {"adapter": ["--model", _nao_adapter(getattr(args, "adapter", None))],
                            "action_mapper": ["--model", _nao_mapper(getattr(args, "mapper", None))]}
@@ -192,7 +193,7 @@ def cmd_eval(args) -> int:
             print(f"\n{interrupted}", file=sys.stderr)
         paths = {}
     else:
-        args.stack, args.policy = args.robot, args.controller
+        args.stack = args.robot
         results, paths = run_stack(args)
         interrupted = paths["interrupted"]
     summary = summarise(results)
@@ -247,7 +248,7 @@ def cmd_demo(args) -> int:
     print("robograft demo, part 1: the Pioneer stack over the bus on the combined scenario set (lockstep,\n"
           "defined approach + avoid controller), recorded to MCAP and Rerun.\n")
     ns = argparse.Namespace(stack_name="pioneer", episodes=1, scenarios="combined", mode="lockstep",
-                            rerun="save", listen=args.listen, behaviour="combined", policy="defined", run_dir=None)
+                            rerun="save", listen=args.listen, behaviour="combined", controller="defined", run_dir=None)
     rc = cmd_up(ns)
     if rc == INTERRUPTED:
         return rc
@@ -255,7 +256,7 @@ def cmd_demo(args) -> int:
           "through the Nao's input adapter (its view turned into what the Pioneer would see), the gaze moving\n"
           "its head, and the modelled action mapper (forward -> forward, turn -> turn), on the approach set.\n")
     ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="approach", mode="lockstep", rerun="save",
-                            listen=args.listen, behaviour="approach", policy=policy, run_dir=None, adapter=None,
+                            listen=args.listen, behaviour="approach", controller=policy, run_dir=None, adapter=None,
                             mapper="modelled")
     rc = cmd_up(ns) or rc
     if rc == INTERRUPTED:
@@ -275,7 +276,7 @@ def cmd_demo(args) -> int:
               f"both robots' random exploration ({reach}, reach matching, beyond chapter 5); on the combined set\n"
               f"(the ball between the Nao and the notebook).{_measured_line(VIA_WIDE_RESULTS, 'nao_learned_best', 'pioneer_learned')}\n")
         ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
-                                listen=args.listen, behaviour="combined", policy=str(learned), run_dir=None,
+                                listen=args.listen, behaviour="combined", controller=str(learned), run_dir=None,
                                 adapter=str(wide), mapper=str(reach))
         rc = cmd_up(ns) or rc
     elif have("models/controller-best"):
@@ -288,7 +289,7 @@ def cmd_demo(args) -> int:
                  if has_mapper else "and the modelled action mapper (no models/mapper-best: `robograft migrate` makes one),\n")
               + "on the combined set (the ball between the Nao and the notebook). docs/chapter5.md measures it.\n")
         ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
-                                listen=args.listen, behaviour="combined", policy=str(learned), run_dir=None,
+                                listen=args.listen, behaviour="combined", controller=str(learned), run_dir=None,
                                 adapter=None, mapper=None)
         rc = cmd_up(ns) or rc
     if rc == INTERRUPTED:
@@ -300,7 +301,7 @@ def cmd_demo(args) -> int:
               f"and the action mapper learned from both robots' exploration through it ({via}, chapter 5),\n"
               f"on the combined set.{_measured_line(Path('docs/migrations/via-memory/chapter5.json'), 'nao_defined_best', 'pioneer_defined')}\n")
         ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
-                                listen=args.listen, behaviour="combined", policy="defined", run_dir=None,
+                                listen=args.listen, behaviour="combined", controller="defined", run_dir=None,
                                 adapter=str(memory), mapper=str(via))
         rc = cmd_up(ns) or rc
     print("\nopen a timeline with:  .venv/bin/rerun <one of the .rrd files above>")
@@ -356,7 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--record", choices=("all", "no-camera", "none"), default="all",
                     help="what the run's .mcap and .rrd keep: all (camera frames as JPEG), all but the camera "
                          "frames, or nothing")
-    up.add_argument("--policy", default="defined", help="controller: 'defined' or models/NAME")
+    up.add_argument("--controller", default="defined", help="the Pioneer's controller: 'defined' or models/NAME")
     up.add_argument("--run-dir", default=None, help="where recordings and logs go (default recordings/<run>)")
     up.add_argument("--adapter", default=None,
                     help="nao: input adapter, 'geometric' or models/NAME (default models/adapter-best if it exists)")
@@ -403,6 +404,49 @@ def procedure_commands():
     return sorted(entry_points(group="robograft.commands"), key=lambda e: e.name)
 
 
+# Flags retired so that one concept has one name in every command (tests/test_flags.py walks
+# every command's options to hold it): typed anyway, they are refused with the name to use.
+RENAMED = {"--policy": ("--controller",), "--models": ("--models-dir",), "--workers": ("--jobs",),
+           "--dir": ("--models-dir", "--recordings"), "--work": ("--recordings",), "--docs": ("--out-dir",)}
+
+
+def subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """Every command's parser by its name (`up`, `eval`, ..., the procedures')."""
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+
+
+def _options(parser: argparse.ArgumentParser) -> set[str]:
+    return {o for a in parser._actions for o in a.option_strings}
+
+
+def unrecognized(extra: list[str], cmd: str, parser: argparse.ArgumentParser) -> str:
+    """What `robograft CMD` says of arguments it does not take: each flag with the one it
+    means, a close spelling of one of its own, or the commands that do take it."""
+    subs = subcommands(parser)
+    mine = _options(subs[cmd])
+    hints = []
+    for tok in extra:
+        flag = tok.split("=", 1)[0]
+        if not flag.startswith("--"):
+            continue
+        if flag in RENAMED and (now := [n for n in RENAMED[flag] if n in mine]):
+            hints.append(f"{flag} is called {now[0]} (the name every command uses)")
+        elif close := difflib.get_close_matches(flag, sorted(mine), n=1, cutoff=0.75):
+            hints.append(f"did you mean {close[0]}?")
+        elif others := [name for name, p in subs.items() if name != cmd and flag in _options(p)]:
+            hints.append(f"{flag} is an option of {', '.join(others)}, not of {cmd} (`robograft {cmd} -h` lists its own)")
+    return f"unrecognized arguments: {' '.join(extra)}" + "".join(f"; {h}" for h in hints)
+
+
+def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
+    """`parser.parse_args`, except that an argument a command does not take is refused by that
+    command's own parser (its usage, not the top level's), with a hint."""
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        subcommands(parser)[args.cmd].error(unrecognized(extra, args.cmd, parser))
+    return args
+
+
 def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
@@ -414,7 +458,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _interrupt)
     signal.signal(signal.SIGHUP, _interrupt)  # a closed terminal: the same clean stop
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    args = build_parser().parse_args(argv)
+    args = parse_args(build_parser(), argv)
     try:
         return args.fn(args) or 0
     except KeyboardInterrupt:

@@ -185,7 +185,7 @@ def check_run_args(args, robot: str, controller: str) -> None:
     part = set(check_only(spec, None if getattr(args, "in_process", False) else getattr(args, "only", None)))
     check_scenarios(args.scenarios)
     if "controller" in part:
-        check_model(controller, "--controller" if getattr(args, "cmd", "") == "eval" else "--policy", "controller",
+        check_model(controller, "--controller", "controller",
                     ("defined",))
     if "adapter" in part:
         check_model(getattr(args, "adapter", None), "--adapter", "input adapter", ("geometric", "identity"))

@@ -211,7 +211,7 @@ def entries(root: Path = Path("recordings")) -> list[Entry]:
 
 
 def cmd_runs(args) -> int:
-    root = Path(args.dir)
+    root = Path(args.recordings)
     es = entries(root)
     if not es:
         print(f"no recordings under {root}/")
@@ -254,7 +254,7 @@ def cmd_runs(args) -> int:
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("runs", help="list the recordings of past runs with their sizes; --clean removes them")
-    p.add_argument("--dir", default="recordings", help="the recordings directory")
+    p.add_argument("--recordings", default="recordings", help="the recordings directory")
     p.add_argument("--clean", action="store_true",
                    help="remove the finished runs (not the running ones, not the procedures' data), after asking")
     p.add_argument("--yes", "-y", action="store_true", help="with --clean: do not ask")

@@ -7,7 +7,7 @@
 #             -> detector -> adapter -> controller -> action_mapper -> simulator
 # The adapter turns rg/nao/obs (the Nao's x, y, size, yaw, pitch, time, visible) into
 # rg/nao/obs_as/pioneer (what the Pioneer's camera would see at the Nao's place); the
-# controller, defined or learned (`--policy`), is the Pioneer's own and reads only that.
+# controller, defined or learned (`robograft up --controller`), is the Pioneer's own and reads only that.
 # The action mapper is the modelled baseline (forward -> forward, turn -> turn) or one learned
 # from exploration (`--mapper models/mapper-NAME`, thesis chapter 5).
 # robograft/pipeline.py composes the same cores in the same order for Pipeline("nao").

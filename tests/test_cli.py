@@ -138,12 +138,12 @@ def test_zenoh_errors_are_put_in_words():
 def test_a_model_that_is_not_there_is_named_with_the_fix(cli):
     rc, _, err = cli("eval", "--controller", "controller-best", "--in-process")
     assert rc == 2 and "did you mean --controller models/controller-best?" in _one_line(err)
-    rc, _, err = cli("up", "pioneer", "--policy", "models/controller-bst")
+    rc, _, err = cli("up", "pioneer", "--controller", "models/controller-bst")
     assert rc == 2 and "no controller model" in err and "models/controller-best" in err
     rc, _, err = cli("eval", "--robot", "nao", "--adapter", "models/nope", "--in-process")
     assert rc == 2 and "--adapter 'models/nope'" in err and "`robograft models` lists them" in err
     # a part of a stack (`up --only`) checks only its own services' models: the controller's is elsewhere
-    rc, _, err = cli("up", "pioneer", "--only", "recorder,simulator", "--policy", "models/nope", "--listen", "17555")
+    rc, _, err = cli("up", "pioneer", "--only", "recorder,simulator", "--controller", "models/nope", "--listen", "17555")
     assert rc == 2 and "--listen '17555'" in err and "models/nope" not in err
     rc, _, err = cli("swap", "action_mapper", "--model", "models/mapper-nope")
     assert rc == 2 and "--model 'models/mapper-nope': no action_mapper model there" in err
@@ -271,12 +271,12 @@ def test_runs_lists_sizes_and_cleans_only_finished_runs(cli, tmp_path, monkeypat
     (rec / "drive-nao-1.rrd").write_bytes(b"r" * 10)
     st = _fake_stack(rec, "nao", "nao-b")  # nao-b is running
     runs.register(st)
-    rc, out, _ = cli("runs", "--dir", rec)
+    rc, out, _ = cli("runs", "--recordings", rec)
     assert rc == 0 and "3.0 kB" in out and "5.0 kB" in out and "(running)" in out
     monkeypatch.setattr(sys.stdin, "isatty", lambda: False)
-    rc, out, err = cli("runs", "--dir", rec, "--clean")
+    rc, out, err = cli("runs", "--recordings", rec, "--clean")
     assert rc == 2 and "--yes" in err and (rec / "pioneer-a").exists()
-    rc, out, _ = cli("runs", "--dir", rec, "--clean", "--yes")
+    rc, out, _ = cli("runs", "--recordings", rec, "--clean", "--yes")
     assert rc == 0 and "removed 2 run(s)" in out
     assert sorted(p.name for p in rec.iterdir()) == ["explore", "nao-b"]
 

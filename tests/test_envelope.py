@@ -105,7 +105,7 @@ def test_envelope_command_option_errors_name_the_option(option_error, flag, valu
 def test_models_command_shows_the_envelope(tmp_path, capsys):
     _copy(tmp_path, {"ranges": {"target.time": [0.0, 0.3]},
                      "measured_on": {"robot": "pioneer", "episodes": 60, "scenarios": "combined_val"}})
-    assert main(["models", "--dir", str(tmp_path), "ctl"]) == 0
+    assert main(["models", "--models-dir", str(tmp_path), "ctl"]) == 0
     assert "inputs held in: target.time [0.0, 0.3] (measured on the pioneer, 60 combined_val episodes)" in capsys.readouterr().out
 
 

@@ -1,0 +1,107 @@
+"""One concept, one flag name, in every command (issue 22: `eval --controller` beside
+`up --policy`). The test walks every command's options, the procedures' included (their
+entry points), and fails when
+
+* a command offers a retired name (`robograft.cli.RENAMED`: refused with the name to use);
+* one option of a command has two long names (`--out-dir` / `--docs`);
+* two commands reach the same setting (argparse's `dest`) by different names, unless the
+  setting is named for different things (DIFFERENT_CONCEPTS, each with why);
+* two names of one known synonym group are both in use across the commands.
+
+The checker is run on a parser with a clash planted too, so it is seen to fail.
+"""
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+
+import pytest
+
+from robograft.cli import RENAMED, build_parser, main, subcommands
+
+# Names people reach for when they mean the same thing: at most one of each group may be used.
+SYNONYMS = [
+    {"--controller", "--policy", "--ctl"},
+    {"--models-dir", "--models", "--model-dir", "--dir"},
+    {"--jobs", "--workers", "--processes", "--procs", "-j"},
+    {"--recordings", "--work", "--work-dir", "--recordings-dir", "--cache"},
+    {"--out-dir", "--docs", "--docs-dir", "--output-dir"},
+    {"--scenarios", "--scenario-set", "--set"},
+    {"--episodes", "--episodes-per-scenario", "--n-episodes"},
+    {"--no-progress", "--quiet-progress", "--progress-off"},
+    {"--listen", "--endpoint", "--bind"},
+]
+# Settings whose one dest holds different things in different commands.
+DIFFERENT_CONCEPTS = {
+    "start": "drive --start is a start pose; replay --from a sim time to start at; reproduce --from the stage to resume at",
+}
+
+
+def options(parser: argparse.ArgumentParser) -> list[tuple[str, tuple[str, ...], str]]:
+    """(command, the option's names, its dest) of every option of every command."""
+    return [(cmd, tuple(a.option_strings), a.dest) for cmd, p in sorted(subcommands(parser).items())
+            for a in p._actions if a.option_strings and a.dest != "help"]
+
+
+def clashes(parser: argparse.ArgumentParser) -> list[str]:
+    found = []
+    opts = options(parser)
+    used = defaultdict(set)  # flag -> commands
+    for cmd, names, _ in opts:
+        for n in names:
+            used[n].add(cmd)
+    for old in RENAMED:
+        if old in used:
+            found.append(f"{old} is retired for {RENAMED[old]}, yet {sorted(used[old])} offer it")
+    for cmd, names, dest in opts:
+        longs = [n for n in names if n.startswith("--")]
+        if len(longs) > 1:
+            found.append(f"{cmd}: one option has two names {longs}")
+    by_dest = defaultdict(lambda: defaultdict(set))
+    for cmd, names, dest in opts:
+        for n in names:
+            if n.startswith("--"):
+                by_dest[dest][n].add(cmd)
+    for dest, names in sorted(by_dest.items()):
+        if len(names) > 1 and dest not in DIFFERENT_CONCEPTS:
+            found.append(f"setting {dest!r} has the names " + ", ".join(f"{n} ({', '.join(sorted(c))})"
+                                                                        for n, c in sorted(names.items())))
+    for group in SYNONYMS:
+        if len(inuse := sorted(n for n in group if n in used)) > 1:
+            found.append("one concept, names " + ", ".join(f"{n} ({', '.join(sorted(used[n]))})" for n in inuse))
+    return found
+
+
+def test_every_command_names_a_concept_as_the_others_do():
+    p = build_parser()
+    assert {"up", "eval", "swap", "migrate", "adapt", "reproduce", "lfd"} <= set(subcommands(p))  # procedures too
+    assert clashes(p) == []
+
+
+@pytest.mark.parametrize("plant", [
+    ("up", ["--policy"], {}),                          # a retired name back
+    ("lfd", ["--out-dir2", "--docs-out"], {}),         # two names for one option
+    ("models", ["--model-path"], {"dest": "models_dir"}),  # one setting, another name than the others'
+    ("select", ["--workers-n"], {"dest": "jobs"}),
+    ("runs", ["--work-dir"], {}),                      # a synonym of --recordings
+])
+def test_the_check_sees_a_clash(plant):
+    cmd, names, kw = plant
+    p = build_parser()
+    subcommands(p)[cmd].add_argument(*names, **kw)
+    assert clashes(p), f"planting {names} on {cmd} went unseen"
+
+
+def test_a_flag_of_another_command_is_refused_by_this_commands_parser(capsys):
+    for argv, said in ((["up", "pioneer", "--policy", "models/controller-best"],
+                        "--policy is called --controller"),
+                       (["up", "pioneer", "--in-process"], "--in-process is an option of eval, not of up"),
+                       (["eval", "--controler", "defined"], "did you mean --controller?"),
+                       (["runs", "--dir", "x"], "--dir is called --recordings"),
+                       (["models", "--dir", "x"], "--dir is called --models-dir")):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        err = capsys.readouterr().err
+        assert e.value.code == 2
+        assert f"usage: robograft {argv[0]} " in err and f"robograft {argv[0]}: error: unrecognized arguments" in err, err
+        assert said in err, err
