@@ -321,6 +321,20 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     return results
 
 
+def shipped_line(ships: bool, models: Path, validation: dict) -> str:
+    """What the run wrote as the default mapper, where (`up` and `eval` read models/ only), and
+    whether validation told the mappers apart at all."""
+    best = models / "mapper-best"
+    if not ships:
+        return f"the modelled mapper did better on validation, so no learned mapper ships ({best} removed if it was there)"
+    said = f"it is copied to {best}"
+    if Path(models).resolve() != Path("models").resolve():
+        said += f" (not models/, which `up` and `eval` read: use it with --mapper {best})"
+    if all(v["mean_rate"] == 0 for v in validation.values()):
+        said += "; every mapper, the modelled one included, succeeded 0 % on validation, so that choice is a tie"
+    return said
+
+
 def cmd_migrate(args) -> int:
     from experiments.calibrate import QUICK_DIR
     controllers = [args.controller] + [c for c in (args.also if args.also is not None else
@@ -337,9 +351,7 @@ def cmd_migrate(args) -> int:
     r = run(cfg, Path(docs), Path(models), Path(rec), quick=args.quick, fresh=args.fresh, progress=not args.no_progress)
     t = r["table_5_4"]
     b = r["best"]
-    print(f"\nbest learned mapper: {b['method']} ({b['model']}); "
-          + ("it ships as models/mapper-best" if b["ships"] else
-             "the modelled mapper did better on validation, so no learned mapper ships (no models/mapper-best)")
+    print(f"\nbest learned mapper: {b['method']} ({b['model']}); " + shipped_line(b["ships"], Path(models), r["validation"])
           + "\nvalidation: " + ", ".join(f"{m} {100 * v['mean_rate']:.0f} %" for m, v in r["validation"].items()))
     for name, row in t.items():
         lo, hi = row["ci95"]

@@ -107,30 +107,75 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     return results, paths
 
 
-def _nao_part(choice: str | None, what: str, flag: str, fallback: str, fallback_is: str, make: str) -> str:
-    """A learned part of the Nao's stack: the one asked for, else models/<what>-best when it
-    exists, else the hand-written `fallback`; says on stderr which it uses and how to make one."""
+MODELS = Path("models")
+
+
+def _nao_adapter(choice: str | None, advice: list[str]) -> str:
+    """The Nao's input adapter: the one asked for, else models/adapter-best when it exists,
+    else the geometric one; says on stderr which, and adds to `advice` what makes a learned one."""
     if choice:
         return choice
     from services.learned import model_exists
-    best = Path(f"models/{what}-best")
-    label = {"adapter": "input adapter", "mapper": "action mapper"}[what]
+    best = MODELS / "adapter-best"
     if model_exists(best):
-        print(f"nao: {label} {best} (learned; `{flag} {fallback}` for {fallback_is})", file=sys.stderr)
+        print(f"nao: input adapter {best} (learned; `--adapter geometric` for the hand-modelled one)", file=sys.stderr)
         return str(best)
-    print(f"nao: no learned {label} ({best}): using the {fallback} one. Make a learned one with\n     {make}",
-          file=sys.stderr)
-    return fallback
+    print(f"nao: input adapter: the hand-modelled geometric one (there is no {best})", file=sys.stderr)
+    advice.append(f"a learned input adapter: `robograft calibrate && robograft adapt` writes {best}; "
+                  "`robograft adapt --quick` writes a rough one to recordings/quick/models/adapter-best "
+                  "(use it with --adapter)")
+    return "geometric"
 
 
-def _nao_adapter(choice: str | None) -> str:
-    return _nao_part(choice, "adapter", "--adapter", "geometric", "the hand-modelled one",
-                     "robograft calibrate && robograft adapt     (or `robograft adapt --quick` for a rough one)")
+def mappers_chosen_through() -> dict[str, list[str]]:
+    """Adapter -> the learned mappers of models/ that validation chose through it (their .json's
+    `selected_on.adapter`): a mapper learned through one adapter is matched to that adapter."""
+    from services.learned import model_exists
+    out: dict[str, list[str]] = {}
+    for js in sorted(MODELS.glob("mapper-*.json")):
+        try:
+            sel = json.loads(js.read_text()).get("selected_on")
+        except (OSError, ValueError):
+            continue
+        if isinstance(sel, dict) and isinstance(sel.get("adapter"), str) and model_exists(js.with_suffix("")):
+            out.setdefault(sel["adapter"], []).append(str(js.with_suffix("")))
+    return out
 
 
-def _nao_mapper(choice: str | None) -> str:
-    return _nao_part(choice, "mapper", "--mapper", "modelled", "the hand-written baseline (forward -> forward, turn -> turn)",
-                     "robograft migrate     (thesis chapter 5: exploration of both robots, then the mappers)")
+def _nao_mapper(choice: str | None, advice: list[str], adapter: str | None = None) -> str:
+    """The Nao's action mapper: the one asked for, else models/mapper-best when it exists, else
+    the modelled one; says on stderr which, and adds to `advice` the learned mappers that exist
+    for `adapter` (or, with none, where the learned ones are and why there is no mapper-best)."""
+    if choice:
+        return choice
+    from services.learned import model_exists
+    best = MODELS / "mapper-best"
+    if model_exists(best):
+        print(f"nao: action mapper {best} (learned; `--mapper modelled` for the hand-written baseline)", file=sys.stderr)
+        return str(best)
+    print(f"nao: action mapper: the modelled one (forward -> forward, turn -> turn; there is no {best})", file=sys.stderr)
+    chosen = mappers_chosen_through()
+    if adapter is not None and (mine := chosen.get(str(Path(adapter)) if "/" in adapter else adapter)):
+        advice.append(f"a learned action mapper was chosen through {adapter}: --mapper {mine[0]}")
+        return "modelled"
+    why = (f"{best} is written by `robograft migrate` only when a learned mapper carries the controllers through "
+           "models/adapter-best at least as well as the modelled mapper on validation")
+    try:
+        if json.loads(Path("docs/chapter5.json").read_text())["best"]["ships"] is False:
+            why += "; in the run of docs/chapter5.md none did"
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    pairs = [f"--adapter {a} --mapper {ms[0]}" for a, ms in sorted(chosen.items())]
+    advice.append(f"no learned action mapper for this adapter ({why})"
+                  + (". Learned mappers ship with the adapters they were chosen through: " + "; ".join(pairs)
+                     if pairs else ""))
+    return "modelled"
+
+
+def print_advice(advice: list[str]) -> None:
+    """What would make a Nao run learned where it was not: said after a run that ran, not before one that fails."""
+    for a in advice:
+        print(f"nao: {a}", file=sys.stderr)
 
 
 def _no_mapper(cmd: str, robot: str) -> int:
@@ -147,9 +192,11 @@ def cmd_up(args) -> int:
     if Path(args.stack).stem != "nao" and getattr(args, "mapper", None):
         return _no_mapper("up", Path(args.stack).stem)
     check_run_args(args, args.stack, args.controller)
+    advice: list[str] = []
     if Path(args.stack).stem == "nao":
-        args.extra_args = {"adapter": ["--model", _nao_adapter(getattr(args, "adapter", None))],
-                           "action_mapper": ["--model", _nao_mapper(getattr(args, "mapper", None))]}
+        adapter = _nao_adapter(getattr(args, "adapter", None), advice)
+        args.extra_args = {"adapter": ["--model", adapter],
+                           "action_mapper": ["--model", _nao_mapper(getattr(args, "mapper", None), advice, adapter)]}
     results, paths = run_stack(args, show)
     if results:
         summary = summarise(results)
@@ -161,7 +208,10 @@ def cmd_up(args) -> int:
     print(f"logs: {paths['run_dir']}/logs")
     if paths["error"] is not None:  # the recording stopped short: the run failed, table or not
         raise paths["error"]
-    return INTERRUPTED if paths["interrupted"] else 0
+    if paths["interrupted"]:
+        return INTERRUPTED
+    print_advice(advice)
+    return 0
 
 
 def cmd_eval(args) -> int:
@@ -172,8 +222,10 @@ def cmd_eval(args) -> int:
     if Path(args.robot).stem != "nao" and args.mapper:
         return _no_mapper("eval", args.robot)
     check_run_args(args, args.robot, args.controller)
+    advice: list[str] = []
     if Path(args.robot).stem == "nao":
-        adapter, mapper = _nao_adapter(args.adapter), _nao_mapper(args.mapper)
+        adapter = _nao_adapter(args.adapter, advice)
+        mapper = _nao_mapper(args.mapper, advice, adapter)
         args.extra_args = {"adapter": ["--model", adapter], "action_mapper": ["--model", mapper]}
     if args.in_process:
         from robograft.pipeline import Pipeline
@@ -218,7 +270,10 @@ def cmd_eval(args) -> int:
         print(f"json: {args.json}")
     if paths.get("error") is not None:  # the recording stopped short: the run failed, table or not
         raise paths["error"]
-    return INTERRUPTED if interrupted else 0
+    if interrupted:
+        return INTERRUPTED
+    print_advice(advice)
+    return 0
 
 
 VIA_WIDE_RESULTS = Path("docs/migrations/via-wide/chapter5.json")
@@ -286,7 +341,7 @@ def cmd_demo(args) -> int:
         print(f"\nrobograft demo, part 3: the learned migration — the controller learned from demonstration on the\n"
               f"Pioneer ({learned}, approach + avoid, chapter 3) on the Nao through the learned adapter (chapter 4)\n"
               + (f"and the action mapper learned from both robots' exploration ({mapper}, chapter 5),\n"
-                 if has_mapper else "and the modelled action mapper (no models/mapper-best: `robograft migrate` makes one),\n")
+                 if has_mapper else "and the modelled action mapper (there is no models/mapper-best),\n")
               + "on the combined set (the ball between the Nao and the notebook). docs/chapter5.md measures it.\n")
         ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
                                 listen=args.listen, behaviour="combined", controller=str(learned), run_dir=None,

@@ -54,6 +54,26 @@ class Replayed:
     invalid: int = 0  # recorded samples that do not validate: not sent
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def check_mcap(path) -> None:
+    """`path` is an MCAP file; else a ReplayError that says what it is and what replay reads
+    (a run's .rrd sits beside its .mcap, and reading one as the other looked like a corrupt file)."""
+    from pathlib import Path
+    p = Path(path)
+    with open(p, "rb") as f:  # a missing file: the OSError says so
+        head = f.read(len(MCAP_MAGIC))
+    if head == MCAP_MAGIC:
+        return
+    if p.suffix == ".rrd" or head.startswith(b"RRF"):
+        beside = sorted(str(q) for q in p.parent.glob("*.mcap"))
+        raise ReplayError(f"{p} is a Rerun recording (open it with `rerun {p}`); replay reads a run's MCAP file"
+                          + (f": {', '.join(beside)}" if beside else ", recordings/<run>/<robot>.mcap"))
+    raise ReplayError(f"{p} is not an MCAP file (it does not start with MCAP's magic bytes); replay reads a run's "
+                      "recordings/<run>/<robot>.mcap")
+
+
 def recording_robot(path) -> str:
     """The robot a recording is of, from its first sample's key."""
     from services.recorder import read_messages
@@ -217,6 +237,7 @@ class Replayer:
 def cmd_replay(args) -> int:
     keys = [k for k in args.keys.split(",") if k] if args.keys else list(DEFAULT_KEYS)
     try:
+        check_mcap(args.file)
         samples = load(args.file, keys, args.robot_as, args.start)
     except (OSError, ValueError) as e:
         raise ReplayError(f"cannot read {args.file}: {e}") from None

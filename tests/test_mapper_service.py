@@ -175,13 +175,46 @@ def test_eval_takes_the_nao_mapper_and_records_it(mapper_model, tmp_path, capsys
         assert "--mapper picks the Nao's action mapper" in capsys.readouterr().err
     # The default: models/mapper-best where it exists (both files), saying so; else the baseline.
     monkeypatch.chdir(tmp_path)
-    assert _nao_mapper(None) == "modelled" and "no learned action mapper" in capsys.readouterr().err
+    advice = []
+    assert _nao_mapper(None, advice) == "modelled" and "there is no models/mapper-best" in capsys.readouterr().err
+    assert advice and "is written by `robograft migrate` only when" in advice[0] and "ship with" not in advice[0]
     (tmp_path / "models").mkdir()
     (tmp_path / "models" / "mapper-best.json").write_text("{}")
-    assert _nao_mapper(None) == "modelled"  # a json without its weights is no model
+    assert _nao_mapper(None, []) == "modelled"  # a json without its weights is no model
     (tmp_path / "models" / "mapper-best.pt").write_bytes(b"")
-    assert _nao_mapper(None) == "models/mapper-best" and "action mapper models/mapper-best" in capsys.readouterr().err
-    assert _nao_mapper("modelled") == "modelled"
+    assert _nao_mapper(None, advice := []) == "models/mapper-best" and "action mapper models/mapper-best" in capsys.readouterr().err
+    assert advice == []
+    assert _nao_mapper("modelled", []) == "modelled"
+
+
+def test_the_mapper_advice_names_only_models_that_exist_and_fit_the_adapter(tmp_path, monkeypatch, capsys):
+    """No models/mapper-best ships: the advice points at the learned mappers chosen through the
+    adapter in use, else at the adapter + mapper pairs that exist (never a command that makes nothing)."""
+    import re
+    from robograft.cli import _nao_mapper
+    from services.learned import model_exists
+    for adapter in ("models/adapter-best", "geometric", "models/adapter-wide"):
+        advice = []
+        assert _nao_mapper(None, advice, adapter) in ("modelled", "models/mapper-best")
+        named = re.findall(r"--(?:adapter|mapper) (models/[\w.-]+)", " ".join(advice))  # what it recommends
+        assert all(model_exists(m) for m in named), (adapter, advice)
+        if not model_exists("models/mapper-best"):
+            assert named, advice
+    if not model_exists("models/mapper-best"):
+        _nao_mapper(None, advice := [], "models/adapter-wide")
+        assert advice == ["a learned action mapper was chosen through models/adapter-wide: --mapper models/mapper-via-wide"]
+    # in a tree of one's own: the mapper is found by what chose it, not by its name
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "models").mkdir()
+    (tmp_path / "models" / "mapper-mine.json").write_text(json.dumps({"selected_on": {"adapter": "models/adapter-x"}}))
+    _nao_mapper(None, advice := [], "models/adapter-x")
+    assert len(advice) == 1 and "mapper-mine" not in advice[0]  # weights missing: no model
+    (tmp_path / "models" / "mapper-mine.pt").write_bytes(b"")
+    _nao_mapper(None, advice := [], "models/adapter-x")
+    assert advice == ["a learned action mapper was chosen through models/adapter-x: --mapper models/mapper-mine"]
+    _nao_mapper(None, advice := [], "geometric")
+    assert "Learned mappers ship with the adapters they were chosen through: --adapter models/adapter-x " \
+           "--mapper models/mapper-mine" in advice[0]
 
 
 # ---- the service -----------------------------------------------------------------------------

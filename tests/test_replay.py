@@ -145,3 +145,18 @@ def test_a_recorded_nao_run_replayed_through_the_geometric_adapter_gives_its_dec
     expected = {t: ctl.step(adapter.step(rec_obs[t])) for t in sorted(rec_obs)}
     assert {t: {f: d[f] for f in ("forward", "turn")} for t, d in got["decision"].items()} == expected
     assert expected != recorded  # and not the identity adapter's, that the run was recorded through
+
+
+def test_replay_of_an_rrd_says_it_reads_the_mcap_beside_it(tmp_path, capsys):
+    from robograft.cli import main
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "nao.rrd").write_bytes(b"RRF2" + bytes(64))
+    (run / "nao.mcap").write_bytes(b"\x89MCAP0\r\n")
+    assert main(["replay", str(run / "nao.rrd")]) == 2
+    err = capsys.readouterr().err
+    assert f"{run / 'nao.rrd'} is a Rerun recording" in err and f"replay reads a run's MCAP file: {run / 'nao.mcap'}" in err
+    assert "cut short" not in err and "no robograft sample" not in err
+    (tmp_path / "notes.txt").write_text("hello")
+    assert main(["replay", str(tmp_path / "notes.txt")]) == 2
+    assert "is not an MCAP file" in capsys.readouterr().err
