@@ -448,6 +448,11 @@ def main(argv=None) -> int:
                     svc.rerun.text(f"{svc.robot}/events", f"[launcher] {d['text']}", event_level(d["event"], d["data"]))
                 elif d is not None:
                     last.update(stamp=d["stamp"], tick=d["tick"], episode=d["episode"])
+                    # What @status (and `ps -v`) reads of every service: the recorder handles
+                    # samples raw, not through the runtime's handlers, so it counts them here.
+                    svc.processed += 1
+                    svc.episode = d["episode"]
+                    svc.last_tick = max(svc.last_tick, d["tick"])
                 if d is not None:
                     svc.note_seen(k, d)
             except Exception as e:  # noqa: BLE001 - the recorder never dies of one sample

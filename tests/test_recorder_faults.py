@@ -161,6 +161,9 @@ def test_absurd_stamps_on_the_bus_leave_a_readable_file_with_the_good_samples(en
         assert st["fatal"] is None and st["config"]["recording"]["fault"] is None
         assert st["config"]["recording"]["stamp_unusable"] == 11
         assert st["config"]["recording"]["records"] == n
+        # what `ps -v` shows: a recorder at work is ready, with the samples it took (issue 22)
+        # (the hostile samples do not decode: recorded, but not counted as handled ones)
+        assert (st["processed"], st["last_tick"], st["episode"], st["ready"]) == (10, 9, 0, True)
         proc.terminate()
         assert proc.wait(15) == 0, proc.stdout.read()
     with open(out, "rb") as f:
