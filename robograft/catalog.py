@@ -173,26 +173,42 @@ def target_behind(s) -> bool:
     return abs(math.atan2(math.sin(bearing - h), math.cos(bearing - h))) > math.pi / 2
 
 
+def exercises(s) -> str:
+    """The controller behaviour a scenario exercises: approach (no ball), avoid (a ball, the
+    target behind: only turning away is asked), combined (a ball between start and target)."""
+    if s.obstacle is None:
+        return "approach"
+    return "avoid" if target_behind(s) else "combined"
+
+
+SUCCESS = {"approach": "in band", "explore": "never"}
+"""what the judge counts as a success, by the scenario's `task`"""
+
+
 def cmd_scenarios(args) -> int:
     desc = set_descriptions()
-    print(f"{'set':<20} {'n':>3} {'task':<9} {'ball':>4} {'target':>7} {'timeout':>8}  what it is")
+    print(f"{'set':<20} {'n':>3} {'exercises':<17} {'success':<8} {'ball':>4} {'target':>7} {'timeout':>8}  what it is")
     for p in sorted(SCENARIO_DIR.glob("*.json")):
         try:
             ss = load(p)
         except ScenarioError as e:
             print(f"{p.stem:<20} unreadable: {e}")
             continue
-        tasks = ",".join(sorted({s.task for s in ss}))
+        kinds = [k for k in ("approach", "avoid", "combined") if any(exercises(s) == k for s in ss)]
+        success = ",".join(sorted({SUCCESS[s.task] for s in ss}))
         behind = sum(target_behind(s) for s in ss)
         seen = "behind" if behind == len(ss) else ("ahead" if behind == 0 else f"{behind} behind")
         touts = sorted({s.timeout_s for s in ss})
         tout = f"{touts[0]:.0f} s" if len(touts) == 1 else f"{touts[0]:.0f}-{touts[-1]:.0f} s"
-        print(f"{p.stem:<20} {len(ss):>3} {tasks:<9} {sum(s.obstacle is not None for s in ss):>4} {seen:>7} {tout:>8}  "
-              f"{_clip(desc.get(p.stem, '-'), 90)}")
-    print("n: scenarios; ball: how many have the obstacle; target: ahead of the start (in view) or behind it "
-          "(out of view at the start: the defined controller never turns to look for it, so such an episode ends lost "
-          "or crashed). "
-          "Use a set with --scenarios NAME; any file of the same form with --scenarios PATH.json")
+        print(f"{p.stem:<20} {len(ss):>3} {'+'.join(kinds):<17} {success:<8} {sum(s.obstacle is not None for s in ss):>4} "
+              f"{seen:>7} {tout:>8}  {_clip(desc.get(p.stem, '-'), 90)}")
+    print("n: scenarios; exercises: the controller behaviour its scenarios ask for (approach: no ball; avoid: a ball "
+          "ahead, the target behind; combined: a ball between start and target); success: what the judge counts "
+          "(in band: stopped 35-50 % of the image from the target; never: exploration); ball: how many have the "
+          "obstacle; target: ahead of the start (in view) or behind it (out of view at the start: the defined "
+          "controller never turns to look for it, so such an episode ends lost or crashed). "
+          "Use a set with --scenarios NAME, one scenario with --scenarios NAME-OF-IT (e.g. combined-2); "
+          "any file of the same form with --scenarios PATH.json")
     return 0
 
 

@@ -98,10 +98,7 @@ def _scenario(name: str | None, start):
     if name is None:
         s = Scenario("drive", (-1.0, 0.0, 0.0), (1.6, 0.0, math.pi), None, 0, 3599.0)
     else:
-        found = [s for set_ in ("approach", "avoid", "combined") for s in scenario_mod.load(set_) if s.name == name]
-        if not found:
-            found = scenario_mod.load(name)[:1]
-        s = found[0]
+        s = scenario_mod.load(name)[0]  # one scenario by its name, or a set's or a file's first
     if start is not None:
         from sim.scenario import START_MARGIN, check_inside
         check_inside("--start", start, START_MARGIN)

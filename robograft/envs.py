@@ -60,7 +60,6 @@ from sim.robots import make_robot
 from sim.scenario import Scenario
 
 ENV_IDS = {"robograft/PioneerNav-v0": "pioneer", "robograft/NaoNav-v0": "nao"}
-SHIPPED_SETS = ("approach", "avoid", "combined")
 
 
 @dataclass(frozen=True)
@@ -84,10 +83,6 @@ def _bounds(kind: str, bot) -> tuple[np.ndarray, np.ndarray]:
 
 def find_scenario(name: str) -> list[Scenario]:
     """A scenario by name from the shipped sets, or every scenario of a set name or file."""
-    for set_ in SHIPPED_SETS:
-        for s in scenario_mod.load(set_):
-            if s.name == name:
-                return [s]
     return scenario_mod.load(name)
 
 

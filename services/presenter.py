@@ -26,7 +26,6 @@ import json
 from pathlib import Path
 
 from services.action_mapper import make_mapper
-from sim.scenario import SCENARIO_DIR
 from sim.world import WorldConfig
 from userfile import refuse_unknown
 
@@ -71,10 +70,9 @@ def check_script(script, where: str) -> list[dict]:
 
 def scripts(scenarios: str | Path, episodes: int) -> list[list[dict]]:
     """The script of every episode of the run, in the simulator's order (scenario-major)."""
-    p = Path(scenarios)
-    if not p.suffix and not p.exists():
-        p = SCENARIO_DIR / f"{scenarios}.json"
-    spec = json.loads(p.read_text())["scenarios"]
+    from sim.scenario import resolve
+    p, one = resolve(scenarios)
+    spec = [s for s in json.loads(p.read_text())["scenarios"] if one is None or s.get("name") == one]
     out = []
     for s in spec:
         sc = check_script(s.get("presenter", []), f"{p.name}: {s.get('name')}")

@@ -121,16 +121,33 @@ def parse(d: dict, source: str = "<dict>") -> list[Scenario]:
     return out
 
 
-def load(name_or_path: str | Path) -> list[Scenario]:
-    """A shipped set by name (approach, avoid, combined) or a JSON file path."""
+def resolve(name_or_path: str | Path) -> tuple[Path, str | None]:
+    """The file a `--scenarios` value means, and the scenario's name when it names one scenario
+    of a shipped set (e.g. combined-2) rather than a set (combined) or a file."""
     p = Path(name_or_path)
     if not p.suffix and not p.exists():
         p = SCENARIO_DIR / f"{name_or_path}.json"
-    if not p.exists():
-        shipped = ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.json")))
-        raise ScenarioError(f"no scenario file {str(name_or_path)!r} (shipped sets: {shipped})")
+    if p.exists():
+        return p, None
+    if not Path(name_or_path).suffix:
+        for q in sorted(SCENARIO_DIR.glob("*.json")):
+            try:
+                names = [s.get("name") for s in json.loads(q.read_text())["scenarios"]]
+            except (ValueError, KeyError, TypeError, AttributeError):
+                continue
+            if str(name_or_path) in names:
+                return q, str(name_or_path)
+    shipped = ", ".join(sorted(q.stem for q in SCENARIO_DIR.glob("*.json")))
+    raise ScenarioError(f"no scenario file {str(name_or_path)!r} (no shipped set or scenario has that name; shipped sets: {shipped})")
+
+
+def load(name_or_path: str | Path) -> list[Scenario]:
+    """A shipped set by name (approach, avoid, combined), one scenario of one by its name
+    (combined-2), or a JSON file path."""
+    p, one = resolve(name_or_path)
     try:
         d = json.loads(p.read_text())
     except json.JSONDecodeError as e:
         raise ScenarioError(f"{p}: not valid JSON ({e})") from None
-    return parse(d, str(p.name))
+    out = parse(d, str(p.name))
+    return [s for s in out if s.name == one] if one else out

@@ -256,8 +256,8 @@ def test_version_models_and_scenarios(cli):
     rc, out, _ = cli("scenarios")
     rows = {line.split()[0]: line for line in out.splitlines()[1:] if line and not line.startswith("n:")}
     assert rows["approach"].split()[1:3] == ["9", "approach"] and "figure 3.1" in rows["approach"]
-    assert rows["avoid"].split()[1:5] == ["12", "approach", "12", "behind"]
-    assert rows["combined"].split()[4] == "ahead"
+    assert rows["avoid"].split()[1:7] == ["12", "avoid", "in", "band", "12", "behind"]  # what it exercises, then the judge
+    assert rows["combined"].split()[1:3] == ["9", "combined"] and rows["combined"].split()[6] == "ahead"
 
 
 def test_runs_lists_sizes_and_cleans_only_finished_runs(cli, tmp_path, monkeypatch):

@@ -15,3 +15,26 @@ def test_migrate_says_where_its_mapper_went_and_when_validation_told_nothing_apa
     full = shipped_line(True, Path("models"), {"effect-2": {"mean_rate": 0.4}, "modelled": {"mean_rate": 0.3}})
     assert full == "it is copied to models/mapper-best"
     assert "no learned mapper ships" in shipped_line(False, Path("models"), {"modelled": {"mean_rate": 0.3}})
+
+
+def test_the_scenarios_listing_says_what_each_set_exercises(capsys):
+    from robograft.cli import main
+    assert main(["scenarios"]) == 0
+    rows = {line.split()[0]: line.split()[2] for line in capsys.readouterr().out.splitlines()[1:] if line[:1].isalpha()
+            and not line.startswith("n:")}
+    assert (rows["approach"], rows["avoid"], rows["combined"], rows["combined_val"]) == \
+        ("approach", "avoid", "combined", "combined")
+
+
+def test_one_scenario_by_its_name_is_what_every_scenario_flag_takes():
+    """`drive --scenario combined-2` and `--scenarios combined-2` take the same name."""
+    from robograft.drive import _scenario
+    from robograft.errors import check_scenarios
+    from services.presenter import scripts
+    from sim.scenario import load
+    one = load("combined-2")
+    assert [s.name for s in one] == ["combined-2"] and one[0] == [s for s in load("combined") if s.name == "combined-2"][0]
+    assert check_scenarios("combined-2") == 1
+    assert _scenario("combined-2", None).obstacle == one[0].obstacle
+    demo = load("avoid_demo_train")[3].name
+    assert scripts(demo, 2) == scripts("avoid_demo_train", 1)[3:4] * 2
