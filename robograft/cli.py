@@ -65,6 +65,9 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     try:
         run_file = runs.register_or_warn(st, command=getattr(args, "cmd", None) or "up")
         st.start()
+        if st.secure and st.access_dir is not None:  # where the run's credentials went, said once
+            print(f"secure: the run's credentials are in {st.access_dir}/ (mode 0600); an observer reads the bus with "
+                  f"{st.access_dir}/observer.json5 (zenoh.Config.from_file)", file=sys.stderr)
         if "simulator" in st.only:
             bar = _progress(total, f"{st.robot} {args.mode}")
 
@@ -85,7 +88,7 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
         st.interrupted = f"run interrupted: {{episodes}} of {total} episode(s)"
         if bar is not None:
             bar.close()
-        print(f"\nrun interrupted after {len(results)} of {total} episode(s); stopping the stack", file=sys.stderr)
+        print(f"\nCtrl-C after {len(results)} of {total} episode(s): stopping the stack", file=sys.stderr)
         ran = True
     finally:
         with runs.stopping():
@@ -206,6 +209,7 @@ def cmd_up(args) -> int:
         if paths.get(k):
             print(f"{k}: {paths[k]}")
     print(f"logs: {paths['run_dir']}/logs")
+    print(runs.size_note(Path(paths["run_dir"])))
     if paths["error"] is not None:  # the recording stopped short: the run failed, table or not
         raise paths["error"]
     if paths["interrupted"]:
@@ -241,8 +245,7 @@ def cmd_eval(args) -> int:
             for s, i in tqdm(plan, desc="in-process", unit="ep", file=sys.stderr, leave=False):
                 results.append(pipe.run(s, i).to_dict())
         except KeyboardInterrupt:
-            interrupted = f"run interrupted: {len(results)} of {len(plan)} episode(s)"
-            print(f"\n{interrupted}", file=sys.stderr)
+            interrupted = f"run interrupted: {len(results)} of {len(plan)} episode(s)"  # the table's title says it
         paths = {}
     else:
         args.stack = args.robot
@@ -258,6 +261,8 @@ def cmd_eval(args) -> int:
     for k in ("mcap", "rrd"):
         if paths.get(k):
             print(f"{k}: {paths[k]}")
+    if paths.get("run_dir"):
+        print(runs.size_note(Path(paths["run_dir"])))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps({"robot": args.robot, "adapter": adapter, "mapper": mapper,

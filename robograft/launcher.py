@@ -586,13 +586,13 @@ class Stack:
             raise StackError(f"{service}/{instance} did not answer {cmd}")
         return st[0]
 
-    def _event(self, name: str, text: str, **data) -> None:
+    def _event(self, name: str, text: str, say: bool = True, **data) -> None:
         with self._ev_lock:  # the supervisor's thread and a swap's put events too
             ev = header(self._ev_seq, 0.0, -1, -1, LAUNCHER_SOURCE)
             ev.update({"event": name, "text": text, "data": data})
             self._ev_seq += 1
             self.session.put(key(self.robot, "events"), encode(key(self.robot, "events"), ev))
-        if not self.quiet:
+        if say and not self.quiet:
             print(f"[{name}] {text}", file=sys.stderr)
 
     def pending_results(self) -> list[dict]:
@@ -710,7 +710,8 @@ class Stack:
             # (the recorder) hears this event after it: the run's last word.
             self._run_ended.wait(2.0 if sources else 0.0)
             self.interrupted = self.interrupted.replace("{episodes}", str(self._last_episode_end + 1))
-            self._event("run_interrupted", self.interrupted, episodes=self._last_episode_end + 1)
+            # Not echoed: the caller's table says it, once (issue 22: it was printed twice).
+            self._event("run_interrupted", self.interrupted, say=False, episodes=self._last_episode_end + 1)
         if not self.drain(stopped=stopped):
             print(f"[launcher] stack {self.robot} did not drain within 5 s; stopping anyway "
                   f"({self.drain_report})", file=sys.stderr)

@@ -210,17 +210,32 @@ def entries(root: Path = Path("recordings")) -> list[Entry]:
     return out
 
 
+def size_note(run_dir: Path) -> str:
+    """One line after a run: what it recorded, what its recordings directory holds in all, and
+    what `runs --clean` would free (recordings grow about 1-3 MB an episode, unseen otherwise)."""
+    run_dir = Path(run_dir)
+    here = _size(run_dir) if run_dir.exists() else 0
+    es = entries(run_dir.parent)
+    finished = [e for e in es if e.kind in ("run", "drive") and not e.running]
+    clean = "robograft runs --clean" if run_dir.parent.resolve() == Path("recordings").resolve() else \
+        f"robograft runs --recordings {run_dir.parent} --clean"
+    return (f"recorded: {human(here)} in {run_dir}; {run_dir.parent}/ holds {human(sum(e.size for e in es))}"
+            + (f" (`{clean}` removes its {len(finished)} finished run(s), "
+               f"{human(sum(e.size for e in finished))})" if finished else ""))
+
+
 def cmd_runs(args) -> int:
     root = Path(args.recordings)
     es = entries(root)
     if not es:
         print(f"no recordings under {root}/")
         return 0
-    print(f"{'recording':<40} {'kind':<6} {'size':>9} {'mcap':>9} {'rrd':>9}  {'when':<16}")
+    w = max(len("recording"), *(len(str(e.path)) for e in es))  # a long run name keeps the columns
+    print(f"{'recording':<{w}} {'kind':<6} {'size':>9} {'mcap':>9} {'rrd':>9}  {'when':<16}")
     for e in es:
         when = time.strftime("%Y-%m-%d %H:%M", time.localtime(e.mtime))
         mark = "  (running)" if e.running else ""
-        print(f"{str(e.path):<40} {e.kind:<6} {human(e.size):>9} {human(e.files['.mcap']) if '.mcap' in e.files else '-':>9} "
+        print(f"{str(e.path):<{w}} {e.kind:<6} {human(e.size):>9} {human(e.files['.mcap']) if '.mcap' in e.files else '-':>9} "
               f"{human(e.files['.rrd']) if '.rrd' in e.files else '-':>9}  {when:<16}{mark}")
     total = sum(e.size for e in es)
     print(f"{len(es)} entries, {human(total)}")

@@ -371,6 +371,8 @@ def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, 
     n = sum(1 for x in text.splitlines() if x.startswith("combined-") and " #" in x)
     assert 1 <= n < 30
     assert f"run interrupted: {n} of 30 episode(s)" in text
+    assert (text + (tmp_path / "stderr.txt").read_text()).count("run interrupted") == 1  # said once, in the table
+    assert "ready False" not in ps_out and "processed 0," not in ps_out  # every service at work, the recorder too
     assert re.search(rf"^all +{n} ", text, re.M)  # the partial table
     assert not list(rt.glob("*.json"))  # the run file is gone with the run
     events = [d for k, d, _ in read_messages(run_dir / "pioneer.mcap") if k == "rg/pioneer/events"]
