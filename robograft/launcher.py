@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import queue
+import re
 import signal
 import socket
 import subprocess
@@ -138,6 +139,12 @@ def load_stack(name_or_path: str) -> dict:
         if not isinstance(s, dict) or "name" not in s or "module" not in s:
             raise StackError(f"{p}: every service needs 'name' and 'module' (got {s!r})")
         refuse_unknown(s, SERVICE_KEYS, f"{p}: services[{i}] ({s['name']})", StackKeyError)
+    defaults = d.get("defaults") or {}
+    if not isinstance(defaults, dict):
+        raise StackError(f"{p}: 'defaults' must be a map of placeholder: value (got {defaults!r})")
+    # A default fills a {placeholder} of some service's args: one that fills none is a typo.
+    used = {m for s in d["services"] for a in s.get("args") or [] for m in re.findall(r"{(\w+)}", str(a))}
+    refuse_unknown(defaults, used, f"{p}: defaults", StackKeyError)
     try:
         supervisor.check_stack(d, str(p))
     except ValueError as e:

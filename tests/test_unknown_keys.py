@@ -96,6 +96,17 @@ def test_a_stack_file_refuses_an_unknown_key(tmp_path, key, where):
         refused(e.value, key, {"top": "mine.yaml", "controller": "mine.yaml: services[2] (controller)"}[where], known)
 
 
+def test_a_stack_default_that_fills_no_placeholder_is_refused(tmp_path):
+    from robograft.launcher import STACK_DIR, StackError, load_stack
+    d = yaml.safe_load((STACK_DIR / "nao.yaml").read_text())
+    assert load_stack("nao")["defaults"] == {"mapper": "modelled"}
+    d["defaults"] = {"maper": "modelled"}
+    p = tmp_path / "mine.yaml"
+    p.write_text(yaml.safe_dump(d))
+    with pytest.raises(StackError, match=r"mine.yaml: defaults: unknown key 'maper' \(did you mean 'mapper'\?\)"):
+        load_stack(str(p))
+
+
 def test_the_issues_stack_typo_is_named_and_compose_refuses_it_too(tmp_path):
     from robograft.compose import render
     from robograft.launcher import StackError, load_stack
