@@ -105,3 +105,33 @@ def test_a_flag_of_another_command_is_refused_by_this_commands_parser(capsys):
         assert e.value.code == 2
         assert f"usage: robograft {argv[0]} " in err and f"robograft {argv[0]}: error: unrecognized arguments" in err, err
         assert said in err, err
+
+
+def test_every_command_a_message_or_doc_recommends_exists_with_its_flags():
+    """Each `robograft CMD --flag` quoted in the code's messages and in docs/ names a command
+    and flags that exist (placeholders such as {robot} or NAME aside)."""
+    import re
+    from pathlib import Path
+    root = Path(__file__).resolve().parent.parent
+    subs = subcommands(build_parser())
+    files = [f for d in ("robograft", "experiments", "services", "sim", "learning") for f in (root / d).rglob("*.py")]
+    files += sorted((root / "docs").rglob("*.md"))
+    wrong, seen = [], 0
+    for f in files:
+        for quoted in re.findall(r"`robograft ([^`]*)`", f.read_text()):
+            for i, part in enumerate(re.split(r"&&|\|", quoted)):
+                if i and not part.strip().startswith("robograft "):
+                    continue  # `robograft ps | head`: another program
+                toks = part.strip().removeprefix("robograft ").split()
+                if not toks or "{" in toks[0] or toks[0].isupper() or toks[0].startswith("-"):
+                    continue
+                seen += 1
+                if toks[0] not in subs:
+                    wrong.append(f"{f.relative_to(root)}: `robograft {quoted}`: no command {toks[0]!r}")
+                    continue
+                mine = {o for a in subs[toks[0]]._actions for o in a.option_strings}
+                for t in toks[1:]:
+                    flag = t.split("{")[0].split("=")[0].strip("'\",;)")
+                    if flag.startswith("--") and flag not in mine:
+                        wrong.append(f"{f.relative_to(root)}: `robograft {quoted}`: {toks[0]} has no {flag}")
+    assert seen > 40 and not wrong, "\n".join(wrong)
