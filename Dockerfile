@@ -8,6 +8,7 @@ ARG PIP_EXTRA_INDEX_URL=
 ENV PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1
 WORKDIR /app
 COPY pyproject.toml README.md ./
+COPY userfile userfile
 COPY bus_schema bus_schema
 COPY sim sim
 COPY learning learning

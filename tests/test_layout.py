@@ -82,3 +82,13 @@ def test_keys_are_built_by_bus_schema_only():
     # the check sees what it looks for
     probe = ROOT / "tests" / "plain_client.py"
     assert spelled_keys(probe), "plain_client.py spells its keys by hand (it has none of our code): the check must see them"
+
+
+def test_every_floor_is_installed_and_copied_into_the_image():
+    """A new floor (userfile) must be in pyproject's packages and in the Dockerfile's COPYs, or
+    an installed robograft or a container cannot import it."""
+    import re
+    import tomllib
+    packages = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    copied = set(re.findall(r"^COPY (\w+) \1$", (ROOT / "Dockerfile").read_text(), re.M))
+    assert set(ALLOWED) <= packages and set(ALLOWED) <= copied, (set(ALLOWED) - packages, set(ALLOWED) - copied)
