@@ -176,3 +176,32 @@ def test_a_drive_script_refuses_an_unknown_key(tmp_path, key):
     with pytest.raises(DriveError) as e:
         load_script("pioneer", str(p))
     assert f"step 1: unknown key {key!r}" in str(e.value) and "known keys: " in str(e.value)
+
+
+# ---- a future format -------------------------------------------------------------------------
+# Modules of the product that parse JSON or YAML without userfile: none reads a file a user
+# writes. A new loader elsewhere fails the test below until it goes through userfile (or is
+# added here with why).
+READS_ONLY_OURS = {
+    "robograft/runs.py": "the run file `up` writes for ps and swap",
+    "robograft/catalog.py": "lists models' metadata; learning.policy refuses its unknown keys when a model loads",
+    "robograft/cli.py": "a migrate results file and the models' selected_on, both written by procedures",
+}
+
+
+def test_every_loader_of_the_product_goes_through_userfile():
+    import ast
+    from pathlib import Path
+    root = Path(__file__).resolve().parent.parent
+    loads = {("json", "loads"), ("json", "load"), ("yaml", "safe_load"), ("yaml", "load"), ("msgspec.json", "decode")}
+    wrong = []
+    for floor in ("sim", "bus_schema", "learning", "services", "robograft"):
+        for path in sorted((root / floor).rglob("*.py")):
+            tree = ast.parse(path.read_text())
+            calls = {(ast.unparse(n.func.value), n.func.attr) for n in ast.walk(tree)
+                     if isinstance(n, ast.Call) and isinstance(n.func, ast.Attribute)}
+            uses = any(isinstance(n, ast.ImportFrom) and n.module == "userfile" for n in ast.walk(tree))
+            rel = str(path.relative_to(root))
+            if calls & loads and not uses and rel not in READS_ONLY_OURS and "scenarios/generate" not in rel:
+                wrong.append(rel)
+    assert not wrong, f"these parse JSON/YAML without userfile (a user's file must refuse unknown keys): {wrong}"
