@@ -135,3 +135,19 @@ def test_every_command_a_message_or_doc_recommends_exists_with_its_flags():
                     if flag.startswith("--") and flag not in mine:
                         wrong.append(f"{f.relative_to(root)}: `robograft {quoted}`: {toks[0]} has no {flag}")
     assert seen > 40 and not wrong, "\n".join(wrong)
+
+
+@pytest.mark.parametrize("mode", ["quick", "full"])
+def test_reproduces_stages_call_their_commands_with_flags_that_exist(mode, capsys):
+    """A renamed flag must not stop `robograft reproduce` at its second stage, 20 minutes in."""
+    from pathlib import Path
+
+    from experiments.reproduce import stages
+    from robograft.cli import parse_args
+    argvs = [argv for _, argv in stages(mode, Path("d"), Path("m"), Path("r")) if argv]
+    assert len(argvs) >= 4
+    for argv in argvs:
+        try:
+            parse_args(build_parser(), argv)
+        except SystemExit:
+            pytest.fail(f"reproduce runs `robograft {' '.join(argv)}`, which is refused: {capsys.readouterr().err}")
