@@ -158,7 +158,7 @@ def _nao_mapper(choice: str | None, advice: list[str], adapter: str | None = Non
         return str(best)
     print(f"nao: action mapper: the modelled one (forward -> forward, turn -> turn; there is no {best})", file=sys.stderr)
     chosen = mappers_chosen_through()
-    if adapter is not None and (mine := chosen.get(str(Path(adapter)) if "/" in adapter else adapter)):
+    if adapter is not None and (mine := chosen.get(str(Path(adapter)))):  # models/x/ and ./models/x alike
         advice.append(f"a learned action mapper was chosen through {adapter}: --mapper {mine[0]}")
         return "modelled"
     why = (f"{best} is written by `robograft migrate` only when a learned mapper carries the controllers through "

@@ -210,17 +210,21 @@ def entries(root: Path = Path("recordings")) -> list[Entry]:
     return out
 
 
-def size_note(run_dir: Path) -> str:
-    """One line after a run: what it recorded, what its recordings directory holds in all, and
-    what `runs --clean` would free (recordings grow about 1-3 MB an episode, unseen otherwise)."""
+def size_note(run_dir: Path, root: Path = Path("recordings")) -> str:
+    """One line after a run: what it recorded and, for a run under `root` (what `robograft runs`
+    lists), what `root` holds in all and what `runs --clean` would free: recordings grow by
+    1-3 MB an episode, unseen otherwise. A --run-dir elsewhere is not walked (it may be anywhere)."""
     run_dir = Path(run_dir)
-    here = _size(run_dir) if run_dir.exists() else 0
-    es = entries(run_dir.parent)
+    try:
+        here = _size(run_dir) if run_dir.exists() else 0
+        if run_dir.parent.resolve() != Path(root).resolve():
+            return f"recorded: {human(here)} in {run_dir}"
+        es = entries(Path(root))
+    except OSError as e:  # an unreadable corner of a directory: the note is not worth failing a run over
+        return f"recorded: in {run_dir} (its size unknown: {e.strerror or e})"
     finished = [e for e in es if e.kind in ("run", "drive") and not e.running]
-    clean = "robograft runs --clean" if run_dir.parent.resolve() == Path("recordings").resolve() else \
-        f"robograft runs --recordings {run_dir.parent} --clean"
-    return (f"recorded: {human(here)} in {run_dir}; {run_dir.parent}/ holds {human(sum(e.size for e in es))}"
-            + (f" (`{clean}` removes its {len(finished)} finished run(s), "
+    return (f"recorded: {human(here)} in {run_dir}; {root}/ holds {human(sum(e.size for e in es))}"
+            + (f" (`robograft runs --clean` removes its {len(finished)} finished run(s), "
                f"{human(sum(e.size for e in finished))})" if finished else ""))
 
 

@@ -60,9 +60,9 @@ def test_a_run_says_what_it_recorded_and_runs_keeps_its_columns(tmp_path, capsys
     long = _run(rec, "nao-20261222-120000-a-very-long-run-name-made-by-hand", 2_000_000)
     (rec / "explore").mkdir()
     (rec / "explore" / "x.mcap").write_bytes(bytes(500))
-    note = size_note(long)
-    assert note == (f"recorded: 2.0 MB in {long}; {rec}/ holds 2.0 MB "
-                    f"(`robograft runs --recordings {rec} --clean` removes its 2 finished run(s), 2.0 MB)")
+    assert size_note(long, rec) == (f"recorded: 2.0 MB in {long}; {rec}/ holds 2.0 MB "
+                                    "(`robograft runs --clean` removes its 2 finished run(s), 2.0 MB)")
+    assert size_note(long) == f"recorded: 2.0 MB in {long}"  # not under recordings/: its directory is not walked
     assert main(["runs", "--recordings", str(rec)]) == 0
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith(str(rec)) or ln.startswith("recording")]
     assert len(lines) == 4
@@ -83,4 +83,4 @@ def test_a_secure_run_says_where_its_credentials_went_and_what_it_recorded(endpo
            f"{run}/access/observer.json5" in err
     assert (run / "access" / "observer.json5").exists()
     assert re.search(r"^approach-5 +1 +1 ", out, re.M)  # the one scenario, not its set
-    assert re.search(rf"^recorded: [\d.]+ [kM]B in {re.escape(str(run))}; ", out, re.M)
+    assert re.search(rf"^recorded: [\d.]+ [kM]B in {re.escape(str(run))}$", out, re.M)
