@@ -24,9 +24,12 @@ class Row:
     adapter: str | None = None
     mapper: str = "modelled"
     behaviour: str = "combined"
+    footprint_of: str | None = None  # the robot given this body's footprint (sim.bodies.Body.with_footprint)
 
     def label(self) -> str:
         name = lambda spec: str(spec).rsplit("/", 1)[-1]  # noqa: E731 - models/NAME -> NAME
+        if self.footprint_of is not None:
+            return f"{self.robot.capitalize()} with the {self.footprint_of}'s footprint, {name(self.controller)}"
         if self.robot == "pioneer":
             return f"Pioneer, {name(self.controller)}"
         return f"Nao, {name(self.controller)}, adapter {name(self.adapter)}, mapper {name(self.mapper)}"
@@ -40,7 +43,11 @@ def _init(row: dict) -> None:
     cv2.setNumThreads(1)  # one process a core: a thread pool per process only oversubscribes
     r = Row(**row)
     kw = {"adapter": r.adapter} if r.robot == "nao" else {}
-    _PIPE = Pipeline(r.robot, r.controller, r.behaviour, mapper=r.mapper, **kw)
+    robot = r.robot
+    if r.footprint_of is not None:
+        from sim.bodies import load_body
+        robot = load_body(r.robot).with_footprint(load_body(r.footprint_of))
+    _PIPE = Pipeline(robot, r.controller, r.behaviour, mapper=r.mapper, **kw)
 
 
 def _episode(task) -> dict:

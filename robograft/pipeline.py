@@ -32,6 +32,7 @@ from services.controller import make_controller
 from services.detector import Detector
 from services.gaze import Gaze, GazeConfig
 from sim.episode import Episode, SettleConfig
+from sim.bodies import load_body
 from sim.robots import make_robot
 from sim.scenario import Scenario
 
@@ -63,12 +64,15 @@ class Pipeline:
                  gaze: GazeConfig | None = None,
                  command_source: Callable[[dict, Episode], dict] | None = None,
                  adapter: str | None = "default", mapper: str = "modelled", settle: SettleConfig | None = None):
-        self.robot_kind = robot
-        bot, cam = make_robot(robot)
+        # `robot`: a declared body's name, a body file, or a Body (e.g. one given another's footprint)
+        body = load_body(robot)
+        robot = body.name
+        self.robot_kind, self.body = robot, body
+        bot, cam = make_robot(body)
         self.episode = Episode(bot, cam, settle=settle)
-        self.detector = Detector(robot)
+        self.detector = Detector(body)
         self.controller = make_controller(controller, behaviour)
-        self.mapper = make_mapper(robot, mapper)
+        self.mapper = make_mapper(body, mapper)
         self.has_head = hasattr(bot, "joints")
         if gaze is not None and not self.has_head:
             raise ValueError(f"a gaze needs a head; a {robot} has none")

@@ -104,14 +104,48 @@ def _clip(v: float) -> float:
     return -1.0 if v < -1.0 else 1.0 if v > 1.0 else v
 
 
+class SpeedMatchedMapper:
+    """The expert-modelled mapper of a declared body with normalised forward/strafe/turn commands,
+    derived from two declarations: the speeds the Pioneer's own conversion would drive at
+    (PioneerConversion), as fractions of this body's top speeds; no strafe."""
+
+    def __init__(self, body, conv: PioneerConversion = PioneerConversion()):
+        cfg = body.config
+        self.kind = body.name
+        self.wire = body.cmd_format
+        self.per_forward = conv.v_per_forward / cfg.max_forward
+        self.per_turn = conv.w_per_turn / cfg.max_turn
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, decision: dict) -> dict:
+        return {"kind": self.wire, "forward": _clip(self.per_forward * float(decision["forward"])), "strafe": 0.0,
+                "turn": _clip(self.per_turn * float(decision["turn"]))}
+
+
 MAPPERS = {"pioneer": PioneerMapper, "nao": NaoModelledMapper}
 
 
 def make_mapper(kind: str, model: str | Path | None = None):
     """The action mapper of robot `kind`: None or 'modelled' for today's (the Pioneer's fixed
-    conversion, the Nao's modelled baseline), else the Nao's learned models/mapper-NAME."""
+    conversion, the Nao's modelled baseline, another declared body's speed-matched conversion),
+    else the Nao's learned models/mapper-NAME."""
+    from sim.bodies import Body
+    if isinstance(kind, Body):
+        body, kind = kind, kind.name
+    else:
+        body = None
     if kind not in MAPPERS:
-        raise ValueError(f"no action mapper for robot kind {kind!r}; known: {', '.join(MAPPERS)}")
+        from sim.bodies import BodyError, known_bodies, load_body
+        try:
+            body = body or load_body(kind)
+        except BodyError:
+            raise ValueError(f"no action mapper for robot kind {kind!r}; known: {', '.join(known_bodies())}") from None
+        if body.model == "differential" or model not in (None, "modelled"):
+            raise ValueError(f"no action mapper for the {body.name} ({body.model}) but the modelled one "
+                             f"of a forward/strafe/turn body; got model {str(model)!r}")
+        return SpeedMatchedMapper(body)
     if model is None or str(model) == "modelled":
         return MAPPERS[kind]()
     if kind != "nao":

@@ -45,22 +45,23 @@ class DetectorProfile:
     min_area_px: int = 6
 
 
-PROFILES = {
-    # Tuned on the Pioneer camera's colour response (sim/pioneer.py PIONEER_CAMERA).
-    "pioneer": DetectorProfile("pioneer", {
-        "target": ColourRange((((0, 120, 80), (9, 255, 255)), ((168, 120, 80), (179, 255, 255)))),
-        "obstacle": ColourRange((((45, 110, 60), (80, 255, 255)),)),
-    }),
-    # Tuned on the Nao camera's colour response (sim/nao.py NAO_CAMERA): cool and washed
-    # out, its red notebook comes out magenta (H ~163, S ~140, V ~130) and its green ball
-    # cyan-green (H ~80, S ~130, V ~127), where the Pioneer's boxes catch a tenth of the
-    # notebook. Hue is kept off the floor's and stand's blue-grey (H 111-117) even with
-    # the sensor's noise.
-    "nao": DetectorProfile("nao", {
-        "target": ColourRange((((152, 85, 50), (179, 255, 255)),)),
-        "obstacle": ColourRange((((66, 90, 50), (90, 255, 255)),)),
-    }),
-}
+def profile_of(body) -> DetectorProfile:
+    """The detector profile a body declares (sim/bodies/<name>.yaml, `detector:`): its HSV boxes
+    are tuned on that body's camera colour response."""
+    return DetectorProfile(body.name, {o: ColourRange(body.detector[o]) for o in ("target", "obstacle")},
+                           body.detector["min_area_px"])
+
+
+class _Profiles(dict):
+    """Body name -> its declared profile, read from the body file on first use."""
+
+    def __missing__(self, name):
+        from sim.bodies import load_body
+        self[name] = p = profile_of(load_body(name))
+        return p
+
+
+PROFILES = _Profiles()
 
 
 @dataclass
@@ -73,11 +74,20 @@ class _Memory:
 class Detector:
     """Pure core: image (+ head joints) and sim time in, observation sample body out."""
 
-    def __init__(self, kind: str = "pioneer", profile: DetectorProfile | None = None):
-        if kind not in OBS_FIELDS:
-            raise ValueError(f"unknown robot kind {kind!r}; known: {', '.join(OBS_FIELDS)}")
-        self.kind = kind
-        self.profile = profile or PROFILES[kind]
+    def __init__(self, kind="pioneer", profile: DetectorProfile | None = None):
+        """`kind`: a declared body (name, body file or Body), or an observation format
+        ('pioneer' or 'nao') with a `profile`. The observation's format is the body's:
+        with a head the Nao's, without one the Pioneer's."""
+        from sim.bodies import BodyError, load_body
+        try:
+            body = load_body(kind)
+        except BodyError as e:
+            if kind not in OBS_FIELDS or profile is None:
+                raise ValueError(f"unknown robot kind {kind!r}: {e}") from None
+            self.kind, self.body = kind, None
+        else:
+            self.kind, self.body = body.obs_format, body
+        self.profile = profile or profile_of(self.body)
         self.reset()
 
     def reset(self) -> None:
@@ -170,7 +180,7 @@ def main(argv=None) -> int:
         if topic == "camera":
             out.put(obs, d["stamp"], d["tick"], d["episode"])
 
-    if svc.kind == "nao":
+    if core.body is not None and core.body.head:
         # A Nao frame is taken at the head angles of the joints sample of the same tick. The
         # two come on different keys and their callbacks race: the join completes the pair,
         # so an observation never carries the angles of another tick.

@@ -1,12 +1,9 @@
-"""Robot kinds known to the simulator: name -> (body, camera config)."""
+"""Robot bodies known to the simulator: a body's declaration (sim/bodies/) -> (body, camera config)."""
 from __future__ import annotations
 
 
-def make_robot(kind: str):
-    if kind == "pioneer":
-        from sim.pioneer import PIONEER_CAMERA, Pioneer
-        return Pioneer(), PIONEER_CAMERA
-    if kind == "nao":
-        from sim.nao import NAO_CAMERA, Nao
-        return Nao(), NAO_CAMERA
-    raise ValueError(f"unknown robot kind {kind!r}; known: pioneer, nao")
+def make_robot(kind):
+    """A fresh simulator body and its camera, from a declared body's name, a body file's path, or a Body."""
+    from sim.bodies import load_body
+    body = load_body(kind)
+    return body.make(), body.camera
