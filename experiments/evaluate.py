@@ -42,7 +42,7 @@ def _init(row: dict) -> None:
     from robograft.pipeline import Pipeline
     cv2.setNumThreads(1)  # one process a core: a thread pool per process only oversubscribes
     r = Row(**row)
-    kw = {"adapter": r.adapter} if r.robot == "nao" else {}
+    kw = {"adapter": r.adapter} if r.robot != "pioneer" else {}
     robot = r.robot
     if r.footprint_of is not None:
         from sim.bodies import load_body

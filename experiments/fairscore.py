@@ -9,8 +9,8 @@ body changes from what the migration loses.
 Rows, for each controller, on report starts and seeds that no choice used:
   * the source body as it is;
   * the source body with the target's footprint;
-  * the target through the expert-modelled parts (the geometric adapter where the target has a
-    head, none where it has not; the modelled mapper, derived from the declarations);
+  * the target through the expert-modelled parts (the geometric adapter and the modelled mapper,
+    both derived from the two declarations);
   * the target through the learned parts (where models/ holds them);
 and **retention**: of the start/seed pairs where the footprint-matched source succeeds, the
 share where the target succeeds too.
@@ -33,9 +33,7 @@ LEARNED = {"nao": ("models/adapter-wide", "models/mapper-via-wide")}
 
 
 def rows_for(target: str, controller: str) -> list[tuple[str, Row]]:
-    from sim.bodies import load_body
-    body = load_body(target)
-    modelled_adapter = "geometric" if body.head else None
+    modelled_adapter = "geometric"  # derived from the two declarations (services.adapter.GeometricAdapter)
     out = [("source", Row("pioneer", controller)),
            ("source, target's footprint", Row("pioneer", controller, footprint_of=target)),
            ("target, modelled parts", Row(target, controller, adapter=modelled_adapter, mapper="modelled"))]

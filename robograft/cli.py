@@ -48,6 +48,8 @@ def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
     from robograft.launcher import RecordingIncomplete, Stack
     params = {"episodes": args.episodes, "scenarios": args.scenarios, "mode": args.mode,
               "behaviour": getattr(args, "behaviour", "combined"), "policy": getattr(args, "policy", "defined")}
+    if getattr(args, "adapter", None):  # a stack derived from a body takes its adapter as {adapter}
+        params["adapter"] = args.adapter
     connect = getattr(args, "connect", None)
     # With --connect there is no embedded router: --listen is where the part's peers listen.
     st = Stack(args.stack, endpoint=(None if connect else args.listen) or DEFAULT_ENDPOINT, params=params,

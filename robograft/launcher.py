@@ -110,12 +110,23 @@ def event_data_problem(name: str, data) -> str | None:
 
 
 def load_stack(name_or_path: str) -> dict:
+    """stacks/<name>.yaml or a stack file; else the stack derived from a declared body or a body file."""
     p = Path(name_or_path)
     if not p.suffix:
         p = STACK_DIR / f"{name_or_path}.yaml"
+    from robograft.bodystack import is_body_file, stack_for_body
+    from sim.bodies import BodyError, body_path, known_bodies
+    if (p.exists() and is_body_file(p)) or (not p.exists() and body_path(name_or_path).is_file()):
+        try:
+            d = stack_for_body(str(p) if p.exists() else name_or_path)
+            supervisor.check_stack(d, f"the stack derived from body {name_or_path}")
+        except (BodyError, ValueError) as e:
+            raise StackError(str(e)) from None
+        return d
     if not p.exists():
         known = ", ".join(sorted(q.stem for q in STACK_DIR.glob("*.yaml")))
-        raise StackError(f"no stack {name_or_path!r} (known: {known})")
+        raise StackError(f"no stack {name_or_path!r} (stacks: {known}; bodies, whose stacks are derived: "
+                         f"{', '.join(known_bodies())})")
     d = yaml.safe_load(p.read_text())
     if not isinstance(d, dict) or "services" not in d:
         raise StackError(f"{p}: expected a map with 'services'")

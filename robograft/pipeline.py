@@ -59,6 +59,9 @@ class EpisodeResult:
         return d
 
 
+SOURCE_BODY = "pioneer"  # the body the controllers were written for (thesis chapter 3)
+
+
 class Pipeline:
     def __init__(self, robot: str = "pioneer", controller: str = "defined", behaviour: str = "combined",
                  gaze: GazeConfig | None = None,
@@ -78,11 +81,14 @@ class Pipeline:
             raise ValueError(f"a gaze needs a head; a {robot} has none")
         self.gaze = Gaze(gaze or GazeConfig()) if self.has_head else None
         self.command_source = command_source
+        # The controllers are the Pioneer's: every other body sees through an adapter, by
+        # default the geometric one derived from the two declarations.
         if adapter == "default":
-            adapter = "geometric" if robot == "nao" else None
-        if adapter is not None and robot != "nao":
-            raise ValueError(f"an adapter maps a Nao's observation; a {robot} needs none")
-        self.adapter = Adapter(adapter) if adapter is not None else None
+            adapter = None if robot == SOURCE_BODY else "geometric"
+        if adapter is not None and robot == SOURCE_BODY:
+            raise ValueError(f"an adapter maps another body's observation into the {SOURCE_BODY}'s; "
+                             f"the {robot} needs none")
+        self.adapter = Adapter(adapter, body=body) if adapter is not None else None
 
     def run(self, scenario: Scenario, index: int = 0, record: bool = False, on_tick=None) -> EpisodeResult:
         ep = self.episode

@@ -305,9 +305,15 @@ class GeometricAdapter:
     body pose. Pure geometry from the robots' and the objects' dimensions; no data."""
 
     def __init__(self, objects: dict | None = None, nao_cfg=None, nao_camera=None, pioneer_cfg=None,
-                 pioneer_camera=None):
+                 pioneer_camera=None, body=None):
+        """`body`: the observing body's declaration (sim.bodies.Body), in place of the Nao's: its
+        camera and mount, and its head if it has one; a body without a head looks along its
+        fixed mount, so its observation needs no head angles."""
         from sim.nao import NAO_CAMERA, NaoConfig
         from sim.pioneer import PIONEER_CAMERA, PioneerConfig
+        if body is not None:
+            nao_cfg, nao_camera = body.config, body.camera
+        self.head = body is None or body.head
         self.nao_cfg = nao_cfg or NaoConfig()
         self.nao_cam = _cam(nao_camera or NAO_CAMERA)
         self.pio_cfg = pioneer_cfg or PioneerConfig()
@@ -322,8 +328,11 @@ class GeometricAdapter:
 
     def nao_camera_pose(self, yaw: float, pitch: float) -> tuple:
         """The standing Nao's camera (x, y, z, yaw, pitch, roll) in its body frame: sim/nao.py's
-        chain (torso, neck, head yaw then pitch, lens offset, tilt) without the gait."""
+        chain (torso, neck, head yaw then pitch, lens offset, tilt) without the gait. A body
+        without a head: its fixed mount (ahead of its centre, at its height, at its tilt)."""
         c = self.nao_cfg
+        if not self.head:
+            return (c.camera_forward, 0.0, c.camera_height, 0.0, math.radians(c.camera_tilt_deg), 0.0)
         cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
         # R_head = Rz(yaw) Ry(pitch); pos = neck + R_head (forward, 0, up)
         a, u = c.camera_forward, c.camera_up
@@ -368,7 +377,7 @@ class GeometricAdapter:
         """Where the Nao's observation of `obj` puts it (body frame), its distance, the lens's
         local magnification there and the blob's size without the image border; or None."""
         cam, g = self.nao_cam, self.geometry[obj]
-        px, py, pz, cyaw, cpitch, _ = self.nao_camera_pose(o["yaw"], o["pitch"])
+        px, py, pz, cyaw, cpitch, _ = self.nao_camera_pose(o["yaw"], o["pitch"]) if self.head else self.nao_camera_pose(0, 0)
         bx, by, bsize = self.uncut(obj, o["x"], o["y"], o["size"])
         xd = bx * (cam.width / 2) / cam.fx
         yd = by * (cam.height / 2) / cam.fy
@@ -445,10 +454,12 @@ class Adapter:
     core it names. Nao observation in, Pioneer observation body out."""
     spec: str = "geometric"
     rename: dict = field(default_factory=dict)
+    body: object = None  # the observing body (sim.bodies.Body); None: the Nao
 
     def __post_init__(self):
+        self.expects = "nao" if self.body is None else self.body.obs_format
         if self.spec == "geometric":
-            self.core = GeometricAdapter()
+            self.core = GeometricAdapter(body=self.body)
         elif self.spec == "identity":
             self.core = IdentityAdapter()
         else:
@@ -458,8 +469,8 @@ class Adapter:
         self.core.reset()
 
     def step(self, obs: dict) -> dict:
-        if obs.get("kind") != "nao":
-            raise ValueError(f"the adapter takes a nao observation, got kind {obs.get('kind')!r}")
+        if obs.get("kind") != self.expects:
+            raise ValueError(f"the adapter takes a {self.expects} observation, got kind {obs.get('kind')!r}")
         return self.core.step(obs)
 
 
@@ -470,9 +481,12 @@ def main(argv=None) -> int:
     runtime.add_common_args(p)
     p.add_argument("--model", default="geometric",
                    help="'geometric' (hand-modelled), 'identity', or models/NAME[,models/NAME2] (learned)")
+    p.add_argument("--kind", default=None,
+                   help="the observing body: a declared body or a body file (default: the robot name without digits)")
     args = p.parse_args(argv)
     try:
-        core = Adapter(args.model)
+        from sim.bodies import load_body
+        core = Adapter(args.model, body=load_body(runtime.robot_kind(args)))
     except (OSError, ValueError) as e:
         # Refused before announcing: a swap to this instance fails and the old one stays.
         print(f"adapter: cannot use model {args.model!r}: {e}", file=sys.stderr)

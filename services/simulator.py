@@ -37,8 +37,11 @@ class SimulatorCore:
     """Pure core: scenarios x episodes, one tick at a time. No bus."""
 
     def __init__(self, kind: str, scenarios: list, episodes: int = 1):
-        bot, cam = make_robot(kind)
+        from sim.bodies import load_body
+        body = load_body(kind)
+        bot, cam = make_robot(body)
         self.kind = kind
+        self.cmd_format = body.cmd_format  # the command sample a body of this declaration takes
         self.episode = Episode(bot, cam)
         self.plan = [(s, i) for s in scenarios for i in range(episodes)]
         self.k = -1  # index into plan = the header's episode number
@@ -113,8 +116,9 @@ class SimulatorService:
     # ---- inputs ------------------------------------------------------------------------
     def on_cmd(self, d):
         with self.cond:
-            if d["kind"] != self.core.kind:
-                raise ValueError(f"command for robot kind {d['kind']!r}, this simulator drives a {self.core.kind}")
+            if d["kind"] != self.core.cmd_format:
+                raise ValueError(f"command for robot kind {d['kind']!r}, this simulator drives a {self.core.kind} "
+                                 f"(it takes {self.core.cmd_format!r} commands)")
             self.latest["cmd"], self.latest["wall"] = d, time.monotonic()
             self.cond.notify_all()
 

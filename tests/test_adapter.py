@@ -209,7 +209,7 @@ def test_adapter_service_drops_bad_input_and_keeps_adapting(tmp_path):
     from services.runtime import query_status, zenoh_config
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(zenoh_config("router", listen=[endpoint]))
-    proc = subprocess.Popen([sys.executable, "-m", "services.adapter", "--robot", "t1", "--instance", "x",
+    proc = subprocess.Popen([sys.executable, "-m", "services.adapter", "--robot", "t1", "--kind", "nao", "--instance", "x",
                              "--connect", endpoint], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     up, out = threading.Event(), threading.Event()
     try:

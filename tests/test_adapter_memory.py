@@ -195,7 +195,7 @@ def test_the_adapter_service_runs_the_memory_adapter_as_its_core_does():
     from tests.conftest import free_port
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(zenoh_config("router", listen=[endpoint]))
-    proc = subprocess.Popen([sys.executable, "-m", "services.adapter", "--robot", "t2", "--instance", "x",
+    proc = subprocess.Popen([sys.executable, "-m", "services.adapter", "--robot", "t2", "--kind", "nao", "--instance", "x",
                              "--connect", endpoint, "--model", "models/adapter-memory"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     stream = [_obs(SEEN), _obs({**SEEN, "x": 0.1, "size": 0.35}), _obs({**SEEN, "visible": 0, "time": 0.1}),

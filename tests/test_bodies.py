@@ -228,3 +228,52 @@ def test_nothing_outside_the_declarations_builds_a_body_by_its_name():
     assert "pioneer" not in src and "nao" not in src
     det = (Path(__file__).parent.parent / "services" / "detector.py").read_text()
     assert "DetectorProfile(\"pioneer\"" not in det and "DetectorProfile(\"nao\"" not in det
+
+
+@pytest.mark.bus
+@pytest.mark.parametrize("from_file", [False, True], ids=["omni", "a-body-file-elsewhere"])
+def test_a_stack_derived_from_a_body_runs_over_the_bus_as_it_does_in_process(tmp_path, from_file):
+    """`robograft up omni` (no stacks/omni.yaml) and `up path/to/body.yaml`: the derived stack's
+    services, in lockstep, give the in-process episode pose for pose."""
+    import msgpack
+    from mcap.reader import make_reader
+
+    from robograft.launcher import Stack, load_stack
+    from robograft.pipeline import Pipeline
+    from sim import scenario as scenario_mod
+    from tests.conftest import free_port, write_scenarios
+    ref = "omni"
+    if from_file:
+        d = raw("omni")
+        d.update(name="crate", description="omni's declaration with a wider footprint, kept outside the repository")
+        d["locomotion"]["radius"] = 0.24
+        ref = str(tmp_path / "crate.yaml")
+        Path(ref).write_text(yaml.safe_dump(d))
+    spec = load_stack(ref)
+    assert [s["name"] for s in spec["services"]] == ["recorder", "detector", "adapter", "controller", "action_mapper",
+                                                     "simulator"]
+    scen = write_scenarios(tmp_path / "one.json", ["combined-3"], source="combined")
+    st = Stack(ref, endpoint=f"tcp/127.0.0.1:{free_port()}", rerun="off", run_dir=tmp_path / "run", quiet=True,
+               params={"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "behaviour": "combined",
+                       "policy": "defined"})
+    try:
+        st.start()
+        results = st.run_episodes(timeout=120)
+    finally:
+        st.stop()
+    name = "crate" if from_file else "omni"
+    assert st.robot == name
+    local = Pipeline(ref, "defined", "combined").run(scenario_mod.load(str(scen))[0], 0)
+    assert [(r["outcome"], r["ticks"]) for r in results] == [(local.outcome, local.ticks)]
+    poses = {}
+    with open(st.run_dir / f"{name}.mcap", "rb") as f:
+        for _, _, m in make_reader(f).iter_messages(topics=[f"rg/{name}/pose"]):
+            p = msgpack.unpackb(m.data)
+            poses[p["tick"]] = (p["x"], p["y"])
+    assert [poses[t] for t in sorted(poses)] == [tuple(p) for p in local.path]
+
+
+def test_a_name_that_is_neither_stack_nor_body_lists_both():
+    from robograft.launcher import StackError, load_stack
+    with pytest.raises(StackError, match=r"stacks: explore-nao, .*; bodies, whose stacks are derived: nao, omni, pioneer"):
+        load_stack("roomba")
