@@ -1,4 +1,5 @@
-"""Gymnasium environments for both robots: `robograft/PioneerNav-v0`, `robograft/NaoNav-v0`.
+"""Gymnasium environments, one per declared body (sim/bodies/): `robograft/PioneerNav-v0`,
+`robograft/NaoNav-v0`, `robograft/OmniNav-v0`; `NavEnv(robot="path/to/body.yaml")` for any other.
 
 One episode of one scenario (sim.episode.Episode), seen through the robot's own detector
 (services.detector.Detector): the agent stands where the thesis's controller stands,
@@ -9,20 +10,20 @@ bus_schema's field order, objects `target` then `obstacle`:
 
 | robot   | per object                                  | shape |
 |---------|---------------------------------------------|-------|
-| pioneer | x, y, size, time, visible                   | (10,) |
-| nao     | x, y, size, yaw, pitch, time, visible       | (14,) |
+| pioneer, omni (no head) | x, y, size, time, visible   | (10,) |
+| nao (a head)            | x, y, size, yaw, pitch, time, visible | (14,) |
 
 x, y in [-1, 1] (image centre 0, -1 left / top), size in [0, 1], time in [0, 60] s since
 last seen (held values while out of view), visible in {0, 1}, yaw in [-119.5, 119.5] deg
 and pitch in [-38.5, 29.5] deg (rad) the head angles the object was last seen at.
 `obs_mode="dict"` adds the camera image: {"obs": that vector, "image": (H, W, 3) uint8 BGR}.
 
-Action: the robot's API command, float32.
+Action: the robot's API command as its body file declares it (`api:`), float32.
 
 | robot   | action                                  | bounds                      |
 |---------|-----------------------------------------|-----------------------------|
 | pioneer | v (m/s), w (rad/s)                      | [-0.75, 0.75], [-2, 2]      |
-| nao     | forward, strafe, turn                   | [-1, 1] each                |
+| nao, omni | forward, strafe, turn                 | [-1, 1] each                |
 | nao, head="action" | ... + head yaw, pitch (rad)  | the joint limits            |
 
 On the Nao the head follows the target by the gaze core (thesis 4.3.2: a tenth of the way
@@ -59,7 +60,13 @@ from sim.episode import Episode
 from sim.robots import make_robot
 from sim.scenario import Scenario
 
-ENV_IDS = {"robograft/PioneerNav-v0": "pioneer", "robograft/NaoNav-v0": "nao"}
+def _env_ids() -> dict:
+    """One environment per declared body (sim/bodies/<name>.yaml): robograft/<Name>Nav-v0."""
+    from sim.bodies import known_bodies
+    return {f"robograft/{name.capitalize()}Nav-v0": name for name in known_bodies()}
+
+
+ENV_IDS = _env_ids()
 SHIPPED_SETS = ("approach", "avoid", "combined")
 
 
@@ -72,6 +79,7 @@ class RewardConfig:
 
 
 def _bounds(kind: str, bot) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds of the observation vector of format `kind` ('nao' carries the head angles)."""
     per = {"x": (-1.0, 1.0), "y": (-1.0, 1.0), "size": (0.0, 1.0), "time": (0.0, TIME_CAP), "visible": (0.0, 1.0)}
     if kind == "nao":
         c = bot.cfg
@@ -103,19 +111,22 @@ class NavEnv(gym.Env):
             raise ValueError(f"head={head!r}; expected 'gaze' or 'action'")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode={render_mode!r}; supported: rgb_array")
-        self.kind = robot
-        bot, cam = make_robot(robot)
-        self.has_head = hasattr(bot, "joints")
+        from sim.bodies import load_body
+        self.body = body = load_body(robot)
+        robot = body.name
+        self.kind = body.obs_format  # the observation's format: the Nao's with a head, else the Pioneer's
+        bot, cam = make_robot(body)
+        self.has_head = body.head
         if head == "action" and not self.has_head:
             raise ValueError(f"head='action' needs a robot with a head; a {robot} has none")
         self.head_mode = head if self.has_head else None
         self.obs_mode, self.render_mode, self.reward_cfg = obs_mode, render_mode, reward
         self.scenario_list = find_scenario(scenarios)
         self.episode = Episode(bot, cam)
-        self.detector = Detector(robot)
+        self.detector = Detector(body)
         self.gaze = Gaze(gaze or GazeConfig()) if self.head_mode == "gaze" else None
-        self.field_names = obs_field_names(robot)
-        lo, hi = _bounds(robot, bot)
+        self.field_names = obs_field_names(self.kind)
+        lo, hi = _bounds(self.kind, bot)
         self._lo, self._hi = lo, hi
         vec = spaces.Box(lo, hi, dtype=np.float32)
         if obs_mode == "dict":
@@ -123,14 +134,12 @@ class NavEnv(gym.Env):
                 {"obs": vec, "image": spaces.Box(0, 255, (cam.height, cam.width, 3), dtype=np.uint8)})
         else:
             self.observation_space = vec
-        if robot == "pioneer":
-            c = bot.cfg
-            alo, ahi = [-c.max_v, -c.max_w], [c.max_v, c.max_w]
-        else:
-            alo, ahi = [-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]
-            if self.head_mode == "action":
-                alo += [math.radians(bot.cfg.yaw_limits_deg[0]), math.radians(bot.cfg.pitch_limits_deg[0])]
-                ahi += [math.radians(bot.cfg.yaw_limits_deg[1]), math.radians(bot.cfg.pitch_limits_deg[1])]
+        # the body's API as it declares it (names, ranges), then the head's joints where it acts
+        self.command_fields = body.command_fields
+        alo, ahi = [f.min for f in body.api], [f.max for f in body.api]
+        if self.head_mode == "action":
+            alo += [math.radians(bot.cfg.yaw_limits_deg[0]), math.radians(bot.cfg.pitch_limits_deg[0])]
+            ahi += [math.radians(bot.cfg.yaw_limits_deg[1]), math.radians(bot.cfg.pitch_limits_deg[1])]
         self.action_space = spaces.Box(np.array(alo, np.float32), np.array(ahi, np.float32), dtype=np.float32)
         self._obs = None
         self._img = None
@@ -161,15 +170,13 @@ class NavEnv(gym.Env):
     def step(self, action):
         ep = self.episode
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), self.action_space.low, self.action_space.high)
-        if self.kind == "pioneer":
-            cmd = {"kind": "pioneer", "v": float(a[0]), "w": float(a[1])}
-        else:
-            cmd = {"kind": "nao", "forward": float(a[0]), "strafe": float(a[1]), "turn": float(a[2])}
-            if self.head_mode == "action":
-                ep.robot.set_head(float(a[3]), float(a[4]))
-            else:
-                h = self.gaze.step(self._obs, self._joints, ep.t)
-                ep.robot.set_head(h["yaw"], h["pitch"])
+        n = len(self.command_fields)
+        cmd = {"kind": self.body.cmd_format, **{f: float(v) for f, v in zip(self.command_fields, a[:n])}}
+        if self.head_mode == "action":
+            ep.robot.set_head(float(a[n]), float(a[n + 1]))
+        elif self.head_mode == "gaze":
+            h = self.gaze.step(self._obs, self._joints, ep.t)
+            ep.robot.set_head(h["yaw"], h["pitch"])
         applied = ep.step(cmd)
         self._observe()
         r = self.reward_cfg
@@ -214,7 +221,7 @@ class NavEnv(gym.Env):
 
 
 def register_envs() -> list[str]:
-    """Register both environments with gymnasium (again: a no-op). Returns their ids."""
+    """Register one environment per declared body with gymnasium (again: a no-op). Returns their ids."""
     for env_id, robot in ENV_IDS.items():
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point="robograft.envs:NavEnv", kwargs={"robot": robot})

@@ -18,7 +18,7 @@ from robograft.pipeline import Pipeline
 from sim import scenario as scenario_mod
 from sim.scenario import Scenario
 
-IDS = ["robograft/PioneerNav-v0", "robograft/NaoNav-v0"]
+IDS = ["robograft/NaoNav-v0", "robograft/OmniNav-v0", "robograft/PioneerNav-v0"]  # one per sim/bodies/*.yaml
 
 
 def test_import_registers_and_registering_again_is_harmless():
@@ -27,6 +27,9 @@ def test_import_registers_and_registering_again_is_harmless():
     env = gym.make("robograft/NaoNav-v0")
     assert env.unwrapped.kind == "nao" and env.observation_space.shape == (14,)
     assert gym.make("robograft/PioneerNav-v0").observation_space.shape == (10,)
+    omni = gym.make("robograft/OmniNav-v0")
+    assert omni.observation_space.shape == (10,) and omni.action_space.shape == (3,)
+    assert omni.unwrapped.command_fields == ("forward", "strafe", "turn")
 
 
 @pytest.mark.parametrize("env_id", IDS)
@@ -111,7 +114,8 @@ def test_timeout_truncates():
     assert all(s[1] == pytest.approx(-0.01) for s in steps)
 
 
-@pytest.mark.parametrize("robot, env_id", [("pioneer", IDS[0]), ("nao", IDS[1])])
+@pytest.mark.parametrize("robot, env_id", [("pioneer", "robograft/PioneerNav-v0"), ("nao", "robograft/NaoNav-v0"),
+                                           ("omni", "robograft/OmniNav-v0")])
 def test_env_replays_the_pipeline_episode(robot, env_id):
     """Fed the pipeline's commands, the env runs the same episode, tick for tick: the same
     composition of Episode, Detector (and on the Nao the gaze) in the same order."""
@@ -124,7 +128,7 @@ def test_env_replays_the_pipeline_episode(robot, env_id):
     for tick, o, dec, cmd in local.steps:
         want = np.array([o[f.split(".")[0]][f.split(".")[1]] for f in fields], np.float32)
         assert np.array_equal(obs, np.clip(want, env.observation_space.low, env.observation_space.high)), tick
-        action = [cmd["v"], cmd["w"]] if robot == "pioneer" else [cmd["forward"], cmd["strafe"], cmd["turn"]]
+        action = [cmd[f] for f in env.command_fields]
         obs, r, term, trunc, info = env.step(np.array(action, np.float64))
         path.append((info["pose"]["x"], info["pose"]["y"]))
     assert info["outcome"] == local.outcome == "success" and term and r == pytest.approx(1.0 - 0.01)
