@@ -17,7 +17,8 @@ share where the target succeeds too.
 
     robograft fairscore --to nao [--episodes-per-start 5] [--scenarios combined_report]
 
-writes docs/fairscore-<target>.md and its .json from the results.
+writes docs/fairscore-<target>.md and its .json from the results (fairscore-<target>-<set> for
+another scenario set).
 """
 from __future__ import annotations
 
@@ -112,7 +113,8 @@ def cmd_fairscore(args) -> int:
     res = measure(args.to, args.scenarios, range(args.episodes_per_start), args.jobs, args.limit)
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    stem = out / f"fairscore-{Path(args.to).stem}"
+    stem = out / (f"fairscore-{Path(args.to).stem}"
+                  + ("" if args.scenarios == "combined_report" else f"-{Path(args.scenarios).stem}"))
     stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
     write_doc(res, stem.with_suffix(".md"))
     print(stem.with_suffix(".md").read_text())
@@ -128,5 +130,5 @@ def add_parser(sub) -> None:
     p.add_argument("--episodes-per-start", type=int, default=5, help="seeded episodes of each start")
     p.add_argument("--limit", type=int, default=None, help="only the first N starts (a quick look)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes")
-    p.add_argument("--out-dir", default="docs", help="where fairscore-<target>.md and .json go")
+    p.add_argument("--out-dir", default="docs", help="where fairscore-<target>[-<set>].md and .json go")
     p.set_defaults(fn=cmd_fairscore)

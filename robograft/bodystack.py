@@ -35,7 +35,7 @@ def stack_for_body(ref: str) -> dict:
     services = [dict(RECORDER), {"name": "detector", "module": "services.detector", "args": list(k)}]
     required = ["recorder", "detector"]
     if body.head:
-        services.append({"name": "gaze", "module": "services.gaze"})
+        services.append({"name": "gaze", "module": "services.gaze", "args": list(k)})
         required.append("gaze")
     services += [
         {"name": "adapter", "module": "services.adapter", "args": ["--model", "{adapter}", *k], "model_arg": "--model"},

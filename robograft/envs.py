@@ -54,7 +54,7 @@ from gymnasium import spaces
 
 from bus_schema import OBS_FIELDS, obs_field_names
 from services.detector import TIME_CAP, Detector
-from services.gaze import Gaze, GazeConfig
+from services.gaze import Gaze, GazeConfig, head_optics
 from sim import scenario as scenario_mod
 from sim.episode import Episode
 from sim.robots import make_robot
@@ -124,7 +124,7 @@ class NavEnv(gym.Env):
         self.scenario_list = find_scenario(scenarios)
         self.episode = Episode(bot, cam)
         self.detector = Detector(body)
-        self.gaze = Gaze(gaze or GazeConfig()) if self.head_mode == "gaze" else None
+        self.gaze = Gaze(gaze or GazeConfig(**head_optics(body))) if self.head_mode == "gaze" else None
         self.field_names = obs_field_names(self.kind)
         lo, hi = _bounds(self.kind, bot)
         self._lo, self._hi = lo, hi

@@ -30,8 +30,9 @@ from services.action_mapper import make_mapper
 from services.adapter import Adapter
 from services.controller import make_controller
 from services.detector import Detector
-from services.gaze import Gaze, GazeConfig
+from services.gaze import Gaze, GazeConfig, head_optics
 from sim.episode import Episode, SettleConfig
+from sim.bodies import SOURCE as SOURCE_BODY
 from sim.bodies import load_body
 from sim.robots import make_robot
 from sim.scenario import Scenario
@@ -59,9 +60,6 @@ class EpisodeResult:
         return d
 
 
-SOURCE_BODY = "pioneer"  # the body the controllers were written for (thesis chapter 3)
-
-
 class Pipeline:
     def __init__(self, robot: str = "pioneer", controller: str = "defined", behaviour: str = "combined",
                  gaze: GazeConfig | None = None,
@@ -79,7 +77,7 @@ class Pipeline:
         self.has_head = hasattr(bot, "joints")
         if gaze is not None and not self.has_head:
             raise ValueError(f"a gaze needs a head; a {robot} has none")
-        self.gaze = Gaze(gaze or GazeConfig()) if self.has_head else None
+        self.gaze = Gaze(gaze or GazeConfig(**head_optics(body))) if self.has_head else None
         self.command_source = command_source
         # The controllers are the Pioneer's: every other body sees through an adapter, by
         # default the geometric one derived from the two declarations.

@@ -142,9 +142,11 @@ def make_mapper(kind: str, model: str | Path | None = None):
             body = body or load_body(kind)
         except BodyError:
             raise ValueError(f"no action mapper for robot kind {kind!r}; known: {', '.join(known_bodies())}") from None
-        if body.model == "differential" or model not in (None, "modelled"):
-            raise ValueError(f"no action mapper for the {body.name} ({body.model}) but the modelled one "
-                             f"of a forward/strafe/turn body; got model {str(model)!r}")
+        if model not in (None, "modelled"):
+            raise ValueError(f"the {body.name}'s action mapper is its modelled one, derived from its "
+                             f"declaration: it takes no model (got {str(model)!r})")
+        if body.model == "differential":  # the Pioneer's conversion, within this body's limits
+            return PioneerMapper(PioneerConversion(max_v=body.config.max_v, max_w=body.config.max_w))
         return SpeedMatchedMapper(body)
     if model is None or str(model) == "modelled":
         return MAPPERS[kind]()

@@ -1,10 +1,11 @@
 """Explorer: random exploration of a robot's actions (thesis 5.3.3), in place of controller + mapper.
 
 Cycles of four phases of `hold_s` each: a Gaussian command (mean 0, unit variance), stop,
-the opposite command, stop. On the Pioneer the command is drawn in controller-output space
-(forward, turn) and published as a `decision`, so that the Pioneer's own action mapper (the
-original conversion) turns it into (v, w); on the Nao it is drawn directly in API space
-(forward, strafe, turn), clipped to the API's [-1, 1], and published as the `cmd`.
+the opposite command, stop. On a differential body (the Pioneer) the command is drawn in
+controller-output space (forward, turn) and published as a `decision`, so that its own action
+mapper (the original conversion) turns it into (v, w); on a body with normalised commands (the
+Nao, omni) it is drawn directly in its API's space (its body file's fields), clipped to [-1, 1],
+and published as the `cmd`.
 
 The command of tick k is published on the observation of tick k (the Nao's adapted one), so a
 lockstep simulator waits for it, and every recorded observation has its action beside it.
@@ -35,19 +36,29 @@ class ExplorerConfig:
 class Explorer:
     """Pure core: reset(episode) then step(tick) -> the action of that tick of the episode."""
 
-    def __init__(self, kind: str, cfg: ExplorerConfig = ExplorerConfig()):
-        if kind not in ("pioneer", "nao"):
-            raise ValueError(f"no exploration for robot kind {kind!r}; known: pioneer, nao")
-        self.kind, self.cfg = kind, cfg
+    def __init__(self, kind, cfg: ExplorerConfig = ExplorerConfig()):
+        """`kind`: a declared body (name, body file or Body). A differential body explores in
+        controller-output space through its fixed conversion (the thesis's Pioneer); a body
+        with normalised commands explores its own API."""
+        from sim.bodies import BodyError, load_body
+        try:
+            body = load_body(kind)
+        except BodyError as e:
+            raise ValueError(f"no exploration for robot kind {kind!r}: {e}") from None
+        self.kind, self.cfg = body.name, cfg
+        self.in_decisions = body.model == "differential"
+        self.dims = ("forward", "turn") if self.in_decisions else body.command_fields
+        self.wire = body.cmd_format
         self.hold = max(1, round(cfg.hold_s / cfg.dt))
         self.reset(0)
 
     @property
-    def dims(self) -> tuple:
-        return ("forward", "turn") if self.kind == "pioneer" else ("forward", "strafe", "turn")
+    def topic(self) -> str:
+        """Where its actions go: decisions to the body's mapper, or API commands to the body."""
+        return "decision" if self.in_decisions else "cmd"
 
     def reset(self, episode: int) -> None:
-        self.rng = np.random.default_rng([self.cfg.seed, 0 if self.kind == "pioneer" else 1, int(episode)])
+        self.rng = np.random.default_rng([self.cfg.seed, 0 if self.in_decisions else 1, int(episode)])
         self.cycle, self.vector = -1, None
 
     def phase(self, tick: int) -> str:
@@ -57,11 +68,11 @@ class Explorer:
         cycle = tick // (4 * self.hold)
         while self.cycle < cycle:  # one draw per cycle, in cycle order, whatever ticks were skipped
             v = self.rng.standard_normal(len(self.dims))
-            lim = 1.0 if self.kind == "nao" else self.cfg.clip_sd
+            lim = self.cfg.clip_sd if self.in_decisions else 1.0
             self.vector, self.cycle = np.clip(v, -lim, lim), self.cycle + 1
         sign = {"command": 1.0, "opposite": -1.0}.get(self.phase(tick), 0.0)
         out = {d: float(sign * x) + 0.0 for d, x in zip(self.dims, self.vector)}
-        return out if self.kind == "pioneer" else {"kind": "nao", **out}
+        return out if self.in_decisions else {"kind": self.wire, **out}
 
 
 def main(argv=None) -> int:
@@ -78,10 +89,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     kind = runtime.robot_kind(args)
     core = Explorer(kind, ExplorerConfig(hold_s=args.hold_s, seed=args.seed))
-    topic, _, obs_kind = (args.input or ("obs" if kind == "pioneer" else "obs_as/pioneer")).partition("/")
+    topic, _, obs_kind = (args.input or ("obs" if core.in_decisions else "obs_as/pioneer")).partition("/")
     svc = runtime.Service("explorer", args, {"kind": kind, "hold_s": args.hold_s, "seed": args.seed,
                                              "input": args.input})
-    out = svc.publisher("decision" if kind == "pioneer" else "cmd")
+    out = svc.publisher(core.topic)
     state = {"tick0": 0}
 
     def new_episode(d):

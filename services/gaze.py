@@ -66,6 +66,15 @@ class GazeConfig:
             raise ValueError(f"GazeConfig.scan_yaw_deg = {self.scan_yaw_deg!r}; expected in (0, {self.yaw_limits_deg[1]}]")
 
 
+def head_optics(body) -> dict:
+    """GazeConfig's camera and joint fields from a body with a head (sim.bodies.Body)."""
+    cam, cfg = body.camera, body.config
+    vfov = cam.vfov_deg if cam.vfov_deg is not None else math.degrees(
+        2 * math.atan(math.tan(math.radians(cam.hfov_deg) / 2) * cam.height / cam.width))
+    return {"hfov_deg": cam.hfov_deg, "vfov_deg": vfov, "yaw_limits_deg": tuple(cfg.yaw_limits_deg),
+            "pitch_limits_deg": tuple(cfg.pitch_limits_deg)}
+
+
 class Gaze:
     """Pure core: (observation, head joints, sim time) -> head target {yaw, pitch} (rad)."""
 
@@ -140,8 +149,18 @@ def main(argv=None) -> int:
     p.add_argument("--lost", choices=LOST_MODES, default=GazeConfig.lost, help="what the head does once the object is lost")
     p.add_argument("--lost-after", type=float, default=GazeConfig.lost_after_s,
                    help="seconds out of view before the object counts as lost (default %(default)s)")
+    p.add_argument("--kind", default=None,
+                   help="the body whose head this is: a declared body or a body file (default: the robot name without digits)")
     args = p.parse_args(argv)
-    core = Gaze(GazeConfig(gain=args.gain, track=args.track, lost=args.lost, lost_after_s=args.lost_after))
+    from sim.bodies import BodyError, load_body
+    try:
+        body = load_body(runtime.robot_kind(args))
+    except BodyError as e:
+        p.error(str(e))
+    if not body.head:
+        p.error(f"the {body.name} has no head to move")
+    core = Gaze(GazeConfig(gain=args.gain, track=args.track, lost=args.lost, lost_after_s=args.lost_after,
+                           **head_optics(body)))
     svc = runtime.Service("gaze", args, {"track": args.track, "gain": args.gain, "lost": args.lost})
     out = svc.publisher("head_cmd")
     svc.on_episode(lambda d: core.reset())

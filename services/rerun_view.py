@@ -165,6 +165,12 @@ def blueprint(robot: str, kind: str | None = None, services=()):
     """
     import rerun.blueprint as rrb
     kind = kind or robot_kind(robot)
+    from sim.bodies import SOURCE, BodyError, load_body
+    try:
+        body = load_body(kind)
+        head, adapted = body.head, body.name != SOURCE
+    except BodyError:  # a robot of no declared body: the views its services' keys fill
+        head, adapted = "gaze" in services, "adapter" in services
     services = set(services) or {"detector", "adapter", "gaze", "controller", "action_mapper"}
     scenes = rrb.Horizontal(
         rrb.Spatial2DView(name=f"{robot} camera and detections", origin=f"/{robot}/camera"),
@@ -173,9 +179,9 @@ def blueprint(robot: str, kind: str | None = None, services=()):
         column_shares=[1, 1])
     groups = []
     if "detector" in services:
-        groups.append(rrb.Vertical(*_obs_views(rrb, robot, "obs", " (native)" if kind == "nao" else ""),
+        groups.append(rrb.Vertical(*_obs_views(rrb, robot, "obs", " (native)" if adapted else ""),
                                    name="observation (x blue, y orange, visible grey; size: target red, obstacle green)"))
-    if "adapter" in services and kind != "pioneer":
+    if "adapter" in services and adapted:
         groups.append(rrb.Vertical(*_obs_views(rrb, robot, "obs_as/pioneer", " (as Pioneer)"),
                                    name="observation adapted to the Pioneer's"))
     right = []
@@ -184,7 +190,7 @@ def blueprint(robot: str, kind: str | None = None, services=()):
     if "explorer" in services:
         right.append(_plot(rrb, "exploration", f"/{robot}/explore"))
     right.append(_plot(rrb, "command", f"/{robot}/cmd"))
-    if kind == "nao":
+    if head:
         right.append(_plot(rrb, "head (rad)", f"/{robot}", ["$origin/head_cmd/**", "$origin/joints/yaw",
                                                             "$origin/joints/pitch"]))
     if "drive" in services:

@@ -277,3 +277,27 @@ def test_a_name_that_is_neither_stack_nor_body_lists_both():
     from robograft.launcher import StackError, load_stack
     with pytest.raises(StackError, match=r"stacks: explore-nao, .*; bodies, whose stacks are derived: nao, omni, pioneer"):
         load_stack("roomba")
+
+
+def test_a_legged_body_of_ones_own_gets_a_gaze_with_its_own_optics_and_joints(tmp_path):
+    from robograft.launcher import load_stack
+    from robograft.pipeline import Pipeline
+    d = raw("nao")
+    d["name"] = "biped"
+    d["camera"].update(hfov_deg=80.0, vfov_deg=None)
+    d["head"]["yaw_limits_deg"] = [-90.0, 90.0]
+    f = tmp_path / "biped.yaml"
+    f.write_text(yaml.safe_dump(d))
+    gaze = Pipeline(str(f), "defined", "approach").gaze.cfg
+    assert gaze.hfov_deg == 80.0 and gaze.yaw_limits_deg == (-90.0, 90.0)
+    assert gaze.vfov_deg == pytest.approx(2 * math.degrees(math.atan(math.tan(math.radians(40.0)) * 240 / 320)))
+    spec = load_stack(str(f))
+    by = {s["name"]: s for s in spec["services"]}
+    assert by["gaze"]["args"] == ["--kind", str(f.resolve())]
+    assert "--await" in by["simulator"]["args"] and "head_cmd" in by["simulator"]["args"]
+    assert spec["robot"] == "biped"
+
+
+def test_the_nao_gaze_from_its_declaration_is_the_one_it_had():
+    from services.gaze import GazeConfig, head_optics
+    assert GazeConfig(**head_optics(load_body("nao"))) == GazeConfig()

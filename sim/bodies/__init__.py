@@ -33,6 +33,9 @@ from sim.camera import CameraConfig
 
 BODY_DIR = Path(__file__).parent
 OBJECTS = ("target", "obstacle")
+SOURCE = "pioneer"
+"""The body the controllers were written for (thesis chapter 3): the one whose observation format
+every adapter maps into, and whose camera the success judge looks through."""
 
 
 class BodyError(ValueError):

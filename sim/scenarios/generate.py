@@ -8,6 +8,9 @@ combined  the obstacle between start and target (figure 3.7), from 9 starts, jit
 combined_val / combined_report
           the combined set's starts and ball moved at random, two disjoint draws: the
           first chooses "best" models (chapters 3-5), the second is the one rates are reported on.
+combined_fresh
+          a third draw (100 starts), for reports only: the fair score's check on starts that
+          no one has looked at (robograft fairscore --scenarios combined_fresh).
 approach_val / approach_report, avoid_val / avoid_report
           the same for the approach grid and the avoid presentations (moved at random, two
           disjoint draws with their own seeds).
@@ -108,6 +111,13 @@ def combined_val():
 
 def combined_report():
     return combined_moved(40, 23, "combined-report", 8000)
+
+
+def combined_fresh():
+    """A second report set drawn afresh (seed 37, written once and never tuned on): 100 starts,
+    so that a row's rate leans on many starts rather than on many seeds of few (the start moves
+    a rate more than the seed does). Only reported, never used by a choice."""
+    return combined_moved(100, 37, "combined-fresh", 9000)
 
 
 def approach_moved(n: int, seed: int, prefix: str, seed0: int):
@@ -267,7 +277,7 @@ def avoid_ext_test():
 
 
 SETS = (("approach", approach), ("avoid", avoid), ("combined", combined),
-        ("combined_val", combined_val), ("combined_report", combined_report),
+        ("combined_val", combined_val), ("combined_report", combined_report), ("combined_fresh", combined_fresh),
         ("approach_val", approach_val), ("approach_report", approach_report),
         ("avoid_val", avoid_val), ("avoid_report", avoid_report),
         ("avoid_demo_train", avoid_demo_train), ("avoid_demo_test", avoid_demo_test),
