@@ -11,6 +11,7 @@ import concurrent.futures as cf
 import multiprocessing as mp
 import sys
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 from tqdm import tqdm
 
@@ -32,7 +33,8 @@ class Row:
             return f"{self.robot.capitalize()} with the {self.footprint_of}'s footprint, {name(self.controller)}"
         if self.robot == "pioneer":
             return f"Pioneer, {name(self.controller)}"
-        return f"Nao, {name(self.controller)}, adapter {name(self.adapter)}, mapper {name(self.mapper)}"
+        return (f"{Path(self.robot).stem.capitalize()}, {name(self.controller)}, adapter {name(self.adapter)}, "
+                f"mapper {name(self.mapper)}")
 
 
 def _init(row: dict) -> None:

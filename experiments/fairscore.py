@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 from experiments.evaluate import Row, plan, row_summary, run_row
@@ -67,7 +68,7 @@ def measure(target: str, scenarios: str, indices, jobs: int, limit: int | None =
         rows, eps = {}, {}
         for name, row in rows_for(target, controller):
             eps[name] = run_row(row, tasks, jobs=jobs, desc=f"{controller.rsplit('/', 1)[-1]}: {name}")
-            rows[name] = {"row": row.label(), **row_summary(eps[name])}
+            rows[name] = {"row": row.label(), "spec": asdict(row), **row_summary(eps[name])}
         matched = eps["source, target's footprint"]
         for name in rows:
             if name.startswith("target"):
@@ -97,7 +98,8 @@ def write_doc(res: dict, path: Path) -> None:
             k = r["kinds"]
             ret = r.get("retention")
             ret_s = "-" if ret is None else f"{pct(ret['retention'])} ({ret['kept']} of {ret['source_successes']})"
-            lines.append(f"| {r['row']} | {pct(r['rate'])} ({r['successes']}/{r['episodes']}) | "
+            label = Row(**r["spec"]).label() if "spec" in r else r["row"]
+            lines.append(f"| {label} | {pct(r['rate'])} ({r['successes']}/{r['episodes']}) | "
                          f"{pct(r['ci95'][0])} - {pct(r['ci95'][1])} | {k['crash: ball']} | {k['crash: notebook']} | "
                          f"{k['crash: other']} | {k['lost']} | {k['timeout']} | {ret_s} |")
         src = rows["source, target's footprint"]["rate"]
@@ -110,12 +112,15 @@ def write_doc(res: dict, path: Path) -> None:
 
 
 def cmd_fairscore(args) -> int:
-    res = measure(args.to, args.scenarios, range(args.episodes_per_start), args.jobs, args.limit)
     out = Path(args.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     stem = out / (f"fairscore-{Path(args.to).stem}"
                   + ("" if args.scenarios == "combined_report" else f"-{Path(args.scenarios).stem}"))
-    stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+    if args.render:
+        res = json.loads(stem.with_suffix(".json").read_text())
+    else:
+        res = measure(args.to, args.scenarios, range(args.episodes_per_start), args.jobs, args.limit)
+        out.mkdir(parents=True, exist_ok=True)
+        stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
     write_doc(res, stem.with_suffix(".md"))
     print(stem.with_suffix(".md").read_text())
     print(f"wrote {stem}.md and .json", file=sys.stderr)
@@ -130,5 +135,6 @@ def add_parser(sub) -> None:
     p.add_argument("--episodes-per-start", type=int, default=5, help="seeded episodes of each start")
     p.add_argument("--limit", type=int, default=None, help="only the first N starts (a quick look)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes")
+    p.add_argument("--render", action="store_true", help="only write the page again from its .json (no episodes)")
     p.add_argument("--out-dir", default="docs", help="where fairscore-<target>[-<set>].md and .json go")
     p.set_defaults(fn=cmd_fairscore)
