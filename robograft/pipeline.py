@@ -30,8 +30,10 @@ from services.action_mapper import make_mapper
 from services.adapter import Adapter
 from services.controller import make_controller
 from services.detector import Detector
-from services.gaze import Gaze, GazeConfig
+from services.gaze import Gaze, GazeConfig, head_optics
 from sim.episode import Episode, SettleConfig
+from sim.bodies import SOURCE as SOURCE_BODY
+from sim.bodies import load_body
 from sim.robots import make_robot
 from sim.scenario import Scenario
 
@@ -63,22 +65,28 @@ class Pipeline:
                  gaze: GazeConfig | None = None,
                  command_source: Callable[[dict, Episode], dict] | None = None,
                  adapter: str | None = "default", mapper: str = "modelled", settle: SettleConfig | None = None):
-        self.robot_kind = robot
-        bot, cam = make_robot(robot)
+        # `robot`: a declared body's name, a body file, or a Body (e.g. one given another's footprint)
+        body = load_body(robot)
+        robot = body.name
+        self.robot_kind, self.body = robot, body
+        bot, cam = make_robot(body)
         self.episode = Episode(bot, cam, settle=settle)
-        self.detector = Detector(robot)
+        self.detector = Detector(body)
         self.controller = make_controller(controller, behaviour)
-        self.mapper = make_mapper(robot, mapper)
+        self.mapper = make_mapper(body, mapper)
         self.has_head = hasattr(bot, "joints")
         if gaze is not None and not self.has_head:
             raise ValueError(f"a gaze needs a head; a {robot} has none")
-        self.gaze = Gaze(gaze or GazeConfig()) if self.has_head else None
+        self.gaze = Gaze(gaze or GazeConfig(**head_optics(body))) if self.has_head else None
         self.command_source = command_source
+        # The controllers are the Pioneer's: every other body sees through an adapter, by
+        # default the geometric one derived from the two declarations.
         if adapter == "default":
-            adapter = "geometric" if robot == "nao" else None
-        if adapter is not None and robot != "nao":
-            raise ValueError(f"an adapter maps a Nao's observation; a {robot} needs none")
-        self.adapter = Adapter(adapter) if adapter is not None else None
+            adapter = None if robot == SOURCE_BODY else "geometric"
+        if adapter is not None and robot == SOURCE_BODY:
+            raise ValueError(f"an adapter maps another body's observation into the {SOURCE_BODY}'s; "
+                             f"the {robot} needs none")
+        self.adapter = Adapter(adapter, body=body) if adapter is not None else None
 
     def run(self, scenario: Scenario, index: int = 0, record: bool = False, on_tick=None) -> EpisodeResult:
         ep = self.episode

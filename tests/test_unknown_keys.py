@@ -4,7 +4,7 @@ keys (closest first): one property test per format, all through `userfile`.
 Formats: scenario files (top level and each scenario, the presenter's windows), stack files
 (top level, each service, its restart map; `robograft compose` reads the same), model .json
 metadata (top level and a composite's parts), a role's credentials file (access), a `drive`
-script's steps.
+script's steps. Body files (sim/bodies) go through the same `refuse_unknown`: tests/test_bodies.py.
 """
 from __future__ import annotations
 
@@ -186,6 +186,7 @@ READS_ONLY_OURS = {
     "robograft/runs.py": "the run file `up` writes for ps and swap",
     "robograft/catalog.py": "lists models' metadata; learning.policy refuses its unknown keys when a model loads",
     "robograft/cli.py": "a migrate results file and the models' selected_on, both written by procedures",
+    "robograft/bodystack.py": "only tells a body file from a stack file; sim.bodies loads it through userfile",
 }
 
 
@@ -205,3 +206,23 @@ def test_every_loader_of_the_product_goes_through_userfile():
             if calls & loads and not uses and rel not in READS_ONLY_OURS and "scenarios/generate" not in rel:
                 wrong.append(rel)
     assert not wrong, f"these parse JSON/YAML without userfile (a user's file must refuse unknown keys): {wrong}"
+
+
+# ---- body files ---------------------------------------------------------------------------------
+@PROPERTY
+@given(key=KEYS, where=st.sampled_from(["top", "locomotion", "camera"]))
+def test_a_body_file_refuses_an_unknown_key(key, where):
+    from sim.bodies import BODY_DIR, BodyError, parse_body
+    bodies = {n: yaml.safe_load((BODY_DIR / f"{n}.yaml").read_text()) for n in ("pioneer", "nao", "omni")}
+    d = bodies["nao"]
+    part = d if where == "top" else d[where]
+    # keys any body may have there (a known key absent from this file is no unknown one)
+    known_anywhere = {k for b in bodies.values() for k in (b if where == "top" else b.get(where) or {})}
+    if key in known_anywhere | {"name", "description", "head", "detector"}:
+        return
+    part[key] = 1
+    with pytest.raises(BodyError) as e:
+        parse_body(d, "mine.yaml")
+    assert isinstance(e.value, UnknownKeyError) and e.value.key == key
+    assert e.value.where == "mine.yaml" if where == "top" else e.value.where.startswith(f"mine.yaml: {where}")
+    assert f"unknown key {key!r}" in str(e.value) and str(e.value).endswith("known keys: " + ", ".join(e.value.known))
