@@ -8,7 +8,9 @@ entry points), and fails when
   setting is named for different things (DIFFERENT_CONCEPTS, each with why);
 * two names of one known synonym group are both in use across the commands.
 
-The checker is run on a parser with a clash planted too, so it is seen to fail.
+The checker is run on a parser with a clash planted too, so it is seen to fail. (`drive
+--scenario` names the one scenario a drive is in, `--scenarios` the set a run runs: two
+things, and both take one scenario's name, e.g. combined-2.)
 """
 from __future__ import annotations
 
