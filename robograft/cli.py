@@ -177,6 +177,35 @@ def _nao_mapper(choice: str | None, advice: list[str], adapter: str | None = Non
     return "modelled"
 
 
+def body_defaults(robot: str) -> dict | None:
+    """What `robograft defaults --to ROBOT` chose on validation (models/<robot>/defaults.json), when
+    its models are there: {"adapter", "mapper", "selected_on"}; else None."""
+    from services.learned import model_exists
+    from userfile import UserFileError, refuse_unknown
+    path = MODELS / robot / "defaults.json"
+    try:
+        d = json.loads(path.read_text())
+        refuse_unknown(d, ("adapter", "mapper", "selected_on"), str(path))
+    except (OSError, ValueError, UserFileError):
+        return None
+    ok = {"adapter": ("geometric",), "mapper": ("modelled",)}
+    if all(isinstance(d.get(k), str) and (d[k] in ok[k] or model_exists(d[k])) for k in ok):
+        return d
+    return None
+
+
+def _nao_parts(adapter: str | None, mapper: str | None, advice: list[str], robot: str = "nao") -> tuple[str, str]:
+    """The Nao's adapter and mapper: those asked for; with neither asked for, the pair validation
+    chose (models/<robot>/defaults.json), said on the run's first line; else one by one as before."""
+    if adapter is None and mapper is None and (d := body_defaults(robot)) is not None:
+        print(f"{robot}: running the configuration validation chose (models/{robot}/defaults.json, "
+              f"docs/defaults-{robot}.md): adapter {d['adapter']}, mapper {d['mapper']} "
+              "(--adapter / --mapper run another)", file=sys.stderr)
+        return d["adapter"], d["mapper"]
+    a = _nao_adapter(adapter, advice)
+    return a, _nao_mapper(mapper, advice, a)
+
+
 def print_advice(advice: list[str]) -> None:
     """What would make a Nao run learned where it was not: said after a run that ran, not before one that fails."""
     for a in advice:
@@ -199,9 +228,8 @@ def cmd_up(args) -> int:
     check_run_args(args, args.stack, args.controller)
     advice: list[str] = []
     if Path(args.stack).stem == "nao":
-        adapter = _nao_adapter(getattr(args, "adapter", None), advice)
-        args.extra_args = {"adapter": ["--model", adapter],
-                           "action_mapper": ["--model", _nao_mapper(getattr(args, "mapper", None), advice, adapter)]}
+        adapter, mapper = _nao_parts(getattr(args, "adapter", None), getattr(args, "mapper", None), advice)
+        args.extra_args = {"adapter": ["--model", adapter], "action_mapper": ["--model", mapper]}
     results, paths = run_stack(args, show)
     if results:
         summary = summarise(results)
@@ -230,8 +258,7 @@ def cmd_eval(args) -> int:
     check_run_args(args, args.robot, args.controller)
     advice: list[str] = []
     if Path(args.robot).stem == "nao":
-        adapter = _nao_adapter(args.adapter, advice)
-        mapper = _nao_mapper(args.mapper, advice, adapter)
+        adapter, mapper = _nao_parts(args.adapter, args.mapper, advice)
         args.extra_args = {"adapter": ["--model", adapter], "action_mapper": ["--model", mapper]}
     if args.in_process:
         from robograft.pipeline import Pipeline

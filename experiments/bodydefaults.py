@@ -1,0 +1,197 @@
+"""`robograft defaults --to BODY`: the configuration `up BODY` and `eval --robot BODY` run when no
+adapter or mapper is named, chosen on validation starts, saved per body with what chose it.
+
+Candidates are (adapter, mapper) pairs that exist: the expert-modelled parts (the geometric adapter
+derived from the two declarations and the modelled mapper) first, then each learned adapter with
+the modelled mapper, then each learned mapper with the adapter it was learned through (its
+`selected_on.adapter`). Each candidate carries every controller of `--controller` on the same
+validation episodes (`combined_val`, indices 0-4: 100 a controller, so at least 100 a candidate);
+the pair with the most successes over all of them wins, ties to the earlier listed (the simpler).
+How close the call was is written beside it: the winner's and the runner-up's Wilson intervals
+and whether they separate.
+
+The choice is saved as `models/<body>/adapter-best` and `models/<body>/mapper-best` (copies of the
+chosen models, their `selected_on` saying what chose them), and `models/<body>/defaults.json`,
+which says what runs when a part is modelled (no file to copy). docs/defaults-<body>.md is
+rendered from the results. No reported rate uses these episodes.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from experiments.evaluate import Row, plan, row_summary, run_row
+
+VAL_SCENARIOS, VAL_INDICES = "combined_val", (0, 1, 2, 3, 4)
+CONTROLLERS = ("defined", "models/controller-best-env")
+MODELLED = ("geometric", "modelled")
+
+
+def _exists(stem) -> bool:
+    from services.learned import model_exists
+    return model_exists(stem)
+
+
+def candidates(models: Path = Path("models")) -> list[tuple[str, str]]:
+    """(adapter, mapper) pairs for the Nao-format body: modelled parts, learned adapters with the
+    modelled mapper, and every learned mapper with the adapter validation chose it through."""
+    out = [MODELLED]
+    for js in sorted(models.glob("adapter-*.json")):
+        stem = str(js.with_suffix(""))
+        if _exists(stem) and js.stem in ("adapter-best", "adapter-wide", "adapter-memory"):
+            out.append((stem, "modelled"))
+    for js in sorted(models.glob("mapper-*.json")):
+        sel = json.loads(js.read_text()).get("selected_on") or {}
+        ad = sel.get("adapter")
+        if isinstance(ad, str) and (ad == "geometric" or _exists(ad)) and _exists(js.with_suffix("")):
+            out.append((ad, str(js.with_suffix(""))))
+    seen, uniq = set(), []
+    for c in out:
+        if c not in seen:
+            seen.add(c)
+            uniq.append(c)
+    return uniq
+
+
+def wilson(k: int, n: int) -> tuple[float, float]:
+    from robograft.evaluation import wilson as w
+    return w(k, n)
+
+
+def choose(counts: dict) -> dict:
+    """`counts`: candidate -> (successes, episodes), in the order listed. The candidate with the
+    highest success rate (ties: the first listed), and how close the call was: the runner-up
+    and whether the two 95 % Wilson intervals separate."""
+    if not counts:
+        raise ValueError("no candidates to choose from")
+    for c, (k, n) in counts.items():
+        if not (isinstance(k, int) and isinstance(n, int) and 0 <= k <= n and n > 0):
+            raise ValueError(f"candidate {c!r}: {k} successes of {n} episodes is not a count")
+    order = list(counts)
+    ranked = sorted(order, key=lambda c: (-counts[c][0] / counts[c][1], order.index(c)))
+    best = ranked[0]
+    out = {"chosen": best, "rate": counts[best][0] / counts[best][1], "ci95": wilson(*counts[best])}
+    if len(ranked) > 1:
+        second = ranked[1]
+        lo_best, _ = out["ci95"]
+        _, hi_second = wilson(*counts[second])
+        out.update(runner_up=second, runner_up_rate=counts[second][0] / counts[second][1],
+                   runner_up_ci95=wilson(*counts[second]), separated=lo_best > hi_second)
+    return out
+
+
+def measure(body: str, cands: list, controllers, jobs: int, limit: int | None = None) -> dict:
+    tasks = plan(VAL_SCENARIOS, VAL_INDICES, limit)
+    res = {"body": body, "scenarios": VAL_SCENARIOS, "indices": list(VAL_INDICES), "scenario_limit": limit,
+           "episodes_a_controller": len(tasks), "controllers": list(controllers), "candidates": []}
+    for adapter, mapper in cands:
+        per = {}
+        for c in controllers:
+            eps = run_row(Row(body, c, adapter, mapper), tasks, jobs=jobs,
+                          desc=f"val {Path(adapter).name}+{Path(mapper).name} {Path(c).name}")
+            s = row_summary(eps)
+            per[c] = {"successes": s["successes"], "episodes": s["episodes"], "rate": s["rate"], "ci95": s["ci95"]}
+        k, n = sum(p["successes"] for p in per.values()), sum(p["episodes"] for p in per.values())
+        res["candidates"].append({"adapter": adapter, "mapper": mapper, "successes": k, "episodes": n,
+                                  "rate": k / n, "ci95": list(wilson(k, n)), "per_controller": per})
+    counts = {(c["adapter"], c["mapper"]): (c["successes"], c["episodes"]) for c in res["candidates"]}
+    ch = choose(counts)
+    res["choice"] = {**ch, "chosen": list(ch["chosen"]), "runner_up": list(ch.get("runner_up") or [])}
+    return res
+
+
+def save(res: dict, models: Path) -> dict:
+    """models/<body>/adapter-best and mapper-best (copies, with selected_on), and defaults.json."""
+    body = res["body"]
+    out = models / Path(body).stem
+    out.mkdir(parents=True, exist_ok=True)
+    adapter, mapper = res["choice"]["chosen"]
+    selected_on = {"what": "closed-loop success on validation starts and seeds, summed over the controllers, "
+                           "of every (adapter, mapper) candidate (experiments/bodydefaults.py)",
+                   "scenarios": res["scenarios"], "indices": res["indices"], "controllers": res["controllers"],
+                   "candidates": {f"{Path(c['adapter']).name} + {Path(c['mapper']).name}":
+                                  {"successes": c["successes"], "episodes": c["episodes"],
+                                   "ci95": [round(x, 4) for x in c["ci95"]]} for c in res["candidates"]},
+                   "chosen": f"{Path(adapter).name} + {Path(mapper).name}",
+                   "separated_from_runner_up": res["choice"].get("separated"),
+                   "never_used_for": "any reported rate (combined_report, combined_fresh)"}
+    written = {}
+    for part, stem in (("adapter", adapter), ("mapper", mapper)):
+        dst = out / f"{part}-best"
+        for suf in (".pt", ".json"):
+            dst.with_suffix(suf).unlink(missing_ok=True)
+        if stem in MODELLED:
+            written[part] = stem
+            continue
+        shutil.copyfile(Path(stem).with_suffix(".pt"), dst.with_suffix(".pt"))
+        meta = json.loads(Path(stem).with_suffix(".json").read_text())
+        # what chose it before (its own procedure's validation) stays, inside what chose it now
+        meta["selected_on"] = {**selected_on, "copied_from": stem, "chosen_before_by": meta.get("selected_on")}
+        dst.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
+        written[part] = str(dst)
+    (out / "defaults.json").write_text(json.dumps({"adapter": written["adapter"], "mapper": written["mapper"],
+                                                  "selected_on": selected_on}, indent=1) + "\n")
+    return written
+
+
+def write_doc(res: dict, path: Path) -> None:
+    ch = res["choice"]
+    pct = lambda x: f"{100 * x:.1f} %"  # noqa: E731
+    lines = [f"# What `robograft up {res['body']}` runs by default\n",
+             f"Generated by `robograft defaults --to {res['body']}` from `{path.with_suffix('.json').name}`. Every "
+             f"candidate (adapter, mapper) carried each controller ({', '.join(res['controllers'])}) through the same "
+             f"validation episodes: `{res['scenarios']}`, indices {res['indices']} "
+             f"({res['episodes_a_controller']} a controller). No reported rate uses them.\n",
+             "| adapter | mapper | success (all controllers) | 95 % interval | " +
+             " | ".join(Path(c).name for c in res["controllers"]) + " |",
+             "|---|---|---|---|" + "---|" * len(res["controllers"])]
+    for c in res["candidates"]:
+        mark = "**" if [c["adapter"], c["mapper"]] == ch["chosen"] else ""
+        per = " | ".join(f"{p['successes']}/{p['episodes']}" for p in c["per_controller"].values())
+        lines.append(f"| {mark}{Path(c['adapter']).name}{mark} | {mark}{Path(c['mapper']).name}{mark} | "
+                     f"{pct(c['rate'])} ({c['successes']}/{c['episodes']}) | {pct(c['ci95'][0])} - {pct(c['ci95'][1])} | "
+                     f"{per} |")
+    if ch.get("runner_up"):
+        lines.append(f"\nChosen: {Path(ch['chosen'][0]).name} + {Path(ch['chosen'][1]).name}. Runner-up: "
+                     f"{Path(ch['runner_up'][0]).name} + {Path(ch['runner_up'][1]).name}; their intervals "
+                     + ("separate." if ch["separated"] else "overlap: the call is within the noise of these episodes."))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def cmd_defaults(args) -> int:
+    from sim.bodies import load_body
+    body = load_body(args.to)
+    if not body.head:
+        print(f"robograft defaults: the learned adapters and mappers in {args.models_dir} map a Nao-format "
+              f"observation; the {body.name} has no head and runs its modelled parts", file=sys.stderr)
+        return 2
+    out = Path(args.out_dir)
+    stem = out / f"defaults-{body.name}"
+    if args.render:
+        res = json.loads(stem.with_suffix(".json").read_text())
+    else:
+        cands = candidates(Path(args.models_dir))
+        print(f"defaults: {len(cands)} candidates x {len(args.controller or CONTROLLERS)} controllers", file=sys.stderr)
+        res = measure(args.to, cands, tuple(args.controller or CONTROLLERS), args.jobs, args.limit)
+        out.mkdir(parents=True, exist_ok=True)
+        stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+        written = save(res, Path(args.models_dir))
+        print(f"defaults: {body.name} runs adapter {written['adapter']}, mapper {written['mapper']}", file=sys.stderr)
+    write_doc(res, stem.with_suffix(".md"))
+    print(stem.with_suffix(".md").read_text())
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("defaults", help="choose on validation what `up BODY` runs by default, and save it per body")
+    p.add_argument("--to", default="nao", help="the body: a declared body's name or a body file")
+    p.add_argument("--controller", action="append", default=None,
+                   help=f"a controller each candidate carries (repeatable; default: {', '.join(CONTROLLERS)})")
+    p.add_argument("--models-dir", default="models", help="where the candidates are and models/<body>/ goes")
+    p.add_argument("--limit", type=int, default=None, help="only the first N validation starts (a quick look)")
+    p.add_argument("--jobs", type=int, default=2, help="worker processes")
+    p.add_argument("--render", action="store_true", help="only write the page again from its .json (no episodes)")
+    p.add_argument("--out-dir", default="docs", help="where defaults-<body>.md and .json go")
+    p.set_defaults(fn=cmd_defaults)
