@@ -52,7 +52,8 @@ def obstacle_net(incumbent: str) -> Path:
 
 
 def train_candidate(cal, hidden: int, seed: int, out_stem: Path, calibration: str, incumbent: str = INCUMBENT) -> dict:
-    from experiments.adapt import combine, demos
+    from experiments.adapt import demos
+    from learning.combine import combine
     from learning.policy import load_policy, save_policy
     from learning.train import TrainConfig, train_policy
     from services.adapter import adapter_input_fields, adapter_output_fields

@@ -192,7 +192,7 @@ def ship(src: str, dst: Path, selected_on: dict) -> None:
 
 def make_adapter(models_dir: Path, pair: tuple, out_stem: Path) -> str:
     """The adapter of (target size, obstacle size): adapt.combine of the two trained nets."""
-    from experiments.adapt import combine
+    from learning.combine import combine
     from learning.policy import load_policy, save_policy
     t, o = pair
     nets = {"target": (load_policy(models_dir / f"adapter-target-{t}"), "target"),

@@ -15,7 +15,7 @@ about a quarter of the thesis's pairs and chapter 3's 45 demonstrations hold 1,9
    the first 5 are chapter 3's, the rest new seeds), until the pairs reach the target;
 2. the split is chapter 3's kind: whole demonstrations, the same test fraction (5 of 45), drawn
    by `learning.data.split_demos` with seed 0, fixed for every net and seed;
-3. the nets of the thesis's table 3.1 are trained by `experiments.lfd.train_arch` (thesis mode,
+3. the nets of the thesis's table 3.1 are trained by `experiments.lfd_kit.train_arch` (thesis mode,
    lfd's epochs and learning-rate ladder), on the thesis-volume set and, as a control with the
    same code, on the 5-run set: the shipped table 3.1 was made by an earlier version of the code;
 4. the results go to docs/chapter3-extra.json (`table_3_1_thesis_volume`) and docs/chapter3.md
@@ -52,7 +52,7 @@ SECTION = "table-3.1-volume"
 
 
 def _max_runs() -> int:
-    from experiments.lfd import APPROACH_EVAL_INDEX
+    from experiments.lfd_kit import APPROACH_EVAL_INDEX
     return APPROACH_EVAL_INDEX
 
 
@@ -64,7 +64,7 @@ def runs_needed(pairs: Sequence[Sequence[int]], target: int = THESIS_PAIRS, max_
     it (episodes 0..n-1 record the same again, the runs are seeded). If not: the runs that reach
     it at the mean pairs per run so far, and at least one more than recorded, so that repeating
     record -> count -> decide ends. Demonstrations are episodes 0..runs-1 and evaluation starts at
-    episode 100 (experiments.lfd.APPROACH_EVAL_INDEX), so more than 100 runs is refused."""
+    episode 100 (experiments.lfd_kit.APPROACH_EVAL_INDEX), so more than 100 runs is refused."""
     max_runs = _max_runs() if max_runs is None else max_runs
     if isinstance(target, bool) or not isinstance(target, int) or target < 1:
         raise ValueError(f"target={target!r}: the pairs to reach must be a positive integer")
@@ -104,7 +104,7 @@ def n_test_for(n_demos: int) -> int:
 
 # ---- recording ----------------------------------------------------------------------------------
 def _pairs(mcap: str) -> list[list[int]]:
-    from experiments.lfd import A4
+    from experiments.lfd_kit import A4
     from learning.datasets import read_demos
     return by_position(read_demos(mcap, A4))
 
@@ -142,7 +142,7 @@ def record(out: Path, target: int = THESIS_PAIRS, listen: str | None = None, reu
 
 # ---- training -----------------------------------------------------------------------------------
 def _task(t: dict) -> dict:
-    from experiments.lfd import A4, Budget, _tick, parse_arch, train_arch
+    from experiments.lfd_kit import A4, Budget, _tick, parse_arch, train_arch
     epochs = Budget().epochs[parse_arch(t["arch"])[0]]
     r = train_arch(t["arch"], t["train"], t["test"], A4, t["seed"], epochs, "thesis", t["recordings"])
     _tick(1)
@@ -153,7 +153,7 @@ def _task(t: dict) -> dict:
 
 def split(mcap: str) -> tuple[list, list]:
     """Chapter 3's split of one approach recording (experiments.lfd.load_data's, at its fraction)."""
-    from experiments.lfd import A4
+    from experiments.lfd_kit import A4
     from learning.data import split_demos
     from learning.datasets import read_demos
     demos = read_demos(mcap, A4)
@@ -184,7 +184,7 @@ def shipped_3_1(docs: Path) -> dict:
 
 def run(recordings: Path = Path("recordings/lfd"), docs: Path = Path("docs"), seeds: int = 3,
         recurrent_seeds: int = 1, jobs: int = 2, listen: str | None = None, target: int = THESIS_PAIRS) -> dict:
-    from experiments.lfd import BLAS_ENV, THESIS, _jsonable, label, run_tasks
+    from experiments.lfd_kit import BLAS_ENV, THESIS, _jsonable, label, run_tasks
     from learning.datasets import n_samples
     for v in BLAS_ENV:
         os.environ.setdefault(v, "1")

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from bus_schema import plane_pattern, topic_pattern
+from robograft.endpoints import connect_endpoint, host_of
 from services.runtime import AUTH_ENV as ENV  # the variable naming a process's credentials file
 SENSORS = ("camera", "pose", "joints")
 OBSERVER = "observer"
@@ -44,13 +45,6 @@ _LOOPBACK_HOSTS = ("localhost", "::1", "[::1]")
 
 class AccessError(ValueError):
     """A stack asked to listen openly beyond loopback, or a secure stack that cannot be one."""
-
-
-def host_of(endpoint: str) -> str:
-    """`tcp/HOST:PORT` -> HOST (brackets kept off an IPv6 host)."""
-    rest = endpoint.split("/", 1)[-1]
-    host = rest.rsplit(":", 1)[0] if ":" in rest else rest
-    return host.strip("[]")
 
 
 def is_loopback(endpoint: str) -> bool:
@@ -187,7 +181,6 @@ def write(layout: Layout, endpoint: str, tls_dir=None) -> Path:
         f = layout.file(robot, role)
         _private_dir(f.parent)
         _write_private(f, json.dumps({"user": u, "password": passwords[u]}))
-    from robograft.errors import connect_endpoint
     observer = {"mode": "client", "connect": {"endpoints": [connect_endpoint(endpoint)]},
                 "scouting": {"multicast": {"enabled": False}},
                 "transport": {"auth": {"usrpwd": {"user": OBSERVER, "password": passwords[OBSERVER]}}}}

@@ -24,6 +24,8 @@ import time
 from pathlib import Path
 
 from bus_schema import alive_pattern, parse_key_or_none
+from robograft.endpoints import join, split_endpoint
+from robograft.stackfile import StackError
 
 # Values of a model argument that are built into a service (no file): `--policy defined`,
 # `--model geometric|identity|modelled`. Anything else is a models/NAME pair on disk.
@@ -56,7 +58,7 @@ def open_client(connect: str, timeout: float, quiet: bool = False, auth=None, tl
     import zenoh
 
     from robograft.access import refused_hint, refused_what
-    from robograft.errors import NotRunning, check_connect
+    from robograft.endpoints import NotRunning, check_connect
     from services.runtime import zenoh_config
     conf = lambda: zenoh_config("client", connect=[connect], auth=auth, tls=tls)  # noqa: E731 - a Config opens once
     t_end = time.monotonic() + timeout
@@ -92,10 +94,8 @@ def peer_listen(stack) -> str:
     the router is."""
     if stack.peer_listen:
         return stack.peer_listen
-    ep = stack.connect or stack.endpoint
-    proto, _, addr = ep.partition("/")
-    host = addr.rpartition(":")[0] or "127.0.0.1"
-    return f"{proto}/{host}:0"
+    proto, host, _ = split_endpoint(stack.connect or stack.endpoint)
+    return join(proto, host.strip("[]") or "127.0.0.1", 0)
 
 
 def model_value(svc: dict, cmd: list[str]) -> str | None:
@@ -162,7 +162,6 @@ def serve_until_run_end(stack, poll: float = 0.5, quiet: bool = False, timeout: 
     While no simulator of the robot has been seen it says so every `remind_s` seconds (the
     part with it may not have been started, or started against another router); after
     `timeout` seconds (`--run-timeout`) it gives up with a StackError."""
-    from robograft.launcher import StackError
     remind_s = remind_s or remind_interval()
     own = set(stack.only)
     watch = {"simulator", "recorder"} - own  # the parts that end the run, and record it

@@ -33,6 +33,7 @@ import zenoh
 from bus_schema import (DEFAULT_ENDPOINT, LAUNCHER_SOURCE, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
                         key, parse_key_or_none, status_key, status_pattern)
 from robograft import access, hosts, supervisor
+from robograft.stackfile import StackError
 from services.runtime import RERUN_URL, TLS_ENV, query_status, zenoh_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -50,10 +51,6 @@ def free_port(host: str = "127.0.0.1") -> int:
 def free_endpoint(host: str = "127.0.0.1") -> str:
     """`tcp/<host>:<free port>`: the endpoint for a router of one's own."""
     return f"tcp/{host}:{free_port(host)}"
-
-
-class StackError(RuntimeError):
-    pass
 
 
 class RecordingIncomplete(StackError):

@@ -51,7 +51,7 @@ class LiveRun:
     @property
     def connect(self) -> str:
         """The endpoint a client on this machine connects to."""
-        from robograft.errors import connect_endpoint
+        from robograft.endpoints import connect_endpoint
         return connect_endpoint(self.endpoint)
 
     def describe(self) -> str:

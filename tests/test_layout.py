@@ -81,3 +81,81 @@ def test_keys_are_built_by_bus_schema_only():
     # the check sees what it looks for
     probe = ROOT / "tests" / "plain_client.py"
     assert spelled_keys(probe), "plain_client.py spells its keys by hand (it has none of our code): the check must see them"
+
+
+# ---- no import circles ---------------------------------------------------------------------
+def project_modules() -> dict[str, Path]:
+    """Every module of the project's packages, by dotted name (a package by its __init__)."""
+    out = {}
+    for package in ALLOWED:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts.pop()
+            out[".".join(parts)] = path
+    return out
+
+
+def import_graph(modules: dict[str, Path]) -> dict[str, set[str]]:
+    """module -> the project's modules it imports, at module level or inside a function
+    (`from pkg import name` counts as the module pkg.name where that is one, else pkg)."""
+    def known(name: str) -> str | None:
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph = {}
+    for mod, path in modules.items():
+        package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
+        edges = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                edges |= {known(a.name) for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = package.split(".")[:len(package.split(".")) - (node.level - 1)]
+                    base = ".".join(up + ([node.module] if node.module else []))
+                edges |= {known(f"{base}.{a.name}") for a in node.names}
+        graph[mod] = edges - {None, mod}
+    return graph
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import circle of `graph` as [a, b, ..., a], or None (depth-first, three colours)."""
+    state, stack = {}, []
+
+    def visit(m):
+        state[m] = "open"
+        stack.append(m)
+        for n in sorted(graph.get(m, ())):
+            if state.get(n) == "open":
+                return stack[stack.index(n):] + [n]
+            if n not in state and (found := visit(n)):
+                return found
+        stack.pop()
+        state[m] = "done"
+        return None
+
+    for m in sorted(graph):
+        if m not in state and (found := visit(m)):
+            return found
+    return None
+
+
+def test_no_import_circles():
+    """No module imports, even inside a function, one that imports it back (directly or round
+    a longer circle): a circle hidden behind a lazy import is a knot no move can untie."""
+    graph = import_graph(project_modules())
+    # the graph sees module-level, function-local and `from package import module` imports
+    assert "robograft.hosts" in graph["robograft.launcher"]
+    assert "robograft.launcher" in graph["robograft.errors"]  # check_stack's, inside the function
+    assert "experiments.lfd_kit" in graph["experiments.volume"]
+    cycle = find_cycle(graph)
+    assert cycle is None, "import circle: " + " -> ".join(cycle)
+
+
+def test_the_circle_finder_finds_circles():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": set(), "d": {"a", "c"}}) is None
+    assert find_cycle({"x": {"x"}}) == ["x", "x"]
