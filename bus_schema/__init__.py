@@ -42,3 +42,4 @@ from bus_schema.samples import (  # noqa: F401
     encode,
     sample_type_for_key,
 )
+from bus_schema.events import SIMULATOR_EVENTS, event_data_problem  # noqa: F401

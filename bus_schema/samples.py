@@ -37,7 +37,7 @@ Event kinds (`event`) and who sends them: `episode_start`, `episode_end` (with `
 supervisor's `restart` (a service back after it died or hung), `health` (a missed heartbeat
 deadline) and `failed` (a service that cannot come back: the run ends) from the launcher;
 `fault` from any service. The kinds that steer a run's results are believed only from the
-run's simulator (robograft/launcher.py, SIMULATOR_EVENTS).
+run's simulator, with data of bus_schema/events.py's Structs.
 
 Unknown fields are ignored, not rejected: validation skips them, and the dict a handler
 gets carries them as they were sent (the bench's latency probe rides on them through a

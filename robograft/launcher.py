@@ -12,7 +12,6 @@ each service's restart policy, and ends the run naming a service that cannot com
 """
 from __future__ import annotations
 
-import math
 import os
 import queue
 import signal
@@ -32,6 +31,9 @@ import zenoh
 
 from bus_schema import (DEFAULT_ENDPOINT, LAUNCHER_SOURCE, active_key, active_pattern, alive_pattern, ctl_key, decode, encode, header,
                         key, parse_key_or_none, status_key, status_pattern)
+# Events that steer a run are believed only from its active simulator, with data of these Structs; anything
+# else on rg/<robot>/events (faults, swaps) only from a process of the stack.
+from bus_schema.events import SIMULATOR_EVENTS, event_data_problem
 from robograft import access, hosts, supervisor
 from robograft.stackfile import StackError
 from services.runtime import RERUN_URL, TLS_ENV, query_status, zenoh_config
@@ -62,48 +64,7 @@ class RecordingIncomplete(StackError):
         self.paths = paths
 
 
-# Events that steer a run (its results, its end, the benchmarks' counts) are the simulator's:
-# they are believed only from the run's active simulator instance, with data of this shape.
-# Anything else on rg/<robot>/events (faults, swaps) only from a process of the stack.
-OUTCOMES = ("success", "crash", "lost", "timeout")
-_INT, _NAT, _STR, _SECONDS = "int", "int >= 0", "string", "seconds >= 0"
-SIMULATOR_EVENTS = {
-    "episode_start": {"scenario": _STR, "index": _NAT, "seed": _INT, "episode": _NAT},
-    "episode_end": {"scenario": _STR, "index": _NAT, "seed": _INT, "episode": _NAT, "outcome": OUTCOMES,
-                    "time_s": _SECONDS, "ticks": _NAT},
-    "run_end": {"episodes": _NAT},
-    "cmd_timeout": {"tick": _NAT},
-}
 EVENT_QUEUE = 4096  # accepted events not yet taken by run_episodes / next_event
-
-
-def event_data_problem(name: str, data) -> str | None:
-    """Why `data` is not what a simulator's `name` event carries; None if it is."""
-    spec = SIMULATOR_EVENTS.get(name)
-    if spec is None:
-        return None
-    if not isinstance(data, dict):
-        return f"data is {type(data).__name__}, not a map"
-    for f, want in spec.items():
-        if f not in data:
-            return f"data has no {f!r}"
-        v = data[f]
-        is_int = type(v) is int
-        ok = (v in want if isinstance(want, tuple) else
-              is_int if want == _INT else
-              is_int and v >= 0 if want == _NAT else
-              isinstance(v, str) and 0 < len(v) <= 256 if want == _STR else
-              type(v) in (int, float) and math.isfinite(v) and v >= 0)
-        if not ok:
-            expected = f"one of {', '.join(want)}" if isinstance(want, tuple) else want
-            return f"data {f!r} = {str(v)[:40]!r}, expected {expected}"
-    if name == "episode_end" and data.get("crash_with") is not None and not isinstance(data["crash_with"], str):
-        return "data 'crash_with' is not a string"
-    for f in ("cmd_timeouts", "holds") if name == "episode_end" else ():  # optional: a simulator before them
-        v = data.get(f, 0)
-        if type(v) is not int or v < 0:
-            return f"data {f!r} = {str(v)[:40]!r}, expected int >= 0"
-    return None
 
 
 def load_stack(name_or_path: str) -> dict:

@@ -506,3 +506,31 @@ def test_property_inside_a_bound_accepted_outside_rejected(row):
     with pytest.raises(DecodeError) as e:
         decode(k, b)
     assert e.value.field == (path if not path.startswith("data.") else "data[...]")
+
+
+# ---- the simulator's events ----------------------------------------------------------------
+def test_simulator_events_are_structs_and_their_outcomes_the_simulators():
+    import msgspec
+
+    from bus_schema.events import OUTCOMES, SIMULATOR_EVENTS, EpisodeEnd, event_data_problem
+    from sim.episode import OUTCOMES as SIM_OUTCOMES
+    assert OUTCOMES == SIM_OUTCOMES  # sim sits below bus_schema's reach: the two lists are held equal here
+    assert all(issubclass(c, msgspec.Struct) for c in SIMULATOR_EVENTS.values())
+    end = {"scenario": "approach-5", "index": 0, "seed": 7, "episode": 0, "outcome": "crash", "time_s": 2,
+           "ticks": 20, "cmd_timeouts": 1, "holds": 0, "crash_with": "ball", "extra": [1, 2]}
+    # what the simulator sends passes the envelope's schema and the data's, unknown fields and all
+    assert decode(key("pioneer", "events"), encode(key("pioneer", "events"),
+                  {**header(0, 0.0, -1, 0, "simulator/simulator"), "event": "episode_end", "text": "",
+                   "data": end}))["data"] == end
+    assert event_data_problem("episode_end", end) is None
+    assert msgspec.convert(end, EpisodeEnd).crash_with == "ball"
+    # the first field at fault in the Struct's order is named, missing or wrong
+    assert event_data_problem("episode_end", {**end, "ticks": -1, "scenario": ""}) == \
+        "data 'scenario' = '', expected string"
+    assert event_data_problem("episode_end", {k: v for k, v in end.items() if k != "seed"} | {"time_s": "x"}) == \
+        "data has no 'seed'"
+    assert event_data_problem("episode_end", {**end, "time_s": math.inf}) == "data 'time_s' = 'inf', expected seconds >= 0"
+    assert event_data_problem("episode_end", {**end, "holds": True}) == "data 'holds' = 'True', expected int >= 0"
+    assert event_data_problem("episode_end", {**end, "crash_with": 3}) == "data 'crash_with' is not a string"
+    assert event_data_problem("cmd_timeout", {"tick": 1.0}) == "data 'tick' = '1.0', expected int >= 0"
+    assert event_data_problem("episode_start", {**end, "seed": -5}) is None  # a seed is any int
