@@ -156,8 +156,7 @@ def main(argv=None) -> int:
             state["stops"] = core.stops
             msg = (f"non-finite output of {core.stem} for decision ({d['forward']}, {d['turn']}) at tick "
                    f"{d['tick']}: the robot stops instead ({core.stops} so far)")
-            if len(svc.errors) < 50:
-                svc.errors.append(msg)
+            svc.note_error(msg)
             runtime.log.warning(msg)
         out.put(cmd, d["stamp"], d["tick"], d["episode"])
         if svc.rerun.on:

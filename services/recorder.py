@@ -406,7 +406,7 @@ def main(argv=None) -> int:
 
     def report_fault() -> None:
         svc.fatal = f"recording {rec.path} stopped: {rec.fault}"
-        svc.errors.append(svc.fatal)
+        svc.note_error(svc.fatal)
         log.error(svc.fatal)
         svc.rerun.text(f"{svc.robot}/events", svc.fatal, "ERROR")
         try:

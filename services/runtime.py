@@ -322,6 +322,7 @@ class Service:
 
     SENDERS = 1024  # (key, sender) pairs whose last seq is kept
     LOG_DROPS = 20  # dropped samples logged one by one; then one line a second
+    ERRORS = 50  # errors in words kept (the latest; @status shows the last 10 of them)
 
     def __init__(self, name: str, args, config: dict | None = None):
         logging.basicConfig(level=getattr(args, "log_level", "INFO"), stream=sys.stderr,
@@ -340,7 +341,7 @@ class Service:
         self.seen_seq = RecentMap(self.SENDERS)
         self._drops, self._drop_logged = 0, 0.0  # samples dropped; when that was last logged
         self.session_mode = args.mode
-        self.errors: deque = deque(maxlen=50)  # the latest, not the first: a flood must not freeze them
+        self.errors: deque = deque(maxlen=self.ERRORS)  # through note_error only
         # Active window in ticks: this instance publishes outputs of ticks in
         # [active_from, active_until]. A standby instance has active_from None.
         self.active_from = None if getattr(args, "standby", False) else -1
@@ -470,6 +471,11 @@ class Service:
         sender's last sample is handled (a late joiner knows nothing of earlier ones)."""
         self.seen_seq.put(f"{ks}|{d['source']}", d["seq"])
 
+    def note_error(self, msg: str) -> None:
+        """Keep `msg` among this service's latest ERRORS errors, the oldest dropped: the latest,
+        not the first, so that a flood of one fault never freezes the list before the next."""
+        self.errors.append(msg)
+
     def _reject(self, ks: str, s, reason: str) -> None:
         self.rejected[self._counted(self.rejected, ks)] += 1
         sender = "?"
@@ -478,7 +484,7 @@ class Service:
         except Exception:  # noqa: BLE001 - undecodable: the sender stays unknown
             pass
         msg = f"dropped sample on {ks} from {sender}: {reason}"
-        self.errors.append(msg)
+        self.note_error(msg)
         # Logged in words up to LOG_DROPS, then one line a second with the count: a flood of bad
         # samples (on any number of keys) must not become a flood of log lines (CPU and disk),
         # while @status still counts every one (`rejected`, per key).

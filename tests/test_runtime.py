@@ -56,3 +56,58 @@ def test_robot_kind_is_kind_else_the_robot_name_without_digits():
     assert robot_kind(Args("nao2")) == "nao"
     assert robot_kind(Args("t1", "pioneer")) == "pioneer"
     assert robot_kind(type("A", (), {"robot": "pioneer12"})()) == "pioneer"
+
+
+# ---- a service's errors: the latest ERRORS, every service alike ------------------------------
+def own_error_keeping(source: str) -> list[int]:
+    """Lines of `source` that add to or measure a service's `.errors` other than through
+    Service.note_error (whose body is the one place that may)."""
+    import ast
+    tree = ast.parse(source)
+    skip = {id(n) for f in ast.walk(tree) if isinstance(f, ast.FunctionDef) and f.name == "note_error"
+            for n in ast.walk(f)}
+    out = []
+    for n in ast.walk(tree):
+        if id(n) in skip:
+            continue
+        grows = (isinstance(n, ast.Attribute) and n.attr in ("append", "appendleft", "extend", "insert")
+                 and isinstance(n.value, ast.Attribute) and n.value.attr == "errors")
+        counts = (isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id == "len" and n.args
+                  and isinstance(n.args[0], ast.Attribute) and n.args[0].attr == "errors")
+        if grows or counts:
+            out.append(n.lineno)
+    return out
+
+
+def test_every_service_keeps_its_errors_through_the_one_helper():
+    from pathlib import Path
+    services = Path(__file__).resolve().parent.parent / "services"
+    wrong = {p.name: lines for p in sorted(services.glob("*.py")) if (lines := own_error_keeping(p.read_text()))}
+    assert not wrong, f"keep errors with svc.note_error (the latest Service.ERRORS), not by hand: {wrong}"
+    # the check sees what it looks for: the action mapper's old cap, which kept the first 50
+    assert own_error_keeping("if len(svc.errors) < 50:\n    svc.errors.append(msg)\n") == [1, 2]
+
+
+@pytest.mark.bus
+def test_a_service_keeps_its_latest_errors_and_shows_the_last_ten(endpoint):
+    import argparse
+
+    import zenoh
+
+    from services import runtime
+    router = zenoh.open(runtime.zenoh_config("router", listen=[endpoint]))
+    try:
+        args = runtime.add_common_args(argparse.ArgumentParser()).parse_args(
+            ["--robot", "probe7", "--instance", "x", "--connect", endpoint, "--heartbeat", "0"])
+        svc = runtime.Service("probe", args)
+        try:
+            n = runtime.Service.ERRORS
+            assert n == 50
+            for i in range(n + 20):
+                svc.note_error(f"error {i}")
+            assert list(svc.errors) == [f"error {i}" for i in range(20, n + 20)]
+            assert svc.status()["errors"] == [f"error {i}" for i in range(n + 10, n + 20)]
+        finally:
+            svc.close()
+    finally:
+        router.close()
