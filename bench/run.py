@@ -13,7 +13,8 @@ docs/benchmarks.md with the machine they were measured on:
   3. dora-rs 1.1 (in its own venv, `.bench-venv/`): a sender and a receiver node, same payloads;
   4. the Pioneer stack's frame-to-command latency in realtime mode, observed from here;
   5. lockstep ticks per second over the bus, and in-process, with where the tick goes;
-  6. hooks: bench.nao, bench.policy, bench.swap, bench.mapper, bench.recording, bench.load.
+  6. hooks: bench.nao, bench.policy, bench.swap, bench.mapper, bench.recording, bench.load,
+     bench.supervise, bench.startup.
 
 Latency is one-way: the sender stamps `time.monotonic_ns()` into the sample just before it
 packs and publishes it, the receiver reads the clock once it has unpacked it (same machine,
@@ -1125,7 +1126,8 @@ HOOKS = (("bench_nao", "bench_nao", "Nao stack"), ("bench_policy", "bench_policy
          ("bench_swap", "bench_swap", "hot swap"), ("bench_mapper", "bench_mapper", "learned action mapper inference"),
          ("bench_recording", "bench_recording", "recording bytes per episode"),
          ("bench_load", "bench_load", "four robots at once in realtime (2 Pioneers, 2 Naos)"),
-         ("bench_supervise", "bench_supervise", "a SIGKILLed controller's restart in lockstep"))
+         ("bench_supervise", "bench_supervise", "a SIGKILLed controller's restart in lockstep"),
+         ("bench_startup", "bench_startup", "the CLI's start-up: `robograft --help`, `--version`, `ps` wall time"))
 
 
 def bench_hooks(ctx: Ctx) -> None:

@@ -35,11 +35,6 @@ import sys
 import time
 from pathlib import Path
 
-import yaml
-from tqdm import tqdm
-
-from sim import scenario as scenario_mod
-
 BEHAVIOURS = ("approach", "avoid", "combined")
 
 
@@ -71,12 +66,15 @@ DEFAULT_RUNS = 5
 
 
 def _scenario_entries(name: str) -> list[dict]:
+    from sim import scenario as scenario_mod
     return json.loads((scenario_mod.SCENARIO_DIR / f"{name}.json").read_text())["scenarios"]
 
 
 def presenter_stack(run_dir: Path) -> Path:
     """stacks/pioneer.yaml with the action mapper replaced by the presenter (same name and
     role, services/presenter.py), written to ``run_dir/stack.yaml``."""
+    import yaml
+
     from robograft.launcher import load_stack
     spec = load_stack("pioneer")
     found = False
@@ -97,7 +95,10 @@ def presenter_stack(run_dir: Path) -> Path:
 def record_set(ds: DemoSet, out: Path, runs: int = DEFAULT_RUNS, quick: bool = False,
                listen: str | None = None, progress: bool = True) -> dict:
     """Run one demonstration set over the bus (lockstep) and return its manifest entry."""
+    from tqdm import tqdm
+
     from robograft.launcher import Stack, free_endpoint
+    from sim import scenario as scenario_mod
     run_dir = out / ds.name
     run_dir.mkdir(parents=True, exist_ok=True)
     entries = _scenario_entries(ds.scenarios)

@@ -1,8 +1,7 @@
 """robograft: move a robot's controller onto another body.
 
-Importing the package registers its Gymnasium environments (robograft/PioneerNav-v0,
-robograft/NaoNav-v0) through the explicit, idempotent `robograft.envs.register_envs()`.
+Importing the package imports nothing heavy: `robograft --help` and `robograft ps` start fast.
+Its Gymnasium environments (robograft/PioneerNav-v0, robograft/NaoNav-v0) register when
+robograft.envs is imported (`gymnasium.make("robograft.envs:robograft/NaoNav-v0")` does it
+itself), or through the `gymnasium.envs` entry point in pyproject.toml.
 """
-from robograft.envs import register_envs
-
-register_envs()

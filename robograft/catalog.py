@@ -12,8 +12,6 @@ import math
 import re
 from pathlib import Path
 
-from sim.scenario import SCENARIO_DIR, ScenarioError, load
-
 
 def version() -> str:
     from importlib.metadata import PackageNotFoundError
@@ -174,6 +172,7 @@ def target_behind(s) -> bool:
 
 
 def cmd_scenarios(args) -> int:
+    from sim.scenario import SCENARIO_DIR, ScenarioError, load
     desc = set_descriptions()
     print(f"{'set':<20} {'n':>3} {'task':<9} {'ball':>4} {'target':>7} {'timeout':>8}  what it is")
     for p in sorted(SCENARIO_DIR.glob("*.json")):

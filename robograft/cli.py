@@ -24,8 +24,6 @@ import os
 import sys
 from pathlib import Path
 
-from tqdm import tqdm
-
 from bus_schema import DEFAULT_ENDPOINT
 from robograft import catalog, control, runs
 from robograft.errors import check_run_args, explain
@@ -36,6 +34,7 @@ INTERRUPTED = 130  # the shell's code for a command stopped by Ctrl-C (128 + SIG
 
 
 def _progress(total: int, desc: str):
+    from tqdm import tqdm
     return tqdm(total=total, desc=desc, unit="ep", file=sys.stderr, leave=False, dynamic_ncols=True)
 
 
@@ -175,6 +174,8 @@ def cmd_eval(args) -> int:
         adapter, mapper = _nao_adapter(args.adapter), _nao_mapper(args.mapper)
         args.extra_args = {"adapter": ["--model", adapter], "action_mapper": ["--model", mapper]}
     if args.in_process:
+        from tqdm import tqdm
+
         from robograft.pipeline import Pipeline
         from sim import scenario
         try:
@@ -335,7 +336,9 @@ def add_run_args(p, mode_default="lockstep"):
 RERUN_HELP = "Rerun sink: off, save to recordings/<run>/<robot>.rrd, or connect to a running viewer"
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(procedures: bool = True) -> argparse.ArgumentParser:
+    """The whole CLI; without `procedures`, the product's own commands only (the procedures'
+    modules, experiments/, are then not imported)."""
     p = argparse.ArgumentParser(prog="robograft", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"robograft {catalog.version()}")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -388,10 +391,24 @@ def build_parser() -> argparse.ArgumentParser:
     drive.add_parser(sub)
     for m in (router, compose, replay):  # multi-host runs, docker-compose.yml, replays
         m.add_parser(sub)
-    for ep in procedure_commands():
+    for ep in procedure_commands() if procedures else ():
         ep.load()(sub)
     show_defaults(p)
     return p
+
+
+def needs_procedures(argv: list[str], product: set[str]) -> bool:
+    """Whether parsing `argv` needs the procedures' commands: not for `--version` nor for a
+    command of the product's own (`ps` starts without importing experiments/); yes for the
+    top-level help and for anything else (an unknown command's error lists every command)."""
+    for a in argv:
+        if a in ("-h", "--help"):
+            return True
+        if a == "--version":
+            return False
+        if not a.startswith("-"):
+            return a not in product
+    return True
 
 
 def procedure_commands():
@@ -414,7 +431,11 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _interrupt)
     signal.signal(signal.SIGHUP, _interrupt)  # a closed terminal: the same clean stop
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(procedures=False)
+    if needs_procedures(argv, set(next(a for a in parser._actions if a.dest == "cmd").choices)):
+        parser = build_parser()
+    args = parser.parse_args(argv)
     try:
         return args.fn(args) or 0
     except KeyboardInterrupt:

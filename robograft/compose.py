@@ -18,10 +18,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import yaml
-
 from bus_schema import robot_kind
-from robograft.launcher import load_stack
 
 ROUTER_PORT = 7447
 ROUTER_HOST = "router"  # the router container's name on the compose network
@@ -82,6 +79,7 @@ def _restart(svc: dict) -> str:
 
 
 def compose(stack: str) -> dict:
+    from robograft.launcher import load_stack
     spec = load_stack(stack)
     flags = {**RUN_FLAGS, **(NAO_FLAGS if _is_nao(stack) else {})}
     run = {f: _var(*v) for f, v in flags.items()}
@@ -102,12 +100,15 @@ class _Flow(list):
     """A command: one line, as it would be typed."""
 
 
-class _Dumper(yaml.SafeDumper):
-    def ignore_aliases(self, data):  # every container spelt out, no &id001 anchors
-        return True
+def _dumper():
+    import yaml  # here, not at import: `robograft --help` loads this module
 
+    class _Dumper(yaml.SafeDumper):
+        def ignore_aliases(self, data):  # every container spelt out, no &id001 anchors
+            return True
 
-_Dumper.add_representer(_Flow, lambda d, v: d.represent_sequence("tag:yaml.org,2002:seq", v, flow_style=True))
+    _Dumper.add_representer(_Flow, lambda d, v: d.represent_sequence("tag:yaml.org,2002:seq", v, flow_style=True))
+    return yaml, _Dumper
 
 
 def render(stack: str) -> str:
@@ -116,7 +117,8 @@ def render(stack: str) -> str:
             f"# (`robograft compose {name} --out docker-compose.yml`). One container per service plus a\n"
             "# zenoh router; set RG_* variables (environment or .env) to configure the run, e.g.\n"
             "#   RG_SCENARIOS=combined RG_EPISODES=2 docker-compose up --exit-code-from simulator\n")
-    return head + yaml.dump(compose(stack), Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=1000)
+    yaml, dumper = _dumper()
+    return head + yaml.dump(compose(stack), Dumper=dumper, sort_keys=False, default_flow_style=False, width=1000)
 
 
 def cmd_compose(args) -> int:

@@ -219,3 +219,9 @@ def register_envs() -> list[str]:
         if env_id not in gym.registry:
             gym.register(id=env_id, entry_point="robograft.envs:NavEnv", kwargs={"robot": robot})
     return list(ENV_IDS)
+
+
+# Registered when this module is imported, not `robograft` (whose CLI starts without gymnasium):
+# `gym.make("robograft.envs:robograft/NaoNav-v0")` imports it itself; the `gymnasium.envs`
+# entry point (pyproject.toml) names register_envs for loaders that read that plugin group.
+register_envs()

@@ -1,4 +1,4 @@
-"""The Gymnasium environments: registered by `import robograft`, pass gymnasium's own
+"""The Gymnasium environments: registered by `import robograft.envs`, pass gymnasium's own
 checker, are deterministic for a seed, survive a pickle round-trip, and replay exactly
 the episode the in-process pipeline runs."""
 from __future__ import annotations
@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import robograft  # noqa: F401 - registers the environments
-from robograft.envs import RewardConfig, register_envs
+from robograft.envs import RewardConfig, register_envs  # the import registers the environments
 from robograft.pipeline import Pipeline
 from sim import scenario as scenario_mod
 from sim.scenario import Scenario
@@ -24,6 +23,11 @@ IDS = ["robograft/PioneerNav-v0", "robograft/NaoNav-v0"]
 def test_import_registers_and_registering_again_is_harmless():
     assert set(IDS) <= set(gym.registry)
     assert register_envs() == IDS and register_envs() == IDS
+    # the module-qualified id, gymnasium's own way to a package's envs, and the plugin entry point
+    assert gym.make("robograft.envs:robograft/NaoNav-v0").unwrapped.kind == "nao"
+    from importlib.metadata import entry_points
+    (plugin,) = [ep for ep in entry_points(group="gymnasium.envs") if ep.name == "robograft"]
+    assert plugin.load() is register_envs
     env = gym.make("robograft/NaoNav-v0")
     assert env.unwrapped.kind == "nao" and env.observation_space.shape == (14,)
     assert gym.make("robograft/PioneerNav-v0").observation_space.shape == (10,)

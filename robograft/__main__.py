@@ -1,0 +1,4 @@
+"""`python -m robograft ...`: the `robograft` command."""
+from robograft.cli import main
+
+raise SystemExit(main())
