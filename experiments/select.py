@@ -191,7 +191,7 @@ def ship(src: str, dst: Path, selected_on: dict) -> None:
 
 
 def make_adapter(models_dir: Path, pair: tuple, out_stem: Path) -> str:
-    """The adapter of (target size, obstacle size): adapt.combine of the two trained nets."""
+    """The adapter of (target size, obstacle size): learning.combine of the two trained nets."""
     from learning.combine import combine
     from learning.policy import load_policy, save_policy
     t, o = pair
