@@ -10,9 +10,12 @@ the pair with the most successes over all of them wins, ties to the earlier list
 How close the call was is written beside it: the winner's and the runner-up's Wilson intervals
 and whether they separate.
 
-The choice is saved as `models/<body>/adapter-best` and `models/<body>/mapper-best` (copies of the
-chosen models, their `selected_on` saying what chose them), and `models/<body>/defaults.json`,
-which says what runs when a part is modelled (no file to copy). docs/defaults-<body>.md is
+The best configuration depends on the controller it carries (a learned controller and the defined
+one fail in different places), so each controller gets the pair chosen on its own episodes, and
+any other controller the pair chosen over all of them. The choices are saved as
+`models/<body>/[<controller>/]adapter-best` and `mapper-best` (copies of the chosen models, their
+`selected_on` saying what chose them), and `models/<body>/defaults.json`, which names what runs
+(a modelled part by its name: there is no file to copy). docs/defaults-<body>.md is
 rendered from the results. No reported rate uses these episodes.
 """
 from __future__ import annotations
@@ -96,28 +99,62 @@ def measure(body: str, cands: list, controllers, jobs: int, limit: int | None = 
         k, n = sum(p["successes"] for p in per.values()), sum(p["episodes"] for p in per.values())
         res["candidates"].append({"adapter": adapter, "mapper": mapper, "successes": k, "episodes": n,
                                   "rate": k / n, "ci95": list(wilson(k, n)), "per_controller": per})
+    return decide(res)
+
+
+def _as_json(ch: dict) -> dict:
+    return {**ch, "chosen": list(ch["chosen"]), "runner_up": list(ch.get("runner_up") or [])}
+
+
+def decide(res: dict) -> dict:
+    """res with its choices: the pair for each controller on that controller's episodes (the
+    configuration that runs with it), and the pair over all of them (for any other controller)."""
     counts = {(c["adapter"], c["mapper"]): (c["successes"], c["episodes"]) for c in res["candidates"]}
-    ch = choose(counts)
-    res["choice"] = {**ch, "chosen": list(ch["chosen"]), "runner_up": list(ch.get("runner_up") or [])}
+    res["choice"] = _as_json(choose(counts))
+    res["by_controller"] = {}
+    for ctl in res["controllers"]:
+        per = {(c["adapter"], c["mapper"]): (c["per_controller"][ctl]["successes"], c["per_controller"][ctl]["episodes"])
+               for c in res["candidates"]}
+        res["by_controller"][ctl] = _as_json(choose(per))
     return res
 
 
+def _slug(controller: str) -> str:
+    return Path(controller).name
+
+
 def save(res: dict, models: Path) -> dict:
-    """models/<body>/adapter-best and mapper-best (copies, with selected_on), and defaults.json."""
-    body = res["body"]
-    out = models / Path(body).stem
+    """models/<body>/adapter-best and mapper-best (copies, with selected_on) for the pair chosen
+    over every controller; models/<body>/<controller>/ the same for each controller's own choice;
+    and models/<body>/defaults.json naming them. Returns what runs for any other controller."""
+    out = models / Path(res["body"]).stem
+    written = _save_pair(res, res["choice"], out, "summed over the controllers", res["controllers"])
+    by = {}
+    for ctl, ch in (res.get("by_controller") or {}).items():
+        by[ctl] = _save_pair(res, ch, out / _slug(ctl), f"with the controller {ctl}", [ctl])
+    (out / "defaults.json").write_text(json.dumps({"adapter": written["adapter"], "mapper": written["mapper"],
+                                                  "by_controller": by, "selected_on": written["selected_on"]},
+                                                 indent=1) + "\n")
+    return {k: written[k] for k in ("adapter", "mapper")}
+
+
+def _save_pair(res: dict, choice: dict, out: Path, how: str, controllers: list) -> dict:
     out.mkdir(parents=True, exist_ok=True)
-    adapter, mapper = res["choice"]["chosen"]
-    selected_on = {"what": "closed-loop success on validation starts and seeds, summed over the controllers, "
-                           "of every (adapter, mapper) candidate (experiments/bodydefaults.py)",
-                   "scenarios": res["scenarios"], "indices": res["indices"], "controllers": res["controllers"],
-                   "candidates": {f"{Path(c['adapter']).name} + {Path(c['mapper']).name}":
-                                  {"successes": c["successes"], "episodes": c["episodes"],
-                                   "ci95": [round(x, 4) for x in c["ci95"]]} for c in res["candidates"]},
-                   "chosen": f"{Path(adapter).name} + {Path(mapper).name}",
-                   "separated_from_runner_up": res["choice"].get("separated"),
+    adapter, mapper = choice["chosen"]
+    cand = {}
+    for c in res["candidates"]:
+        k = sum(c["per_controller"][x]["successes"] for x in controllers) if c.get("per_controller") else c["successes"]
+        n = sum(c["per_controller"][x]["episodes"] for x in controllers) if c.get("per_controller") else c["episodes"]
+        cand[f"{Path(c['adapter']).name} + {Path(c['mapper']).name}"] = {
+            "successes": k, "episodes": n, "ci95": [round(x, 4) for x in wilson(k, n)]}
+    selected_on = {"what": f"closed-loop success on validation starts and seeds, {how}, of every (adapter, mapper) "
+                           "candidate (experiments/bodydefaults.py)",
+                   "scenarios": res["scenarios"], "indices": res["indices"], "controllers": list(controllers),
+                   "candidates": cand, "chosen": f"{Path(adapter).name} + {Path(mapper).name}",
+                   "runner_up": " + ".join(Path(x).name for x in choice.get("runner_up") or []) or None,
+                   "separated_from_runner_up": choice.get("separated"),
                    "never_used_for": "any reported rate (combined_report, combined_fresh)"}
-    written = {}
+    written = {"selected_on": selected_on}
     for part, stem in (("adapter", adapter), ("mapper", mapper)):
         dst = out / f"{part}-best"
         for suf in (".pt", ".json"):
@@ -131,8 +168,6 @@ def save(res: dict, models: Path) -> dict:
         meta["selected_on"] = {**selected_on, "copied_from": stem, "chosen_before_by": meta.get("selected_on")}
         dst.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
         written[part] = str(dst)
-    (out / "defaults.json").write_text(json.dumps({"adapter": written["adapter"], "mapper": written["mapper"],
-                                                  "selected_on": selected_on}, indent=1) + "\n")
     return written
 
 
@@ -153,10 +188,17 @@ def write_doc(res: dict, path: Path) -> None:
         lines.append(f"| {mark}{Path(c['adapter']).name}{mark} | {mark}{Path(c['mapper']).name}{mark} | "
                      f"{pct(c['rate'])} ({c['successes']}/{c['episodes']}) | {pct(c['ci95'][0])} - {pct(c['ci95'][1])} | "
                      f"{per} |")
-    if ch.get("runner_up"):
-        lines.append(f"\nChosen: {Path(ch['chosen'][0]).name} + {Path(ch['chosen'][1]).name}. Runner-up: "
-                     f"{Path(ch['runner_up'][0]).name} + {Path(ch['runner_up'][1]).name}; their intervals "
-                     + ("separate." if ch["separated"] else "overlap: the call is within the noise of these episodes."))
+    def said(who: str, c: dict) -> str:
+        line = f"- {who}: **{Path(c['chosen'][0]).name} + {Path(c['chosen'][1]).name}** ({pct(c['rate'])})"
+        if c.get("runner_up"):
+            line += (f"; runner-up {Path(c['runner_up'][0]).name} + {Path(c['runner_up'][1]).name} "
+                     f"({pct(c['runner_up_rate'])}): the intervals "
+                     + ("separate." if c["separated"] else "overlap, so the call is within the noise of these episodes."))
+        return line
+    lines.append("\nWhat runs (`up` and `eval` with neither `--adapter` nor `--mapper`):\n")
+    for ctl, c in (res.get("by_controller") or {}).items():
+        lines.append(said(f"with `--controller {ctl}`", c))
+    lines.append(said("with any other controller (the sum over these)", ch))
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -169,8 +211,10 @@ def cmd_defaults(args) -> int:
         return 2
     out = Path(args.out_dir)
     stem = out / f"defaults-{body.name}"
-    if args.render:
-        res = json.loads(stem.with_suffix(".json").read_text())
+    if args.render:  # the choices again from the recorded counts: no episodes
+        res = decide(json.loads(stem.with_suffix(".json").read_text()))
+        stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
+        written = save(res, Path(args.models_dir))
     else:
         cands = candidates(Path(args.models_dir))
         print(f"defaults: {len(cands)} candidates x {len(args.controller or CONTROLLERS)} controllers", file=sys.stderr)
@@ -192,6 +236,7 @@ def add_parser(sub) -> None:
     p.add_argument("--models-dir", default="models", help="where the candidates are and models/<body>/ goes")
     p.add_argument("--limit", type=int, default=None, help="only the first N validation starts (a quick look)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes")
-    p.add_argument("--render", action="store_true", help="only write the page again from its .json (no episodes)")
+    p.add_argument("--render", action="store_true",
+                   help="choose and save again from the counts in its .json, and rewrite the page (no episodes)")
     p.add_argument("--out-dir", default="docs", help="where defaults-<body>.md and .json go")
     p.set_defaults(fn=cmd_defaults)

@@ -11,7 +11,8 @@ Rows, for each controller, on report starts and seeds that no choice used:
   * the source body with the target's footprint;
   * the target through the expert-modelled parts (the geometric adapter and the modelled mapper,
     both derived from the two declarations);
-  * the target through the learned parts (where models/ holds them);
+  * the target through the configuration validation chose for this controller (`robograft
+    defaults --to TARGET`, models/<target>/defaults.json: what `up TARGET` runs), where there is one;
 and **retention**: of the start/seed pairs where the footprint-matched source succeeds, the
 share where the target succeeds too.
 
@@ -30,18 +31,21 @@ from pathlib import Path
 from experiments.evaluate import Row, plan, row_summary, run_row
 
 CONTROLLERS = ("defined", "models/controller-best-env")
-# The target's learned parts, as docs/migrations.md chose them on validation (Nao only so far).
-LEARNED = {"nao": ("models/adapter-wide", "models/mapper-via-wide")}
 
 
 def rows_for(target: str, controller: str) -> list[tuple[str, Row]]:
+    """The rows of one controller. The target's validated row is what `up TARGET` runs with this
+    controller: the pair `robograft defaults` chose on validation (models/<target>/defaults.json)."""
+    from robograft.bodystack import body_defaults
+    from sim.bodies import SOURCE
     modelled_adapter = "geometric"  # derived from the two declarations (services.adapter.GeometricAdapter)
-    out = [("source", Row("pioneer", controller)),
-           ("source, target's footprint", Row("pioneer", controller, footprint_of=target)),
+    out = [("source", Row(SOURCE, controller)),
+           ("source, target's footprint", Row(SOURCE, controller, footprint_of=target)),
            ("target, modelled parts", Row(target, controller, adapter=modelled_adapter, mapper="modelled"))]
-    if target in LEARNED and all(Path(f"{m}.json").exists() for m in LEARNED[target]):
-        a, m = LEARNED[target]
-        out.append(("target, learned parts", Row(target, controller, adapter=a, mapper=m)))
+    chosen = body_defaults(Path(target).stem, controller)
+    if chosen is not None and (chosen["adapter"], chosen["mapper"]) != (modelled_adapter, "modelled"):
+        out.append(("target, validated configuration", Row(target, controller, adapter=chosen["adapter"],
+                                                            mapper=chosen["mapper"])))
     return out
 
 

@@ -10,6 +10,7 @@ on disk runs as a shipped one does. stacks/*.yaml stay for hand-made stacks (the
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 RECORDER = {"name": "recorder", "module": "services.recorder", "args": ["--out", "{run_dir}/{robot}.mcap"],
@@ -52,3 +53,28 @@ def stack_for_body(ref: str) -> dict:
                      "args": sim_args + ["--require", ",".join(required)]})
     return {"robot": body.name, "body": kind, "derived_from": body.source, "defaults": {"adapter": "geometric"},
             "services": services}
+
+
+def body_defaults(robot: str, controller: str | None = None, models: Path = Path("models")) -> dict | None:
+    """What `robograft defaults --to ROBOT` chose on validation (models/<robot>/defaults.json) for
+    `controller` (its own choice where it was validated, else the one over every controller),
+    when its models are there: {"adapter", "mapper", "selected_on"}; else None."""
+    from services.learned import model_exists
+    from userfile import UserFileError, refuse_unknown
+    path = Path(models) / robot / "defaults.json"
+    try:
+        d = json.loads(path.read_text())
+        refuse_unknown(d, ("adapter", "mapper", "by_controller", "selected_on"), str(path))
+        by = d.get("by_controller") or {}
+        if not isinstance(by, dict):
+            return None
+        entry = by.get(str(controller)) or d
+        if entry is not d:
+            refuse_unknown(entry, ("adapter", "mapper", "selected_on"), f"{path}: by_controller[{controller!r}]")
+    except (OSError, ValueError, UserFileError, AttributeError):
+        return None
+    ok = {"adapter": ("geometric",), "mapper": ("modelled",)}
+    if all(isinstance(entry.get(k), str) and (entry[k] in ok[k] or model_exists(entry[k])) for k in ok):
+        return {"adapter": entry["adapter"], "mapper": entry["mapper"], "selected_on": entry.get("selected_on"),
+                "for": str(controller) if entry is not d else "any controller"}
+    return None

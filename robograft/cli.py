@@ -176,28 +176,14 @@ def _nao_mapper(choice: str | None, advice: list[str], adapter: str | None = Non
     return "modelled"
 
 
-def body_defaults(robot: str) -> dict | None:
-    """What `robograft defaults --to ROBOT` chose on validation (models/<robot>/defaults.json), when
-    its models are there: {"adapter", "mapper", "selected_on"}; else None."""
-    from services.learned import model_exists
-    from userfile import UserFileError, refuse_unknown
-    path = MODELS / robot / "defaults.json"
-    try:
-        d = json.loads(path.read_text())
-        refuse_unknown(d, ("adapter", "mapper", "selected_on"), str(path))
-    except (OSError, ValueError, UserFileError):
-        return None
-    ok = {"adapter": ("geometric",), "mapper": ("modelled",)}
-    if all(isinstance(d.get(k), str) and (d[k] in ok[k] or model_exists(d[k])) for k in ok):
-        return d
-    return None
-
-
-def _nao_parts(adapter: str | None, mapper: str | None, advice: list[str], robot: str = "nao") -> tuple[str, str]:
+def _nao_parts(adapter: str | None, mapper: str | None, advice: list[str], controller: str | None = None,
+               robot: str = "nao") -> tuple[str, str]:
     """The Nao's adapter and mapper: those asked for; with neither asked for, the pair validation
-    chose (models/<robot>/defaults.json), said on the run's first line; else one by one as before."""
-    if adapter is None and mapper is None and (d := body_defaults(robot)) is not None:
-        print(f"{robot}: running the configuration validation chose (models/{robot}/defaults.json, "
+    chose for this controller (models/<robot>/defaults.json), said on the run's first line; else
+    one by one as before."""
+    from robograft.bodystack import body_defaults
+    if adapter is None and mapper is None and (d := body_defaults(robot, controller, MODELS)) is not None:
+        print(f"{robot}: running the configuration validation chose for {d['for']} (models/{robot}/defaults.json, "
               f"docs/defaults-{robot}.md): adapter {d['adapter']}, mapper {d['mapper']} "
               "(--adapter / --mapper run another)", file=sys.stderr)
         return d["adapter"], d["mapper"]
@@ -227,7 +213,8 @@ def cmd_up(args) -> int:
     check_run_args(args, args.stack, args.controller)
     advice: list[str] = []
     if Path(args.stack).stem == "nao":
-        adapter, mapper = _nao_parts(getattr(args, "adapter", None), getattr(args, "mapper", None), advice)
+        adapter, mapper = _nao_parts(getattr(args, "adapter", None), getattr(args, "mapper", None), advice,
+                                     getattr(args, "controller", None))
         args.extra_args = {"adapter": ["--model", adapter], "action_mapper": ["--model", mapper]}
     results, paths = run_stack(args, show)
     if results:
@@ -257,7 +244,7 @@ def cmd_eval(args) -> int:
     check_run_args(args, args.robot, args.controller)
     advice: list[str] = []
     if Path(args.robot).stem == "nao":
-        adapter, mapper = _nao_parts(args.adapter, args.mapper, advice)
+        adapter, mapper = _nao_parts(args.adapter, args.mapper, advice, args.controller)
         args.extra_args = {"adapter": ["--model", adapter], "action_mapper": ["--model", mapper]}
     if args.in_process:
         from tqdm import tqdm
@@ -323,6 +310,18 @@ def _measured_line(results: Path, nao_row: str, pioneer_row: str) -> str:
         nao, pio = t[nao_row], t[pioneer_row]
         return (f" {results.parent}/chapter5.md measures it: {100 * nao['rate']:.1f} % of {nao['episodes']} "
                 f"report episodes, the Pioneer {100 * pio['rate']:.1f} %.")
+    except (OSError, ValueError, KeyError, TypeError):
+        return ""
+
+
+def _fair_line(results: Path, controller: str, row: str) -> str:
+    """' <page> measures it: N % of M report episodes, the Pioneer given its footprint K %.' read
+    from a fairscore results file; '' when the file or a row is missing (the demo still runs)."""
+    try:
+        rows = json.loads(Path(results).read_text())["controllers"][controller]
+        me, src = rows[row], rows["source, target's footprint"]
+        return (f" {results.with_suffix('.md')} measures it: {100 * me['rate']:.1f} % of {me['episodes']} report "
+                f"episodes, the Pioneer given its footprint {100 * src['rate']:.1f} %.")
     except (OSError, ValueError, KeyError, TypeError):
         return ""
 
@@ -394,6 +393,16 @@ def cmd_demo(args) -> int:
                                 listen=args.listen, behaviour="combined", controller="defined", run_dir=None,
                                 adapter=str(memory), mapper=str(via))
         rc = cmd_up(ns) or rc
+        if rc == INTERRUPTED:
+            return rc
+    print("\nrobograft demo, part 5: a third body, declared only by its file (sim/bodies/omni.yaml: a holonomic\n"
+          "base with a low wide camera tilted up, no head). Its stack is derived from the file: the defined\n"
+          "controller through the geometric adapter and the modelled mapper, both derived from the two bodies'\n"
+          "declarations, on the combined set."
+          f"{_fair_line(Path('docs/fairscore-omni.json'), 'defined', 'target, modelled parts')}\n")
+    ns = argparse.Namespace(stack_name="omni", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
+                            listen=args.listen, behaviour="combined", controller="defined", run_dir=None)
+    rc = cmd_up(ns) or rc
     print("\nopen a timeline with:  .venv/bin/rerun <one of the .rrd files above>")
     return rc
 

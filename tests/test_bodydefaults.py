@@ -43,7 +43,7 @@ def test_counts_that_are_no_counts_are_refused(bad):
 
 def _result(tmp_path, chosen):
     cands = [{"adapter": a, "mapper": m, "successes": k, "episodes": 200, "rate": k / 200, "ci95": [0.1, 0.9],
-              "per_controller": {}} for (a, m), k in chosen]
+              "per_controller": {"defined": {"successes": k, "episodes": 200}}} for (a, m), k in chosen]
     counts = {(c["adapter"], c["mapper"]): (c["successes"], c["episodes"]) for c in cands}
     ch = choose(counts)
     return {"body": "nao", "scenarios": "combined_val", "indices": [0, 1, 2, 3, 4], "controllers": ["defined"],
@@ -77,28 +77,38 @@ def test_modelled_parts_are_saved_as_names_and_an_older_copy_goes(tmp_path):
 
 
 def test_a_defaults_file_that_is_forged_or_stale_is_not_believed(tmp_path, monkeypatch):
-    from robograft import cli
-    monkeypatch.setattr(cli, "MODELS", tmp_path)
+    from robograft import bodystack
     (tmp_path / "nao").mkdir()
     f = tmp_path / "nao" / "defaults.json"
     f.write_text(json.dumps({"adapter": "geometric", "mapper": "modelled"}))
-    assert cli.body_defaults("nao") == {"adapter": "geometric", "mapper": "modelled"}
+    assert bodystack.body_defaults("nao", None, tmp_path) == {"adapter": "geometric", "mapper": "modelled", "selected_on": None,
+                                        "for": "any controller"}
+    f.write_text(json.dumps({"adapter": "geometric", "mapper": "modelled",
+                             "by_controller": {"defined": {"adapter": "models/adapter-wide", "mapper": "modelled"}}}))
+    import services.learned
+    monkeypatch.setattr(services.learned, "model_exists", lambda stem: Path(ROOT / f"{stem}.json").exists())
+    assert bodystack.body_defaults("nao", "defined", tmp_path)["adapter"] == "models/adapter-wide"
+    assert bodystack.body_defaults("nao", "models/other", tmp_path)["adapter"] == "geometric"
     for bad in ({"adapter": "geometric", "mapper": "modelled", "shell": "rm -rf"},
+                {"adapter": "geometric", "mapper": "modelled", "by_controller": "defined"},
                 {"adapter": "models/no-such-adapter", "mapper": "modelled"},
                 {"adapter": 3, "mapper": "modelled"}, ["geometric"]):
         f.write_text(json.dumps(bad))
-        assert cli.body_defaults("nao") is None, bad
+        assert bodystack.body_defaults("nao", None, tmp_path) is None, bad
     f.write_text("{not json")
-    assert cli.body_defaults("nao") is None
+    assert bodystack.body_defaults("nao", None, tmp_path) is None
 
 
-def test_eval_on_the_nao_runs_what_validation_chose_and_says_so_first():
+@pytest.mark.parametrize("controller", ["defined", "models/controller-best-env", "models/controller-best"])
+def test_eval_on_the_nao_runs_what_validation_chose_for_the_controller_and_says_so_first(controller):
     d = json.loads((ROOT / "models" / "nao" / "defaults.json").read_text())
-    r = subprocess.run([sys.executable, "-m", "robograft", "eval", "--robot", "nao", "--in-process",
-                        "--scenarios", "approach-5", "--episodes", "1"], cwd=ROOT, capture_output=True, text=True,
-                       timeout=300)
+    want = d["by_controller"].get(controller, d)
+    r = subprocess.run([sys.executable, "-m", "robograft", "eval", "--robot", "nao", "--in-process", "--controller",
+                        controller, "--scenarios", "approach-5", "--episodes", "1"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     first = r.stderr.strip().splitlines()[0]
-    assert first.startswith("nao: running the configuration validation chose (models/nao/defaults.json")
-    assert f"adapter {d['adapter']}, mapper {d['mapper']}" in first
-    assert f"via adapter {d['adapter']}, mapper {d['mapper']}" in r.stdout
+    who = controller if controller in d["by_controller"] else "any controller"
+    assert first.startswith(f"nao: running the configuration validation chose for {who} (models/nao/defaults.json")
+    assert f"adapter {want['adapter']}, mapper {want['mapper']}" in first
+    assert f"via adapter {want['adapter']}, mapper {want['mapper']}" in r.stdout
