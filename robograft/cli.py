@@ -203,19 +203,67 @@ def _no_mapper(cmd: str, robot: str) -> int:
     return 2
 
 
+def _run_body(ref: str):
+    """The declared body a stack or robot name runs (stacks/<ref>.yaml's robot, or the body the
+    stack is derived from), or None (a stack of no declared body)."""
+    from robograft.launcher import StackError, load_stack
+    from sim.bodies import BodyError, load_body
+    try:
+        spec = load_stack(ref)
+        return load_body(spec.get("body") or spec.get("robot"))
+    except (StackError, BodyError, TypeError):
+        return None
+
+
+def _misfit_flags(args, robot_ref: str, cmd: str) -> int | None:
+    """An exit code (said on stderr) where --adapter or --mapper does not fit the body; else None."""
+    from sim.bodies import SOURCE
+    body = _run_body(robot_ref)
+    adapter, mapper = getattr(args, "adapter", None), getattr(args, "mapper", None)
+    if body is None or body.name == SOURCE:
+        if adapter:
+            print(f"robograft {cmd}: --adapter maps another body's observation into the {SOURCE}'s; "
+                  f"{robot_ref!r} takes none", file=sys.stderr)
+            return 2
+        if mapper:
+            return _no_mapper(cmd, Path(robot_ref).stem)
+    elif mapper and not body.head:
+        print(f"robograft {cmd}: --mapper takes a learned mapper of a body with a head (the Nao's format); the "
+              f"{body.name}'s action mapper is its modelled one, derived from its declaration", file=sys.stderr)
+        return 2
+    return None
+
+
+def _body_parts(args, robot_ref: str, advice: list[str]) -> tuple[str | None, str | None]:
+    """(adapter, mapper) a run of `robot_ref` uses, from the flags and the body's declaration: none
+    on the controllers' own body; on a body with a head (the learned adapters' and mappers' format)
+    what was asked, else what validation chose; on another body the asked or the geometric adapter
+    and its modelled mapper."""
+    from sim.bodies import SOURCE
+    body = _run_body(robot_ref)
+    adapter, mapper = getattr(args, "adapter", None), getattr(args, "mapper", None)
+    if body is None or body.name == SOURCE:
+        return None, None
+    if body.head:
+        return _nao_parts(adapter, mapper, advice, getattr(args, "controller", None), body.name)
+    return adapter or "geometric", "modelled"
+
+
 def cmd_up(args) -> int:
     def show(d, bar):
         extra = f" ({d['crash_with']})" if d.get("crash_with") else ""
         bar.write(f"{d['scenario']:<14} #{d['index']}  {d['outcome']}{extra}  {d['time_s']:.1f} s")
     args.stack = args.stack_name
-    if Path(args.stack).stem != "nao" and getattr(args, "mapper", None):
-        return _no_mapper("up", Path(args.stack).stem)
+    if (rc := _misfit_flags(args, args.stack, "up")) is not None:
+        return rc
     check_run_args(args, args.stack, args.controller)
     advice: list[str] = []
-    if Path(args.stack).stem == "nao":
-        adapter, mapper = _nao_parts(getattr(args, "adapter", None), getattr(args, "mapper", None), advice,
-                                     getattr(args, "controller", None))
-        args.extra_args = {"adapter": ["--model", adapter], "action_mapper": ["--model", mapper]}
+    adapter, mapper = _body_parts(args, args.stack, advice)
+    if adapter is not None:
+        args.adapter = adapter  # a stack derived from a body takes it as {adapter}
+        args.extra_args = {"adapter": ["--model", adapter]}
+        if mapper != "modelled" or _run_body(args.stack).head:
+            args.extra_args["action_mapper"] = ["--model", mapper]
     results, paths = run_stack(args, show)
     if results:
         summary = summarise(results)
@@ -235,17 +283,16 @@ def cmd_up(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    adapter = mapper = None
-    if Path(args.robot).stem != "nao" and args.adapter:
-        print(f"robograft eval: --adapter maps a Nao's observation; robot {args.robot!r} takes none", file=sys.stderr)
-        return 2
-    if Path(args.robot).stem != "nao" and args.mapper:
-        return _no_mapper("eval", args.robot)
+    if (rc := _misfit_flags(args, args.robot, "eval")) is not None:
+        return rc
     check_run_args(args, args.robot, args.controller)
     advice: list[str] = []
-    if Path(args.robot).stem == "nao":
-        adapter, mapper = _nao_parts(args.adapter, args.mapper, advice, args.controller)
-        args.extra_args = {"adapter": ["--model", adapter], "action_mapper": ["--model", mapper]}
+    adapter, mapper = _body_parts(args, args.robot, advice)
+    if adapter is not None:
+        args.adapter = adapter
+        args.extra_args = {"adapter": ["--model", adapter]}
+        if mapper != "modelled" or _run_body(args.robot).head:
+            args.extra_args["action_mapper"] = ["--model", mapper]
     if args.in_process:
         from tqdm import tqdm
 
@@ -461,17 +508,23 @@ def build_parser(procedures: bool = True) -> argparse.ArgumentParser:
     up.add_argument("--controller", default="defined", help="the Pioneer's controller: 'defined' or models/NAME")
     up.add_argument("--run-dir", default=None, help="where recordings and logs go (default recordings/<run>)")
     up.add_argument("--adapter", default=None,
-                    help="nao: input adapter, 'geometric' or models/NAME (default models/adapter-best if it exists)")
+                    help="a body other than the Pioneer: input adapter, 'geometric' or models/NAME (default: what "
+                         "`robograft defaults` chose for the controller, models/<body>/defaults.json; else "
+                         "models/adapter-best on the Nao, geometric elsewhere)")
     up.add_argument("--mapper", default=None,
-                    help="nao: action mapper, 'modelled' or models/NAME (default models/mapper-best if it exists)")
+                    help="a body with a head (the Nao): action mapper, 'modelled' or models/NAME (default: what "
+                         "`robograft defaults` chose for the controller; else models/mapper-best if it exists)")
     up.set_defaults(fn=cmd_up)
     ev = sub.add_parser("eval", help="seeded episodes -> success rate table")
     ev.add_argument("--robot", default="pioneer", help="the robot's stack (stacks/<robot>.yaml)")
     ev.add_argument("--controller", default="defined", help="'defined' or models/NAME")
     ev.add_argument("--adapter", default=None,
-                    help="nao: input adapter, 'geometric', 'identity' or models/NAME (default models/adapter-best if it exists)")
+                    help="a body other than the Pioneer: input adapter, 'geometric', 'identity' or models/NAME (default: "
+                         "what `robograft defaults` chose for the controller, models/<body>/defaults.json; else "
+                         "models/adapter-best on the Nao, geometric elsewhere)")
     ev.add_argument("--mapper", default=None,
-                    help="nao: action mapper, 'modelled' or models/NAME (default models/mapper-best if it exists)")
+                    help="a body with a head (the Nao): action mapper, 'modelled' or models/NAME (default: what "
+                         "`robograft defaults` chose for the controller; else models/mapper-best if it exists)")
     add_run_args(ev)
     ev.add_argument("--in-process", action="store_true", help="run the cores without a bus (same trajectories)")
     ev.add_argument("--json", default=None, help="write the numbers to this file (default: none)")

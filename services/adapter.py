@@ -463,6 +463,10 @@ class Adapter:
         elif self.spec == "identity":
             self.core = IdentityAdapter()
         else:
+            if self.expects != "nao":
+                # a learned adapter reads the head angles of a Nao-format observation (LearnedAdapter)
+                raise ValueError(f"adapter {self.spec!r}: a learned adapter maps a body with a head (the Nao's "
+                                 f"observation format); the {self.body.name} has none: use 'geometric' or 'identity'")
             self.core = LearnedAdapter([s for s in self.spec.split(",") if s], rename=self.rename)
 
     def reset(self) -> None:
