@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments import calibrate as cal_mod
+from learning.selection import lowest_error_size
 
 ROOT = Path(__file__).resolve().parent.parent
 DECISION = ("forward", "turn")
@@ -580,8 +581,7 @@ def run(cfg: AdaptConfig, ccfg, calibration_dir: Path, models_dir: Path, out_dir
     nets = {name: load_policy(r["path"]) for name, r in results.items() if r.get("path")}
     best = {}
     for obj in cal_mod.OBJECTS:
-        cands = [(results[f"adapter-{obj}-{h}"]["test_mse"], h) for h in cfg.sizes]
-        best[obj] = min(cands)[1]
+        best[obj] = lowest_error_size({h: results[f"adapter-{obj}-{h}"]["test_mse"] for h in cfg.sizes})
     best_pol = combine({o: (nets[f"adapter-{o}-{best[o]}"], o) for o in cal_mod.OBJECTS}, "adapter-best")
     save_policy(best_pol, models_dir / "adapter-best", meta_extra={
         "recordings": [str(f) for f in files.values()], "time_passes_through": True,

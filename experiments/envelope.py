@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from learning.selection import envelope_ranges
+
 FIELD_SETS = ("time", "all")
 
 
@@ -61,7 +63,7 @@ def measure(controller: str, scenarios: str = "combined_val", indices=(0, 1, 2),
     if not seen:
         raise ValueError("no ticks were run: no envelope to measure")
     X = np.array(seen)
-    lo, hi = np.quantile(X, 1.0 - quantile, axis=0), np.quantile(X, quantile, axis=0)
+    lo, hi = envelope_ranges(X, quantile)
     return {"ranges": {f: [round(float(a), 6), round(float(b), 6)] for f, a, b in zip(names, lo, hi)},
             "fields": fields, "quantile": quantile,
             "measured_on": {"robot": robot, "controller": controller, "scenarios": scenarios,

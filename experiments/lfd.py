@@ -37,6 +37,7 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments.calibrate import QUICK_DIR  # where a --quick run writes unless told otherwise
+from learning.selection import best_controller_stage
 
 BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -718,8 +719,10 @@ def ship_models(approach: list, avoid: list, combined: list, models_dir: Path) -
     if len(c0["stages"]) > 1:
         out["combined-dagger"] = _copy_model(c0["stages"][-1]["stem"], models_dir / "combined-dagger")
     # Chosen on combined_val only: the rates reported (combined_report) chose nothing.
-    cands = [(st["val_summary"]["rate"], -st["iter"], c["seed"], st) for c in combined for st in c["stages"]]
-    best = max(cands, key=lambda x: (x[0], x[1], -x[2]))[3]
+    stages = [st for c in combined for st in c["stages"]]
+    seeds = [c["seed"] for c in combined for _ in c["stages"]]
+    best = stages[best_controller_stage([{"rate": st["val_summary"]["rate"], "iter": st["iter"], "seed": s}
+                                         for st, s in zip(stages, seeds, strict=True)])]
     out["controller-best"] = _copy_model(best["stem"], models_dir / "controller-best")
     out["controller-best-from"] = Path(best["stem"]).name
     # ... and by its own name, which `robograft select` compares again beside the others

@@ -27,6 +27,7 @@ from pathlib import Path
 from experiments import explore as explore_mod
 from experiments import mapper as mapper_mod
 from experiments.evaluate import Row, plan, row_summary, run_row
+from learning.selection import best_mapper_method, best_mapper_size, mapper_ships
 
 THESIS_5_4 = {"pioneer_defined": (0.81, 30), "pioneer_learned": (0.87, 30), "nao_learned": (0.78, 23)}
 THESIS_5_1 = {5: 0.000439, 10: 0.000452, 20: 0.000394, 50: 0.000415, 100: 0.000406, 200: 0.000423}
@@ -177,7 +178,7 @@ def ship_best(val: dict, per_method: dict, best_method: str, candidates: dict, b
     `eval`) with what chose it, if it beats the modelled mapper on the validation episodes
     (ties go to the learned one); otherwise remove an older `best`, so the default stays the
     modelled mapper. Returns whether a learned mapper ships."""
-    ships = per_method[best_method]["mean_rate"] >= val["modelled"]["mean_rate"]
+    ships = mapper_ships(per_method[best_method]["mean_rate"], val["modelled"]["mean_rate"])
     for suf in (".pt", ".json"):
         Path(best).with_suffix(suf).unlink(missing_ok=True)
     if not ships:
@@ -280,9 +281,9 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     candidates, per_method = {}, {}
     for m in mapper_mod.METHODS:
         sizes = {h: v for h, v in trained[m]["sizes"].items() if f"{m}-{h}" in val}
-        h = max(sizes, key=lambda h: (val[f"{m}-{h}"]["mean_rate"], -(sizes[h].get("val") or 0.0)))
+        h = best_mapper_size({h: val[f"{m}-{h}"]["mean_rate"] for h in sizes}, {h: sizes[h].get("val") for h in sizes})
         candidates[m], per_method[m] = sizes[h]["model"], {"size": int(h), **val[f"{m}-{h}"]}
-    best_method = max(per_method, key=lambda m: (per_method[m]["mean_rate"], m == "effect"))
+    best_method = best_mapper_method({m: per_method[m]["mean_rate"] for m in per_method})
     # The modelled mapper on the same validation episodes: a learned mapper becomes the
     # default (models/mapper-best) only if it carries the controllers at least as well.
     val.update(validate(cfg, adapter, {"modelled": "modelled"}, progress))

@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from experiments.evaluate import Row, plan, run_row
+from learning.selection import highest_rate
 
 CONTROLLERS = ("models/combined-learned", "models/combined-dagger")
 """the combined controllers `robograft lfd` keeps by name: plain seed 0 and DAgger (3 iterations)
@@ -233,7 +234,7 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
         val_c[Path(c).name] = r["summary"]
         R["validation"][f"pioneer | {Path(c).name}"] = r["summary"]
         dump()
-    best_c = max(cfg.controllers, key=lambda c: val_c[Path(c).name]["rate"])  # ties: the first listed
+    best_c = highest_rate({c: val_c[Path(c).name]["rate"] for c in cfg.controllers})  # ties: the first listed
     R["chosen"]["controller-best"] = {"from": Path(best_c).name, "val_rate": val_c[Path(best_c).name]["rate"]}
     sel = _selected_on(cfg, "success rate, Pioneer, combined behaviour", val_c[Path(best_c).name]["rate"],
                        {k: v["rate"] for k, v in val_c.items()}, Path(best_c).name)
@@ -257,7 +258,7 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
         val_a[name] = r["summary"]
         R["validation"][f"nao defined | {name}"] = r["summary"]
         dump()
-    best_a = max(val_a, key=lambda n: val_a[n]["rate"])
+    best_a = highest_rate({n: val_a[n]["rate"] for n in val_a})
     sel_a = _selected_on(cfg, "success rate, Nao, defined combined controller, modelled mapper",
                          val_a[best_a]["rate"], {k: v["rate"] for k, v in val_a.items()}, best_a,
                          cfg.adapter_val_indices)
