@@ -57,8 +57,18 @@ def test_a_bad_envelope_is_refused_naming_it(tmp_path, env, says):
         LearnedController(_copy(tmp_path, env))
 
 
-def test_envelope_command_measures_on_validation_and_changes_nothing_there(tmp_path, capsys):
+def _inputs(obs, fields):
+    return {f: obs[f.partition(".")[0]][f.partition(".")[2]] for f in fields}
+
+
+def test_envelope_command_measures_on_validation_and_holds_the_inputs_elsewhere(tmp_path, capsys):
+    """The envelope is the range of what the controller read on the validation episodes it
+    was measured on (recomputed here from those episodes' observations), and on other
+    episodes, whose inputs leave that range, the copy answers what the source answers to the
+    inputs held in it: different answers from the source's where an input was out."""
     from experiments.evaluate import Row, plan, run_row
+    from robograft.pipeline import Pipeline
+    from sim import scenario
     out = tmp_path / "ctl-env"
     assert main(["envelope", "--controller", SRC, "--out", str(out), "--limit", "2", "--indices", "0",
                  "--fields", "all", "--no-progress"]) == 0
@@ -69,10 +79,37 @@ def test_envelope_command_measures_on_validation_and_changes_nothing_there(tmp_p
     assert meta["weights_sha256"] == json.loads(open(f"{SRC}.json").read())["weights_sha256"]
     assert meta["selected_on"] == json.loads(open(f"{SRC}.json").read())["selected_on"]
     assert "target.time" in capsys.readouterr().out
-    # On the episodes it was measured on, no input left the range: the same episodes exactly.
+    fields = meta["input_fields"]
+    # 1. What it measured on: the minimum and maximum of each input over those two episodes.
+    pipe = Pipeline("pioneer", SRC, "combined")
+    seen = [_inputs(obs, fields) for s in scenario.load("combined_val")[:2]
+            for _, obs, _, _ in pipe.run(s, 0, record=True).steps]
+    assert len(seen) == env["measured_on"]["ticks"]
+    for f in fields:
+        assert env["ranges"][f] == pytest.approx([min(x[f] for x in seen), max(x[f] for x in seen)], abs=1e-6), f
+    # 2. Elsewhere (report episodes), the copy holds what leaves the range, and that changes answers.
+    held_in = {f: tuple(r) for f, r in env["ranges"].items()}
+    out_ticks = changed = 0
+    for s in scenario.load("combined_report")[:2]:
+        steps = pipe.run(s, 0, record=True).steps
+        held, plain, plain_held = LearnedController(out), LearnedController(SRC), LearnedController(SRC)
+        for tick, obs, _, _ in steps:
+            x = _inputs(obs, fields)
+            clamped = {o: dict(obs[o]) for o in ("target", "obstacle")}
+            for f, v in x.items():
+                lo, hi = held_in[f]
+                clamped[f.partition(".")[0]][f.partition(".")[2]] = min(hi, max(lo, v))
+            out_ticks += any(not held_in[f][0] <= v <= held_in[f][1] for f, v in x.items())
+            a, b, c = held.step(obs), plain_held.step(clamped), plain.step(obs)
+            assert a == b, (s.name, tick)
+            changed += a != c
+    assert out_ticks > 10, "the other episodes stayed inside the envelope: the test did not test"
+    assert changed > 10, f"{out_ticks} ticks had an input out of the range, {changed} answers changed"
+    # 3. And on the episodes it was measured on, nothing was out: the same episodes exactly.
     tasks = plan("combined_val", (0,), limit=2)
     a = run_row(Row("pioneer", SRC), tasks, jobs=1, progress=False)
     b = run_row(Row("pioneer", str(out)), tasks, jobs=1, progress=False)
+    assert len(a) == len(b) == 2
     assert [(e["outcome"], e["ticks"], e["time_s"]) for e in a] == [(e["outcome"], e["ticks"], e["time_s"]) for e in b]
 
 
