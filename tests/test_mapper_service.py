@@ -277,8 +277,12 @@ def test_the_shipped_mappers_learned_through_another_adapter_say_what_chose_them
     sel = json.loads(Path(f"models/mapper-via-{via}.json").read_text())["selected_on"]
     assert sel["scenarios"] == "combined_val" and sel["never_used_for"].endswith("(combined_report)")
     assert sel["adapter"] == {"memory": "models/adapter-memory", "geometric": "geometric", "wide": "models/adapter-wide"}[via]
-    chosen = [r for k, r in sel["rates"].items() if k.startswith(sel["chosen"] + "-")]
-    assert chosen and chosen[0] >= sel["rates"]["modelled"]  # it ships only if it carries them as well
+    # the size that shipped (the file it was copied from), not the first rate of its method
+    shipped = Path(sel["copied_from"]).name.removeprefix("mapper-")
+    assert shipped.rpartition("-")[0] == sel["chosen"] and shipped in sel["rates"], (shipped, sel["rates"])
+    learned = {k: v for k, v in sel["rates"].items() if k != "modelled"}
+    assert sel["rates"][shipped] == max(learned.values())  # the best of every method's validated sizes
+    assert sel["rates"][shipped] >= sel["rates"]["modelled"]  # it ships only if it carries them as well
     fwd = m.step({"forward": 1.0, "turn": 0.0})
     still = m.step({"forward": 0.0, "turn": 0.0})
     assert fwd["forward"] > 0.5 and abs(still["forward"]) < 0.2, (fwd, still)

@@ -38,12 +38,24 @@ def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(reprod
         assert meta["mapper"]["components_matched"] == comps and meta["family"] == "linear"
     best = r["best"]
     assert best["ships"] == ((models / "mapper-best.json").exists() and (models / "mapper-best.pt").exists())
+    # The choice, checked against the validation rates themselves (not against what wrote it):
+    # each method's size is one of its best, the method one with the best rate of them all, and
+    # it ships exactly when that rate is at least the modelled mapper's.
+    val = r["validation"]
+    learned = {k: v["mean_rate"] for k, v in val.items() if k != "modelled"}
+    assert learned and set(r["per_method"]) == set(r["candidates"])
+    for m, pm in r["per_method"].items():
+        assert learned[f"{m}-{pm['size']}"] == pm["mean_rate"] == max(v for k, v in learned.items()
+                                                                       if k.rpartition("-")[0] == m), m
+    assert r["per_method"][best["method"]]["mean_rate"] == max(learned.values())
+    assert best["model"] == r["candidates"][best["method"]]
+    assert best["ships"] == (max(learned.values()) >= val["modelled"]["mean_rate"])
     if best["ships"]:
         sel = json.loads((models / "mapper-best.json").read_text())["selected_on"]
         assert sel["scenarios"] == "combined_val" and sel["never_used_for"].endswith("(combined_report)")
-        assert sel["chosen"] == best["method"]
-    else:  # the modelled mapper carried the controller better on validation: nothing learned ships
-        assert r["per_method"][best["method"]]["mean_rate"] < r["validation"]["modelled"]["mean_rate"]
+        assert sel["rates"] == {k: round(v["mean_rate"], 4) for k, v in val.items()}
+        assert sel["copied_from"] == best["model"]
+        assert (models / "mapper-best.pt").read_bytes() == Path(best["model"]).with_suffix(".pt").read_bytes()
     assert r["config"]["val_scenarios"] != r["config"]["report_scenarios"]
     core = NaoLearnedMapper(best["model"])
     cmd = core.step({"forward": 0.5, "turn": 0.0})

@@ -38,6 +38,7 @@ def test_shipped_choices_record_what_chose_them():
         sel = json.loads((ROOT / "models" / f"{name}.json").read_text())["selected_on"]
         assert sel["scenarios"].endswith("_val") and sel["never_used_for"].endswith("_report)")
         assert sel["chosen"] in sel["candidates"] and sel["value"] == max(sel["candidates"].values())
+        assert sel["candidates"][sel["chosen"]] == sel["value"]  # the one chosen is one with the best value
         assert len(sel["episode_seeds"]) >= (60 if name == "controller-best" else 20)
         report = json.loads((ROOT / "docs" / "selection.json").read_text())["report_plan"]
         assert not set(sel["episode_seeds"]) & set(report["episode_seeds"])
