@@ -560,9 +560,12 @@ def write_docs(R: dict, docs_dir: Path) -> None:
 
 def paired(a: list, b: list) -> dict:
     """Episode by episode (the same seeds): successes of one only, and an exact two-sided
-    McNemar (sign) test on the discordant pairs."""
-    ab = sum(1 for x, y in zip(a, b) if x == "success" and y != "success")
-    ba = sum(1 for x, y in zip(a, b) if x != "success" and y == "success")
+    McNemar (sign) test on the discordant pairs. Both runs hold the same episodes, all of them:
+    a pairing over the shorter would drop the other's last episodes unseen."""
+    if len(a) != len(b):
+        raise ValueError(f"paired runs hold {len(a)} and {len(b)} episodes: not the same episodes")
+    ab = sum(1 for x, y in zip(a, b, strict=True) if x == "success" and y != "success")
+    ba = sum(1 for x, y in zip(a, b, strict=True) if x != "success" and y == "success")
     n = ab + ba
     p = min(1.0, 2 * sum(math.comb(n, k) for k in range(0, min(ab, ba) + 1)) / 2 ** n) if n else 1.0
     return {"only_first": ab, "only_second": ba, "mcnemar_p": p, "episodes": len(a)}

@@ -203,7 +203,8 @@ def explore(robot: str, out_dir: str | Path, cfg: ExploreConfig = ExploreConfig(
                    quiet=True, params=params)
         try:
             st.start()
-            results = st.run_episodes(timeout=600.0 + 0.5 * sum(need.values()))
+            results = st.run_episodes(timeout=600.0 + 0.5 * sum(need.values()),
+                                      expect=len(json.loads(scen.read_text())["scenarios"]))
         finally:
             paths = st.stop()
         if not paths.get("mcap"):

@@ -778,11 +778,13 @@ def bus_check(stem: str, b: Budget, listen: str | None, work: Path) -> dict:
                                    "policy": stem})
     try:
         st.start()
-        bus = st.run_episodes(timeout=300)
+        bus = st.run_episodes(timeout=300, expect=len(plan))
         status = [s for s in st.status() if s.get("service") == "controller"]
     finally:
         st.stop()
-    same = [(l.outcome, l.ticks) == (r["outcome"], r["ticks"]) for l, r in zip(local, bus)]
+    if not len(local) == len(bus) == len(plan):
+        raise RuntimeError(f"bus check: {len(plan)} episodes asked for, {len(local)} in-process, {len(bus)} over the bus")
+    same = [(l.outcome, l.ticks) == (r["outcome"], r["ticks"]) for l, r in zip(local, bus, strict=True)]
     return {"episodes": len(bus), "identical": sum(same), "model": status[0].get("model") if status else None,
             "outcomes": [r["outcome"] for r in bus]}
 

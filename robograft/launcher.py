@@ -600,8 +600,11 @@ class Stack:
         if self.supervisor is not None and self.supervisor.failure:
             raise StackError(self.supervisor.failure)
 
-    def run_episodes(self, on_episode=None, timeout: float | None = None) -> list[dict]:
-        """Follow events until run_end; returns the episode_end data, in order."""
+    def run_episodes(self, on_episode=None, timeout: float | None = None, expect: int | None = None) -> list[dict]:
+        """Follow events until run_end; returns the episode_end data, in order. The run's
+        episodes are all there or it raises: as many episode_end events as run_end counts
+        (an episode_end lost on the way would otherwise shorten every comparison made with
+        the list), and, given `expect`, as many as were asked for."""
         results = []
         t_end = None if timeout is None else time.monotonic() + timeout
         while True:
@@ -618,6 +621,11 @@ class Stack:
             elif ev["event"] in ("cmd_timeout", "fault", "hold", "resume") and not self.quiet:
                 print(f"[{ev['event']}] {ev['text']}", file=sys.stderr)
             elif ev["event"] == "run_end":
+                ended = ev["data"]["episodes"]
+                if len(results) != ended or (expect is not None and ended != expect):
+                    raise StackError(f"run_end counts {ended} episode(s), {len(results)} episode_end event(s) came"
+                                     + (f", {expect} were asked for" if expect is not None else "")
+                                     + f" (episodes {[r['episode'] for r in results]})")
                 return results
 
     def status(self) -> list[dict]:

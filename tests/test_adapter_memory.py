@@ -141,7 +141,15 @@ def test_a_learned_visibility_model_runs_in_the_nao_pipeline(tmp_path):
     stem = _model(tmp_path / "mem", with_time=True)
     s = scenario.parse({"scenarios": [{**scenario.load("combined")[0].to_dict(), "timeout_s": 1.0}]})[0]
     r = Pipeline("nao", "defined", "combined", adapter=stem).run(s, 0, record=True)
-    assert r.outcome is not None and r.ticks >= 9 and len(r.steps) == r.ticks
+    # the whole second, one step a tick (0.1 s), to its timeout
+    assert (r.outcome, r.ticks, len(r.steps)) == ("timeout", 10, 10)
+    # each decision is the controller's on what this learned adapter made of that tick's
+    # observation (its memory carried from tick to tick), and not what the geometric one makes
+    from services.controller import ControllerConfig, DefinedController
+    ad, ctl = Adapter(str(stem)), DefinedController(ControllerConfig(behaviour="combined"))
+    assert [dec for _, _, dec, _ in r.steps] == [ctl.step(ad.step(obs)) for _, obs, _, _ in r.steps]
+    geo, ctl = Adapter("geometric"), DefinedController(ControllerConfig(behaviour="combined"))
+    assert sum(dec != ctl.step(geo.step(obs)) for _, obs, dec, _ in r.steps) >= 5
 
 
 @pytest.mark.skipif(not (ROOT / "models" / "adapter-memory.pt").exists(), reason="no models/adapter-memory")
@@ -172,6 +180,8 @@ def test_paired_comparison_counts_discordant_episodes():
     r = paired(["success", "crash", "success", "timeout"], ["crash", "crash", "success", "success"])
     assert (r["only_first"], r["only_second"], r["episodes"]) == (1, 1, 4) and r["mcnemar_p"] == 1.0
     assert paired(["success"] * 10, ["crash"] * 10)["mcnemar_p"] == pytest.approx(2 / 1024)
+    with pytest.raises(ValueError, match="hold 4 and 3 episodes"):  # one run lost an episode: no pairing
+        paired(["success", "crash", "success", "timeout"], ["crash", "crash", "success"])
 
 
 def test_the_adapters_time_cap_is_the_detectors():
@@ -220,6 +230,7 @@ def test_the_adapter_service_runs_the_memory_adapter_as_its_core_does():
         router.close()
     core = Adapter("models/adapter-memory")
     want = [core.step(o) for o in stream]
-    for g, w in zip(sorted(got, key=lambda d: d["tick"]), want):
+    assert [d["tick"] for d in sorted(got, key=lambda d: d["tick"])] == list(range(len(stream)))
+    for g, w in zip(sorted(got, key=lambda d: d["tick"]), want, strict=True):
         for o in ("target", "obstacle"):
             assert g[o] == pytest.approx(w[o]), (g["tick"], o)

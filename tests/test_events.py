@@ -90,6 +90,29 @@ def test_episode_events_count_only_from_the_runs_simulator(stack):
     assert any("'simulator/simulator-2'" in e for e in stack.event_errors)
 
 
+@pytest.mark.parametrize("feed, expect, says", [
+    ([episode_end(0), episode_end(2)], None, "run_end counts 3 episode.s., 2 episode_end"),  # episode 1 lost
+    ([episode_end(0), episode_end(1), episode_end(2)], 4, "4 were asked for"),
+    ([], None, "run_end counts 3 episode.s., 0 episode_end"),
+])
+def test_a_run_missing_episodes_is_an_error_not_a_shorter_list(stack, feed, expect, says):
+    """A comparison of the bus run with another (zip over both) would end at the shorter: the
+    launcher refuses a run whose episode_end events are fewer than run_end counts or than asked."""
+    from robograft.launcher import StackError
+    for d in feed:
+        stack._on_event(_Sample(event("episode_end", **d)))
+    stack._on_event(_Sample(event("run_end", episodes=3)))
+    with pytest.raises(StackError, match=says):
+        stack.run_episodes(timeout=5, expect=expect)
+
+
+def test_a_whole_run_is_returned_whole(stack):
+    for i in range(3):
+        stack._on_event(_Sample(event("episode_end", **episode_end(i))))
+    stack._on_event(_Sample(event("run_end", episodes=3)))
+    assert [r["episode"] for r in stack.run_episodes(timeout=5, expect=3)] == [0, 1, 2]
+
+
 def test_event_data_is_checked_field_by_field():
     assert event_data_problem("episode_end", episode_end(0)) is None
     assert event_data_problem("episode_end", {}) == "data has no 'scenario'"

@@ -174,7 +174,8 @@ def test_online_compiled_sgd_is_the_numpy_loop(family):
         order = rng.permutation(len(X))
         a.epoch(X, Y, order)
         b.epoch(X, Y, order)
-    for p, q in zip(a.params + a.velocity, b.params + b.velocity):
+    assert len(a.params + a.velocity) == len(b.params + b.velocity) > 0
+    for p, q in zip(a.params + a.velocity, b.params + b.velocity, strict=True):
         np.testing.assert_allclose(p, q, rtol=1e-4, atol=1e-6)
     assert not np.allclose(a.params[0], _OnlineSGD(net, 0.05, 0.8).params[0])  # it trained
     if a.mask is not None:

@@ -74,11 +74,13 @@ def test_reader_pairs_each_observation_with_the_decision_made_on_it(recorded):
     ctl = DefinedController(ControllerConfig(behaviour="approach"))
     eps = read_episodes(recorded["mcap"])
     n = 0
-    for e, summary in zip(eps, recorded["episodes"]):
+    assert len(eps) == len(recorded["episodes"]) == 6
+    for e, summary in zip(eps, recorded["episodes"], strict=True):
         assert e.unpaired == 0
         assert e.ticks == sorted(set(e.ticks))
         assert len(e.ticks) == summary["ticks"] + 1  # every tick, and the final frame
-        for o, d in zip(e.obs, e.decisions):
+        assert len(e.obs) == len(e.decisions) == len(e.ticks)
+        for o, d in zip(e.obs, e.decisions, strict=True):
             assert (o["episode"], o["tick"]) == (d["episode"], d["tick"])
             assert ctl.step(o) == {"forward": d["forward"], "turn": d["turn"]}  # exact: msgpack float64
             n += 1
@@ -103,8 +105,12 @@ def test_reader_matches_by_episode_and_tick_not_by_arrival(tmp_path):
             d.update({"forward": float(5 * ep + t), "turn": 0.0})
             rec.write(key("pioneer", "decision"), encode(key("pioneer", "decision"), d, check=True))
     rec.close()
-    for e in read_episodes(path):
-        for o, d in zip(e.obs, e.decisions):
+    eps = read_episodes(path)
+    assert [e.episode for e in eps] == [0, 1]
+    for e in eps:
+        assert e.unpaired == 0 and e.ticks == list(range(5))
+        assert len(e.obs) == len(e.decisions) == 5
+        for o, d in zip(e.obs, e.decisions, strict=True):
             assert round(o["target"]["x"] * 10) == d["forward"]
 
 
@@ -117,11 +123,14 @@ def test_a_learned_controller_runs_in_the_stack_over_the_bus(recorded, tmp_path)
                        "policy": str(stem)})
     try:
         st.start()
-        results = st.run_episodes(timeout=120)
+        results = st.run_episodes(timeout=120, expect=1)
         status = {s["service"]: s for s in st.status()}
     finally:
         st.stop()
-    assert len(results) == 1 and results[0]["outcome"] in OUTCOMES
+    from robograft.pipeline import Pipeline
+    from sim import scenario as scenario_mod
+    local = Pipeline("pioneer", str(stem), "approach").run(scenario_mod.load(str(scen))[0], 0)
+    assert [(r["outcome"], r["ticks"]) for r in results] == [(local.outcome, local.ticks)]  # the in-process run's
     ctl = status["controller"]
     assert ctl["model"] == str(stem)
     assert ctl["config"]["policy"] == str(stem)
@@ -189,4 +198,4 @@ def test_lfd_quick_runs_end_to_end(reproduce_quick):
     meta = json.loads((models / "controller-best.json").read_text())
     assert meta["family"] == "sum" and meta["recordings"]
     results = json.loads((reproduce_quick.root / "lfd" / "lfd-results.json").read_text())
-    assert results["bus_check"]["identical"] == results["bus_check"]["episodes"] > 0
+    assert results["bus_check"]["identical"] == results["bus_check"]["episodes"] == results["budget"]["bus_check"] > 0
