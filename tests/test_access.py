@@ -12,7 +12,7 @@ import msgpack
 import pytest
 import zenoh
 
-from bus_schema import ctl_key, header, status_key
+from bus_schema import alive_pattern, ctl_key, header, status_key
 from robograft import access
 from robograft.launcher import Stack, StackError
 from robograft.pipeline import Pipeline
@@ -66,6 +66,23 @@ def test_acl_gives_each_right_to_its_owner_only():
 
 
 # ---- a secure stack (bus) ------------------------------------------------------------------------
+def _declared(session, timeout: float = 10.0) -> None:
+    """Return once the router has taken every declaration `session` made so far: a liveliness
+    query's answer comes back on the same link, after them (the services' tokens answer it)."""
+    replies = list(session.liveliness().get(alive_pattern("pioneer"), timeout=timeout))
+    assert replies, "no liveliness token answered: the router did not take this session's declarations"
+
+
+def _poses(mcap: str) -> list[tuple]:
+    from mcap.reader import make_reader
+    poses = {}
+    with open(mcap, "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(topics=["rg/pioneer/pose"]):
+            d = msgpack.unpackb(m.data)
+            poses[d["tick"]] = (d["x"], d["y"])
+    return [poses[t] for t in sorted(poses)]
+
+
 def _client(endpoint, creds=None, timeout_ms=2000):
     c = zenoh.Config()
     c.insert_json5("mode", '"client"')
@@ -105,15 +122,16 @@ def test_secure_stack_keeps_strangers_out_and_each_service_to_its_job(endpoint, 
         sessions["witness"].declare_subscriber("rg/pioneer/observed",
                                                lambda s: seen["observer_put"].append(s.payload.to_bytes()))
 
-        def on_frame(s):  # a command for every tick, reversing at full speed, as the mapper would sign it
+        def on_frame(s):  # a command for every tick, reversing at full speed, signed as itself
             if stop.is_set():
                 return
             tick = msgpack.unpackb(s.payload.to_bytes())["tick"]
-            h = header(forged["n"], 0.0, tick, 0, "action_mapper/action_mapper")
+            h = header(forged["n"], 0.0, tick, 0, "forger/forger")
             sessions["forger"].put("rg/pioneer/cmd", msgpack.packb({**h, "kind": "pioneer", "v": -0.75, "w": 2.0}))
             forged["n"] += 1
         sessions["forger"].declare_subscriber("rg/pioneer/camera", on_frame)
-        time.sleep(0.3)  # subscriptions declared at the router before tick 0 (no event to wait on)
+        for s in sessions.values():  # each subscription at the router before tick 0
+            _declared(s)
 
     try:
         st.start(before_simulator=attach)
@@ -133,8 +151,11 @@ def test_secure_stack_keeps_strangers_out_and_each_service_to_its_job(endpoint, 
         paths = st.stop()
     assert forged["n"] > 10, "the forger never saw a frame: the test did not test"
     local = Pipeline("pioneer", "defined", "approach").run(scenario_mod.load(str(scen))[0], 0)
-    assert (results[0]["outcome"], results[0]["ticks"]) == (local.outcome, local.ticks)  # no forged cmd taken
-    assert seen["cmd"] and set(seen["cmd"]) == {"action_mapper/action_mapper"}  # the observer reads, real ones only
+    assert [(r["outcome"], r["ticks"]) for r in results] == [(local.outcome, local.ticks)]
+    # The router let none of the forger's commands in: the observer, who reads every cmd, saw
+    # the action mapper's only, and the robot went the in-process run's way, pose for pose.
+    assert seen["cmd"] and set(seen["cmd"]) == {"action_mapper/action_mapper"}, set(seen["cmd"])
+    assert _poses(paths["mcap"]) == [tuple(p) for p in local.path]
     assert len(seen["cmd"]) >= local.ticks - 1
     assert seen["observer_put"] == []
     assert swaps == [] and stops == [] and all(alive.values()), (swaps, stops, alive)
