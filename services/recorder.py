@@ -135,7 +135,7 @@ class McapRecorder:
         self.refused = Counter()  # reason -> samples not recorded
         self.last_refusal: str | None = None
         # Live counters for @status (the service puts this dict in its config).
-        self.stats = {"path": str(self.path), "records": 0, "bytes": 0, "stamp_unusable": 0,
+        self.stats = {"path": str(self.path), "records": 0, "bytes": 0, "channels": 0, "stamp_unusable": 0,
                       "refused": self.refused, "fault": None, "complete": False, "fsync_s": fsync_s}
         self.fsync_s = fsync_s
         self._last_sync = time.monotonic()
@@ -187,6 +187,7 @@ class McapRecorder:
             if ch is None:
                 ch = self._w.register_channel(topic=key, message_encoding="msgpack", schema_id=0)
                 self._channels[key] = ch
+                self.stats["channels"] = len(self._channels)
             self._w.add_message(ch, log_time=now, data=bytes(payload), publish_time=publish, sequence=seq)
         except Exception as e:  # noqa: BLE001 - every field is checked above: this is a bug of ours
             # The writer may hold half a record now: none of it reaches the file, and the
@@ -378,8 +379,8 @@ def main(argv=None) -> int:
         def count(s):
             k = str(s.key_expr)
             with svc.lock:
-                svc.received[k] += 1
-                svc.handled[k] += 1
+                svc.received[svc._counted(svc.received, k)] += 1  # made-up keys: one entry past KEYS
+                svc.handled[svc._counted(svc.handled, k)] += 1
         svc._subs.append(svc.session.declare_subscriber(pattern, count))
         return svc.run()
     if keep == "all":
@@ -402,7 +403,7 @@ def main(argv=None) -> int:
         if noted[reason] <= 5 or noted[reason] % 1000 == 0:
             svc._reject(k, s, f"{reason} (not recorded; {noted[reason]} so far)")
         else:
-            svc.rejected[k] += 1
+            svc.rejected[svc._counted(svc.rejected, k)] += 1
 
     def report_fault() -> None:
         svc.fatal = f"recording {rec.path} stopped: {rec.fault}"
@@ -419,7 +420,7 @@ def main(argv=None) -> int:
     def on_sample(s):
         k = str(s.key_expr)
         with svc.lock:
-            svc.received[k] += 1
+            svc.received[svc._counted(svc.received, k)] += 1  # made-up keys: one entry past KEYS
             try:
                 payload = s.payload.to_bytes()
                 d = None
@@ -454,7 +455,7 @@ def main(argv=None) -> int:
                 log.exception("recording a sample on %s failed", k)
                 svc._reject(k, s, f"recorder error {type(e).__name__}: {e}")
             finally:
-                svc.handled[k] += 1
+                svc.handled[svc._counted(svc.handled, k)] += 1
 
     def close():
         had = rec.fault

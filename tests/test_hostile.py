@@ -21,7 +21,8 @@ from mcap.reader import make_reader
 from bus_schema import header
 from robograft.launcher import Stack
 from robograft.pipeline import Pipeline
-from services.runtime import zenoh_config
+from services.recorder import MAX_CHANNELS
+from services.runtime import Service, zenoh_config
 from sim import scenario as scenario_mod
 from tests.conftest import write_scenarios
 
@@ -66,6 +67,7 @@ def _hostile(rng: random.Random, n: int) -> tuple[str, bytes]:
 
 
 EPISODES = 3
+CHANNEL_KB = 1.0
 
 
 def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
@@ -73,7 +75,7 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
     st = Stack("pioneer", endpoint=endpoint, rerun="off", run_dir=tmp_path / "run", quiet=True,
                params={"scenarios": str(scen), "episodes": EPISODES, "mode": "lockstep", "behaviour": "approach",
                        "policy": "defined"})
-    stop, sent = threading.Event(), {"n": 0}
+    stop, sent = threading.Event(), {"n": 0, "bytes": 0, "keys": 0}
     session = {}
 
     def flood():
@@ -82,6 +84,8 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
         while not stop.is_set():
             k, b = _hostile(rng, sent["n"])
             s.put(k, b)
+            sent["bytes"] += len(b)
+            sent["keys"] += k.startswith("rg/pioneer/junk")
             sent["n"] += 1
             if sent["n"] % 200 == 0:
                 stop.wait(0.01)  # a flood, not a busy loop that starves the stack on 2 cores
@@ -97,7 +101,8 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
         # of them: one short episode at peer sessions' pace can end before 500 samples come).
         snaps = []
         results = st.run_episodes(on_episode=lambda d: snaps.append(
-            ({p.name: _rss_kb(p.popen.pid) for p in st.procs.values() if p.popen.poll() is None}, sent["n"])),
+            ({p.name: _rss_kb(p.popen.pid) for p in st.procs.values() if p.popen.poll() is None}, sent["n"],
+             sent["bytes"], sent["keys"])),
             timeout=180)
         stop.set()
         status = {}
@@ -122,11 +127,29 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
         done = status[svc].get("config", {}).get("recording", {}).get("records", 0) if svc == "recorder" \
             else status[svc]["processed"]
         assert done > 0, status[svc]
-    (rss0, n0), (rss1, n1) = snaps[0], snaps[-1]
+    # What a flood of senders and keys could grow, bounded where it is kept: the last seq per
+    # (key, sender), the per-key counters, the recorder's channels.
+    for svc in ("detector", "controller", "action_mapper", "simulator", "recorder"):
+        st_ = status[svc]
+        assert len(st_["seen_seq"]) <= Service.SENDERS, (svc, len(st_["seen_seq"]))
+        for counter in ("received", "handled", "rejected", "published", "suppressed"):
+            assert len(st_[counter]) <= Service.KEYS + 1, (svc, counter, len(st_[counter]))
+    assert sent["n"] // 7 > 1000, "fewer than 1,000 made-up keys were sent: the key bound did not check"
+    rec = status["recorder"]["config"]["recording"]
+    assert 0 < rec["channels"] <= MAX_CHANNELS, rec["channels"]
+    (rss0, n0, b0, k0), (rss1, n1, b1, k1) = snaps[0], snaps[-1]
     assert len(snaps) == EPISODES
     assert n1 - n0 > 500, "the flood stopped after the first episode: the memory check did not check"
+    # A leak that kept an eighth of each sample would grow by an eighth of the flood: the bound is
+    # below that (RssAnon, kB; the flood's bytes over the same episodes). The recorder's one
+    # allowance is what it keeps per key by design, a channel (bounded above): at most
+    # CHANNEL_KB for each key new in the window (about 0.4 kB measured in Python objects).
+    flood_kb = (b1 - b0) / 1024
     grown = {k: rss1[k] - rss0[k] for k in rss1 if k in rss0}
-    assert all(g < 20_000 for g in grown.values()), f"private memory (RssAnon) grew after the first episode (kB): {grown}"
+    allowed = {k: flood_kb / 8 + (CHANNEL_KB * (k1 - k0) if k == "recorder" else 0) for k in grown}
+    assert all(grown[k] < allowed[k] for k in grown), \
+        f"private memory (RssAnon) grew after the first episode by {grown} kB, more than {allowed} kB " \
+        f"(the flood was {flood_kb:.0f} kB, {k1 - k0} new keys)"
     cmds: dict[int, set] = {}
     with open(paths["mcap"], "rb") as f:
         for _, ch, m in make_reader(f).iter_messages():  # the whole file reads back
