@@ -15,6 +15,7 @@ from services.action_mapper import make_mapper
 from services.adapter import Adapter
 from services.controller import make_controller
 from services.gaze import Gaze, GazeConfig
+from robograft.drive import cmd_limits
 from services.learned import model_exists
 
 SETTINGS = settings(max_examples=150, deadline=None, derandomize=True,
@@ -63,17 +64,23 @@ def _valid_input(robot: str, topic: str, d: dict) -> bool:
         return False
 
 
-CONTROLLERS = ["defined"] + [m for m in ("models/controller-best", "models/controller-best-env") if model_exists(m)]
-ADAPTERS = ["geometric", "identity"] + [m for m in ("models/adapter-best", "models/adapter-memory", "models/adapter-wide")
-                                        if model_exists(m)]
-MAPPERS = ["modelled"] + [m for m in ("models/mapper-effect-7", "models/mapper-linear-0", "models/mapper-via-wide")
-                          if model_exists(m)]
+# Every shipped model is a case whether it is there or not: a missing one skips, naming itself
+# (and under CI a skip is an error: tests/conftest.py), rather than leaving the list unseen.
+CONTROLLERS = ["defined", "models/controller-best", "models/controller-best-env"]
+ADAPTERS = ["geometric", "identity", "models/adapter-best", "models/adapter-memory", "models/adapter-wide"]
+MAPPERS = ["modelled", "models/mapper-effect-7", "models/mapper-linear-0", "models/mapper-via-wide"]
+
+
+def _needs(spec: str) -> None:
+    if spec.startswith("models/") and not model_exists(spec):
+        pytest.skip(f"{spec}.pt/.json missing: this model's case is not run")
 
 
 @pytest.mark.parametrize("spec", CONTROLLERS)
 @SETTINGS
 @given(obs=observation("pioneer"))
 def test_controllers_answer_every_valid_observation_with_a_valid_decision(spec, obs):
+    _needs(spec)
     assert _valid_input("pioneer", "obs", obs)
     c = _controller(spec)
     out = c.step(obs)
@@ -84,6 +91,7 @@ def test_controllers_answer_every_valid_observation_with_a_valid_decision(spec, 
 @SETTINGS
 @given(obs=observation("nao"), again=observation("nao"))
 def test_adapters_answer_every_valid_nao_observation_with_a_valid_pioneer_one(spec, obs, again):
+    _needs(spec)
     assert _valid_input("nao", "obs", obs)
     a = _adapter(spec)
     for o in (obs, again):  # twice: a learned adapter's memory of the last seen object
@@ -95,10 +103,20 @@ def test_adapters_answer_every_valid_nao_observation_with_a_valid_pioneer_one(sp
 @SETTINGS
 @given(dec=decision())
 def test_mappers_answer_every_valid_decision_with_a_command_in_range(robot, spec, dec):
+    _needs(spec)
     m = _mapper(robot, spec)
     out = m.step(dec)
     body = {k: v for k, v in out.items() if k != "kind"}
     _accepted(robot, "cmd", body, kind=robot)
+    # and within what the robot itself takes (the wire's range is wider: Pioneer v +-2, w +-5)
+    limits = cmd_limits(robot)
+    assert set(body) == set(limits) and all(abs(body[f]) <= limits[f] for f in limits), (body, limits)
+
+
+def test_the_pioneers_command_limits_are_its_own_top_speeds():
+    from sim.pioneer import PioneerConfig
+    c = PioneerConfig()
+    assert cmd_limits("pioneer") == {"v": c.max_v, "w": c.max_w} == {"v": 0.75, "w": 2.0}
 
 
 @SETTINGS
@@ -106,8 +124,7 @@ def test_mappers_answer_every_valid_decision_with_a_command_in_range(robot, spec
 def test_gaze_answers_every_valid_observation_with_a_head_command_in_range(obs, yaw, pitch, t):
     g = _gaze()
     out = g.step(obs, {"yaw": yaw, "pitch": pitch}, t)
-    if out is not None:
-        _accepted("nao", "head_cmd", {"yaw": out["yaw"], "pitch": out["pitch"]})
+    _accepted("nao", "head_cmd", {"yaw": out["yaw"], "pitch": out["pitch"]})
 
 
 # cores built once per spec: hypothesis calls the test body many times
