@@ -20,7 +20,7 @@ demo: $(STAMP)
 	$(BIN)/robograft demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -rs
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

@@ -125,12 +125,45 @@ def pytest_runtest_setup(item):
     _CURRENT[:] = [item]
 
 
+CI_MAY_SKIP: dict[str, str] = {}
+"""node id (or its prefix, a file or a test without its parameters) -> why CI may skip it.
+Empty: CI (.ci/run) installs what every test needs, so any skip there is something missing."""
+
+
+def ci_skip_allowed(nodeid: str) -> str | None:
+    """Why CI may skip `nodeid`, or None."""
+    for k, why in CI_MAY_SKIP.items():
+        if nodeid == k or nodeid.startswith(k + "[") or nodeid.startswith(k + "::"):
+            return why
+    return None
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     """Every router port of the suite comes from `free_port`: a core test that takes one
-    (itself or through its fixtures) is mislabelled and fails, so `-m core` stays bus-free."""
+    (itself or through its fixtures) is mislabelled and fails, so `-m core` stays bus-free.
+    Under CI=true, a skip (of a test not in CI_MAY_SKIP) is an error: a package CI failed
+    to install must not leave tests out of a green run."""
     outcome = yield
     rep = outcome.get_result()
     if rep.when == "teardown" and item in _BUS_USED and item.get_closest_marker("bus") is None:
         rep.outcome = "failed"
         rep.longrepr = f"{item.nodeid} uses the bus (it took a port): mark it @pytest.mark.bus"
+    if (os.environ.get("CI") == "true" and rep.skipped and not hasattr(rep, "wasxfail")
+            and ci_skip_allowed(item.nodeid) is None):
+        reason = rep.longrepr[2] if isinstance(rep.longrepr, tuple) else str(rep.longrepr)
+        rep.outcome = "failed"
+        rep.longrepr = (f"{item.nodeid} skipped under CI=true ({reason}): CI is meant to run it. Install what it "
+                        "needs in .ci/run, or add it to CI_MAY_SKIP in tests/conftest.py with the reason")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    """A whole module skipped at collection (`pytest.skip(allow_module_level=True)`) is, under
+    CI=true, an error as a test's skip is."""
+    outcome = yield
+    rep = outcome.get_result()
+    if os.environ.get("CI") == "true" and rep.skipped and ci_skip_allowed(rep.nodeid) is None:
+        reason = rep.longrepr[2] if isinstance(rep.longrepr, tuple) else str(rep.longrepr)
+        rep.outcome = "failed"
+        rep.longrepr = f"{rep.nodeid} skipped under CI=true ({reason}): CI is meant to run it"

@@ -209,7 +209,20 @@ def test_a_broken_certificates_directory_is_refused_naming_the_file(cli, certs, 
             assert "Traceback" not in err
 
 
-def test_tls_flags_and_endpoints_go_together(cli, certs, tmp_path):
+@pytest.fixture
+def pem_shaped(tmp_path) -> Path:
+    """certs/{sim,router} holding files of the right PEM shape (what is checked before a link
+    is tried), made without openssl: the flag checks below never open a link."""
+    for host in ("sim", "router"):
+        d = tmp_path / "pem" / host
+        d.mkdir(parents=True)
+        for f, kind in (("ca.pem", "CERTIFICATE"), ("cert.pem", "CERTIFICATE"), ("key.pem", "PRIVATE KEY")):
+            (d / f).write_text(f"-----BEGIN {kind}-----\nMIIB\n-----END {kind}-----\n")
+    return tmp_path / "pem"
+
+
+def test_tls_flags_and_endpoints_go_together(cli, pem_shaped, tmp_path):
+    certs = pem_shaped
     for argv, words in ((["up", "pioneer", "--connect", "tcp/127.0.0.1:7", "--tls", certs / "sim"], "no tls/HOST:PORT"),
                         (["up", "pioneer", "--connect", "tls/127.0.0.1:7"], "give --tls DIR"),
                         (["router", "--listen", "tls/127.0.0.1:7"], "give --tls DIR"),
