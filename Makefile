@@ -24,6 +24,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
+	# then which test notices each rule broken on purpose: section 8 of docs/benchmarks.md
+	$(BIN)/python -m bench.mutations
 
 clean:
 	rm -rf $(VENV) build *.egg-info

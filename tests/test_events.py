@@ -94,7 +94,7 @@ def test_episode_events_count_only_from_the_runs_simulator(stack):
     ([episode_end(0), episode_end(2)], None, "run_end counts 3 episode.s., 2 episode_end"),  # episode 1 lost
     ([episode_end(0), episode_end(1), episode_end(2)], 4, "4 were asked for"),
     ([], None, "run_end counts 3 episode.s., 0 episode_end"),
-])
+], ids=["one-lost", "fewer-than-asked", "none-came"])
 def test_a_run_missing_episodes_is_an_error_not_a_shorter_list(stack, feed, expect, says):
     """A comparison of the bus run with another (zip over both) would end at the shorter: the
     launcher refuses a run whose episode_end events are fewer than run_end counts or than asked."""
