@@ -27,7 +27,7 @@ from pathlib import Path
 from experiments import explore as explore_mod
 from experiments import mapper as mapper_mod
 from experiments.evaluate import Row, plan, row_summary, run_row
-from learning.selection import best_mapper_method, best_mapper_size, mapper_ships
+from learning.selection import choose_mapper, mapper_ships
 
 THESIS_5_4 = {"pioneer_defined": (0.81, 30), "pioneer_learned": (0.87, 30), "nao_learned": (0.78, 23)}
 THESIS_5_1 = {5: 0.000439, 10: 0.000452, 20: 0.000394, 50: 0.000415, 100: 0.000406, 200: 0.000423}
@@ -278,12 +278,12 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     every = {f"{m}-{h}": v["model"] for m in mapper_mod.METHODS for h, v in trained[m]["sizes"].items()
              if cfg.validate_all_sizes or m in CLOSED_LOOP_ONLY or int(h) == int(trained[m]["chosen"])}
     val = validate(cfg, adapter, every, progress)
+    validated = {m: {h: v.get("val") for h, v in trained[m]["sizes"].items() if f"{m}-{h}" in val}
+                 for m in mapper_mod.METHODS}
+    chosen, best_method = choose_mapper(validated, {k: v["mean_rate"] for k, v in val.items()})
     candidates, per_method = {}, {}
-    for m in mapper_mod.METHODS:
-        sizes = {h: v for h, v in trained[m]["sizes"].items() if f"{m}-{h}" in val}
-        h = best_mapper_size({h: val[f"{m}-{h}"]["mean_rate"] for h in sizes}, {h: sizes[h].get("val") for h in sizes})
-        candidates[m], per_method[m] = sizes[h]["model"], {"size": int(h), **val[f"{m}-{h}"]}
-    best_method = best_mapper_method({m: per_method[m]["mean_rate"] for m in per_method})
+    for m, h in chosen.items():
+        candidates[m], per_method[m] = trained[m]["sizes"][h]["model"], {"size": int(h), **val[f"{m}-{h}"]}
     # The modelled mapper on the same validation episodes: a learned mapper becomes the
     # default (models/mapper-best) only if it carries the controllers at least as well.
     val.update(validate(cfg, adapter, {"modelled": "modelled"}, progress))

@@ -82,6 +82,16 @@ def best_mapper_method(rates: Mapping[str, float], preferred: str = PREFERRED_ME
     return preferred if preferred in tied else tied[0]
 
 
+def choose_mapper(validated: Mapping[str, Mapping], rates: Mapping[str, float]) -> tuple[dict, str]:
+    """Chapter 5's choice of mapper. `validated`: {method: {size: held-out error or None}}, the
+    sizes run in closed loop; `rates`: {"<method>-<size>": mean validation rate}. Returns each
+    method's size (`best_mapper_size`) and the method of them all (`best_mapper_method`)."""
+    if not validated or not all(validated.values()):
+        raise ValueError(f"every method needs a validated size to choose from; got {dict(validated)}")
+    sizes = {m: best_mapper_size({h: rates[f"{m}-{h}"] for h in hs}, hs) for m, hs in validated.items()}
+    return sizes, best_mapper_method({m: rates[f"{m}-{sizes[m]}"] for m in sizes})
+
+
 def mapper_ships(learned_rate: float, modelled_rate: float) -> bool:
     """Whether the best learned mapper becomes the default (models/mapper-best): when it
     carries the controllers at least as well as the modelled mapper (ties: the learned one)."""

@@ -88,6 +88,19 @@ def test_best_mapper_method(rates, want):
     assert sel.best_mapper_method(rates) == want
 
 
+def test_choose_mapper_takes_each_methods_best_size_then_the_best_method():
+    validated = {"model": {"2": 0.1, "5": 0.05}, "effect": {"2": 0.3, "7": 0.2}, "reach": {"2": None, "3": None}}
+    rates = {"model-2": 0.5, "model-5": 0.25, "effect-2": 0.5, "effect-7": 0.5, "reach-2": 0.25, "reach-3": 0.5,
+             "modelled": 0.9}  # the modelled mapper's rate is no candidate's
+    sizes, method = sel.choose_mapper(validated, rates)
+    assert sizes == {"model": "2", "effect": "7", "reach": "3"}  # effect: a tie, the lower held-out error
+    assert method == "effect"  # model and effect tie at 0.5: the thesis's effect
+    rates["model-2"] = 0.75
+    assert sel.choose_mapper(validated, rates) == ({"model": "2", "effect": "7", "reach": "3"}, "model")
+    with pytest.raises(ValueError, match="validated size"):
+        sel.choose_mapper({"model": {}}, rates)
+
+
 @pytest.mark.parametrize("learned, modelled, ships", [
     (0.5, 0.4, True), (0.4, 0.5, False), (0.45, 0.45, True),  # tie: the learned one ships
     (0.0, 0.0, True), (0.0, 0.025, False),
@@ -123,7 +136,7 @@ def test_envelope_ranges_refuse_what_bounds_nothing(X, q, says):
 
 # ---- the procedures choose with these rules, not with a copy of them ----------------------------
 @pytest.mark.parametrize("module, rules", [
-    ("experiments/migrate.py", {"best_mapper_size", "best_mapper_method", "mapper_ships"}),
+    ("experiments/migrate.py", {"choose_mapper", "mapper_ships"}),
     ("experiments/select.py", {"highest_rate"}),
     ("experiments/lfd.py", {"best_controller_stage"}),
     ("experiments/adapt.py", {"lowest_error_size"}),
@@ -133,3 +146,33 @@ def test_each_procedure_calls_its_rule(module, rules):
     tree = ast.parse((ROOT / module).read_text())
     called = {n.func.id for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name)}
     assert rules <= called, f"{module} does not call {sorted(rules - called)}"
+
+
+def test_select_ships_the_candidates_its_rule_chooses_from_the_rows(tmp_path, monkeypatch):
+    """`robograft select` end to end on made-up validation rows: the controller and the adapter
+    pair with the best rate (a tie: the first listed) are what it records as chosen, with the
+    candidates' rates beside them. Nothing is run: the rows are the test's."""
+    from experiments import select as sel_mod
+    ctl = {"a": 0.3, "b": 0.8, "c": 0.8}
+    pairs = {"adapter-t10-o5": 0.2, "adapter-t5-o5": 0.6, "adapter-t10-o10": 0.4}
+
+    class Rows:
+        def __init__(self, cache, cfg, progress):
+            pass
+
+        def get(self, row, which, desc):
+            rate = {"val": lambda: ctl[Path(row.controller).name],
+                    "val_adapter": lambda: pairs[Path(str(row.adapter)).name]}.get(which, lambda: 0.5)()
+            return {"summary": {"rate": rate}}
+    monkeypatch.setattr(sel_mod, "Rows", Rows)
+    monkeypatch.setattr(sel_mod, "make_adapter", lambda models_dir, pair, out: str(out))
+    monkeypatch.setattr(sel_mod, "same_weights", lambda a, b: False)
+    cfg = sel_mod.SelectConfig(controllers=("models/a", "models/b", "models/c"), nao_identity=False, nao_geometric=False,
+                               scenario_limit=1)
+    R = sel_mod.run(cfg, models_dir=tmp_path / "models", out=tmp_path / "selection.json", cache=tmp_path / "cache",
+                    progress=False, ship_models=False)
+    c, a = R["chosen"]["controller-best"], R["chosen"]["adapter-best"]
+    assert (c["from"], c["val_rate"]) == ("b", 0.8)  # b and c tie: b is listed first
+    assert c["selected_on"]["candidates"] == ctl and c["selected_on"]["chosen"] == "b"
+    assert (a["from"], a["val_rate"]) == ("adapter-t5-o5", 0.6)
+    assert a["selected_on"]["candidates"] == pairs
