@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import random
 import threading
+import time
 from pathlib import Path
 
 import msgpack
@@ -18,11 +19,11 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from bus_schema import header
+from bus_schema import header, status_key
 from robograft.launcher import Stack
 from robograft.pipeline import Pipeline
 from services.recorder import MAX_CHANNELS
-from services.runtime import Service, zenoh_config
+from services.runtime import Service, query_status, zenoh_config
 from sim import scenario as scenario_mod
 from tests.conftest import write_scenarios
 
@@ -42,10 +43,12 @@ def _rss_kb(pid: int) -> int:
 
 
 def _hostile(rng: random.Random, n: int) -> tuple[str, bytes]:
-    """The n-th sample of the mix: (key, payload)."""
+    """The n-th sample of the mix: (key, payload). The first KEY_BURST are all on keys nobody
+    uses, so that more keys than a service counts one by one (Service.KEYS) reach the
+    recorder before the run begins, however slowly the flood goes on a loaded machine."""
     topic = TOPICS[n % len(TOPICS)]
     k = f"rg/pioneer/{topic}"
-    kind = n % 7
+    kind = 4 if n < KEY_BURST else n % 7
     src = f"stranger-{n % 3000}/x{n}"  # thousands of senders
     h = header(n, 1.0, 10 ** 6 + n, 900, src)  # a tick and episode that are not the run's
     if kind == 0:
@@ -67,7 +70,10 @@ def _hostile(rng: random.Random, n: int) -> tuple[str, bytes]:
 
 
 EPISODES = 3
-CHANNEL_KB = 1.0
+KEY_BURST = 1500
+CHANNEL_KB = 3.0
+"""a recorder's memory per channel: 1.3-1.45 kB measured (a recorder fed 12,000 made-up keys
+grew by that per key up to MAX_CHANNELS, then not at all), doubled"""
 
 
 def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
@@ -78,8 +84,7 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
     stop, sent = threading.Event(), {"n": 0, "bytes": 0, "keys": 0}
     session = {}
 
-    def flood():
-        rng = random.Random(7)
+    def flood(rng):
         s = session["s"]
         while not stop.is_set():
             k, b = _hostile(rng, sent["n"])
@@ -92,7 +97,22 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
 
     def attach():
         session["s"] = zenoh.open(zenoh_config("client", connect=[endpoint]))
-        threading.Thread(target=flood, daemon=True).start()
+        # The burst of made-up keys first, taken by the recorder before the run begins: its
+        # channels are then opened before the memory window, not inside it.
+        rng = random.Random(7)
+        while sent["n"] < KEY_BURST:
+            k, b = _hostile(rng, sent["n"])
+            session["s"].put(k, b, congestion_control=zenoh.CongestionControl.BLOCK)  # none dropped on the way
+            sent["bytes"] += len(b)
+            sent["keys"] += 1
+            sent["n"] += 1
+        rec = next(p.instance for p in st.procs.values() if p.name == "recorder")
+        t_end, channels = time.monotonic() + 30, 0
+        while channels < KEY_BURST and time.monotonic() < t_end:
+            got = query_status(session["s"], status_key("pioneer", "recorder", rec), timeout=5.0)
+            channels = got[0]["config"]["recording"]["channels"] if got else 0
+        assert channels >= KEY_BURST, f"the recorder opened {channels} of the burst's {KEY_BURST} channels in 30 s"
+        threading.Thread(target=flood, args=(rng,), daemon=True).start()
 
     try:
         st.start(before_simulator=attach)
@@ -134,7 +154,7 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
         assert len(st_["seen_seq"]) <= Service.SENDERS, (svc, len(st_["seen_seq"]))
         for counter in ("received", "handled", "rejected", "published", "suppressed"):
             assert len(st_[counter]) <= Service.KEYS + 1, (svc, counter, len(st_[counter]))
-    assert sent["n"] // 7 > 1000, "fewer than 1,000 made-up keys were sent: the key bound did not check"
+    assert sent["keys"] > Service.KEYS + 100, f"{sent['keys']} made-up keys were sent: the key bound did not check"
     rec = status["recorder"]["config"]["recording"]
     assert 0 < rec["channels"] <= MAX_CHANNELS, rec["channels"]
     (rss0, n0, b0, k0), (rss1, n1, b1, k1) = snaps[0], snaps[-1]
@@ -142,8 +162,8 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
     assert n1 - n0 > 500, "the flood stopped after the first episode: the memory check did not check"
     # A leak that kept an eighth of each sample would grow by an eighth of the flood: the bound is
     # below that (RssAnon, kB; the flood's bytes over the same episodes). The recorder's one
-    # allowance is what it keeps per key by design, a channel (bounded above): at most
-    # CHANNEL_KB for each key new in the window (about 0.4 kB measured in Python objects).
+    # allowance is what it keeps per key by design, a channel (bounded above by MAX_CHANNELS):
+    # CHANNEL_KB for each made-up key sent in the window (at most one channel each).
     flood_kb = (b1 - b0) / 1024
     grown = {k: rss1[k] - rss0[k] for k in rss1 if k in rss0}
     allowed = {k: flood_kb / 8 + (CHANNEL_KB * (k1 - k0) if k == "recorder" else 0) for k in grown}
