@@ -21,7 +21,6 @@ from services.controller import ControllerConfig, DefinedController
 from services.learned import LearnedController
 from services.presenter import Presenter
 from services.recorder import McapRecorder
-from sim.episode import OUTCOMES
 from tests.conftest import free_port, write_scenarios
 
 pytestmark = pytest.mark.bus  # every test here starts real services
@@ -49,8 +48,14 @@ def tiny_model(demos, stem, inputs=A4, seed=0):
 
 def test_demonstrations_were_recorded_over_the_bus_to_mcap(recorded):
     assert Path(recorded["mcap"]).exists()
-    assert len(recorded["episodes"]) == 6
-    assert {e["outcome"] for e in recorded["episodes"]} <= set(OUTCOMES)
+    assert len(recorded["episodes"]) == 6 and not recorded["presenter"]
+    # each demonstration is the defined controller's own run of its episode, in-process
+    from robograft.pipeline import Pipeline
+    from sim import scenario as scenario_mod
+    starts = {s.name: s for s in scenario_mod.load(recorded["scenarios"])}
+    pipe = Pipeline("pioneer", "defined", "approach")
+    assert [(e["outcome"], e["ticks"]) for e in recorded["episodes"]] == [
+        (r.outcome, r.ticks) for r in (pipe.run(starts[e["scenario"]], e["index"]) for e in recorded["episodes"])]
     eps = read_episodes(recorded["mcap"])
     assert [e.episode for e in eps] == list(range(6))
     assert [(e.scenario, e.index) for e in eps] == [(ep["scenario"], ep["index"]) for ep in recorded["episodes"]]
