@@ -20,10 +20,12 @@ demo: $(STAMP)
 	$(BIN)/robograft demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -rs
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
+	# then which test notices each rule broken on purpose: section 8 of docs/benchmarks.md
+	$(BIN)/python -m bench.mutations
 
 clean:
 	rm -rf $(VENV) build *.egg-info

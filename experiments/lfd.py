@@ -35,6 +35,7 @@ import numpy as np
 from experiments.calibrate import QUICK_DIR  # where a --quick run writes unless told otherwise
 from experiments.lfd_kit import (A4, A5, APPROACH_EVAL_INDEX, BLAS_ENV, DAGGER_INDEX, LR_LADDER, O4, O5, OUT, THESIS,
                                  Budget, _jsonable, _tick, label, parse_arch, run_tasks, train_arch)
+from learning.selection import best_controller_stage
 
 
 # ---- training, evaluation -----------------------------------------------------------------------
@@ -483,8 +484,10 @@ def ship_models(approach: list, avoid: list, combined: list, models_dir: Path) -
     if len(c0["stages"]) > 1:
         out["combined-dagger"] = _copy_model(c0["stages"][-1]["stem"], models_dir / "combined-dagger")
     # Chosen on combined_val only: the rates reported (combined_report) chose nothing.
-    cands = [(st["val_summary"]["rate"], -st["iter"], c["seed"], st) for c in combined for st in c["stages"]]
-    best = max(cands, key=lambda x: (x[0], x[1], -x[2]))[3]
+    stages = [st for c in combined for st in c["stages"]]
+    seeds = [c["seed"] for c in combined for _ in c["stages"]]
+    best = stages[best_controller_stage([{"rate": st["val_summary"]["rate"], "iter": st["iter"], "seed": s}
+                                         for st, s in zip(stages, seeds, strict=True)])]
     out["controller-best"] = _copy_model(best["stem"], models_dir / "controller-best")
     out["controller-best-from"] = Path(best["stem"]).name
     # ... and by its own name, which `robograft select` compares again beside the others
@@ -540,11 +543,13 @@ def bus_check(stem: str, b: Budget, listen: str | None, work: Path) -> dict:
                                    "policy": stem})
     try:
         st.start()
-        bus = st.run_episodes(timeout=300)
+        bus = st.run_episodes(timeout=300, expect=len(plan))
         status = [s for s in st.status() if s.get("service") == "controller"]
     finally:
         st.stop()
-    same = [(l.outcome, l.ticks) == (r["outcome"], r["ticks"]) for l, r in zip(local, bus)]
+    if not len(local) == len(bus) == len(plan):
+        raise RuntimeError(f"bus check: {len(plan)} episodes asked for, {len(local)} in-process, {len(bus)} over the bus")
+    same = [(l.outcome, l.ticks) == (r["outcome"], r["ticks"]) for l, r in zip(local, bus, strict=True)]
     return {"episodes": len(bus), "identical": sum(same), "model": status[0].get("model") if status else None,
             "outcomes": [r["outcome"] for r in bus]}
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import random
 import threading
+import time
 from pathlib import Path
 
 import msgpack
@@ -18,10 +19,11 @@ import pytest
 import zenoh
 from mcap.reader import make_reader
 
-from bus_schema import header
+from bus_schema import header, status_key
 from robograft.launcher import Stack
 from robograft.pipeline import Pipeline
-from services.runtime import zenoh_config
+from services.recorder import MAX_CHANNELS
+from services.runtime import Service, query_status, zenoh_config
 from sim import scenario as scenario_mod
 from tests.conftest import write_scenarios
 
@@ -41,10 +43,12 @@ def _rss_kb(pid: int) -> int:
 
 
 def _hostile(rng: random.Random, n: int) -> tuple[str, bytes]:
-    """The n-th sample of the mix: (key, payload)."""
+    """The n-th sample of the mix: (key, payload). The first KEY_BURST are all on keys nobody
+    uses, so that more keys than a service counts one by one (Service.KEYS) reach the
+    recorder before the run begins, however slowly the flood goes on a loaded machine."""
     topic = TOPICS[n % len(TOPICS)]
     k = f"rg/pioneer/{topic}"
-    kind = n % 7
+    kind = 4 if n < KEY_BURST else n % 7
     src = f"stranger-{n % 3000}/x{n}"  # thousands of senders
     h = header(n, 1.0, 10 ** 6 + n, 900, src)  # a tick and episode that are not the run's
     if kind == 0:
@@ -66,6 +70,10 @@ def _hostile(rng: random.Random, n: int) -> tuple[str, bytes]:
 
 
 EPISODES = 3
+KEY_BURST = 1500
+CHANNEL_KB = 3.0
+"""a recorder's memory per channel: 1.3-1.45 kB measured (a recorder fed 12,000 made-up keys
+grew by that per key up to MAX_CHANNELS, then not at all), doubled"""
 
 
 def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
@@ -73,22 +81,38 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
     st = Stack("pioneer", endpoint=endpoint, rerun="off", run_dir=tmp_path / "run", quiet=True,
                params={"scenarios": str(scen), "episodes": EPISODES, "mode": "lockstep", "behaviour": "approach",
                        "policy": "defined"})
-    stop, sent = threading.Event(), {"n": 0}
+    stop, sent = threading.Event(), {"n": 0, "bytes": 0, "keys": 0}
     session = {}
 
-    def flood():
-        rng = random.Random(7)
+    def flood(rng):
         s = session["s"]
         while not stop.is_set():
             k, b = _hostile(rng, sent["n"])
             s.put(k, b)
+            sent["bytes"] += len(b)
+            sent["keys"] += k.startswith("rg/pioneer/junk")
             sent["n"] += 1
             if sent["n"] % 200 == 0:
                 stop.wait(0.01)  # a flood, not a busy loop that starves the stack on 2 cores
 
     def attach():
         session["s"] = zenoh.open(zenoh_config("client", connect=[endpoint]))
-        threading.Thread(target=flood, daemon=True).start()
+        # The burst of made-up keys first, taken by the recorder before the run begins: its
+        # channels are then opened before the memory window, not inside it.
+        rng = random.Random(7)
+        while sent["n"] < KEY_BURST:
+            k, b = _hostile(rng, sent["n"])
+            session["s"].put(k, b, congestion_control=zenoh.CongestionControl.BLOCK)  # none dropped on the way
+            sent["bytes"] += len(b)
+            sent["keys"] += 1
+            sent["n"] += 1
+        rec = next(p.instance for p in st.procs.values() if p.name == "recorder")
+        t_end, channels = time.monotonic() + 30, 0
+        while channels < KEY_BURST and time.monotonic() < t_end:
+            got = query_status(session["s"], status_key("pioneer", "recorder", rec), timeout=5.0)
+            channels = got[0]["config"]["recording"]["channels"] if got else 0
+        assert channels >= KEY_BURST, f"the recorder opened {channels} of the burst's {KEY_BURST} channels in 30 s"
+        threading.Thread(target=flood, args=(rng,), daemon=True).start()
 
     try:
         st.start(before_simulator=attach)
@@ -97,7 +121,8 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
         # of them: one short episode at peer sessions' pace can end before 500 samples come).
         snaps = []
         results = st.run_episodes(on_episode=lambda d: snaps.append(
-            ({p.name: _rss_kb(p.popen.pid) for p in st.procs.values() if p.popen.poll() is None}, sent["n"])),
+            ({p.name: _rss_kb(p.popen.pid) for p in st.procs.values() if p.popen.poll() is None}, sent["n"],
+             sent["bytes"], sent["keys"])),
             timeout=180)
         stop.set()
         status = {}
@@ -122,11 +147,29 @@ def test_a_hostile_mix_changes_nothing_in_a_running_stack(endpoint, tmp_path):
         done = status[svc].get("config", {}).get("recording", {}).get("records", 0) if svc == "recorder" \
             else status[svc]["processed"]
         assert done > 0, status[svc]
-    (rss0, n0), (rss1, n1) = snaps[0], snaps[-1]
+    # What a flood of senders and keys could grow, bounded where it is kept: the last seq per
+    # (key, sender), the per-key counters, the recorder's channels.
+    for svc in ("detector", "controller", "action_mapper", "simulator", "recorder"):
+        st_ = status[svc]
+        assert len(st_["seen_seq"]) <= Service.SENDERS, (svc, len(st_["seen_seq"]))
+        for counter in ("received", "handled", "rejected", "published", "suppressed"):
+            assert len(st_[counter]) <= Service.KEYS + 1, (svc, counter, len(st_[counter]))
+    assert sent["keys"] > Service.KEYS + 100, f"{sent['keys']} made-up keys were sent: the key bound did not check"
+    rec = status["recorder"]["config"]["recording"]
+    assert 0 < rec["channels"] <= MAX_CHANNELS, rec["channels"]
+    (rss0, n0, b0, k0), (rss1, n1, b1, k1) = snaps[0], snaps[-1]
     assert len(snaps) == EPISODES
     assert n1 - n0 > 500, "the flood stopped after the first episode: the memory check did not check"
+    # A leak that kept an eighth of each sample would grow by an eighth of the flood: the bound is
+    # below that (RssAnon, kB; the flood's bytes over the same episodes). The recorder's one
+    # allowance is what it keeps per key by design, a channel (bounded above by MAX_CHANNELS):
+    # CHANNEL_KB for each made-up key sent in the window (at most one channel each).
+    flood_kb = (b1 - b0) / 1024
     grown = {k: rss1[k] - rss0[k] for k in rss1 if k in rss0}
-    assert all(g < 20_000 for g in grown.values()), f"private memory (RssAnon) grew after the first episode (kB): {grown}"
+    allowed = {k: flood_kb / 8 + (CHANNEL_KB * (k1 - k0) if k == "recorder" else 0) for k in grown}
+    assert all(grown[k] < allowed[k] for k in grown), \
+        f"private memory (RssAnon) grew after the first episode by {grown} kB, more than {allowed} kB " \
+        f"(the flood was {flood_kb:.0f} kB, {k1 - k0} new keys)"
     cmds: dict[int, set] = {}
     with open(paths["mcap"], "rb") as f:
         for _, ch, m in make_reader(f).iter_messages():  # the whole file reads back
