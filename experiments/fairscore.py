@@ -81,6 +81,18 @@ def measure(target: str, scenarios: str, indices, jobs: int, limit: int | None =
     return res
 
 
+def _copied_from(stem) -> str | None:
+    """The model a saved choice (models/<body>/.../adapter-best) is a copy of, from its selected_on."""
+    if not stem:
+        return None
+    try:
+        sel = json.loads(Path(stem).with_suffix(".json").read_text()).get("selected_on") or {}
+    except (OSError, ValueError):
+        return None
+    c = sel.get("copied_from")
+    return Path(c).name if isinstance(c, str) else None
+
+
 def pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f} %"
 
@@ -103,6 +115,9 @@ def write_doc(res: dict, path: Path) -> None:
             ret = r.get("retention")
             ret_s = "-" if ret is None else f"{pct(ret['retention'])} ({ret['kept']} of {ret['source_successes']})"
             label = Row(**r["spec"]).label() if "spec" in r else r["row"]
+            copies = [_copied_from(r["spec"].get(part)) for part in ("adapter", "mapper")] if "spec" in r else []
+            if any(copies):
+                label += " (" + ", ".join(f"{part} = {c}" for part, c in zip(("adapter", "mapper"), copies) if c) + ")"
             lines.append(f"| {label} | {pct(r['rate'])} ({r['successes']}/{r['episodes']}) | "
                          f"{pct(r['ci95'][0])} - {pct(r['ci95'][1])} | {k['crash: ball']} | {k['crash: notebook']} | "
                          f"{k['crash: other']} | {k['lost']} | {k['timeout']} | {ret_s} |")
