@@ -56,8 +56,13 @@ def _episode(task) -> dict:
     from sim.scenario import parse
     sc, i = task
     s = parse({"scenarios": [sc]})[0]
+    ctl = _PIPE.controller
+    if getattr(ctl, "envelope", None):
+        ctl.reset_clamps()
     res = _PIPE.run(s, i)
     d = res.to_dict()
+    if getattr(ctl, "envelope", None):  # what the input envelope did on this body, this episode
+        d["clamped"] = ctl.clamp_counts()
     # The side on which the robot passed the ball: the sign of its lateral offset from the
     # start-to-ball line where it was closest to the ball (left = +, as the world's y).
     if s.obstacle is not None and res.path:
@@ -114,5 +119,14 @@ def row_summary(eps: list[dict]) -> dict:
              "crash: other": sum(c not in ("obstacle", "target") for c in crash),
              "lost": o.get("lost", 0), "timeout": o.get("timeout", 0)}
     sides = [e.get("ball_side") for e in eps if e["outcome"] == "success" and e.get("ball_side")]
+    clamps = [e["clamped"] for e in eps if isinstance(e.get("clamped"), dict)]
+    envelope = None
+    if clamps:
+        ticks = sum(c["ticks"] for c in clamps)
+        envelope = {"ticks": ticks, **{f: {"held_ticks": sum(c[f] for c in clamps),
+                                           "share": sum(c[f] for c in clamps) / ticks if ticks else 0.0,
+                                           "episodes": sum(c[f] > 0 for c in clamps)}
+                                       for f in clamps[0] if f != "ticks"}}
     return {k: allr[k] for k in ("episodes", "successes", "rate", "ci95", "mean_time_s")} | {
-        "kinds": kinds, "passed_right": sides.count("right"), "passed_left": sides.count("left")}
+        "kinds": kinds, "passed_right": sides.count("right"), "passed_left": sides.count("left"),
+        **({"envelope": envelope} if envelope else {})}

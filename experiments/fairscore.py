@@ -121,6 +121,18 @@ def write_doc(res: dict, path: Path) -> None:
             lines.append(f"| {label} | {pct(r['rate'])} ({r['successes']}/{r['episodes']}) | "
                          f"{pct(r['ci95'][0])} - {pct(r['ci95'][1])} | {k['crash: ball']} | {k['crash: notebook']} | "
                          f"{k['crash: other']} | {k['lost']} | {k['timeout']} | {ret_s} |")
+        held = [(Row(**r["spec"]).label() if "spec" in r else r["row"], r["envelope"]) for r in rows.values()
+                if r.get("envelope")]
+        if held:
+            lines.append("\nWhat the controller's input envelope (`robograft envelope`: inputs held within the range "
+                         "the Pioneer fed it on validation episodes) did on each body: the share of ticks it held an "
+                         "input, and in how many episodes.\n")
+            lines.append("| row | " + " | ".join(f for f in held[0][1] if f != "ticks") + " |")
+            lines.append("|---|" + "---|" * (len(held[0][1]) - 1))
+            for label, env in held:
+                lines.append(f"| {label} | " + " | ".join(
+                    f"{pct(v['share'])} of {env['ticks']} ticks ({v['episodes']} episodes)"
+                    for f, v in env.items() if f != "ticks") + " |")
         src = rows["source, target's footprint"]["rate"]
         for name, r in rows.items():
             if name.startswith("target"):

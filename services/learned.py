@@ -61,16 +61,27 @@ class LearnedController:
         self.envelope = parse_envelope(self.policy.meta.get("input_envelope"), self.fields, str(self.stem))
         self._lo = np.array([self.envelope.get(f, (-math.inf, math.inf))[0] for f in self.fields])
         self._hi = np.array([self.envelope.get(f, (-math.inf, math.inf))[1] for f in self.fields])
+        self.reset_clamps()
 
     def reset(self) -> None:
         self.policy.reset()
+
+    def reset_clamps(self) -> None:
+        """What the envelope did since: ticks seen, and per field the ticks it held the input."""
+        self.ticks, self.clamped = 0, {f: 0 for f in self.envelope}
+        self._clamped = np.zeros(len(self.fields), dtype=np.int64)
+
+    def clamp_counts(self) -> dict:
+        return {"ticks": self.ticks, **{f: int(self._clamped[self.fields.index(f)]) for f in self.envelope}}
 
     def step(self, obs: dict) -> dict:
         x = self._x
         for i, f in enumerate(self.fields):
             obj, _, name = f.partition(".")
             x[i] = obs[obj][name]
+        self.ticks += 1
         if self.envelope:
+            self._clamped += (x < self._lo) | (x > self._hi)
             np.clip(x, self._lo, self._hi, out=x)
         y = self.policy.step(x)
         return {"forward": float(y[0]), "turn": float(y[1])}

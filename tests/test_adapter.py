@@ -251,4 +251,4 @@ def test_eval_takes_the_nao_adapter_and_refuses_one_for_the_pioneer(tmp_path, ca
         assert got["adapter"] == adapter and [e["outcome"] for e in got["episodes"]] == [outcome]
         assert f"nao via adapter {adapter}" in capsys.readouterr().out
     assert main(["eval", "--robot", "pioneer", "--adapter", "geometric", "--scenarios", str(scen), "--in-process"]) == 2
-    assert "--adapter maps a Nao's observation" in capsys.readouterr().err
+    assert "--adapter maps another body's observation into the pioneer's" in capsys.readouterr().err

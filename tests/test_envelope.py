@@ -200,3 +200,23 @@ def test_envelope_command_into_an_unwritable_dir_fails_cleanly(tmp_path, capsys)
     assert rc != 0
     assert str(out.parent) in capsys.readouterr().err
     assert not out.with_suffix(".json").exists()
+
+
+def test_the_envelope_counts_the_ticks_it_held_each_input_on_any_body():
+    """What the report says the envelope did on each body (fairscore's table) is these counts:
+    a tick counts for a field exactly when its input lay outside the measured range."""
+    from services.learned import LearnedController
+    ctl = LearnedController("models/controller-best-env")
+    lo, hi = ctl.envelope["obstacle.time"]
+    obj = {"x": 0.1, "y": 0.0, "size": 0.01, "time": 0.0, "visible": 1}
+    times = [lo, hi, hi + 0.5, 20.0, lo - 1.0 if lo > 0 else hi + 9.0]
+    for t in times:
+        ctl.step({"target": dict(obj), "obstacle": dict(obj, time=t, visible=0)})
+    outside = sum(t < lo or t > hi for t in times)
+    assert outside == 3
+    assert ctl.clamp_counts() == {"ticks": 5, "target.time": 0, "obstacle.time": outside}
+    ctl.reset_clamps()
+    assert ctl.clamp_counts() == {"ticks": 0, "target.time": 0, "obstacle.time": 0}
+    plain = LearnedController("models/controller-best")
+    plain.step({"target": dict(obj), "obstacle": dict(obj, time=20.0)})
+    assert plain.clamp_counts() == {"ticks": 1}
