@@ -17,7 +17,7 @@ services:
     image: robograft
     working_dir: /app
     init: true
-    command: [robograft, up, pioneer, --connect, 'tcp/router:7447', --only, recorder, --scenarios, '${RG_SCENARIOS:-approach}', --episodes, '${RG_EPISODES:-1}', --mode, '${RG_MODE:-lockstep}', --behaviour, '${RG_BEHAVIOUR:-combined}', --policy, '${RG_POLICY:-defined}', --rerun, '${RG_RERUN:-off}', --run-dir, '${RG_RUN_DIR:-recordings/compose}']
+    command: [robograft, up, pioneer, --connect, 'tcp/router:7447', --only, recorder, --scenarios, '${RG_SCENARIOS:-approach}', --episodes, '${RG_EPISODES:-1}', --mode, '${RG_MODE:-lockstep}', --behaviour, '${RG_BEHAVIOUR:-combined}', --controller, '${RG_CONTROLLER:-defined}', --rerun, '${RG_RERUN:-off}', --run-dir, '${RG_RUN_DIR:-recordings/compose}']
     depends_on:
     - router
     volumes:
@@ -28,7 +28,7 @@ services:
     image: robograft
     working_dir: /app
     init: true
-    command: [robograft, up, pioneer, --connect, 'tcp/router:7447', --only, detector, --scenarios, '${RG_SCENARIOS:-approach}', --episodes, '${RG_EPISODES:-1}', --mode, '${RG_MODE:-lockstep}', --behaviour, '${RG_BEHAVIOUR:-combined}', --policy, '${RG_POLICY:-defined}', --rerun, '${RG_RERUN:-off}', --run-dir, '${RG_RUN_DIR:-recordings/compose}']
+    command: [robograft, up, pioneer, --connect, 'tcp/router:7447', --only, detector, --scenarios, '${RG_SCENARIOS:-approach}', --episodes, '${RG_EPISODES:-1}', --mode, '${RG_MODE:-lockstep}', --behaviour, '${RG_BEHAVIOUR:-combined}', --controller, '${RG_CONTROLLER:-defined}', --rerun, '${RG_RERUN:-off}', --run-dir, '${RG_RUN_DIR:-recordings/compose}']
     depends_on:
     - router
     volumes:
@@ -39,7 +39,7 @@ services:
     image: robograft
     working_dir: /app
     init: true
-    command: [robograft, up, pioneer, --connect, 'tcp/router:7447', --only, controller, --scenarios, '${RG_SCENARIOS:-approach}', --episodes, '${RG_EPISODES:-1}', --mode, '${RG_MODE:-lockstep}', --behaviour, '${RG_BEHAVIOUR:-combined}', --policy, '${RG_POLICY:-defined}', --rerun, '${RG_RERUN:-off}', --run-dir, '${RG_RUN_DIR:-recordings/compose}']
+    command: [robograft, up, pioneer, --connect, 'tcp/router:7447', --only, controller, --scenarios, '${RG_SCENARIOS:-approach}', --episodes, '${RG_EPISODES:-1}', --mode, '${RG_MODE:-lockstep}', --behaviour, '${RG_BEHAVIOUR:-combined}', --controller, '${RG_CONTROLLER:-defined}', --rerun, '${RG_RERUN:-off}', --run-dir, '${RG_RUN_DIR:-recordings/compose}']
     depends_on:
     - router
     volumes:
@@ -50,7 +50,7 @@ services:
     image: robograft
     working_dir: /app
     init: true
-    command: [robograft, up, pioneer, --connect, 'tcp/router:7447', --only, action_mapper, --scenarios, '${RG_SCENARIOS:-approach}', --episodes, '${RG_EPISODES:-1}', --mode, '${RG_MODE:-lockstep}', --behaviour, '${RG_BEHAVIOUR:-combined}', --policy, '${RG_POLICY:-defined}', --rerun, '${RG_RERUN:-off}', --run-dir, '${RG_RUN_DIR:-recordings/compose}']
+    command: [robograft, up, pioneer, --connect, 'tcp/router:7447', --only, action_mapper, --scenarios, '${RG_SCENARIOS:-approach}', --episodes, '${RG_EPISODES:-1}', --mode, '${RG_MODE:-lockstep}', --behaviour, '${RG_BEHAVIOUR:-combined}', --controller, '${RG_CONTROLLER:-defined}', --rerun, '${RG_RERUN:-off}', --run-dir, '${RG_RUN_DIR:-recordings/compose}']
     depends_on:
     - router
     volumes:
@@ -61,7 +61,7 @@ services:
     image: robograft
     working_dir: /app
     init: true
-    command: [robograft, up, pioneer, --connect, 'tcp/router:7447', --only, simulator, --scenarios, '${RG_SCENARIOS:-approach}', --episodes, '${RG_EPISODES:-1}', --mode, '${RG_MODE:-lockstep}', --behaviour, '${RG_BEHAVIOUR:-combined}', --policy, '${RG_POLICY:-defined}', --rerun, '${RG_RERUN:-off}', --run-dir, '${RG_RUN_DIR:-recordings/compose}']
+    command: [robograft, up, pioneer, --connect, 'tcp/router:7447', --only, simulator, --scenarios, '${RG_SCENARIOS:-approach}', --episodes, '${RG_EPISODES:-1}', --mode, '${RG_MODE:-lockstep}', --behaviour, '${RG_BEHAVIOUR:-combined}', --controller, '${RG_CONTROLLER:-defined}', --rerun, '${RG_RERUN:-off}', --run-dir, '${RG_RUN_DIR:-recordings/compose}']
     depends_on:
     - router
     volumes:

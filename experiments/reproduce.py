@@ -368,13 +368,24 @@ def write(docs: Path) -> Path:
     p.write_text(build(docs))
     bench = Path(docs) / "benchmarks.md"
     if bench.exists():
-        text = bench.read_text()
-        head = text.split(BUDGET_HEADING, 1)[0].rstrip("\n")
-        bench.write_text(head + "\n\n" + "\n".join(budget_lines(docs)) + "\n")
+        head, _, tail = budget_section(bench.read_text())
+        bench.write_text(head.rstrip("\n") + "\n\n" + "\n".join(budget_lines(docs)) + "\n"
+                         + ("\n" + tail if tail else ""))
     return p
 
 
 BUDGET_HEADING = "## 7. `robograft reproduce`"
+
+
+def budget_section(text: str) -> tuple[str, str, str]:
+    """docs/benchmarks.md as (before section 7, section 7, after it): the section runs from its
+    heading to the next section, a heading or another generator's block (`<!-- ... -->`)."""
+    head, sep, rest = text.partition(BUDGET_HEADING)
+    if not sep:
+        return text, "", ""
+    ends = [i for i in (rest.find("\n## "), rest.find("\n<!-- ")) if i >= 0]
+    cut = min(ends) + 1 if ends else len(rest)
+    return head, BUDGET_HEADING + rest[:cut], rest[cut:]
 TARGET_S = 3600  # the whole reproduction at the thesis's budgets, on 2 cores
 QUICK_ROOT = "recordings/quick"
 QUICK_ANNEAL = 20

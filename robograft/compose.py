@@ -27,7 +27,7 @@ IMAGE = "robograft"
 # `robograft up` flags a part takes, their compose variables and their defaults (the CLI's).
 RUN_FLAGS = {"scenarios": ("RG_SCENARIOS", "approach"), "episodes": ("RG_EPISODES", "1"),
              "mode": ("RG_MODE", "lockstep"), "behaviour": ("RG_BEHAVIOUR", "combined"),
-             "policy": ("RG_POLICY", "defined"), "rerun": ("RG_RERUN", "off")}
+             "controller": ("RG_CONTROLLER", "defined"), "rerun": ("RG_RERUN", "off")}
 # The Nao's learned parts: given explicitly, so a container never picks models/*-best by chance.
 NAO_FLAGS = {"adapter": ("RG_ADAPTER", "geometric"), "mapper": ("RG_MAPPER", "modelled")}
 RUN_DIR = ("RG_RUN_DIR", "recordings/compose")

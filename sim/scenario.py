@@ -35,7 +35,7 @@ class ScenarioKeyError(UnknownKeyError, ScenarioError):
     """A key a scenario file does not have."""
 
 
-FILE_KEYS = ("scenarios",)
+FILE_KEYS = ("scenarios", "source")  # source: optional text, where the scenarios were taken from
 SCENARIO_KEYS = ("name", "start", "target", "obstacle", "seed", "timeout_s", "start_jitter", "task", "presenter")
 
 

@@ -23,9 +23,11 @@ def test_benchmarks_section_7_is_its_results_files():
     """docs/benchmarks.md's section on `robograft reproduce` (full budget, then --quick's measured
     runs from docs/reproduce-quick-timing.json) is what budget_lines gives, as `make bench` and
     `robograft reproduce` write it."""
-    from experiments.reproduce import BUDGET_HEADING, budget_lines
+    from experiments.reproduce import budget_section, budget_lines
     text = (ROOT / "docs" / "benchmarks.md").read_text()
-    assert BUDGET_HEADING + text.split(BUDGET_HEADING, 1)[1] == "\n".join(budget_lines(ROOT / "docs")) + "\n"
+    section = budget_section(text)[1]
+    assert section.rstrip("\n") == "\n".join(budget_lines(ROOT / "docs")).rstrip("\n")
+    assert section.startswith("## 7. ") and "## 8." not in section
 
 
 def test_chapter_json_twins_match_their_reports():
