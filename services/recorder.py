@@ -43,6 +43,7 @@ from mcap.records import DataEnd, Footer
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from bus_schema import LAUNCHER_SOURCE, DecodeError, data_pattern, decode, parse_key_or_none
+from services import standard_channels
 from services.rerun_view import event_level
 
 log = logging.getLogger("robograft")
@@ -129,6 +130,7 @@ class McapRecorder:
         # Unchunked: a chunk lives in memory until it is full, and a kill would lose it.
         self._w = Writer(self._out, compression=CompressionType.NONE, use_chunking=False)
         self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
         self.count = 0
         self.closed = False
         self.fault: str | None = None
@@ -183,11 +185,44 @@ class McapRecorder:
         now = log_time_ns if log_time_ns is not None else time.time_ns()
         if type(now) is not int or not 0 <= now <= U64:
             now = time.time_ns()
+        if not self._add(key, None, payload, now, publish, seq):
+            return False
+        self.count += 1
+        self.stats["records"] = self.count
+        return True
+
+    def write_view(self, topic: str, schema: tuple, data: bytes, log_time_ns: int, publish_ns: int, seq: int) -> bool:
+        """One message of a standard channel (services/standard_channels.py): `schema` is
+        (name, encoding, data), the message encoded as the schema says. Whole or not at all,
+        like `write`; counted in stats["view_records"], not in `count` (the raw samples)."""
+        if self.closed or self.fault:
+            return False
+        if self._sync_error is not None:
+            self._fail(self._sync_error, "fsync", cut=False)
+            return False
+        if topic not in self._channels and len(self._channels) >= MAX_CHANNELS:
+            return self._refuse(f"a key beyond the first {MAX_CHANNELS}")
+        if not self._add(topic, schema, data, log_time_ns, publish_ns, seq):
+            return False
+        self.stats["view_records"] = self.stats.get("view_records", 0) + 1
+        return True
+
+    def _add(self, topic: str, schema: tuple | None, data, log_time: int, publish: int, seq: int) -> bool:
+        """Append one message (its channel, and schema, the first time): `schema` None is a
+        raw msgpack channel."""
+        ch = self._channels.get(topic)
         try:
             if ch is None:
-                ch = self._w.register_channel(topic=key, message_encoding="msgpack", schema_id=0)
-                self._channels[key] = ch
-            self._w.add_message(ch, log_time=now, data=bytes(payload), publish_time=publish, sequence=seq)
+                if schema is None:
+                    ch = self._w.register_channel(topic=topic, message_encoding="msgpack", schema_id=0)
+                else:
+                    name, encoding, sdata = schema
+                    sid = self._schemas.get(name)
+                    if sid is None:
+                        sid = self._schemas[name] = self._w.register_schema(name=name, encoding=encoding, data=sdata)
+                    ch = self._w.register_channel(topic=topic, message_encoding=encoding, schema_id=sid)
+                self._channels[topic] = ch
+            self._w.add_message(ch, log_time=log_time, data=bytes(data), publish_time=publish, sequence=seq)
         except Exception as e:  # noqa: BLE001 - every field is checked above: this is a bug of ours
             # The writer may hold half a record now: none of it reaches the file, and the
             # writer is not used again.
@@ -196,8 +231,6 @@ class McapRecorder:
             return False
         if not self._commit():
             return False
-        self.count += 1
-        self.stats["records"] = self.count
         if self.fsync_s == 0:
             self._sync_now()
         return True
@@ -298,7 +331,8 @@ class McapRecorder:
 
 
 def read_messages(path: str | Path, topics=None, frames: bool = True):
-    """(key, decoded dict, log_time_ns) for every message of a robograft MCAP file that is a
+    """(key, decoded dict, log_time_ns) for every message of a robograft MCAP file's raw
+    channels (the msgpack ones; the standard channels beside them are for the viewers) that is a
     msgpack map (a recording keeps what was sent, garbage too: that is skipped, and counted
     in a warning). `topics` (keys) keeps those channels only, and the others (the camera
     frames are most of a file) are never unpacked. Camera frames recorded as JPEG come back
@@ -334,6 +368,8 @@ def read_messages(path: str | Path, topics=None, frames: bool = True):
             summary = None
         if summary is not None:
             for _schema, channel, message in reader.iter_messages(topics=None if topics is None else list(topics)):
+                if channel.message_encoding != "msgpack":  # a standard channel, for the viewers
+                    continue
                 d = unpack(message.data)
                 if d is not None:
                     yield channel.topic, d, message.log_time
@@ -342,7 +378,8 @@ def read_messages(path: str | Path, topics=None, frames: bool = True):
             channels = {}
             try:
                 for rec in StreamReader(f, skip_magic=False, emit_chunks=False).records:
-                    if isinstance(rec, Channel) and (topics is None or rec.topic in topics):
+                    if isinstance(rec, Channel) and rec.message_encoding == "msgpack" and (
+                            topics is None or rec.topic in topics):
                         channels[rec.id] = rec.topic
                     elif isinstance(rec, Message) and rec.channel_id in channels:
                         d = unpack(rec.data)
@@ -365,6 +402,9 @@ def main(argv=None) -> int:
                    help="fsync the file every S seconds (0: after every record); a power loss loses at most S s")
     p.add_argument("--jpeg-quality", type=int, default=JPEG_QUALITY, choices=range(1, 101), metavar="Q",
                    help=f"JPEG quality of recorded camera frames, 1-100 (default {JPEG_QUALITY})")
+    p.add_argument("--standard-channels", default=standard_channels.DEFAULT, choices=standard_channels.CHOICES,
+                   help="the channels Foxglove and Rerun decode, beside the raw ones (services/standard_channels.py): "
+                        "all (default), all but the camera frames, or none (the file then stays unchunked)")
     args = p.parse_args(argv)
     out = args.out or f"recordings/{args.robot}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
     pattern = args.keys or data_pattern(args.robot)
@@ -391,6 +431,8 @@ def main(argv=None) -> int:
                        fsync_s=args.fsync)
     svc.config["recording"] = rec.stats
     rec.stats["record"] = keep
+    view = standard_channels.StandardChannels(rec.write_view, args.standard_channels)
+    rec.stats["standard_channels"] = view.stats
     rec.stats["frames_left_out"] = 0
     events = svc.publisher("events")
     last = {"stamp": 0.0, "tick": -1, "episode": -1}  # of the last valid sample: where a fault goes on the timeline
@@ -436,7 +478,14 @@ def main(argv=None) -> int:
                     if frame and d is not None:  # an invalid one is kept as it was sent
                         payload = compress_frame(d, args.jpeg_quality)
                     faulted = rec.fault
-                    if not rec.write(k, payload, head=d) and not faulted and not rec.closed:
+                    now = time.time_ns()
+                    if rec.write(k, payload, now, head=d):
+                        if d is not None and view.enabled:
+                            jpeg = msgpack.unpackb(payload)["data"] if frame else None
+                            view.write(k, d, now, jpeg)
+                            if rec.fault:  # the standard record hit the disk's fault: the file ends as for a raw one
+                                report_fault()
+                    elif not faulted and not rec.closed:
                         if rec.fault:
                             report_fault()
                         else:
@@ -461,6 +510,8 @@ def main(argv=None) -> int:
         rec.close()
         if rec.fault and not had:
             report_fault()
+        elif not rec.fault and view.enabled:
+            standard_channels.finish(rec.path, rec.stats)
 
     # Raw subscription: the recorder keeps what was sent, valid or not, for later inspection.
     svc._subs.append(svc.session.declare_subscriber(pattern, on_sample))

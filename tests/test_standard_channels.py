@@ -1,0 +1,237 @@
+"""The recording's standard channels (services/standard_channels.py): Rerun's own MCAP importer
+(`rerun mcap convert`) and a plain protobuf reader decode them as images, transforms, scalars
+and text, not blobs; the raw msgpack channels beside them are unchanged, byte for byte; and a
+Nao episode's file grows by at most 15 % with them."""
+import subprocess
+
+import msgpack
+import numpy as np
+import pytest
+
+from bus_schema import decode, encode, header, key
+from services import standard_channels as sc
+from services.recorder import McapRecorder, compress_frame, read_messages
+from tests.conftest import write_scenarios
+
+SRC = "simulator/simulator"
+VIEWED = ("camera", "joints", "pose", "tf", "obs", "decision", "cmd", "events")
+
+
+def record_nao(path, scen, standard: str = sc.DEFAULT):
+    """A Nao approach episode in-process, each sample put through the recorder service's own
+    steps (encode, JPEG the frame, McapRecorder.write, StandardChannels.write, then finish)."""
+    from robograft.pipeline import Pipeline
+    from sim import scenario as scenario_mod
+    rec = McapRecorder(path, fsync_s=0.5)
+    view = sc.StandardChannels(rec.write_view, standard)
+    seq, clock = {}, [1_700_000_000_000_000_000]
+
+    def put(topic, body, stamp, tick):
+        k = key("nao", topic)
+        d = header(seq.get(k, 0), stamp, tick, 0, SRC)
+        d.update(body)
+        seq[k] = seq.get(k, 0) + 1
+        payload = encode(k, d)
+        d = decode(k, payload)
+        if topic == "camera":
+            payload = compress_frame(d)
+        clock[0] += 1_000_000
+        assert rec.write(k, payload, clock[0], head=d)
+        view.write(k, d, clock[0], msgpack.unpackb(payload)["data"] if topic == "camera" else None)
+
+    s = scenario_mod.load(str(scen))[0]
+    put("events", {"event": "episode_start", "text": "start", "data": {"scenario": s.name, "episode": 0}}, 0.0, 0)
+
+    def on_tick(ep, img, obs, dec, cmd):
+        t, k = ep.t, ep.tick
+        j = ep.robot.joints()
+        put("joints", {"yaw": float(j["yaw"]), "pitch": float(j["pitch"])}, t, k)
+        h, w = img.shape[:2]
+        put("camera", {"width": w, "height": h, "encoding": "bgr8", "data": img.tobytes(),
+                       "camera_pose": [float(a) for a in ep.robot.camera_pose()]}, t, k)
+        put("pose", {k_: float(v) for k_, v in ep.robot.pose().items()}, t, k)
+        put("obs", obs, t, k)
+        put("decision", dec, t, k)
+        put("cmd", cmd, t, k)
+
+    res = Pipeline("nao", "defined", "approach").run(s, 0, on_tick=on_tick)
+    put("events", {"event": "episode_end", "text": "end", "data": {"episode": 0, "outcome": res.outcome}},
+        res.time_s, res.ticks)
+    rec.close()
+    assert rec.fault is None and view.stats["errors"] == 0, view.stats
+    if view.enabled:
+        sc.finish(path, rec.stats)
+    return res, rec.stats
+
+
+def raw_records(path) -> list:
+    """Every message of the raw channels, as the file holds it."""
+    from mcap.reader import make_reader
+    with open(path, "rb") as f:
+        return [(ch.topic, m.data, m.log_time, m.publish_time, m.sequence)
+                for _, ch, m in make_reader(f).iter_messages() if ch.message_encoding == "msgpack"]
+
+
+def rerun_entities(mcap, tmp_path) -> dict:
+    """entity path -> {column name: [values of each row]} of what Rerun's MCAP importer makes of
+    the file (its data columns; the per-channel static description left out)."""
+    from rerun.chunk import RrdReader
+
+    from robograft.launcher import rerun_binary
+    rrd = tmp_path / "converted.rrd"
+    r = subprocess.run([rerun_binary(), "mcap", "convert", str(mcap), "-o", str(rrd)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows: dict = {}
+    for ch in RrdReader(str(rrd)).stream().collect().stream():
+        if ch.is_static:
+            continue
+        b = ch.to_record_batch()
+        names = [n for n in b.schema.names if ":" in n]  # components ("Archetype:field"), not row ids, timelines
+        cols = {n: b.column(n).to_pylist() for n in names}
+        for i, t in enumerate(b.column("message_log_time").to_pylist()):
+            rows.setdefault(str(ch.entity_path), []).append((t, {n: (cols[n][i] or [None])[0] for n in names}))
+    out: dict = {}
+    for ent, rs in rows.items():  # the rows in the order they were logged, whatever the chunks' order
+        rs.sort(key=lambda r: r[0])
+        for _, r in rs:
+            for n, v in r.items():
+                out.setdefault(ent, {}).setdefault(n, []).append(v)
+    return out
+
+
+def _by_tick(path, topic):
+    return {d["tick"]: d for _, d, _ in read_messages(path, topics=[key("nao", topic)])}
+
+
+@pytest.fixture(scope="module")
+def nao_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("standard")
+    scen = write_scenarios(tmp / "one.json", ["approach-5"])
+    out = {}
+    for standard in ("none", "all"):
+        path = tmp / f"nao-{standard}.mcap"
+        res, stats = record_nao(path, scen, standard)
+        out[standard] = {"path": path, "stats": stats, "res": res}
+    return tmp, out
+
+
+def test_the_raw_channels_are_the_same_records_with_the_standard_ones_beside_them(nao_run):
+    _, runs = nao_run
+    assert runs["none"]["stats"].get("chunked") is None  # no standard channel: the file as before
+    chunked = runs["all"]["stats"]["chunked"]
+    assert chunked["messages"] > chunked["messages"] // 2 > 0 and not chunked["was_cut"]
+    assert raw_records(runs["all"]["path"]) == raw_records(runs["none"]["path"])
+    # read_messages and replay see the raw channels only
+    assert {k for k, _, _ in read_messages(runs["all"]["path"])} == {key("nao", t) for t in
+                                                                    ("events", "joints", "camera", "pose", "obs",
+                                                                     "decision", "cmd")}
+
+
+def test_a_nao_episode_grows_by_at_most_15_percent_with_the_standard_channels(nao_run):
+    _, runs = nao_run
+    before, after = (runs[s]["path"].stat().st_size for s in ("none", "all"))
+    ticks = runs["all"]["res"].ticks
+    assert ticks >= 100  # a whole episode: most of its bytes are frames
+    assert after <= 1.15 * before, f"{before} -> {after} bytes ({after / before - 1:+.1%})"
+
+
+def test_rerun_imports_images_transforms_scalars_and_text_not_blobs(nao_run):
+    import cv2
+    tmp, runs = nao_run
+    path = runs["all"]["path"]
+    ents = rerun_entities(path, tmp)
+    views = {e: c for e, c in ents.items() if e.startswith("/view/")}
+    assert set(views) == {f"/view/nao/{t}" for t in VIEWED}
+    blobs = sorted(e for e, c in views.items() if "McapMessage:data" in c)
+    assert blobs == [], f"shown as raw blobs: {blobs}"
+    assert "McapMessage:data" in ents["/rg/nao/obs"]  # the raw msgpack beside them stays what it is
+    ticks = runs["all"]["res"].ticks
+
+    cam = views["/view/nao/camera"]
+    assert set(cam["EncodedImage:media_type"]) == {"image/jpeg"} and len(cam["EncodedImage:blob"]) == ticks
+    raw_frames = [d for _, d, _ in read_messages(path, topics=[key("nao", "camera")], frames=False)]
+    assert [bytes(b) for b in cam["EncodedImage:blob"]] == [bytes(d["data"]) for d in raw_frames]
+    img = cv2.imdecode(np.frombuffer(bytes(cam["EncodedImage:blob"][0]), np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (240, 320, 3)
+
+    dec = _by_tick(path, "decision")
+    rows = views["/view/nao/decision"]["robograft.Decision:message"]
+    assert len(rows) == ticks
+    assert {r["tick"]: (r["forward"], r["turn"]) for r in rows} == {t: (d["forward"], d["turn"]) for t, d in dec.items()}
+    obs = _by_tick(path, "obs")
+    rows = views["/view/nao/obs"]["robograft.NaoObservation:message"]
+    for r in rows:
+        o = obs[r["tick"]]
+        for obj in ("target", "obstacle"):
+            assert r[obj] == {f: (bool(v) if f == "visible" else v) for f, v in o[obj].items()}, (r["tick"], obj)
+    cmd = views["/view/nao/cmd"]["robograft.NaoCommand:message"]
+    assert all(isinstance(r[f], float) for r in cmd for f in ("forward", "strafe", "turn"))
+
+    pose = _by_tick(path, "pose")
+    tf = views["/view/nao/tf"]
+    assert set(tf["Transform3D:parent_frame"]) == {"world"} and set(tf["Transform3D:child_frame"]) == {"nao/base_link"}
+    xy = np.array([t[:2] for t in tf["Transform3D:translation"]])  # Rerun keeps them as float32
+    assert np.allclose(xy, [(pose[t]["x"], pose[t]["y"]) for t in sorted(pose)], atol=1e-6, rtol=0)
+    assert [r["heading"] for r in views["/view/nao/pose"]["robograft.Pose:message"]] == \
+        [pose[t]["heading"] for t in sorted(pose)]
+    assert views["/view/nao/events"]["TextLog:text"] == ["start", "end"]
+
+
+def test_the_schemas_in_the_file_decode_every_standard_message(nao_run):
+    """What Foxglove does with a protobuf channel: build the message from the schema the file
+    carries (a FileDescriptorSet) and decode; the values are the raw samples'."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from google.protobuf.json_format import MessageToDict
+    from mcap.reader import make_reader
+    _, runs = nao_run
+    path = runs["all"]["path"]
+    got: dict = {}
+    with open(path, "rb") as f:
+        for schema, ch, m in make_reader(f).iter_messages():
+            if ch.message_encoding == "msgpack":
+                continue
+            assert ch.topic.startswith("view/nao/") and ch.message_encoding == schema.encoding == "protobuf"
+            pool = descriptor_pool.DescriptorPool()
+            fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+            for fd in fds.file:
+                pool.Add(fd)
+            cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+            got.setdefault((ch.topic, schema.name), []).append(
+                MessageToDict(cls.FromString(m.data), preserving_proto_field_name=True))
+    names = {t: n for t, n in got}
+    assert names == {"view/nao/camera": "foxglove.CompressedImage", "view/nao/tf": "foxglove.FrameTransform",
+                     "view/nao/events": "foxglove.Log", "view/nao/pose": "robograft.Pose",
+                     "view/nao/joints": "robograft.Joints", "view/nao/obs": "robograft.NaoObservation",
+                     "view/nao/decision": "robograft.Decision", "view/nao/cmd": "robograft.NaoCommand"}
+    joints = _by_tick(path, "joints")
+    rows = got[("view/nao/joints", "robograft.Joints")]
+    assert [(r.get("yaw", 0.0), r.get("pitch", 0.0)) for r in rows] == [(joints[t]["yaw"], joints[t]["pitch"])
+                                                                        for t in sorted(joints)]
+    cams = got[("view/nao/camera", "foxglove.CompressedImage")]
+    assert {c["format"] for c in cams} == {"jpeg"} and {c["frame_id"] for c in cams} == {"nao/camera"}
+
+
+def test_the_derived_schemas_follow_the_sample_types():
+    from bus_schema import samples as S
+    obs = sc.proto_schema(S.NaoObservation)
+    assert obs.name == "robograft.NaoObservation"
+    d = {"target": {"x": 0.5, "y": -0.25, "size": 0.1, "time": 3.0, "visible": 1, "yaw": 0.2, "pitch": -0.1},
+         "obstacle": {"x": 0.0, "y": 0.0, "size": 0.0, "time": 0.0, "visible": False, "yaw": 0.0, "pitch": 0.0},
+         "stamp": 1.5, "tick": 15, "episode": 2, "seq": 9, "source": "detector/detector", "kind": "nao", "schema": 1}
+    back = obs.decode(obs.encode(d))
+    assert back["target"] == {**d["target"], "visible": True} and back["tick"] == "15"  # int64 as JSON says it
+    assert set(back) == {"target", "obstacle", "stamp", "tick", "episode"}
+    with pytest.raises(ValueError, match="choose one of all, no-camera, none"):
+        sc.StandardChannels(lambda *a: True, "preview")
+
+
+def test_a_cut_recording_is_chunked_up_to_its_last_whole_record(nao_run, tmp_path):
+    _, runs = nao_run
+    src = runs["none"]["path"].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(src[: len(src) // 2])
+    got = sc.chunk_for_viewers(cut)
+    assert got["was_cut"] and got["messages"] > 0
+    kept = raw_records(cut)
+    assert kept == raw_records(runs["none"]["path"])[: len(kept)] and len(kept) == got["messages"]
