@@ -265,6 +265,8 @@ def test_a_secure_standalone_router_holds_each_host_to_its_roles(endpoint, tmp_p
     cmds, poses = [], {}
     with open(tmp_path / "run" / "pioneer.mcap", "rb") as f:
         for _, ch, m in make_reader(f).iter_messages():
+            if ch.message_encoding != "msgpack":  # a standard channel, for the viewers
+                continue
             d = msgpack.unpackb(m.data)
             if ch.topic == "rg/pioneer/cmd":
                 cmds.append(d["source"])

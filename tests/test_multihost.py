@@ -147,6 +147,8 @@ def test_one_stack_over_three_hosts_runs_a_lockstep_episode_to_success(tmp_path)
     poses, topics, outcome = {}, set(), None
     with open(Path(run_dir) / "pioneer.mcap", "rb") as f:
         for _, ch, m in make_reader(f).iter_messages():
+            if ch.message_encoding != "msgpack":  # a standard channel, for the viewers
+                continue
             topics.add(ch.topic)
             d = msgpack.unpackb(m.data)
             if ch.topic == "rg/pioneer/pose":

@@ -36,7 +36,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import zenoh  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
-from mcap.records import Footer, Message  # noqa: E402
+from mcap.records import Channel, Footer, Message  # noqa: E402
 from mcap.stream_reader import StreamReader  # noqa: E402
 
 from bus_schema import header  # noqa: E402
@@ -166,7 +166,7 @@ def test_absurd_stamps_on_the_bus_leave_a_readable_file_with_the_good_samples(en
     with open(out, "rb") as f:
         reader = make_reader(f)
         assert reader.get_summary() is not None
-        assert sum(1 for _ in reader.iter_messages()) == n
+        assert sum(1 for _, ch, _ in reader.iter_messages() if ch.message_encoding == "msgpack") == n
     good = [(d["seq"], d["stamp"]) for k, d, _ in read_messages(out) if d.get("source") == "good/x"]
     assert good == [(i, 0.1 * i) for i in range(10)]
     assert isinstance(whole_records(out)[-1], Footer)
@@ -208,9 +208,12 @@ def test_a_full_disk_stops_the_recording_at_its_last_whole_record_and_says_so(en
     assert out.stat().st_size <= 150_000
     records = whole_records(out)
     assert isinstance(records[-1], Footer) and out.read_bytes().endswith(MAGIC)
-    assert [msgpack.unpackb(r.data)["seq"] for r in records if isinstance(r, Message)] == list(range(kept))
+    raw = {r.id for r in records if isinstance(r, Channel) and r.message_encoding == "msgpack"}
+    assert [msgpack.unpackb(r.data)["seq"] for r in records if isinstance(r, Message) and r.channel_id in raw] == \
+        list(range(kept))
     with open(out, "rb") as f:  # the mcap library's own reader
-        assert [msgpack.unpackb(m.data)["seq"] for _, _, m in make_reader(f).iter_messages()] == list(range(kept))
+        assert [msgpack.unpackb(m.data)["seq"] for _, ch, m in make_reader(f).iter_messages()
+                if ch.message_encoding == "msgpack"] == list(range(kept))
     assert [d["seq"] for _, d, _ in read_messages(out)] == list(range(kept))
 
 

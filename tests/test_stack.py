@@ -70,8 +70,13 @@ def test_mcap_holds_every_key_with_no_seq_gap(run):
     with open(run["paths"]["mcap"], "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()
-        assert {c.message_encoding for c in summary.channels.values()} == {"msgpack"}
+        encodings = {c.topic.split("/", 1)[0]: set() for c in summary.channels.values()}
+        for c in summary.channels.values():
+            encodings[c.topic.split("/", 1)[0]].add(c.message_encoding)
+        assert encodings == {"rg": {"msgpack"}, "view": {"protobuf"}}  # the raw ones, and the viewers'
         for _, ch, m in reader.iter_messages():
+            if ch.message_encoding != "msgpack":
+                continue
             d = msgpack.unpackb(m.data)
             seqs.setdefault((ch.topic, d["source"]), []).append(d["seq"])
     assert EXPECTED_KEYS <= {k for k, _ in seqs}

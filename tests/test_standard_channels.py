@@ -235,3 +235,47 @@ def test_a_cut_recording_is_chunked_up_to_its_last_whole_record(nao_run, tmp_pat
     assert got["was_cut"] and got["messages"] > 0
     kept = raw_records(cut)
     assert kept == raw_records(runs["none"]["path"])[: len(kept)] and len(kept) == got["messages"]
+
+
+@pytest.mark.bus
+def test_the_nao_stacks_recorder_writes_every_standard_channel_and_chunks_the_file(tmp_path):
+    """Over the bus: the recorder service of `robograft up nao` writes a standard channel beside
+    every raw one that has one (the adapter's obs_as/pioneer and the gaze's head_cmd too),
+    chunks the finished file, and Rerun's importer shows none of them as a blob."""
+    import json
+
+    from mcap.reader import make_reader
+
+    from robograft.launcher import Stack
+    from tests.conftest import free_port
+    scen = write_scenarios(tmp_path / "one.json", ["approach-5"])
+    d = json.loads(scen.read_text())
+    d["scenarios"][0]["timeout_s"] = 2.0  # 20 ticks
+    scen.write_text(json.dumps(d))
+    st = Stack("nao", endpoint=f"tcp/127.0.0.1:{free_port()}", rerun="off", run_dir=tmp_path / "run", quiet=True,
+               params={"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "behaviour": "approach",
+                       "policy": "defined"})
+    try:
+        st.start()
+        results = st.run_episodes(timeout=120)
+        status = {s["service"]: s for s in st.status()}
+    finally:
+        paths = st.stop()
+    assert len(results) == 1
+    view = status["recorder"]["config"]["recording"]["standard_channels"]
+    assert view["camera"] == "all" and view["errors"] == 0 and view["written"] > 0, view
+    with open(paths["mcap"], "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.chunk_indexes, "the finished recording was not chunked"
+        counts: dict = {}
+        for _, ch, _m in reader.iter_messages():
+            counts[ch.topic] = counts.get(ch.topic, 0) + 1
+    raw = {t.split("/", 2)[2]: n for t, n in counts.items() if t.startswith("rg/")}
+    std = {t.split("/", 2)[2]: n for t, n in counts.items() if t.startswith("view/")}
+    assert {"camera", "joints", "pose", "obs", "obs_as/pioneer", "decision", "cmd", "head_cmd", "events"} <= set(raw)
+    assert std == {**raw, "tf": raw["pose"]}  # one standard message per valid raw one (all valid here)
+    ents = rerun_entities(paths["mcap"], tmp_path)
+    blobs = sorted(e for e, c in ents.items() if e.startswith("/view/") and "McapMessage:data" in c)
+    assert blobs == [] and "EncodedImage:blob" in ents["/view/nao/camera"]
+    assert "robograft.PioneerObservation:message" in ents["/view/nao/obs_as/pioneer"]
