@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench venv clean
+.PHONY: demo test bench venv lerobot-venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -16,6 +16,26 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# lerobot in a venv of its own (robograft export/import lerobot run it as a subprocess): every
+# lerobot release imports torchvision, PyPI's torchvision for x86_64 needs a CUDA torch (beside
+# the CPU torch 2.13.0 of .venv: "operator torchvision::nms does not exist"), and lerobot pins
+# rerun-sdk below ours. Debian's CPU torch 1.13 + torchvision 0.14 import, and lerobot 0.4.4's
+# dataset code (the last release for Python 3.11) runs on them; installing them needs root.
+LEROBOT_VENV := .venv-lerobot
+LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
+LEROBOT_ENV := robograft/lerobot_env
+
+$(LEROBOT_STAMP): $(LEROBOT_ENV)/requirements.txt $(LEROBOT_ENV)/constraints.txt
+	/usr/bin/python3 -c "import torchvision" 2>/dev/null || { apt-get update -qq && \
+		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-torchvision python3-venv >/dev/null; }
+	test -x $(LEROBOT_VENV)/bin/python || /usr/bin/python3 -m venv --system-site-packages $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/python -m pip install --quiet --no-deps lerobot==0.4.4 accelerate==0.21.0
+	$(LEROBOT_VENV)/bin/python -m pip install --quiet -r $(LEROBOT_ENV)/requirements.txt
+	$(LEROBOT_VENV)/bin/python -c "from lerobot.datasets.lerobot_dataset import LeRobotDataset"
+	touch $(LEROBOT_STAMP)
+
+lerobot-venv: $(LEROBOT_STAMP)
+
 demo: $(STAMP)
 	$(BIN)/robograft demo
 
@@ -26,4 +46,4 @@ bench: $(STAMP)
 	$(BIN)/python -m bench
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) $(LEROBOT_VENV) build *.egg-info

@@ -386,9 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
     de.set_defaults(fn=cmd_demo)
     catalog.add_parsers(sub)
     runs.add_parser(sub)
-    from robograft import compose, drive, replay, router
+    from robograft import compose, drive, lerobot_io, replay, router
     drive.add_parser(sub)
-    for m in (router, compose, replay):  # multi-host runs, docker-compose.yml, replays
+    for m in (router, compose, replay, lerobot_io):  # multi-host runs, docker-compose.yml, replays, LeRobot datasets
         m.add_parser(sub)
     for ep in procedure_commands():
         ep.load()(sub)

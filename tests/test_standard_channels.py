@@ -18,17 +18,20 @@ VIEWED = ("camera", "joints", "pose", "tf", "obs", "decision", "cmd", "events")
 
 
 def record_nao(path, scen, standard: str = sc.DEFAULT):
-    """A Nao approach episode in-process, each sample put through the recorder service's own
-    steps (encode, JPEG the frame, McapRecorder.write, StandardChannels.write, then finish)."""
+    """The Nao approach episodes of a scenario file in-process (one per scenario, numbered from
+    0), each sample put through the recorder service's own steps (encode, JPEG the frame,
+    McapRecorder.write, StandardChannels.write, then finish). Returns the last episode's result."""
     from robograft.pipeline import Pipeline
     from sim import scenario as scenario_mod
     rec = McapRecorder(path, fsync_s=0.5)
     view = sc.StandardChannels(rec.write_view, standard)
     seq, clock = {}, [1_700_000_000_000_000_000]
 
+    episode = [0]
+
     def put(topic, body, stamp, tick):
         k = key("nao", topic)
-        d = header(seq.get(k, 0), stamp, tick, 0, SRC)
+        d = header(seq.get(k, 0), stamp, tick, episode[0], SRC)
         d.update(body)
         seq[k] = seq.get(k, 0) + 1
         payload = encode(k, d)
@@ -38,9 +41,6 @@ def record_nao(path, scen, standard: str = sc.DEFAULT):
         clock[0] += 1_000_000
         assert rec.write(k, payload, clock[0], head=d)
         view.write(k, d, clock[0], msgpack.unpackb(payload)["data"] if topic == "camera" else None)
-
-    s = scenario_mod.load(str(scen))[0]
-    put("events", {"event": "episode_start", "text": "start", "data": {"scenario": s.name, "episode": 0}}, 0.0, 0)
 
     def on_tick(ep, img, obs, dec, cmd):
         t, k = ep.t, ep.tick
@@ -54,9 +54,13 @@ def record_nao(path, scen, standard: str = sc.DEFAULT):
         put("decision", dec, t, k)
         put("cmd", cmd, t, k)
 
-    res = Pipeline("nao", "defined", "approach").run(s, 0, on_tick=on_tick)
-    put("events", {"event": "episode_end", "text": "end", "data": {"episode": 0, "outcome": res.outcome}},
-        res.time_s, res.ticks)
+    pipe = Pipeline("nao", "defined", "approach")
+    for i, s in enumerate(scenario_mod.load(str(scen))):
+        episode[0] = i
+        put("events", {"event": "episode_start", "text": "start", "data": {"scenario": s.name, "episode": i}}, 0.0, 0)
+        res = pipe.run(s, 0, on_tick=on_tick)
+        put("events", {"event": "episode_end", "text": "end",
+                       "data": {"scenario": s.name, "episode": i, "outcome": res.outcome}}, res.time_s, res.ticks)
     rec.close()
     assert rec.fault is None and view.stats["errors"] == 0, view.stats
     if view.enabled:
