@@ -26,7 +26,7 @@ LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 LEROBOT_ENV := robograft/lerobot_env
 
 $(LEROBOT_STAMP): $(LEROBOT_ENV)/requirements.txt $(LEROBOT_ENV)/constraints.txt
-	/usr/bin/python3 -c "import torchvision" 2>/dev/null || { apt-get update -qq && \
+	/usr/bin/python3 -c "import torchvision, ensurepip" 2>/dev/null || { apt-get update -qq && \
 		DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3-torchvision python3-venv >/dev/null; }
 	test -x $(LEROBOT_VENV)/bin/python || /usr/bin/python3 -m venv --system-site-packages $(LEROBOT_VENV)
 	$(LEROBOT_VENV)/bin/python -m pip install --quiet --no-deps lerobot==0.4.4 accelerate==0.21.0

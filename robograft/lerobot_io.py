@@ -283,18 +283,18 @@ def import_lerobot(dataset, out, robot: str | None = None, body_name: str | None
 
 def add_parser(subparsers) -> None:
     ex = subparsers.add_parser("export", help="recordings -> a LeRobot dataset (v3): robograft export lerobot RUN.mcap --out DIR")
-    ex.add_argument("format", choices=["lerobot"])
+    ex.add_argument("format", choices=["lerobot"], help="the dataset format: lerobot (LeRobotDataset v3)")
     ex.add_argument("mcap", nargs="+", help="recordings (any up/eval run, demonstrations, explorations)")
     ex.add_argument("--out", required=True, help="the dataset's directory (new)")
     ex.add_argument("--robot", default=None, help="the recorded robot (default: the one that observed)")
     ex.add_argument("--body", default=None, help="its body declaration, a name or a YAML file (default: the robot's name)")
     ex.add_argument("--action", choices=["decision", "cmd"], default="decision",
-                    help="the dataset's action: the controller's decision or the body's command")
+                    help="the dataset's action: the controller's decision (default) or the body's command")
     ex.add_argument("--repo-id", default=None, help="the dataset's repo id (default robograft/<out's name>)")
     ex.add_argument("--lerobot-python", default=None, help=f"lerobot's Python (default {DEFAULT_PYTHON.relative_to(ROOT)})")
     ex.set_defaults(fn=_cmd_export)
     im = subparsers.add_parser("import", help="a LeRobot dataset -> demonstrations: robograft import lerobot DIR --out FILE.mcap")
-    im.add_argument("format", choices=["lerobot"])
+    im.add_argument("format", choices=["lerobot"], help="the dataset format: lerobot (LeRobotDataset v3)")
     im.add_argument("dataset", help="the dataset's directory (meta/info.json in it)")
     im.add_argument("--out", required=True, help="the MCAP to write (robograft lfd reads it as demonstrations)")
     im.add_argument("--robot", default=None, help="robot name of the samples (default: the body's)")
