@@ -151,6 +151,9 @@ def cmd_up(args) -> int:
     if Path(args.stack).stem == "nao":
         args.extra_args = {"adapter": ["--model", _nao_adapter(getattr(args, "adapter", None))],
                            "action_mapper": ["--model", _nao_mapper(getattr(args, "mapper", None))]}
+    if getattr(args, "foxglove", None) is not None:  # the recorder serves its standard channels live
+        args.extra_args = {**(getattr(args, "extra_args", None) or {}), "recorder": ["--foxglove", str(args.foxglove)]}
+        print(f"Foxglove: open a connection to ws://127.0.0.1:{args.foxglove}", file=sys.stderr)
     results, paths = run_stack(args, show)
     if results:
         summary = summarise(results)
@@ -358,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--record", choices=("all", "no-camera", "none"), default="all",
                     help="what the run's .mcap and .rrd keep: all (camera frames as JPEG), all but the camera "
                          "frames, or nothing")
+    up.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None, metavar="PORT",
+                    help="serve the recording's standard channels live over the Foxglove WebSocket protocol on "
+                         "127.0.0.1:PORT (8765 if no PORT is given; default: not served)")
     up.add_argument("--policy", default="defined", help="controller: 'defined' or models/NAME")
     up.add_argument("--run-dir", default=None, help="where recordings and logs go (default recordings/<run>)")
     up.add_argument("--adapter", default=None,

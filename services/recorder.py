@@ -405,7 +405,13 @@ def main(argv=None) -> int:
     p.add_argument("--standard-channels", default=standard_channels.DEFAULT, choices=standard_channels.CHOICES,
                    help="the channels Foxglove and Rerun decode, beside the raw ones (services/standard_channels.py): "
                         "all (default), all but the camera frames, or none (the file then stays unchunked)")
+    p.add_argument("--foxglove", type=int, default=None, metavar="PORT",
+                   help="also serve the standard channels live over the Foxglove WebSocket protocol on "
+                        "127.0.0.1:PORT (default: not served)")
     args = p.parse_args(argv)
+    if args.foxglove is not None and (args.standard_channels == "none" or args.record == "none"):
+        p.error("--foxglove serves the standard channels of the recording: not with --standard-channels none "
+                "or --record none")
     out = args.out or f"recordings/{args.robot}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
     pattern = args.keys or data_pattern(args.robot)
     keep = args.record
@@ -431,8 +437,13 @@ def main(argv=None) -> int:
                        fsync_s=args.fsync)
     svc.config["recording"] = rec.stats
     rec.stats["record"] = keep
-    view = standard_channels.StandardChannels(rec.write_view, args.standard_channels)
+    live = standard_channels.LiveView(args.foxglove) if args.foxglove is not None else None
+    view = standard_channels.StandardChannels(rec.write_view if live is None else live.tee(rec.write_view),
+                                              args.standard_channels)
     rec.stats["standard_channels"] = view.stats
+    if live is not None:
+        rec.stats["foxglove"] = live.stats
+        log.info("Foxglove live view on ws://127.0.0.1:%d", live.port)
     rec.stats["frames_left_out"] = 0
     events = svc.publisher("events")
     last = {"stamp": 0.0, "tick": -1, "episode": -1}  # of the last valid sample: where a fault goes on the timeline
@@ -507,6 +518,8 @@ def main(argv=None) -> int:
 
     def close():
         had = rec.fault
+        if live is not None:
+            live.close()
         rec.close()
         if rec.fault and not had:
             report_fault()

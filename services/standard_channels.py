@@ -282,6 +282,45 @@ def _foxglove_schema(cls) -> tuple:
     return s
 
 
+# ---- the live view -------------------------------------------------------------------------
+
+class LiveView:
+    """The standard channels served live over the Foxglove WebSocket protocol (foxglove-sdk's
+    server, on `host`:`port`; port 0 takes a free one, `self.port` says which): Foxglove's
+    "Open connection" -> Foxglove WebSocket -> ws://HOST:PORT shows the run as it goes.
+
+    `tee(write_view)` gives a write_view that also sends each message live."""
+
+    def __init__(self, port: int, host: str = "127.0.0.1"):
+        import foxglove
+        self._fx = foxglove
+        self._ctx = foxglove.Context()  # its own: nothing else of the process reaches the server
+        self.server = foxglove.start_server(name="robograft", host=host, port=port, context=self._ctx)
+        self.port = self.server.port
+        self._channels: dict = {}
+        self.stats = {"host": host, "port": self.port, "sent": 0}
+
+    def log(self, topic: str, schema: tuple, data: bytes, log_time_ns: int) -> None:
+        ch = self._channels.get(topic)
+        if ch is None:
+            name, encoding, sdata = schema
+            ch = self._channels[topic] = self._fx.Channel(
+                topic, schema=self._fx.Schema(name=name, encoding=encoding, data=sdata), message_encoding=encoding,
+                context=self._ctx)
+        ch.log(data, log_time=log_time_ns)
+        self.stats["sent"] += 1
+
+    def tee(self, write_view):
+        def both(topic, schema, data, log_time_ns, publish_ns, seq):
+            ok = write_view(topic, schema, data, log_time_ns, publish_ns, seq)
+            self.log(topic, schema, data, log_time_ns)
+            return ok
+        return both
+
+    def close(self) -> None:
+        self.server.stop()
+
+
 # ---- the file the viewers open -------------------------------------------------------------
 
 def chunk_for_viewers(path, chunk_size: int = 1 << 20) -> dict:

@@ -283,3 +283,64 @@ def test_the_nao_stacks_recorder_writes_every_standard_channel_and_chunks_the_fi
     blobs = sorted(e for e, c in ents.items() if e.startswith("/view/") and "McapMessage:data" in c)
     assert blobs == [] and "EncodedImage:blob" in ents["/view/nao/camera"]
     assert "robograft.PioneerObservation:message" in ents["/view/nao/obs_as/pioneer"]
+
+
+@pytest.mark.bus
+def test_the_live_view_serves_a_frame_over_the_foxglove_websocket_protocol(endpoint, tmp_path):
+    """`--foxglove PORT` (what `up --foxglove` gives the recorder): a Foxglove WebSocket client
+    sees the standard channels advertised, subscribes to the camera and receives a frame it
+    decodes as the foxglove.CompressedImage of what was sent."""
+    import json
+    import struct
+    import time
+
+    import cv2
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+    from websockets.sync.client import connect
+
+    from tests.conftest import free_port
+    from tests.test_recorder_faults import BLOCK, camera, recorder
+    port = free_port()
+    with recorder(endpoint, "t9", tmp_path / "live.mcap", extra=["--foxglove", str(port)]) as (router, proc):
+        pub = router.declare_publisher("rg/t9/camera", congestion_control=BLOCK)
+        ws, t_end, seq = None, time.monotonic() + 30, 0
+        while ws is None:  # the server is up once the recorder is; connecting may still race it
+            try:
+                ws = connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], open_timeout=5)
+            except OSError:
+                assert time.monotonic() < t_end, "the Foxglove server did not come up"
+                time.sleep(0.1)  # waiting for the server's port
+        with ws:
+            channels, got = {}, None
+            while got is None:
+                assert time.monotonic() < t_end, f"no frame within 30 s (channels seen: {sorted(channels)})"
+                pub.put(msgpack.packb(camera(seq), use_bin_type=True))  # channels appear with their first message
+                seq += 1
+                try:
+                    m = ws.recv(timeout=0.5)
+                except TimeoutError:
+                    continue
+                if isinstance(m, str):
+                    d = json.loads(m)
+                    if d.get("op") == "advertise":
+                        for ch in d["channels"]:
+                            channels[ch["topic"]] = ch
+                        if "view/t9/camera" in channels:
+                            ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                                {"id": 7, "channelId": channels["view/t9/camera"]["id"]}]}))
+                elif m[0] == 0x01:  # message data: opcode, subscription id, log time, payload
+                    sub_id, _log_ns = struct.unpack_from("<IQ", m, 1)
+                    assert sub_id == 7
+                    got = m[13:]
+        proc.terminate()
+        assert proc.wait(15) == 0, proc.stdout.read()
+    cam = channels["view/t9/camera"]
+    assert cam["encoding"] == "protobuf" and cam["schemaName"] == "foxglove.CompressedImage"
+    import base64
+    fds = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(cam["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    msg = message_factory.GetMessageClass(pool.FindMessageTypeByName("foxglove.CompressedImage")).FromString(got)
+    img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
+    assert msg.format == "jpeg" and img.shape == (80, 80, 3)
