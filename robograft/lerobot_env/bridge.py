@@ -33,12 +33,12 @@ def write(work: Path, out: Path) -> dict:
                                image_writer_threads=2)  # the frames go to PNG files before the video: off the loop
     frames = 0
     for ep in spec["episodes"]:
-        z = np.load(work / ep["file"])
-        for i in range(len(z["state"])):
-            ds.add_frame({"observation.state": z["state"][i], "action": z["action"][i], CAMERA: z["frames"][i],
-                          "task": ep["task"]})
+        with np.load(work / ep["file"]) as z:  # each z[name] reads the whole array again: once each
+            state, action, images = z["state"], z["action"], z["frames"]
+        for i in range(len(state)):
+            ds.add_frame({"observation.state": state[i], "action": action[i], CAMERA: images[i], "task": ep["task"]})
         ds.save_episode()
-        frames += len(z["state"])
+        frames += len(state)
     ds.finalize()
     return {"episodes": len(spec["episodes"]), "frames": frames, "seconds": round(time.monotonic() - t0, 3)}
 
