@@ -228,8 +228,13 @@ def import_lerobot(dataset, out, robot: str | None = None, body_name: str | None
     """A LeRobotDataset -> an MCAP of demonstrations (raw channels) at `out`."""
     from services.recorder import McapRecorder
     from sim.bodies import load_body
+    info = Path(dataset) / "meta" / "info.json"
+    if not info.exists():
+        raise LeRobotError(f"{dataset} is not a LeRobot dataset: no meta/info.json in it")
+    declared = json.loads(info.read_text())
+    body = load_body(body_name or declared.get("robot_type") or "")
+    _fit(declared, body)  # what the dataset declares, before lerobot is started to read it
     spec, eps = read_lerobot(dataset, python)
-    body = load_body(body_name or spec.get("robot_type") or "")
     robot = robot or body.name
     cols, topic, acols = _fit(spec, body)
     rate = float(spec["fps"])

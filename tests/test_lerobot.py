@@ -107,3 +107,5 @@ def test_a_dataset_that_does_not_fit_the_body_is_refused_naming_the_fields(expor
         L.import_lerobot(exported["tmp"] / "ds", exported["tmp"] / "x.mcap", body_name="pioneer")
     with pytest.raises(L.LeRobotError, match="exists"):
         L.export_lerobot([exported["mcap"]], exported["tmp"] / "ds")
+    with pytest.raises(L.LeRobotError, match="no meta/info.json"):
+        L.import_lerobot(exported["tmp"], exported["tmp"] / "x.mcap")
