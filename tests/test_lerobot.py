@@ -16,6 +16,18 @@ from tests.test_standard_channels import record_nao
 
 pytestmark = pytest.mark.skipif(not L.DEFAULT_PYTHON.exists(),
                                 reason=f"no lerobot venv at {L.DEFAULT_PYTHON}: `make lerobot-venv` makes it")
+def _cli(*argv) -> dict:
+    """`robograft ARGV...` as a user runs it; its JSON report."""
+    import contextlib
+    import io
+
+    from robograft.cli import main
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(list(argv)) == 0
+    return json.loads(out.getvalue())
+
+
 MAX_FRAME_ERROR = 12.0  # mean absolute difference in grey levels of an AV1 frame (CRF 30) to its source JPEG
 
 
@@ -33,7 +45,7 @@ def exported(tmp_path_factory):
     record_nao(mcap, scen, "none")
     body = load_body("nao")
     recorded = L.read_episodes(mcap, "nao", body, "decision")
-    res = L.export_lerobot([mcap], tmp / "ds")
+    res = _cli("export", "lerobot", str(mcap), "--out", str(tmp / "ds"))
     spec, eps = L.read_lerobot(tmp / "ds", frames=True)
     return {"tmp": tmp, "mcap": mcap, "recorded": recorded, "res": res, "spec": spec, "eps": eps, "body": body}
 
@@ -90,7 +102,7 @@ def test_lerobot_decodes_every_frame_as_the_recorded_one(exported):
 def test_export_import_gives_lfd_the_same_pairs(exported):
     from learning.datasets import read_episodes, to_demos
     out = exported["tmp"] / "imported.mcap"
-    res = L.import_lerobot(exported["tmp"] / "ds", out)
+    res = _cli("import", "lerobot", str(exported["tmp"] / "ds"), "--out", str(out))
     assert res["action"] == "decision" and res["episodes"] == 2
     fields = L.obs_names(exported["body"])
     a = to_demos(read_episodes(exported["mcap"], "nao"), fields)
