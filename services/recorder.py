@@ -24,6 +24,12 @@ a person, and for the detector the same blobs: centres within a pixel, areas wit
 `read_messages` decodes it back to a `bgr8` frame, so readers of a recording see the
 sample type of the bus. `--record no-camera` leaves the frames out, `--record none` writes
 no file at all (the recorder still runs, so a stack's `--require` and shutdown order hold).
+
+Standard channels. Beside each raw channel the recorder writes `view/<robot>/<topic>` in
+schemas Foxglove and Rerun decode (services/standard_channels.py: protobuf, the foxglove
+schemas where there is one), and once the file is complete rewrites it into compressed chunks,
+which Rerun's importer needs (`--standard-channels` says which; `--foxglove PORT` also serves
+them live). `read_messages` reads the raw channels only.
 """
 from __future__ import annotations
 
