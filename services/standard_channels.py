@@ -369,9 +369,10 @@ def chunk_for_viewers(path, chunk_size: int = 1 << 20) -> dict:
                     started = True
                 elif not started:
                     raise ValueError(f"{path}: no MCAP header")
-                elif isinstance(rec, Schema):
+                # The old summary repeats every schema and channel: each is registered once.
+                elif isinstance(rec, Schema) and rec.id not in schemas:
                     schemas[rec.id] = w.register_schema(name=rec.name, encoding=rec.encoding, data=rec.data)
-                elif isinstance(rec, Channel):
+                elif isinstance(rec, Channel) and rec.id not in channels:
                     channels[rec.id] = w.register_channel(topic=rec.topic, message_encoding=rec.message_encoding,
                                                           schema_id=schemas[rec.schema_id], metadata=rec.metadata)
                 elif isinstance(rec, Message):

@@ -126,6 +126,11 @@ def test_the_raw_channels_are_the_same_records_with_the_standard_ones_beside_the
     chunked = runs["all"]["stats"]["chunked"]
     assert chunked["messages"] > chunked["messages"] // 2 > 0 and not chunked["was_cut"]
     assert raw_records(runs["all"]["path"]) == raw_records(runs["none"]["path"])
+    from mcap.reader import make_reader
+    with open(runs["all"]["path"], "rb") as f:
+        summary = make_reader(f).get_summary()
+    topics = [c.topic for c in summary.channels.values()]
+    assert len(topics) == len(set(topics)) == 2 * 7 + 1, topics  # each raw channel, its standard one, and tf
     # read_messages and replay see the raw channels only
     assert {k for k, _, _ in read_messages(runs["all"]["path"])} == {key("nao", t) for t in
                                                                     ("events", "joints", "camera", "pose", "obs",
@@ -272,6 +277,9 @@ def test_the_nao_stacks_recorder_writes_every_standard_channel_and_chunks_the_fi
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary.chunk_indexes, "the finished recording was not chunked"
+        topics = [c.topic for c in summary.channels.values()]
+        assert len(topics) == len(set(topics)), "a channel registered twice"
+        assert len(summary.schemas) == len({s.name for s in summary.schemas.values()})
         counts: dict = {}
         for _, ch, _m in reader.iter_messages():
             counts[ch.topic] = counts.get(ch.topic, 0) + 1
