@@ -44,7 +44,7 @@ from bus_schema import samples as S
 
 CHOICES = ("all", "no-camera", "none")
 DEFAULT = "all"
-MAX_CHUNKING_BYTES = 256 << 20  # ~7 s of rewriting on this machine: the launcher allows a recorder 10 s to stop
+MAX_CHUNKING_BYTES = 256 << 20  # ~4 s of rewriting here (0.3 s for 17.7 MB): the launcher gives a stopping recorder 10 s
 WORLD_FRAME = "world"
 PACKAGE = "robograft"
 HEADER_KEPT = ("stamp", "tick", "episode")  # seq is the MCAP message's sequence; source is no signal to plot
