@@ -264,6 +264,9 @@ def cmd_up(args) -> int:
         args.extra_args = {"adapter": ["--model", adapter]}
         if mapper != "modelled" or _run_body(args.stack).head:
             args.extra_args["action_mapper"] = ["--model", mapper]
+    if getattr(args, "foxglove", None) is not None:  # the recorder serves its standard channels live
+        args.extra_args = {**(getattr(args, "extra_args", None) or {}), "recorder": ["--foxglove", str(args.foxglove)]}
+        print(f"Foxglove: open a connection to ws://127.0.0.1:{args.foxglove}", file=sys.stderr)
     results, paths = run_stack(args, show)
     if results:
         summary = summarise(results)
@@ -505,6 +508,9 @@ def build_parser(procedures: bool = True) -> argparse.ArgumentParser:
     up.add_argument("--record", choices=("all", "no-camera", "none"), default="all",
                     help="what the run's .mcap and .rrd keep: all (camera frames as JPEG), all but the camera "
                          "frames, or nothing")
+    up.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None, metavar="PORT",
+                    help="serve the recording's standard channels live over the Foxglove WebSocket protocol on "
+                         "127.0.0.1:PORT (8765 if no PORT is given; default: not served)")
     up.add_argument("--controller", default="defined", help="the Pioneer's controller: 'defined' or models/NAME")
     up.add_argument("--run-dir", default=None, help="where recordings and logs go (default recordings/<run>)")
     up.add_argument("--adapter", default=None,
@@ -539,9 +545,9 @@ def build_parser(procedures: bool = True) -> argparse.ArgumentParser:
     de.set_defaults(fn=cmd_demo)
     catalog.add_parsers(sub)
     runs.add_parser(sub)
-    from robograft import compose, drive, replay, router
+    from robograft import compose, drive, lerobot_io, replay, router
     drive.add_parser(sub)
-    for m in (router, compose, replay):  # multi-host runs, docker-compose.yml, replays
+    for m in (router, compose, replay, lerobot_io):  # multi-host runs, docker-compose.yml, replays, LeRobot datasets
         m.add_parser(sub)
     for ep in procedure_commands() if procedures else ():
         ep.load()(sub)
