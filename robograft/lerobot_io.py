@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -319,7 +318,3 @@ def _cmd_import(args) -> int:
     print(json.dumps(res, indent=1))
     return 0
 
-
-if __name__ == "__main__":
-    from robograft.cli import main
-    raise SystemExit(main(sys.argv[1:]))

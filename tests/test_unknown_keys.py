@@ -186,7 +186,12 @@ READS_ONLY_OURS = {
     "robograft/runs.py": "the run file `up` writes for ps and swap",
     "robograft/catalog.py": "lists models' metadata; learning.policy refuses its unknown keys when a model loads",
     "robograft/cli.py": "a migrate results file and the models' selected_on, both written by procedures",
-    "robograft/bodystack.py": "only tells a body file from a stack file; sim.bodies loads it through userfile",
+    "robograft/bodystack.py": "tells a body file from a stack file (sim.bodies loads it through userfile); "
+                              "models/<body>/defaults.json goes through userfile.refuse_unknown",
+    "robograft/lerobot_io.py": "a LeRobot dataset's meta/info.json is lerobot's format, not ours (its features are "
+                               "checked against the body by name); spec.json and the bridge's answer are written by "
+                               "this module and robograft/lerobot_env/bridge.py",
+    "robograft/lerobot_env/bridge.py": "spec.json, written for it by robograft/lerobot_io.py",
 }
 
 
