@@ -21,7 +21,7 @@ Bounds (DESIGN.md, "Bad input": a value outside them is rejected like malformed 
 | source | str, 1..128 characters |
 | schema | == SCHEMA_VERSION |
 | every float | finite: NaN and +-inf are outside every range below |
-| camera | width, height int in [1, 4096]; encoding "bgr8"; data bytes, len == width*height*3 <= 16 MiB; camera_pose 6 floats in [-1e6, 1e6] |
+| camera | width, height int in [1, 4096]; encoding "bgr8"; data bytes, len == width*height*3 <= 16 MiB; camera_pose 6 floats in [-1e6, 1e6]; optional views: target and/or obstacle, each x, y int in [0, 4095], w, h int in [1, 4096], inside the frame |
 | joints, head_cmd | yaw, pitch in [-pi, pi] rad |
 | pose | x, y (and optional z) in [-1e4, 1e4] m; heading in [-pi, pi]; v, w in [-1e3, 1e3] |
 | obs, obs_as/<kind> | kind "pioneer" or "nao" (obs_as: the key's kind); target and obstacle, each x, y in [-1, 1], size in [0, 1], time in [0, 1e7] s, visible 0/1 (or bool); the Nao's also yaw, pitch in [-pi, pi] |
@@ -129,6 +129,14 @@ class _FieldError(ValueError):
         self.field = fld
 
 
+class View(Struct, kw_only=True):
+    """A rectangle of a camera frame, in pixels: x, y of its top-left corner, w x h."""
+    x: _int(0, MAX_IMAGE_SIDE - 1)
+    y: _int(0, MAX_IMAGE_SIDE - 1)
+    w: _int(1, MAX_IMAGE_SIDE)
+    h: _int(1, MAX_IMAGE_SIDE)
+
+
 class Image(Header):
     """rg/<r>/camera: one bgr8 frame, rows top to bottom, and the camera pose (x, y, z, yaw, pitch, roll)."""
     width: _int(1, MAX_IMAGE_SIDE)
@@ -138,11 +146,19 @@ class Image(Header):
     # the handler's dict holds the same view (decode, `_frame_dict`).
     data: Annotated[memoryview, Meta(max_length=MAX_FRAME_BYTES)]
     camera_pose: Annotated[list[_range(-1e6, 1e6)], Meta(min_length=6, max_length=6)]
+    # Per object, the part of the frame that can show it, as the simulator rendered its views
+    # (sim.camera.Camera.views): the detector looks there, as in-process. An object not listed
+    # is nowhere in the frame; a frame without `views` is searched whole.
+    views: Annotated[dict[Literal[OBJECTS], View], Meta(max_length=len(OBJECTS))] | UnsetType = UNSET
 
     def __post_init__(self):
         if len(self.data) != self.width * self.height * 3:
             raise _FieldError("data", f"{len(self.data)} bytes for {self.width}x{self.height} bgr8 "
                                       f"(expected {self.width * self.height * 3})")
+        for name, v in (self.views.items() if self.views is not UNSET else ()):
+            if v.x + v.w > self.width or v.y + v.h > self.height:
+                raise _FieldError(f"views.{name}", f"{v.w}x{v.h} at ({v.x}, {v.y}) is not inside the "
+                                                   f"{self.width}x{self.height} frame")
 
 
 class Joints(Header):
@@ -314,7 +330,8 @@ class _KeyCodec:
 _CODECS: dict = {}
 _PLAIN = msgspec.msgpack.Decoder()
 _FIELDS_RAW = msgspec.msgpack.Decoder(dict[str, msgspec.Raw])  # a map's values as views, nothing decoded
-_IMAGE_FIELDS = frozenset(Image.__struct_fields__)
+# `views` is small and comes as plain maps, as every other sample's fields (validated all the same).
+_IMAGE_FIELDS = frozenset(Image.__struct_fields__) - {"views"}
 
 
 def _frame_dict(s: "Image", payload) -> dict:

@@ -191,9 +191,10 @@ class NavEnv(gym.Env):
     # ---- internals ------------------------------------------------------------------------
     def _observe(self) -> None:
         ep = self.episode
-        self._img = ep.render()
+        views = ep.views(full=True)  # the whole picture for rgb_array; the detector reads its views
+        self._img = views.frame
         self._joints = ep.robot.joints() if self.has_head else None
-        self._obs = self.detector.step(self._img, ep.t, self._joints)
+        self._obs = self.detector.step(views, ep.t, self._joints)
 
     def _observation(self):
         v = np.array([self._obs[o][f] for o in ("target", "obstacle") for f in OBS_FIELDS[self.kind]], np.float32)

@@ -96,9 +96,12 @@ class Pipeline:
                 core.reset()
         steps, heads = [], []
         while ep.outcome is None:
-            img = ep.render()
+            # Only the parts of the frame that can show an object are rendered, unless a
+            # caller wants the whole picture: the same pixels there, the same observation.
+            views = ep.views(full=on_tick is not None)
+            img = views.frame
             joints = ep.robot.joints() if self.has_head else None
-            obs = self.detector.step(img, ep.t, joints)
+            obs = self.detector.step(views, ep.t, joints)
             head = self.gaze.step(obs, joints, ep.t) if self.has_head else None
             if self.command_source is not None:
                 dec, cmd = None, self.command_source(obs, ep)

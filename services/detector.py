@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from bus_schema import OBS_FIELDS
+from sim.camera import Views
 
 TIME_CAP = 60.0  # s: 'never seen' and 'seen long ago' look alike to every controller
 RERUN_JPEG_QUALITY = 80  # camera frames in the .rrd: the same picture for a person, ~20x smaller
@@ -94,34 +95,44 @@ class Detector:
         self.memory = {obj: _Memory() for obj in self.profile.colours}
         self.last_blobs = {}
 
-    def blobs(self, image: np.ndarray) -> dict:
-        """Largest blob per object: (cx, cy, area_px, bbox) or None."""
-        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+    def blobs(self, image) -> dict:
+        """Largest blob per object: (cx, cy, area_px, bbox) or None. `image` is a whole BGR
+        frame or its `sim.camera.Views`, where each object is looked for in its own part of
+        the frame only (the same pixels, so the same blobs wherever no pixel outside that
+        part has the object's colour: tests/test_views.py)."""
+        if isinstance(image, np.ndarray):
+            hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+            return {obj: self._largest(cr.mask(hsv), 0, 0) for obj, cr in self.profile.colours.items()}
         out = {}
         for obj, cr in self.profile.colours.items():
-            mask = cr.mask(hsv)
-            # Label only the box around the mask's pixels: the components are the same,
-            # and labelling costs in proportion to the area scanned.
-            ox, oy, bw, bh = cv2.boundingRect(mask)
-            if bw == 0:
-                out[obj] = None
-                continue
-            n, _, stats, cents = cv2.connectedComponentsWithStats(mask[oy:oy + bh, ox:ox + bw], connectivity=8)
-            k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-            area = int(stats[k, cv2.CC_STAT_AREA])
-            if area < self.profile.min_area_px:
-                out[obj] = None
-                continue
-            x, y, w, h = (int(v) for v in stats[k, :4])
-            # Centroid in full-image pixels, as the same double a full-image labelling gives:
-            # recover the integer coordinate sums and shift them exactly.
-            sx = round(float(cents[k][0]) * area) + ox * area
-            sy = round(float(cents[k][1]) * area) + oy * area
-            out[obj] = (sx / area, sy / area, area, (x + ox, y + oy, w, h))
+            crop = image.crops.get(obj)
+            out[obj] = None if crop is None else self._largest(cr.mask(cv2.cvtColor(crop[2], cv2.COLOR_BGR2HSV)),
+                                                                crop[0], crop[1])
         return out
 
-    def step(self, image: np.ndarray, t: float, joints: dict | None = None) -> dict:
-        H, W = image.shape[:2]
+    def _largest(self, mask: np.ndarray, x0: int, y0: int):
+        """The largest blob of `mask`, whose pixel (0, 0) is the frame's (x0, y0), in frame pixels."""
+        # Label only the box around the mask's pixels: the components are the same,
+        # and labelling costs in proportion to the area scanned.
+        ox, oy, bw, bh = cv2.boundingRect(mask)
+        if bw == 0:
+            return None
+        n, _, stats, cents = cv2.connectedComponentsWithStats(mask[oy:oy + bh, ox:ox + bw], connectivity=8)
+        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        area = int(stats[k, cv2.CC_STAT_AREA])
+        if area < self.profile.min_area_px:
+            return None
+        ox, oy = ox + x0, oy + y0
+        x, y, w, h = (int(v) for v in stats[k, :4])
+        # Centroid in full-image pixels, as the same double a full-image labelling gives:
+        # recover the integer coordinate sums and shift them exactly.
+        sx = round(float(cents[k][0]) * area) + ox * area
+        sy = round(float(cents[k][1]) * area) + oy * area
+        return (sx / area, sy / area, area, (x + ox, y + oy, w, h))
+
+    def step(self, image, t: float, joints: dict | None = None) -> dict:
+        """`image`: a whole frame or its views (`blobs`)."""
+        H, W = image.shape[:2] if isinstance(image, np.ndarray) else (image.height, image.width)
         blobs = self.blobs(image)
         self.last_blobs = blobs
         obs = {"kind": self.kind}
@@ -158,7 +169,12 @@ def main(argv=None) -> int:
 
     def observe(d, joints=None):
         img = np.frombuffer(d["data"], np.uint8).reshape(d["height"], d["width"], 3)
-        obs = core.step(img, d["stamp"], joints)
+        # The simulator's views: the parts of the frame the in-process detector is given.
+        views = d.get("views")
+        if views is not None:
+            frame = Views.of(img, {o: (views[o]["x"], views[o]["y"], views[o]["w"], views[o]["h"]) if o in views else None
+                                   for o in core.profile.colours})
+        obs = core.step(img if views is None else frame, d["stamp"], joints)
         out.put(obs, d["stamp"], d["tick"], d["episode"])
         rr = svc.rerun
         if rr.on:

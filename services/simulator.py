@@ -68,8 +68,11 @@ class SimulatorCore:
         return round(self.run_t0 + self.episode.t, 9)
 
     def frame(self):
+        """The whole frame (for the bus: recording, viewers) and its views, which the detector
+        searches (the same ones an in-process run renders alone), the camera and body poses."""
         ep = self.episode
-        return ep.render(), ep.robot.camera_pose(), ep.robot.pose()
+        views = ep.views(full=True)
+        return views.frame, views.rois(), ep.robot.camera_pose(), ep.robot.pose()
 
     def step(self, cmd: dict) -> dict:
         applied = self.episode.step(cmd)
@@ -158,7 +161,7 @@ class SimulatorService:
         key = (core.k, core.run_tick)
         if rendered["tick"] != key:
             rendered["tick"], rendered["frame"] = key, core.frame()
-        img, cam_pose, pose = rendered["frame"]
+        img, rois, cam_pose, pose = rendered["frame"]
         h, w = img.shape[:2]
         t, k, ep = core.stamp, core.run_tick, core.k
         if self.has_head:
@@ -168,7 +171,8 @@ class SimulatorService:
         # one into the sample (a render is a new array, and a retry re-sends this same one).
         data = img.data if img.flags.c_contiguous else img.tobytes()
         self.pub_cam.put({"width": w, "height": h, "encoding": "bgr8", "data": data,
-                          "camera_pose": [float(a) for a in cam_pose]}, t, k, ep)
+                          "camera_pose": [float(a) for a in cam_pose],
+                          "views": {o: dict(zip("xywh", r)) for o, r in rois.items() if r is not None}}, t, k, ep)
         self.pub_pose.put({k_: float(v) for k_, v in pose.items()}, t, k, ep)
         rr = self.svc.rerun
         if rr.on:

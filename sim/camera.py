@@ -209,106 +209,98 @@ class Camera:
                only: str | None = None) -> np.ndarray:
         """BGR uint8 image. `only=name` renders a noise-free 0/255 mask of that object
         (with occlusion by nearer objects), for ground-truth checks."""
-        cfg = self.cfg
-        mx, my = self._margin
-        W, H = cfg.width + 2 * mx, cfg.height + 2 * my
-        R = rotation(pose[3], pose[4], pose[5] if len(pose) > 5 else 0.0)
-        c = np.asarray(pose[:3], float)
-        fx, fy = cfg.fx, cfg.fy
-        cx, cy = W / 2, H / 2
-        img = None  # the ceiling's canvas, or zeros if a world has no ceiling
-        scale = 1 << self.SHIFT
-
-        def colour(p: Primitive):
-            if only is not None:
-                return (255, 255, 255) if p.name == only else (0, 0, 0)
-            col = self._colours.get(p.colour)
-            if col is None:
-                col = self._colours[p.colour] = self.response(p.colour)
-            return col
-
-        def to_px(pc: np.ndarray) -> np.ndarray:
-            """Camera-frame points (..., 3) -> fixed-point pixel coordinates (..., 2). No clipping
-            needed for int32: with z >= NEAR and a world tens of metres across, |uv| stays
-            below 1e6 px, far from 2**31 / 2**SHIFT."""
-            uv = np.empty(pc.shape[:-1] + (2,))
-            uv[..., 0] = cx + fx * pc[..., 0] / pc[..., 2]
-            uv[..., 1] = cy + fy * pc[..., 1] / pc[..., 2]
-            return np.round(uv * scale).astype(np.int32)
-
-        def draw(p: Primitive):
-            col = colour(p)
-            if p.sphere is not None:
-                centre, r = p.sphere
-                pc = (np.asarray(centre, float) - c) @ R.T
-                if pc[2] < NEAR + r:
-                    return
-                u, v = cx + fx * pc[0] / pc[2], cy + fy * pc[1] / pc[2]
-                # The silhouette of a sphere is an ellipse; at these fields of view a circle
-                # of the angular radius is within a pixel of it.
-                rad = fx * r / math.sqrt(max(pc[2] ** 2 - r * r, 1e-9)) if pc[2] > r else 0
-                if abs(u) > 4 * W or abs(v) > 4 * H:
-                    return
-                cv2.circle(img, (int(round(u * scale)), int(round(v * scale))), max(1, int(round(rad * scale))),
-                           col, -1, lineType=cv2.LINE_8, shift=self.SHIFT)
-                return
-            a, b = scene.span[id(p)]
-            for i in range(a, b):
-                if not front[i]:
-                    continue
-                if behind[i]:
-                    pc = _clip_near(pcs[i])
-                    if len(pc) < 3:
-                        continue
-                    poly = to_px(pc)
-                else:
-                    poly = polys[i]
-                # One fillPoly per polygon: several contours in one call would XOR where they overlap.
-                cv2.fillPoly(img, [poly], col, lineType=cv2.LINE_8, shift=self.SHIFT)
-
-        # Every polygon of the scene projected at once (the same arithmetic, element by
-        # element, as one polygon at a time); those that cross the near plane are clipped
-        # and projected again on their own when drawn.
-        scene = self._scene(background, objects)
-        rel = scene.verts - c  # (n_poly, n_vert, 3)
-        # Back faces: the camera is behind the face's plane. Two-sided polygons (no normal)
-        # always pass.
-        front = np.einsum("ij,ij->i", rel[:, 0, :], scene.normals) < 0
-        front |= scene.two_sided
-        pcs = rel @ R.T
-        # Rows behind the camera come out as garbage here and are clipped and redone when drawn.
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            polys = to_px(pcs)
-        behind = pcs[..., 2].min(axis=1) < NEAR
-
-        for p in background:
-            if p.name == "ceiling":
-                # Nothing is above it: start from a canvas of its colour (a copy is ~20x
-                # cheaper than a broadcast fill) instead of rasterising it.
-                col = colour(p)
-                canvas = self._canvas.get((col, H, W))
-                if canvas is None:
-                    canvas = self._canvas[(col, H, W)] = np.full((H, W, 3), col, np.uint8)
-                img = canvas.copy()
-                continue
-            if img is None:
-                img = np.zeros((H, W, 3), np.uint8)
-            draw(p)
-        if img is None:
-            img = np.zeros((H, W, 3), np.uint8)
-        # Painter's algorithm: nearer objects occlude farther ones.
-        for p in sorted(objects, key=lambda p: -float(np.linalg.norm(p.centre() - c))):
-            draw(p)
+        fr = _Frame(self, pose, background, objects, only)
+        img = fr.paint(0, 0, fr.W, fr.H)
         if self._map is not None:
             img = cv2.remap(img, self._map[0], self._map[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         if only is not None or not noise:
             return img
         return self._add_noise(img)
 
+    # ---- the parts of a frame a detector needs ----------------------------------------------
+    def views(self, pose, background: list[Primitive], objects: list[Primitive], names, noise: bool = True,
+              full: bool = False) -> "Views":
+        """Per object of `names`, the part of the frame `render` would give that can show it:
+        the output pixels whose lens footprint touches the object's projected extent (a
+        superset, from the lens map's tiles; None where the object is nowhere in the frame),
+        each exactly the same pixels as that crop of `render`'s frame. The scene is rasterised
+        whole (OpenCV draws a polygon's outline clipped to the canvas, so a smaller canvas
+        would move edges that cross it), but only those parts are remapped through the lens
+        and given noise, unless `full`, which renders the whole frame (then `Views.frame`) and
+        crops it. Both draw the same noise from the generator, as `render` does."""
+        fr = _Frame(self, pose, background, objects, None)
+        rois = {name: self._roi(fr, name) for name in names}
+        if full:
+            return Views.of(self.render(pose, background, objects, noise), rois)
+        src = fr.paint(0, 0, fr.W, fr.H)
+        draw = self._draw_noise() if noise else None
+        return Views(self.cfg.width, self.cfg.height,
+                     {n: None if r is None else (r[0], r[1], self._part(src, r, draw)) for n, r in rois.items()})
+
+    def coverage(self, pose, background: list[Primitive], objects: list[Primitive], name: str) -> int:
+        """Pixels of `render(..., only=name)` above 127 in its first channel, counted on the
+        object's part of the frame alone (every other pixel of that mask is 0)."""
+        fr = _Frame(self, pose, background, objects, name)
+        r = self._roi(fr, name)
+        if r is None:
+            return 0
+        return int(np.count_nonzero(self._part(fr.paint(0, 0, fr.W, fr.H), r, None)[:, :, 0] > 127))
+
+    def _roi(self, fr: "_Frame", name: str):
+        """(x, y, w, h) of the output pixels that read any source pixel of the object's extent,
+        or None."""
+        box = None
+        for p in fr.objects + fr.background:
+            if p.name == name:
+                e = fr.extent(p)
+                if e is not None:
+                    box = e if box is None else (min(box[0], e[0]), min(box[1], e[1]), max(box[2], e[2]), max(box[3], e[3]))
+        if box is None:
+            return None
+        x0, y0, x1, y1 = max(0, box[0]), max(0, box[1]), min(fr.W - 1, box[2]), min(fr.H - 1, box[3])
+        if x0 > x1 or y0 > y1:
+            return None
+        if self._map is None:
+            return x0, y0, x1 - x0 + 1, y1 - y0 + 1
+        t = self._tiles
+        hit = (t.x1 >= x0) & (t.x0 <= x1) & (t.y1 >= y0) & (t.y0 <= y1)
+        rows, cols = np.flatnonzero(hit.any(axis=1)), np.flatnonzero(hit.any(axis=0))
+        if not len(rows):
+            return None
+        ox, oy = int(cols[0]) * _TILE, int(rows[0]) * _TILE
+        return (ox, oy, min((int(cols[-1]) + 1) * _TILE, self.cfg.width) - ox,
+                min((int(rows[-1]) + 1) * _TILE, self.cfg.height) - oy)
+
+    def _part(self, src: np.ndarray, roi, draw) -> np.ndarray:
+        """The output pixels of `roi` from the whole source render `src`: through the lens, and
+        with this frame's noise when `draw` is not None."""
+        x, y, w, h = roi
+        if self._map is not None:
+            img = cv2.remap(src, self._map[0][y:y + h, x:x + w], self._map[1][y:y + h, x:x + w], cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_REPLICATE)
+        else:
+            img = src[y:y + h, x:x + w].copy()
+        return img if draw is None else self._apply_noise(img, draw, x, y)
+
+    @property
+    def _tiles(self) -> "_Tiles":
+        cfg = self.cfg
+        key = (cfg.width, cfg.height, cfg.fx, cfg.fy, cfg.k1, cfg.k2)
+        t = _TILE_CACHE.get(key)
+        if t is None:
+            t = _TILE_CACHE[key] = _Tiles(self._map[0])
+        return t
+
     def _add_noise(self, img: np.ndarray) -> np.ndarray:
+        draw = self._draw_noise()
+        return img if draw is None else self._apply_noise(img, draw, 0, 0)
+
+    def _draw_noise(self):
+        """This frame's pick of the noise bank and its brightness jitter, drawn from the
+        generator (None for a noise-free sensor, which draws nothing)."""
         cfg = self.cfg
         if cfg.noise_std <= 0 and cfg.brightness_jitter <= 0:
-            return img
+            return None
         if self._bank is None:
             # Drawing 230k normals per frame costs ~3 ms; a seeded bank of frames, picked
             # at random per frame, keeps the noise i.i.d. enough for a blob detector. Split
@@ -326,9 +318,206 @@ class Camera:
             self._bank = _NOISE_CACHE[key]
         k = int(self.rng.integers(cfg.noise_bank))
         jitter = float(np.round(self.rng.normal(0, cfg.brightness_jitter)))
-        out = cv2.subtract(cv2.add(img, self._bank[0][k]), self._bank[1][k])
+        return k, jitter
+
+    def _apply_noise(self, img: np.ndarray, draw, ox: int, oy: int) -> np.ndarray:
+        """`img` is the frame's pixels from (ox, oy) on: the bank's same pixels are added."""
+        k, jitter = draw
+        h, w = img.shape[:2]
+        out = cv2.subtract(cv2.add(img, self._bank[0][k][oy:oy + h, ox:ox + w]), self._bank[1][k][oy:oy + h, ox:ox + w])
         if jitter > 0:
             out = cv2.add(out, (jitter, jitter, jitter, 0))
         elif jitter < 0:
             out = cv2.subtract(out, (-jitter, -jitter, -jitter, 0))
         return out
+
+
+_TILE = 8  # output pixels a side of the lens map's tiles (the views' granularity)
+_TILE_CACHE: dict = {}  # lens -> _Tiles
+
+
+class _Tiles:
+    """Per tile of the output image, the source pixels its bilinear lookups read: x0..x1, y0..y1
+    (inclusive) of every pixel's 2x2 footprint. A fixed-point map holds round(32 x) >> 5, the
+    integer part of where a pixel reads; the interpolation reads it and the next one."""
+
+    def __init__(self, map1: np.ndarray):
+        h, w = map1.shape[:2]
+        ix, iy = map1[..., 0].astype(np.int32), map1[..., 1].astype(np.int32)
+        rows, cols = np.arange(0, h, _TILE), np.arange(0, w, _TILE)
+
+        def red(a, f):
+            return f.reduceat(f.reduceat(a, rows, axis=0), cols, axis=1)
+        self.x0, self.x1 = red(ix, np.minimum), red(ix, np.maximum) + 1
+        self.y0, self.y1 = red(iy, np.minimum), red(iy, np.maximum) + 1
+
+
+@dataclass
+class Views:
+    """What a colour-blob detector needs of a frame: per object name, (x, y, pixels) of the part
+    of the width x height frame that can show it, or None where nothing of it is in the frame.
+    `frame` is the whole frame when it was rendered too (recording, viewers)."""
+    width: int
+    height: int
+    crops: dict
+    frame: np.ndarray | None = None
+
+    @classmethod
+    def of(cls, frame: np.ndarray, rois: dict) -> "Views":
+        """The views of a whole frame: `rois` maps each object to its (x, y, w, h) or None."""
+        h, w = frame.shape[:2]
+        crops = {}
+        for name, r in rois.items():
+            if r is None:
+                crops[name] = None
+                continue
+            x, y, rw, rh = (int(v) for v in r)
+            if x < 0 or y < 0 or rw < 1 or rh < 1 or x + rw > w or y + rh > h:
+                raise ValueError(f"view of {name!r} at {r} is not inside the {w}x{h} frame")
+            crops[name] = (x, y, frame[y:y + rh, x:x + rw])
+        return cls(w, h, crops, frame)
+
+    def rois(self) -> dict:
+        """name -> (x, y, w, h) or None: what `of` takes back."""
+        return {n: None if c is None else (c[0], c[1], c[2].shape[1], c[2].shape[0]) for n, c in self.crops.items()}
+
+
+class _Frame:
+    """One frame's primitives, projected once: the whole render and each view draw from it."""
+
+    def __init__(self, cam: Camera, pose, background, objects, only):
+        cfg = cam.cfg
+        mx, my = cam._margin
+        self.cam, self.only, self.background = cam, only, list(background)
+        self.W, self.H = cfg.width + 2 * mx, cfg.height + 2 * my
+        R = rotation(pose[3], pose[4], pose[5] if len(pose) > 5 else 0.0)
+        c = np.asarray(pose[:3], float)
+        self.R, self.c = R, c
+        self.cx, self.cy = self.W / 2, self.H / 2
+        # Every polygon of the scene projected at once (the same arithmetic, element by
+        # element, as one polygon at a time); those that cross the near plane are clipped
+        # and projected again on their own when drawn.
+        scene = self.scene = cam._scene(background, objects)
+        rel = scene.verts - c  # (n_poly, n_vert, 3)
+        # Back faces: the camera is behind the face's plane. Two-sided polygons (no normal)
+        # always pass.
+        front = np.einsum("ij,ij->i", rel[:, 0, :], scene.normals) < 0
+        front |= scene.two_sided
+        self.front = front
+        self.pcs = pcs = rel @ R.T
+        # Rows behind the camera come out as garbage here and are clipped and redone when drawn.
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            self.polys = self.to_px(pcs)
+        self.behind = pcs[..., 2].min(axis=1) < NEAR
+        self._clipped = {}
+        # Painter's algorithm: nearer objects occlude farther ones.
+        self.objects = sorted(objects, key=lambda p: -float(np.linalg.norm(p.centre() - c)))
+
+    def to_px(self, pc: np.ndarray) -> np.ndarray:
+        """Camera-frame points (..., 3) -> fixed-point pixel coordinates (..., 2). No clipping
+        needed for int32: with z >= NEAR and a world tens of metres across, |uv| stays
+        below 1e6 px, far from 2**31 / 2**SHIFT."""
+        cfg = self.cam.cfg
+        uv = np.empty(pc.shape[:-1] + (2,))
+        uv[..., 0] = self.cx + cfg.fx * pc[..., 0] / pc[..., 2]
+        uv[..., 1] = self.cy + cfg.fy * pc[..., 1] / pc[..., 2]
+        return np.round(uv * (1 << Camera.SHIFT)).astype(np.int32)
+
+    def colour(self, p: Primitive):
+        if self.only is not None:
+            return (255, 255, 255) if p.name == self.only else (0, 0, 0)
+        cam = self.cam
+        col = cam._colours.get(p.colour)
+        if col is None:
+            col = cam._colours[p.colour] = cam.response(p.colour)
+        return col
+
+    def poly(self, i: int):
+        """Fixed-point outline of polygon row i, clipped at the near plane; None if nothing is left."""
+        if not self.behind[i]:
+            return self.polys[i]
+        if i not in self._clipped:
+            pc = _clip_near(self.pcs[i])
+            self._clipped[i] = self.to_px(pc) if len(pc) >= 3 else None
+        return self._clipped[i]
+
+    def circle(self, p: Primitive):
+        """Fixed-point centre and radius of a sphere's silhouette, or None where it is not drawn."""
+        cfg = self.cam.cfg
+        centre, r = p.sphere
+        pc = (np.asarray(centre, float) - self.c) @ self.R.T
+        if pc[2] < NEAR + r:
+            return None
+        u, v = self.cx + cfg.fx * pc[0] / pc[2], self.cy + cfg.fy * pc[1] / pc[2]
+        # The silhouette of a sphere is an ellipse; at these fields of view a circle
+        # of the angular radius is within a pixel of it.
+        rad = cfg.fx * r / math.sqrt(max(pc[2] ** 2 - r * r, 1e-9)) if pc[2] > r else 0
+        if abs(u) > 4 * self.W or abs(v) > 4 * self.H:
+            return None
+        scale = 1 << Camera.SHIFT
+        return int(round(u * scale)), int(round(v * scale)), max(1, int(round(rad * scale)))
+
+    def extent(self, p: Primitive):
+        """(x0, y0, x1, y1), inclusive source pixels, that drawing `p` can touch; None: none."""
+        S = Camera.SHIFT
+        if p.sphere is not None:
+            c = self.circle(p)
+            if c is None:
+                return None
+            u, v, r = c
+            return ((u - r) >> S) - 1, ((v - r) >> S) - 1, ((u + r) >> S) + 1, ((v + r) >> S) + 1
+        if id(p) not in self.scene.span:
+            return None
+        a, b = self.scene.span[id(p)]
+        pts = [self.poly(i) for i in range(a, b) if self.front[i]]
+        pts = [q for q in pts if q is not None]
+        if not pts:
+            return None
+        q = np.concatenate(pts)
+        lo, hi = q.min(axis=0), q.max(axis=0)
+        return (int(lo[0]) >> S) - 1, (int(lo[1]) >> S) - 1, (int(hi[0]) >> S) + 1, (int(hi[1]) >> S) + 1
+
+    def draw(self, img: np.ndarray, p: Primitive, ox: int, oy: int) -> None:
+        """Draw `p` on `img`, whose pixel (0, 0) is the source render's (ox, oy): every outline
+        moved by whole pixels, which rasterises the same pixels as the whole render's."""
+        S = Camera.SHIFT
+        col = self.colour(p)
+        if p.sphere is not None:
+            c = self.circle(p)
+            if c is not None:
+                cv2.circle(img, (c[0] - (ox << S), c[1] - (oy << S)), c[2], col, -1, lineType=cv2.LINE_8, shift=S)
+            return
+        if id(p) not in self.scene.span:
+            return
+        a, b = self.scene.span[id(p)]
+        shift = None if not (ox or oy) else np.array([ox << S, oy << S], np.int32)
+        for i in range(a, b):
+            if not self.front[i]:
+                continue
+            poly = self.poly(i)
+            if poly is None:
+                continue
+            # One fillPoly per polygon: several contours in one call would XOR where they overlap.
+            cv2.fillPoly(img, [poly if shift is None else poly - shift], col, lineType=cv2.LINE_8, shift=S)
+
+    def paint(self, ox: int, oy: int, w: int, h: int) -> np.ndarray:
+        """The source render's pixels (ox, oy) .. (ox + w - 1, oy + h - 1), before the lens."""
+        img = None  # the ceiling's canvas, or zeros if a world has no ceiling
+        for p in self.background:
+            if p.name == "ceiling":
+                # Nothing is above it: start from a canvas of its colour (a copy is ~20x
+                # cheaper than a broadcast fill) instead of rasterising it.
+                col = self.colour(p)
+                canvas = self.cam._canvas.get((col, self.H, self.W))
+                if canvas is None:
+                    canvas = self.cam._canvas[(col, self.H, self.W)] = np.full((self.H, self.W, 3), col, np.uint8)
+                img = canvas[oy:oy + h, ox:ox + w].copy()
+                continue
+            if img is None:
+                img = np.zeros((h, w, 3), np.uint8)
+            self.draw(img, p, ox, oy)
+        if img is None:
+            img = np.zeros((h, w, 3), np.uint8)
+        for p in self.objects:
+            self.draw(img, p, ox, oy)
+        return img

@@ -27,9 +27,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.camera import Camera, CameraConfig
+from sim.camera import Camera, CameraConfig, Views
 from sim.scenario import Scenario
-from sim.world import World, WorldConfig
+from sim.world import DETECTED, World, WorldConfig
 
 OUTCOMES = ("success", "crash", "lost", "timeout")
 SETTLE_ENDS = ("still", "left band", "capped", "crash")
@@ -121,6 +121,13 @@ class Episode:
     def render(self, noise: bool = True, only: str | None = None) -> np.ndarray:
         return self.camera.render(self.robot.camera_pose(), self.world.background, self.world.objects, noise, only)
 
+    def views(self, full: bool = False, names=DETECTED) -> Views:
+        """The robot's camera frame as a detector needs it: the parts that can show each object
+        of `names`, the same pixels as those of `render()` and drawing the same noise
+        (`sim.camera.Camera.views`); `full` renders the whole frame too (`Views.frame`)."""
+        return self.camera.views(self.robot.camera_pose(), self.world.background, self.world.objects, names,
+                                 full=full)
+
     def judge_pose(self) -> tuple:
         """Where the Pioneer's camera would be, were the Pioneer standing where the robot stands."""
         if self.robot.kind == "pioneer":
@@ -138,11 +145,9 @@ class Episode:
     def fraction(self, name: str, pioneer_eyes: bool = False) -> float:
         """Fraction of the image object `name` covers, noise-free, with occlusion and the lens:
         through the robot's own camera, or through the judge's Pioneer camera."""
-        if pioneer_eyes:
-            mask = self.judge_camera.render(self.judge_pose(), self.world.background, self.world.objects, False, name)
-        else:
-            mask = self.render(noise=False, only=name)
-        return float(np.count_nonzero(mask[:, :, 0] > 127)) / (mask.shape[0] * mask.shape[1])
+        cam, pose = (self.judge_camera, self.judge_pose()) if pioneer_eyes else (self.camera, self.robot.camera_pose())
+        # The count of `render(noise=False, only=name)`'s mask, taken on the object's part alone.
+        return float(cam.coverage(pose, self.world.background, self.world.objects, name)) / (cam.cfg.width * cam.cfg.height)
 
     def step(self, cmd: dict) -> dict:
         """Apply an API command for one control tick; returns what was really applied."""

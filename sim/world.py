@@ -19,6 +19,8 @@ from sim.scenario import ARENA
 
 ROBOT, WALL, TARGET, OBSTACLE = 1, 2, 3, 4
 CONTACT_NAMES = {WALL: "wall", TARGET: "target", OBSTACLE: "obstacle"}
+DETECTED = ("target", "obstacle")
+"""the primitives a robot's detector looks for (by name), each with a colour of its own"""
 
 # True colours (BGR) before any camera's response.
 RED = (40, 30, 205)
