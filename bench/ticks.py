@@ -78,7 +78,9 @@ class _Timer:
 def stages(pipe, plan) -> dict:
     ep, tm = pipe.episode, _Timer()
     bot = ep.robot
-    hooks = [(ep, "views", "render"), (bot, "camera_pose", "camera pose"), (pipe.detector, "step", "detect"),
+    # the render: the detector's views (Episode.views), or a whole frame on a build without them
+    hooks = [(ep, "views" if hasattr(ep, "views") else "render", "render"), (bot, "camera_pose", "camera pose"),
+             (pipe.detector, "step", "detect"),
              (pipe.controller, "step", "controller"), (pipe.mapper, "step", "mapper"),
              (bot, "substep", "walk / drive"), (ep, "_judge", "judge")]
     if pipe.adapter is not None:

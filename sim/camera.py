@@ -231,11 +231,11 @@ class Camera:
         fr = _Frame(self, pose, background, objects, None)
         rois = {name: self._roi(fr, name) for name in names}
         if full:
-            return Views.of(self.render(pose, background, objects, noise), rois)
-        src = fr.paint(0, 0, fr.W, fr.H)
+            return Views.of(self.render(pose, background, objects, noise), {n: r and r[0] for n, r in rois.items()})
+        src = fr.paint(0, 0, fr.W, fr.H, [r[1] for r in rois.values() if r is not None])
         draw = self._draw_noise() if noise else None
         return Views(self.cfg.width, self.cfg.height,
-                     {n: None if r is None else (r[0], r[1], self._part(src, r, draw)) for n, r in rois.items()})
+                     {n: None if r is None else (r[0][0], r[0][1], self._part(src, r[0], draw)) for n, r in rois.items()})
 
     def coverage(self, pose, background: list[Primitive], objects: list[Primitive], name: str) -> int:
         """Pixels of `render(..., only=name)` above 127 in its first channel, counted on the
@@ -244,11 +244,11 @@ class Camera:
         r = self._roi(fr, name)
         if r is None:
             return 0
-        return int(np.count_nonzero(self._part(fr.paint(0, 0, fr.W, fr.H), r, None)[:, :, 0] > 127))
+        return int(np.count_nonzero(self._part(fr.paint(0, 0, fr.W, fr.H, [r[1]]), r[0], None)[:, :, 0] > 127))
 
     def _roi(self, fr: "_Frame", name: str):
-        """(x, y, w, h) of the output pixels that read any source pixel of the object's extent,
-        or None."""
+        """((x, y, w, h) of the output pixels that read any source pixel of the object's extent,
+        (x0, y0, x1, y1) of the source pixels those read, inclusive), or None."""
         box = None
         for p in fr.objects + fr.background:
             if p.name == name:
@@ -261,15 +261,19 @@ class Camera:
         if x0 > x1 or y0 > y1:
             return None
         if self._map is None:
-            return x0, y0, x1 - x0 + 1, y1 - y0 + 1
+            return (x0, y0, x1 - x0 + 1, y1 - y0 + 1), (x0, y0, x1, y1)
         t = self._tiles
         hit = (t.x1 >= x0) & (t.x0 <= x1) & (t.y1 >= y0) & (t.y0 <= y1)
         rows, cols = np.flatnonzero(hit.any(axis=1)), np.flatnonzero(hit.any(axis=0))
         if not len(rows):
             return None
-        ox, oy = int(cols[0]) * _TILE, int(rows[0]) * _TILE
-        return (ox, oy, min((int(cols[-1]) + 1) * _TILE, self.cfg.width) - ox,
-                min((int(rows[-1]) + 1) * _TILE, self.cfg.height) - oy)
+        r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+        ox, oy = c0 * _TILE, r0 * _TILE
+        out = (ox, oy, min(c1 * _TILE, self.cfg.width) - ox, min(r1 * _TILE, self.cfg.height) - oy)
+        # What those output pixels read (BORDER_REPLICATE clamps a read beyond the source).
+        src = (max(0, int(t.x0[r0:r1, c0:c1].min())), max(0, int(t.y0[r0:r1, c0:c1].min())),
+               min(fr.W - 1, int(t.x1[r0:r1, c0:c1].max())), min(fr.H - 1, int(t.y1[r0:r1, c0:c1].max())))
+        return out, src
 
     def _part(self, src: np.ndarray, roi, draw) -> np.ndarray:
         """The output pixels of `roi` from the whole source render `src`: through the lens, and
@@ -409,7 +413,12 @@ class _Frame:
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             self.polys = self.to_px(pcs)
         self.behind = pcs[..., 2].min(axis=1) < NEAR
+        with np.errstate(invalid="ignore"):
+            # Each row's pixel box, for the rows drawn as projected (the others: `box`).
+            self._boxes = np.concatenate([(self.polys.min(axis=1) >> Camera.SHIFT) - 1,
+                                          (self.polys.max(axis=1) >> Camera.SHIFT) + 1], axis=1).tolist()
         self._clipped = {}
+        self.only_in = None
         # Painter's algorithm: nearer objects occlude farther ones.
         self.objects = sorted(objects, key=lambda p: -float(np.linalg.norm(p.centre() - c)))
 
@@ -441,6 +450,15 @@ class _Frame:
             self._clipped[i] = self.to_px(pc) if len(pc) >= 3 else None
         return self._clipped[i]
 
+    def box(self, i: int):
+        """(x0, y0, x1, y1): the pixels polygon row i (as `poly` gives it) can touch."""
+        if not self.behind[i]:
+            return self._boxes[i]
+        q = self.poly(i)
+        S = Camera.SHIFT
+        lo, hi = q.min(axis=0) >> S, q.max(axis=0) >> S
+        return int(lo[0]) - 1, int(lo[1]) - 1, int(hi[0]) + 1, int(hi[1]) + 1
+
     def circle(self, p: Primitive):
         """Fixed-point centre and radius of a sphere's silhouette, or None where it is not drawn."""
         cfg = self.cam.cfg
@@ -469,13 +487,11 @@ class _Frame:
         if id(p) not in self.scene.span:
             return None
         a, b = self.scene.span[id(p)]
-        pts = [self.poly(i) for i in range(a, b) if self.front[i]]
-        pts = [q for q in pts if q is not None]
-        if not pts:
+        boxes = [self.box(i) for i in range(a, b) if self.front[i] and self.poly(i) is not None]
+        if not boxes:
             return None
-        q = np.concatenate(pts)
-        lo, hi = q.min(axis=0), q.max(axis=0)
-        return (int(lo[0]) >> S) - 1, (int(lo[1]) >> S) - 1, (int(hi[0]) >> S) + 1, (int(hi[1]) >> S) + 1
+        return (min(b_[0] for b_ in boxes), min(b_[1] for b_ in boxes), max(b_[2] for b_ in boxes),
+                max(b_[3] for b_ in boxes))
 
     def draw(self, img: np.ndarray, p: Primitive, ox: int, oy: int) -> None:
         """Draw `p` on `img`, whose pixel (0, 0) is the source render's (ox, oy): every outline
@@ -484,7 +500,8 @@ class _Frame:
         col = self.colour(p)
         if p.sphere is not None:
             c = self.circle(p)
-            if c is not None:
+            if c is not None and self._wanted(((c[0] - c[2]) >> S) - 1, ((c[1] - c[2]) >> S) - 1,
+                                              ((c[0] + c[2]) >> S) + 1, ((c[1] + c[2]) >> S) + 1):
                 cv2.circle(img, (c[0] - (ox << S), c[1] - (oy << S)), c[2], col, -1, lineType=cv2.LINE_8, shift=S)
             return
         if id(p) not in self.scene.span:
@@ -497,11 +514,24 @@ class _Frame:
             poly = self.poly(i)
             if poly is None:
                 continue
+            if self.only_in is not None and not self._wanted(*self.box(i)):
+                continue
             # One fillPoly per polygon: several contours in one call would XOR where they overlap.
             cv2.fillPoly(img, [poly if shift is None else poly - shift], col, lineType=cv2.LINE_8, shift=S)
 
-    def paint(self, ox: int, oy: int, w: int, h: int) -> np.ndarray:
-        """The source render's pixels (ox, oy) .. (ox + w - 1, oy + h - 1), before the lens."""
+    def _wanted(self, x0: int, y0: int, x1: int, y1: int) -> bool:
+        """Whether a primitive within (x0, y0) .. (x1, y1) can touch a wanted pixel."""
+        if self.only_in is None:
+            return True
+        return any(x0 <= b[2] and b[0] <= x1 and y0 <= b[3] and b[1] <= y1 for b in self.only_in)
+
+    def paint(self, ox: int, oy: int, w: int, h: int, only_in=None) -> np.ndarray:
+        """The source render's pixels (ox, oy) .. (ox + w - 1, oy + h - 1), before the lens.
+        `only_in`: a list of (x0, y0, x1, y1) source rectangles, inclusive, the only pixels
+        wanted (the whole canvas is drawn on, so that every outline is clipped as in the whole
+        render; a primitive that touches none of them is left out, the pixels elsewhere are
+        undefined)."""
+        self.only_in = only_in
         img = None  # the ceiling's canvas, or zeros if a world has no ceiling
         for p in self.background:
             if p.name == "ceiling":
@@ -511,7 +541,12 @@ class _Frame:
                 canvas = self.cam._canvas.get((col, self.H, self.W))
                 if canvas is None:
                     canvas = self.cam._canvas[(col, self.H, self.W)] = np.full((self.H, self.W, 3), col, np.uint8)
-                img = canvas[oy:oy + h, ox:ox + w].copy()
+                if only_in is None:
+                    img = canvas[oy:oy + h, ox:ox + w].copy()
+                else:
+                    img = np.empty((h, w, 3), np.uint8)
+                    for x0, y0, x1, y1 in only_in:
+                        img[y0 - oy:y1 - oy + 1, x0 - ox:x1 - ox + 1] = canvas[y0:y1 + 1, x0:x1 + 1]
                 continue
             if img is None:
                 img = np.zeros((h, w, 3), np.uint8)

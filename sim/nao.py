@@ -164,7 +164,11 @@ def euler_of(R: np.ndarray) -> tuple[float, float, float]:
     yaw = math.atan2(f[1], f[0])
     pitch = math.asin(max(-1.0, min(1.0, -f[2])))
     r0 = np.array([math.sin(yaw), -math.cos(yaw), 0.0])
-    d0 = np.cross(f, r0)
+    # f x r0 written out (np.cross's own formula, term for term: the same doubles; it costs
+    # ~25 us a call, a third of the camera pose, as sim.camera.rotation says of its own)
+    f0, f1, f2 = (float(v) for v in f)
+    r00, r01 = float(r0[0]), float(r0[1])
+    d0 = np.array([f1 * 0.0 - f2 * r01, f2 * r00 - f0 * 0.0, f0 * r01 - f1 * r00])
     right = -left
     return yaw, pitch, math.atan2(float(right @ d0), float(right @ r0))
 
