@@ -17,7 +17,7 @@ from __future__ import annotations
 import re
 
 ROOT = "rg"
-TOPICS = ("camera", "joints", "pose", "obs", "obs_as", "decision", "cmd", "head_cmd", "events")
+TOPICS = ("camera", "joints", "pose", "obs", "obs_as", "decision", "cmd", "head_cmd", "events", "world")
 CTL_VERBS = ("swap",)
 PLANES = ("alive", "status", "health", "active", "ctl")
 # The router a service, the CLI and the launcher use when not told otherwise.

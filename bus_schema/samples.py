@@ -23,6 +23,7 @@ Bounds (DESIGN.md, "Bad input": a value outside them is rejected like malformed 
 | every float | finite: NaN and +-inf are outside every range below |
 | camera | width, height int in [1, 4096]; encoding "bgr8"; data bytes, len == width*height*3 <= 16 MiB; camera_pose 6 floats in [-1e6, 1e6]; optional views: target and/or obstacle, each x, y int in [0, 4095], w, h int in [1, 4096], inside the frame |
 | joints, head_cmd | yaw, pitch in [-pi, pi] rad |
+| world | camera_pose as camera's; target 3 floats, optional obstacle 2 floats, in [-1e4, 1e4]; optional noise: bank int in [0, 255], jitter in [-255, 255]; optional joints: yaw, pitch in [-pi, pi] |
 | pose | x, y (and optional z) in [-1e4, 1e4] m; heading in [-pi, pi]; v, w in [-1e3, 1e3] |
 | obs, obs_as/<kind> | kind "pioneer" or "nao" (obs_as: the key's kind); target and obstacle, each x, y in [-1, 1], size in [0, 1], time in [0, 1e7] s, visible 0/1 (or bool); the Nao's also yaw, pitch in [-pi, pi] |
 | decision | forward, turn in [-10, 10] |
@@ -161,6 +162,29 @@ class Image(Header):
                                                    f"{self.width}x{self.height} frame")
 
 
+class Noise(Struct, kw_only=True):
+    """A frame's sensor noise: which frame of the camera's noise bank, and the brightness jitter."""
+    bank: _int(0, 255)
+    jitter: _range(-255.0, 255.0)
+
+
+class Head(Struct, kw_only=True):
+    yaw: Angle
+    pitch: Angle
+
+
+class WorldState(Header):
+    """rg/<r>/world (with the simulator's `--world`): what a body's view is rendered from, a
+    small sample in place of a frame: the camera pose (x, y, z, yaw, pitch, roll), the scene's
+    target (x, y, heading) and obstacle (x, y; absent: none), the frame's noise draw (absent: a
+    noise-free sensor) and, for a body with a head, the head angles the frame is taken at."""
+    camera_pose: Annotated[list[_range(-1e6, 1e6)], Meta(min_length=6, max_length=6)]
+    target: Annotated[list[_range(-1e4, 1e4)], Meta(min_length=3, max_length=3)]
+    obstacle: Union[Annotated[list[_range(-1e4, 1e4)], Meta(min_length=2, max_length=2)], UnsetType] = UNSET
+    noise: Union[Noise, UnsetType] = UNSET
+    joints: Union[Head, UnsetType] = UNSET
+
+
 class Joints(Header):
     """rg/<r>/joints: the Nao's head angles the next frame is taken at."""
     yaw: Angle
@@ -294,6 +318,7 @@ SAMPLE_TYPES = {
     "cmd": Command,
     "head_cmd": HeadCommand,
     "events": Event,
+    "world": WorldState,
 }
 HEADER = Header.__struct_fields__
 

@@ -7,6 +7,12 @@ it was last seen (the memory extension of thesis 3.3, "Combining behaviours"). T
 Nao's observation adds the head yaw and pitch at which the object was last seen (4.3).
 
 Thresholds are per camera: the detectors differ per robot so that they detect alike.
+
+What it searches is the frame's views (sim.camera.Views): per object the part of the frame that
+can show it, the same pixels as the whole frame's there. `--source camera` (the default) takes
+them from the simulator's frames (their rectangles ride on each frame); `--source world` renders
+them itself from the simulator's small `world` samples (the simulator's `--world`), as an
+in-process run renders them, so the tick does not wait for a frame to cross the bus.
 """
 from __future__ import annotations
 
@@ -51,6 +57,26 @@ def profile_of(body) -> DetectorProfile:
     are tuned on that body's camera colour response."""
     return DetectorProfile(body.name, {o: ColourRange(body.detector[o]) for o in ("target", "obstacle")},
                            body.detector["min_area_px"])
+
+
+class WorldViews:
+    """A body's views rendered from `world` samples (bus_schema.WorldState), as Episode.views
+    renders them in-process: the same camera, primitives, pose and noise draw, so the same pixels."""
+
+    def __init__(self, body):
+        from sim.camera import Camera
+        self.body, self.camera, self._scene = body, Camera(body.camera), None
+
+    def __call__(self, d: dict) -> Views:
+        from sim.world import DETECTED, scene_primitives
+        obstacle = d.get("obstacle")
+        key = (tuple(d["target"]), None if obstacle is None else tuple(obstacle))
+        if self._scene is None or self._scene[0] != key:
+            self._scene = (key, scene_primitives(d["target"], obstacle))
+        bg, objs = self._scene[1]
+        n = d.get("noise")
+        return self.camera.views(d["camera_pose"], bg, objs, DETECTED,
+                                 (n["bank"], n["jitter"]) if n is not None else False)
 
 
 class _Profiles(dict):
@@ -161,6 +187,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="robograft-detector", description=__doc__.split("\n")[0])
     runtime.add_common_args(p)
     p.add_argument("--kind", default=None, help="robot kind whose camera this is (default: the robot name without digits)")
+    p.add_argument("--source", choices=("camera", "world"), default="camera",
+                   help="camera: search the simulator's frames; world: render the body's views from its world "
+                        "samples (the simulator's --world), the frame off the tick's path")
     args = p.parse_args(argv)
     core = Detector(runtime.robot_kind(args))
     svc = runtime.Service("detector", args, {"kind": core.kind, "profile": core.profile.name})
@@ -190,6 +219,28 @@ def main(argv=None) -> int:
             for obj in ("target", "obstacle"):
                 rr.scalars(f"{svc.robot}/obs/{obj}", obs[obj])
         return obs
+
+    if args.source == "world":
+        if core.body is None:
+            p.error(f"--source world renders a declared body's view; {args.kind!r} is an observation format")
+        render = WorldViews(core.body)
+
+        def from_world(d):
+            obs = core.step(render(d), d["stamp"], d.get("joints"))
+            out.put(obs, d["stamp"], d["tick"], d["episode"])
+            rr = svc.rerun
+            if rr.on:
+                boxes = [(obj, b[3]) for obj, b in core.last_blobs.items() if b is not None]
+                if boxes:
+                    rr.log(f"{svc.robot}/camera/blobs", rr.rr.Boxes2D(
+                        array=[b for _, b in boxes], array_format=rr.rr.Box2DFormat.XYWH, labels=[o for o, _ in boxes],
+                        colors=[(255, 0, 0) if o == "target" else (0, 255, 0) for o, _ in boxes]))
+                else:
+                    rr.log(f"{svc.robot}/camera/blobs", rr.rr.Clear(recursive=False))
+                for obj in ("target", "obstacle"):
+                    rr.scalars(f"{svc.robot}/obs/{obj}", obs[obj])
+        svc.subscribe("world", from_world)
+        return svc.run()
 
     def again(topic, d, obs):
         # A re-sent frame is the same image at the same time: the same observation.

@@ -19,6 +19,11 @@ on rg/<robot>/head_cmd. With a gaze service in the stack, lockstep stays determi
 only if the head target of tick k is applied at tick k: `--await head_cmd` makes the
 simulator wait for both the command and the head command of tick k and apply both before
 stepping. Without it a head command is applied at the first step after it arrives.
+
+Each frame carries its views' rectangles (bus_schema Image.views: where the detector looks).
+With `--world` the simulator also publishes, just before each frame, the tick's world state on
+rg/<robot>/world (camera pose, target and obstacle, the frame's noise draw, head angles): all a
+detector with `--source world` needs to render the body's views itself.
 """
 from __future__ import annotations
 
@@ -72,7 +77,19 @@ class SimulatorCore:
         searches (the same ones an in-process run renders alone), the camera and body poses."""
         ep = self.episode
         views = ep.views(full=True)
-        return views.frame, views.rois(), ep.robot.camera_pose(), ep.robot.pose()
+        return views.frame, views.rois(), views.noise, ep.robot.camera_pose(), ep.robot.pose()
+
+    def world_state(self, noise, cam_pose, joints) -> dict:
+        """The `world` sample of this tick: what the frame is rendered from (bus_schema.WorldState)."""
+        w = self.episode.world
+        d = {"camera_pose": [float(a) for a in cam_pose], "target": [float(a) for a in w.target_pose]}
+        if w.obstacle_pos is not None:
+            d["obstacle"] = [float(a) for a in w.obstacle_pos]
+        if noise is not None:
+            d["noise"] = {"bank": int(noise[0]), "jitter": float(noise[1])}
+        if joints is not None:
+            d["joints"] = {"yaw": float(joints["yaw"]), "pitch": float(joints["pitch"])}
+        return d
 
     def step(self, cmd: dict) -> dict:
         applied = self.episode.step(cmd)
@@ -103,6 +120,7 @@ class SimulatorService:
         self.has_head = core.joints() is not None
         self.pub_cam, self.pub_pose, self.pub_ev = svc.publisher("camera"), svc.publisher("pose"), svc.publisher("events")
         self.pub_joints = svc.publisher("joints") if self.has_head else None
+        self.pub_world = svc.publisher("world") if args.world else None
         self.cond = threading.Condition()
         self.latest = {"cmd": None, "wall": 0.0, "head_cmd": None}
         self.counters = {"cmd_timeouts": 0, "stale_stops": 0, "holds": 0, "held_ticks": 0}
@@ -161,12 +179,14 @@ class SimulatorService:
         key = (core.k, core.run_tick)
         if rendered["tick"] != key:
             rendered["tick"], rendered["frame"] = key, core.frame()
-        img, rois, cam_pose, pose = rendered["frame"]
+        img, rois, noise, cam_pose, pose = rendered["frame"]
         h, w = img.shape[:2]
         t, k, ep = core.stamp, core.run_tick, core.k
         if self.has_head:
             joints = core.joints()
             self.pub_joints.put({"yaw": float(joints["yaw"]), "pitch": float(joints["pitch"])}, t, k, ep)
+        if self.pub_world is not None:
+            self.pub_world.put(core.world_state(noise, cam_pose, core.joints()), t, k, ep)
         # The pixels go to the encoder as a view of the rendered array: no copy before the
         # one into the sample (a render is a new array, and a retry re-sends this same one).
         data = img.data if img.flags.c_contiguous else img.tobytes()
@@ -367,6 +387,8 @@ def main(argv=None) -> int:
                    help="wall seconds to wait for the --require services before giving up")
     p.add_argument("--hold-s", type=float, default=120.0,
                    help="lockstep: wall seconds a tick is held at most while a required service is down")
+    p.add_argument("--world", action="store_true",
+                   help="also publish each tick's world state (rg/<robot>/world), for a detector with --source world")
     p.add_argument("--await", dest="await_", default="", metavar="TOPICS",
                    help="lockstep: comma-separated inputs to wait for each tick besides cmd (head_cmd)")
     args = p.parse_args(argv)

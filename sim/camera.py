@@ -205,17 +205,31 @@ class Camera:
             return None
         return self.cfg.fx * pc[0] / pc[2] + self.cfg.width / 2, self.cfg.fy * pc[1] / pc[2] + self.cfg.height / 2
 
-    def render(self, pose, background: list[Primitive], objects: list[Primitive], noise: bool = True,
+    def render(self, pose, background: list[Primitive], objects: list[Primitive], noise=True,
                only: str | None = None) -> np.ndarray:
         """BGR uint8 image. `only=name` renders a noise-free 0/255 mask of that object
-        (with occlusion by nearer objects), for ground-truth checks."""
+        (with occlusion by nearer objects), for ground-truth checks. `noise`: True draws the
+        frame's noise from the generator, False renders none, a (bank, jitter) pair applies that
+        draw (one `Views.noise` says was used)."""
         fr = _Frame(self, pose, background, objects, only)
         img = fr.paint(0, 0, fr.W, fr.H)
         if self._map is not None:
             img = cv2.remap(img, self._map[0], self._map[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        if only is not None or not noise:
+        if only is not None:
             return img
-        return self._add_noise(img)
+        draw = self._noise_of(noise)
+        return img if draw is None else self._apply_noise(img, draw, 0, 0)
+
+    def _noise_of(self, noise):
+        if noise is True:
+            return self._draw_noise()
+        if noise is False or noise is None:
+            return None
+        self._load_bank()
+        k, jitter = noise
+        if not 0 <= int(k) < self.cfg.noise_bank:
+            raise ValueError(f"noise bank frame {k} of a sensor with {self.cfg.noise_bank}")
+        return int(k), float(jitter)
 
     # ---- the parts of a frame a detector needs ----------------------------------------------
     def views(self, pose, background: list[Primitive], objects: list[Primitive], names, noise: bool = True,
@@ -230,12 +244,16 @@ class Camera:
         crops it. Both draw the same noise from the generator, as `render` does."""
         fr = _Frame(self, pose, background, objects, None)
         rois = {name: self._roi(fr, name) for name in names}
+        draw = self._noise_of(noise)
         if full:
-            return Views.of(self.render(pose, background, objects, noise), {n: r and r[0] for n, r in rois.items()})
+            v = Views.of(self.render(pose, background, objects, draw if draw is not None else False),
+                         {n: r and r[0] for n, r in rois.items()})
+            v.noise = draw
+            return v
         src = fr.paint(0, 0, fr.W, fr.H, [r[1] for r in rois.values() if r is not None])
-        draw = self._draw_noise() if noise else None
         return Views(self.cfg.width, self.cfg.height,
-                     {n: None if r is None else (r[0][0], r[0][1], self._part(src, r[0], draw)) for n, r in rois.items()})
+                     {n: None if r is None else (r[0][0], r[0][1], self._part(src, r[0], draw)) for n, r in rois.items()},
+                     noise=draw)
 
     def coverage(self, pose, background: list[Primitive], objects: list[Primitive], name: str) -> int:
         """Pixels of `render(..., only=name)` above 127 in its first channel, counted on the
@@ -305,6 +323,13 @@ class Camera:
         cfg = self.cfg
         if cfg.noise_std <= 0 and cfg.brightness_jitter <= 0:
             return None
+        self._load_bank()
+        k = int(self.rng.integers(cfg.noise_bank))
+        jitter = float(np.round(self.rng.normal(0, cfg.brightness_jitter)))
+        return k, jitter
+
+    def _load_bank(self) -> None:
+        cfg = self.cfg
         if self._bank is None:
             # Drawing 230k normals per frame costs ~3 ms; a seeded bank of frames, picked
             # at random per frame, keeps the noise i.i.d. enough for a blob detector. Split
@@ -320,9 +345,6 @@ class Camera:
                     b.flags.writeable = False
                 _NOISE_CACHE[key] = bank
             self._bank = _NOISE_CACHE[key]
-        k = int(self.rng.integers(cfg.noise_bank))
-        jitter = float(np.round(self.rng.normal(0, cfg.brightness_jitter)))
-        return k, jitter
 
     def _apply_noise(self, img: np.ndarray, draw, ox: int, oy: int) -> np.ndarray:
         """`img` is the frame's pixels from (ox, oy) on: the bank's same pixels are added."""
@@ -365,6 +387,8 @@ class Views:
     height: int
     crops: dict
     frame: np.ndarray | None = None
+    noise: tuple | None = None
+    """(noise bank frame, brightness jitter) the frame was given, None: none"""
 
     @classmethod
     def of(cls, frame: np.ndarray, rois: dict) -> "Views":

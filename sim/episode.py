@@ -121,12 +121,12 @@ class Episode:
     def render(self, noise: bool = True, only: str | None = None) -> np.ndarray:
         return self.camera.render(self.robot.camera_pose(), self.world.background, self.world.objects, noise, only)
 
-    def views(self, full: bool = False, names=DETECTED) -> Views:
+    def views(self, full: bool = False, names=DETECTED, noise=True) -> Views:
         """The robot's camera frame as a detector needs it: the parts that can show each object
         of `names`, the same pixels as those of `render()` and drawing the same noise
         (`sim.camera.Camera.views`); `full` renders the whole frame too (`Views.frame`)."""
         return self.camera.views(self.robot.camera_pose(), self.world.background, self.world.objects, names,
-                                 full=full)
+                                 noise, full)
 
     def judge_pose(self) -> tuple:
         """Where the Pioneer's camera would be, were the Pioneer standing where the robot stands."""

@@ -151,3 +151,13 @@ class World:
 
     def step(self, substep_dt: float) -> None:
         self.space.step(substep_dt)
+
+
+def scene_primitives(target, obstacle=None, cfg: WorldConfig = WorldConfig()) -> tuple[list, list]:
+    """(background, objects): what a camera draws of the world with the target at (x, y, heading)
+    and the obstacle at (x, y) or none, the same primitives `World.build` makes (no physics)."""
+    w = World(cfg)
+    w.target_pose = tuple(float(v) for v in target)
+    w.obstacle_pos = None if obstacle is None else (float(obstacle[0]), float(obstacle[1]))
+    w._build_primitives()
+    return w.background, w.objects

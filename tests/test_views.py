@@ -109,3 +109,73 @@ def test_views_outside_the_frame_are_refused():
     d["views"] = {"pages": {"x": 0, "y": 0, "w": 1, "h": 1}}
     with pytest.raises(DecodeError, match="views"):
         decode(k, msgpack.packb(d))
+
+
+# ---- the world sample: a body's views rendered where the frame is not ----------------------
+SCRIPT = [{"forward": 1.0, "v": 0.4}] * 12 + [{"turn": 0.6, "w": 0.8, "forward": 0.3, "v": 0.1}] * 12
+
+
+@pytest.mark.parametrize("body", known_bodies())
+def test_views_rendered_from_the_world_sample_are_the_frames_views(body):
+    """A detector rendering from the simulator's `world` samples (services.detector.WorldViews)
+    gives, tick by tick, the observation of one searching the simulator's frame and its views."""
+    from bus_schema import encode
+    from services.detector import WorldViews
+    from services.simulator import SimulatorCore
+    from sim.bodies import load_body
+    core = SimulatorCore(body, [s for s in scenario.load("combined") if s.name == "combined-3"], 1)
+    assert core.next_episode()
+    by_frame, by_world, render = Detector(body), Detector(body), WorldViews(load_body(body))
+    visible = 0
+    for k in range(len(SCRIPT)):
+        img, rois, noise, cam_pose, _ = core.frame()
+        joints = core.joints()
+        d = core.world_state(noise, cam_pose, joints)
+        sample = decode(key(body, "world"), encode(key(body, "world"), {**_header(k), **d}))  # as the bus carries it
+        a = by_frame.step(Views.of(img, rois), core.stamp, joints)
+        b = by_world.step(render(sample), core.stamp, sample.get("joints"))
+        assert a == b, f"tick {k}"
+        visible += a["target"]["visible"]
+        core.step({"kind": core.cmd_format, **SCRIPT[k]})
+    assert 0 < visible, "the target was never in view: the test did not test"
+
+
+def _header(k: int) -> dict:
+    return dict(seq=k, stamp=0.1 * k, tick=k, episode=0, source="sim/test", schema=1)
+
+
+@pytest.mark.bus
+@pytest.mark.parametrize("robot", ["pioneer", "nao"])
+def test_a_stack_whose_detector_renders_from_world_samples_runs_as_in_process(tmp_path, robot):
+    """The simulator's --world and the detector's --source world: the tick's obs comes from the
+    small world sample, and the lockstep run is the in-process run pose for pose."""
+    from mcap.reader import make_reader
+
+    from robograft.launcher import Stack
+    from tests.conftest import free_port, write_scenarios
+    scen = write_scenarios(tmp_path / "one.json", ["combined-3"], source="combined")
+    d = __import__("json").loads(scen.read_text())
+    d["scenarios"][0]["timeout_s"] = 6.0  # 60 ticks: the property is per tick
+    scen.write_text(__import__("json").dumps(d))
+    st = Stack(robot, endpoint=f"tcp/127.0.0.1:{free_port()}", rerun="off", run_dir=tmp_path / "run", quiet=True,
+               params={"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "behaviour": "combined",
+                       "policy": "defined", "adapter": "geometric"},
+               extra_args={"simulator": ["--world"], "detector": ["--source", "world"]})
+    try:
+        st.start()
+        results = st.run_episodes(timeout=180)
+    finally:
+        st.stop()
+    kw = {"adapter": "geometric"} if robot == "nao" else {}
+    local = Pipeline(robot, "defined", "combined", **kw).run(scenario.load(str(scen))[0], 0)
+    assert [(r["outcome"], r["ticks"]) for r in results] == [(local.outcome, local.ticks)]
+    poses, worlds = {}, 0
+    with open(st.run_dir / f"{robot}.mcap", "rb") as f:
+        for _, ch, m in make_reader(f).iter_messages(topics=[f"rg/{robot}/pose", f"rg/{robot}/world"]):
+            p = msgpack.unpackb(m.data)
+            if ch.topic.endswith("world"):
+                worlds += 1
+            else:
+                poses[p["tick"]] = (p["x"], p["y"])
+    assert worlds >= local.ticks
+    assert [poses[t] for t in sorted(poses)] == [tuple(p) for p in local.path]
