@@ -79,6 +79,21 @@ class SimulatorCore:
         views = ep.views(full=True)
         return views.frame, views.rois(), views.noise, ep.robot.camera_pose(), ep.robot.pose()
 
+    def world_frame(self):
+        """This tick in --world mode: its world sample now (the frame's noise drawn, in the
+        generator's order), and a function that renders the whole frame and its views' rectangles
+        later (from a snapshot: it may run while the episode goes on), the camera and body poses."""
+        from sim.world import DETECTED
+        ep = self.episode
+        cam, cam_pose = ep.camera, ep.robot.camera_pose()
+        noise = cam.draw_noise()
+        bg, objs = ep.world.background, ep.world.objects
+
+        def render():
+            v = cam.views(cam_pose, bg, objs, DETECTED, noise if noise is not None else False, full=True)
+            return v.frame, v.rois()
+        return self.world_state(noise, cam_pose, self.joints()), render, cam_pose, ep.robot.pose()
+
     def world_state(self, noise, cam_pose, joints) -> dict:
         """The `world` sample of this tick: what the frame is rendered from (bus_schema.WorldState)."""
         w = self.episode.world
@@ -109,6 +124,45 @@ STOPPED = {"v": 0.0, "w": 0.0, "forward": 0.0, "strafe": 0.0, "turn": 0.0}
 """The command of a robot told to stand still (either kind reads its own fields)."""
 
 
+class FrameThread:
+    """--world: renders and publishes the whole frames (for the recording and the viewers) on a
+    thread of their own, in tick order. The tick only offers a frame: when `depth` frames wait
+    already, the new one is dropped and counted (`frames_dropped`), never waited for."""
+
+    def __init__(self, pub, counters: dict, depth: int = 8):
+        import queue
+        self.pub, self.counters, self.q = pub, counters, queue.Queue(depth)
+        self.thread = threading.Thread(target=self._run, name="frames", daemon=True)
+        self.thread.start()
+
+    def offer(self, job) -> None:
+        import queue
+        try:
+            self.q.put_nowait(job)
+        except queue.Full:
+            self.counters["frames_dropped"] += 1
+
+    def _run(self) -> None:
+        while True:
+            job = self.q.get()
+            if job is None:
+                return
+            render, cam_pose, t, k, ep = job
+            img, rois = render()
+            h, w = img.shape[:2]
+            self.pub.put({"width": w, "height": h, "encoding": "bgr8", "data": img.data,
+                          "camera_pose": [float(a) for a in cam_pose],
+                          "views": {o: dict(zip("xywh", r)) for o, r in rois.items() if r is not None}}, t, k, ep)
+
+    def close(self, timeout: float = 5.0) -> None:
+        """The frames offered so far published (within `timeout`), then the thread ends."""
+        try:
+            self.q.put(None, timeout=timeout)
+        except Exception:  # noqa: BLE001 - a full queue that does not drain: the thread is a daemon
+            return
+        self.thread.join(timeout)
+
+
 class SimulatorService:
     """The simulator on the bus: the core's ticks published, commands taken, the two modes'
     loops (`run_lockstep`, `run_realtime`), holds while a required service is down, and the
@@ -123,9 +177,12 @@ class SimulatorService:
         self.pub_world = svc.publisher("world") if args.world else None
         self.cond = threading.Condition()
         self.latest = {"cmd": None, "wall": 0.0, "head_cmd": None}
-        self.counters = {"cmd_timeouts": 0, "stale_stops": 0, "holds": 0, "held_ticks": 0}
+        self.counters = {"cmd_timeouts": 0, "stale_stops": 0, "holds": 0, "held_ticks": 0, "frames_dropped": 0}
         self.per_episode = {"cmd_timeouts": 0, "holds": 0}  # reset at each episode_start, sent in its episode_end
         self.rendered = {"tick": None}
+        self.frames = FrameThread(self.pub_cam, self.counters) if args.world else None
+        if self.frames is not None:
+            svc.on_stop.append(self.frames.close)
         svc.config["await"] = sorted(awaited)
         svc.config["counters"] = self.counters
         self.presence = Presence(svc.session, svc.robot, args.require.split(","), on_change=self.wake)
@@ -178,7 +235,10 @@ class SimulatorService:
         core, rendered = self.core, self.rendered
         key = (core.k, core.run_tick)
         if rendered["tick"] != key:
-            rendered["tick"], rendered["frame"] = key, core.frame()
+            rendered["tick"], rendered["queued"] = key, False
+            rendered["frame"] = core.world_frame() if self.frames is not None else core.frame()
+        if self.frames is not None:
+            return self.publish_world(rendered)
         img, rois, noise, cam_pose, pose = rendered["frame"]
         h, w = img.shape[:2]
         t, k, ep = core.stamp, core.run_tick, core.k
@@ -193,6 +253,29 @@ class SimulatorService:
         self.pub_cam.put({"width": w, "height": h, "encoding": "bgr8", "data": data,
                           "camera_pose": [float(a) for a in cam_pose],
                           "views": {o: dict(zip("xywh", r)) for o, r in rois.items() if r is not None}}, t, k, ep)
+        self.pub_pose.put({k_: float(v) for k_, v in pose.items()}, t, k, ep)
+        rr = self.svc.rerun
+        if rr.on:
+            rr.time(k, t, ep)
+            rerun_view.log_pose(rr.rr, rr.log, self.svc.robot, ep, pose, cam_pose, core.episode.camera.cfg.hfov_deg,
+                                core.episode.path)
+            rr.scalars(f"{self.svc.robot}/pose", pose)
+            if self.has_head:
+                rr.scalars(f"{self.svc.robot}/joints", joints)
+
+    def publish_world(self, rendered):
+        """--world: the tick's world sample (the detector renders from it; a retry sends it again)
+        and the pose; the whole frame goes to the frame thread once, never waited for."""
+        core = self.core
+        world, render, cam_pose, pose = rendered["frame"]
+        t, k, ep = core.stamp, core.run_tick, core.k
+        joints = core.joints()
+        if self.has_head:
+            self.pub_joints.put({"yaw": float(joints["yaw"]), "pitch": float(joints["pitch"])}, t, k, ep)
+        self.pub_world.put(world, t, k, ep)
+        if not rendered["queued"]:
+            rendered["queued"] = True
+            self.frames.offer((render, cam_pose, t, k, ep))
         self.pub_pose.put({k_: float(v) for k_, v in pose.items()}, t, k, ep)
         rr = self.svc.rerun
         if rr.on:

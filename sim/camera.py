@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 NEAR = 0.02  # m: geometry closer than this to the lens is clipped
+VIEW_MARGIN_PX = 4  # source pixels around an object's extent that its view covers too (Camera._roi)
 _LENS_CACHE: dict = {}  # lens -> (remap maps, margin)
 _NOISE_CACHE: dict = {}  # sensor -> noise bank
 
@@ -185,9 +186,10 @@ class Camera:
         frame; cached for the last list of primitives (held, so their ids stay theirs)."""
         prims = [p for p in list(background) + list(objects) if p.sphere is None and p.polygons]
         key = tuple(map(id, prims))
-        if self._scene_cache is None or self._scene_cache[0] != key:
-            self._scene_cache = (key, prims, _Scene(prims))
-        return self._scene_cache[2]
+        c = self._scene_cache  # read once: another thread may render another scene meanwhile
+        if c is None or c[0] != key:
+            c = self._scene_cache = (key, prims, _Scene(prims))
+        return c[2]
 
     def response(self, bgr) -> tuple:
         c = np.clip(self._M @ np.asarray(bgr, float) + self._off, 0, 255)
@@ -219,6 +221,11 @@ class Camera:
             return img
         draw = self._noise_of(noise)
         return img if draw is None else self._apply_noise(img, draw, 0, 0)
+
+    def draw_noise(self):
+        """The next frame's noise draw from the generator, (bank frame, jitter) or None for a
+        noise-free sensor: what `render` and `views` take as `noise` to give that frame."""
+        return self._draw_noise()
 
     def _noise_of(self, noise):
         if noise is True:
@@ -278,6 +285,11 @@ class Camera:
         x0, y0, x1, y1 = max(0, box[0]), max(0, box[1]), min(fr.W - 1, box[2]), min(fr.H - 1, box[3])
         if x0 > x1 or y0 > y1:
             return None
+        # A margin: the pixels around the object's are in its view too, so that a pixel of
+        # another primitive that the noise puts in the object's colour box, touching its blob,
+        # is in the blob here as in the whole frame.
+        m = VIEW_MARGIN_PX
+        x0, y0, x1, y1 = max(0, x0 - m), max(0, y0 - m), min(fr.W - 1, x1 + m), min(fr.H - 1, y1 + m)
         if self._map is None:
             return (x0, y0, x1 - x0 + 1, y1 - y0 + 1), (x0, y0, x1, y1)
         t = self._tiles

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import msgpack
 import numpy as np
 import pytest
@@ -62,9 +63,11 @@ def test_views_are_the_same_pixels_as_the_whole_frame_and_give_the_same_blobs(bo
             assert (a is None) == (b is None)
             if a is not None:
                 assert a[:2] == b[:2] and np.array_equal(a[2], b[2]), f"frame {i}: {o}'s view differs from the frame"
-            # every pixel of the object is inside its view (the view is a superset by construction)
+            # every pixel of the object, and its neighbours, are inside its view (by construction)
             only = cam.render(pose, bg, objs, only=o)[:, :, 0]
-            mask = only > 0
+            # the object's pixels and their neighbours: a pixel the noise puts in the object's
+            # colour box beside its blob joins the blob in the whole frame, so in the view too
+            mask = cv2.dilate((only > 0).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
             if mask.any():
                 seen[o] += 1
                 assert a is not None, f"frame {i}: {o} is in the frame but has no view"
@@ -169,13 +172,17 @@ def test_a_stack_whose_detector_renders_from_world_samples_runs_as_in_process(tm
     kw = {"adapter": "geometric"} if robot == "nao" else {}
     local = Pipeline(robot, "defined", "combined", **kw).run(scenario.load(str(scen))[0], 0)
     assert [(r["outcome"], r["ticks"]) for r in results] == [(local.outcome, local.ticks)]
-    poses, worlds = {}, 0
+    poses, worlds, frames = {}, set(), set()
     with open(st.run_dir / f"{robot}.mcap", "rb") as f:
-        for _, ch, m in make_reader(f).iter_messages(topics=[f"rg/{robot}/pose", f"rg/{robot}/world"]):
+        for _, ch, m in make_reader(f).iter_messages(topics=[f"rg/{robot}/{k}" for k in ("pose", "world", "camera")]):
             p = msgpack.unpackb(m.data)
             if ch.topic.endswith("world"):
-                worlds += 1
+                worlds.add(p["tick"])
+            elif ch.topic.endswith("camera"):
+                frames.add(p["tick"])
             else:
                 poses[p["tick"]] = (p["x"], p["y"])
-    assert worlds >= local.ticks
+    assert len(worlds) == local.ticks + 1  # and the final pose's
+    # the frames still reach the recording, from the simulator's frame thread, of those ticks
+    assert frames and frames <= worlds
     assert [poses[t] for t in sorted(poses)] == [tuple(p) for p in local.path]
