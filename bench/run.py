@@ -984,7 +984,10 @@ def _stages(pipe, plan) -> dict:
             acc.setdefault(lab, []).append(time.perf_counter_ns() - t)
             return r
         setattr(obj, name, w)
-    hooks = [(ep, "render", "render (camera frame)"), (pipe.detector, "step", "detect"),
+    # The pipeline renders the detector's views of the frame (Episode.views), the judge counts
+    # its mask with Camera.coverage; a whole frame is rendered only for a caller that wants it.
+    hooks = [(ep, "views", "render (camera views)"), (ep, "render", "render (camera frame)"),
+             (ep.judge_camera, "coverage", "render (judge mask)"), (pipe.detector, "step", "detect"),
              (pipe.controller, "step", "controller"), (pipe.mapper, "step", "action mapper"),
              (ep, "step", "episode step (physics + judge)")]
     for obj, name, label in hooks:
