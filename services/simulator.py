@@ -129,9 +129,9 @@ class FrameThread:
     thread of their own, in tick order. The tick only offers a frame: when `depth` frames wait
     already, the new one is dropped and counted (`frames_dropped`), never waited for."""
 
-    def __init__(self, pub, counters: dict, depth: int = 8):
+    def __init__(self, pub, counters: dict, svc=None, depth: int = 8):
         import queue
-        self.pub, self.counters, self.q = pub, counters, queue.Queue(depth)
+        self.pub, self.counters, self.svc, self.q = pub, counters, svc, queue.Queue(depth)
         self.thread = threading.Thread(target=self._run, name="frames", daemon=True)
         self.thread.start()
 
@@ -153,6 +153,12 @@ class FrameThread:
             self.pub.put({"width": w, "height": h, "encoding": "bgr8", "data": img.data,
                           "camera_pose": [float(a) for a in cam_pose],
                           "views": {o: dict(zip("xywh", r)) for o, r in rois.items() if r is not None}}, t, k, ep)
+            rr = self.svc.rerun if self.svc is not None else None
+            if rr is not None and rr.on and rr.camera:  # what the detector logs in the frame layout
+                from services.detector import RERUN_JPEG_QUALITY
+                rr.time(k, t, ep)  # Rerun's time is the calling thread's
+                rr.log(f"{self.svc.robot}/camera",
+                       rr.rr.Image(img, color_model="BGR").compress(jpeg_quality=RERUN_JPEG_QUALITY))
 
     def close(self, timeout: float = 5.0) -> None:
         """The frames offered so far published (within `timeout`), then the thread ends."""
@@ -180,7 +186,7 @@ class SimulatorService:
         self.counters = {"cmd_timeouts": 0, "stale_stops": 0, "holds": 0, "held_ticks": 0, "frames_dropped": 0}
         self.per_episode = {"cmd_timeouts": 0, "holds": 0}  # reset at each episode_start, sent in its episode_end
         self.rendered = {"tick": None}
-        self.frames = FrameThread(self.pub_cam, self.counters) if args.world else None
+        self.frames = FrameThread(self.pub_cam, self.counters, svc) if args.world else None
         if self.frames is not None:
             svc.on_stop.append(self.frames.close)
         svc.config["await"] = sorted(awaited)

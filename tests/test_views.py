@@ -160,7 +160,7 @@ def test_a_stack_whose_detector_renders_from_world_samples_runs_as_in_process(tm
     d = __import__("json").loads(scen.read_text())
     d["scenarios"][0]["timeout_s"] = 6.0  # 60 ticks: the property is per tick
     scen.write_text(__import__("json").dumps(d))
-    st = Stack(robot, endpoint=f"tcp/127.0.0.1:{free_port()}", rerun="off", run_dir=tmp_path / "run", quiet=True,
+    st = Stack(robot, endpoint=f"tcp/127.0.0.1:{free_port()}", rerun="save", run_dir=tmp_path / "run", quiet=True,
                params={"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "behaviour": "combined",
                        "policy": "defined", "adapter": "geometric"},
                extra_args={"simulator": ["--world"], "detector": ["--source", "world"]})
@@ -168,7 +168,7 @@ def test_a_stack_whose_detector_renders_from_world_samples_runs_as_in_process(tm
         st.start()
         results = st.run_episodes(timeout=180)
     finally:
-        st.stop()
+        paths = st.stop()
     kw = {"adapter": "geometric"} if robot == "nao" else {}
     local = Pipeline(robot, "defined", "combined", **kw).run(scenario.load(str(scen))[0], 0)
     assert [(r["outcome"], r["ticks"]) for r in results] == [(local.outcome, local.ticks)]
@@ -183,6 +183,10 @@ def test_a_stack_whose_detector_renders_from_world_samples_runs_as_in_process(tm
             else:
                 poses[p["tick"]] = (p["x"], p["y"])
     assert len(worlds) == local.ticks + 1  # and the final pose's
-    # the frames still reach the recording, from the simulator's frame thread, of those ticks
+    # the frames still reach the recording and the viewer, from the simulator's frame thread
     assert frames and frames <= worlds
+    from rerun.chunk import RrdReader
+    store = RrdReader(paths["rrd"]).stream().collect()
+    cams = [ch.to_record_batch() for ch in store.stream().filter(content=f"/{robot}/camera")]
+    assert cams and all("EncodedImage:blob" in b.schema.names for b in cams)
     assert [poses[t] for t in sorted(poses)] == [tuple(p) for p in local.path]
