@@ -7,6 +7,12 @@ it was last seen (the memory extension of thesis 3.3, "Combining behaviours"). T
 Nao's observation adds the head yaw and pitch at which the object was last seen (4.3).
 
 Thresholds are per camera: the detectors differ per robot so that they detect alike.
+
+What it searches is the frame's views (sim.camera.Views): per object the part of the frame that
+can show it, the same pixels as the whole frame's there. `--source camera` (the default) takes
+them from the simulator's frames (their rectangles ride on each frame); `--source world` renders
+them itself from the simulator's small `world` samples (the simulator's `--world`), as an
+in-process run renders them, so the tick does not wait for a frame to cross the bus.
 """
 from __future__ import annotations
 
@@ -17,6 +23,7 @@ import cv2
 import numpy as np
 
 from bus_schema import OBS_FIELDS
+from sim.camera import Views
 
 TIME_CAP = 60.0  # s: 'never seen' and 'seen long ago' look alike to every controller
 RERUN_JPEG_QUALITY = 80  # camera frames in the .rrd: the same picture for a person, ~20x smaller
@@ -50,6 +57,26 @@ def profile_of(body) -> DetectorProfile:
     are tuned on that body's camera colour response."""
     return DetectorProfile(body.name, {o: ColourRange(body.detector[o]) for o in ("target", "obstacle")},
                            body.detector["min_area_px"])
+
+
+class WorldViews:
+    """A body's views rendered from `world` samples (bus_schema.WorldState), as Episode.views
+    renders them in-process: the same camera, primitives, pose and noise draw, so the same pixels."""
+
+    def __init__(self, body):
+        from sim.camera import Camera
+        self.body, self.camera, self._scene = body, Camera(body.camera), None
+
+    def __call__(self, d: dict) -> Views:
+        from sim.world import DETECTED, scene_primitives
+        obstacle = d.get("obstacle")
+        key = (tuple(d["target"]), None if obstacle is None else tuple(obstacle))
+        if self._scene is None or self._scene[0] != key:
+            self._scene = (key, scene_primitives(d["target"], obstacle))
+        bg, objs = self._scene[1]
+        n = d.get("noise")
+        return self.camera.views(d["camera_pose"], bg, objs, DETECTED,
+                                 (n["bank"], n["jitter"]) if n is not None else False)
 
 
 class _Profiles(dict):
@@ -94,34 +121,44 @@ class Detector:
         self.memory = {obj: _Memory() for obj in self.profile.colours}
         self.last_blobs = {}
 
-    def blobs(self, image: np.ndarray) -> dict:
-        """Largest blob per object: (cx, cy, area_px, bbox) or None."""
-        hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+    def blobs(self, image) -> dict:
+        """Largest blob per object: (cx, cy, area_px, bbox) or None. `image` is a whole BGR
+        frame or its `sim.camera.Views`, where each object is looked for in its own part of
+        the frame only (the same pixels, so the same blobs wherever no pixel outside that
+        part has the object's colour: tests/test_views.py)."""
+        if isinstance(image, np.ndarray):
+            hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
+            return {obj: self._largest(cr.mask(hsv), 0, 0) for obj, cr in self.profile.colours.items()}
         out = {}
         for obj, cr in self.profile.colours.items():
-            mask = cr.mask(hsv)
-            # Label only the box around the mask's pixels: the components are the same,
-            # and labelling costs in proportion to the area scanned.
-            ox, oy, bw, bh = cv2.boundingRect(mask)
-            if bw == 0:
-                out[obj] = None
-                continue
-            n, _, stats, cents = cv2.connectedComponentsWithStats(mask[oy:oy + bh, ox:ox + bw], connectivity=8)
-            k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-            area = int(stats[k, cv2.CC_STAT_AREA])
-            if area < self.profile.min_area_px:
-                out[obj] = None
-                continue
-            x, y, w, h = (int(v) for v in stats[k, :4])
-            # Centroid in full-image pixels, as the same double a full-image labelling gives:
-            # recover the integer coordinate sums and shift them exactly.
-            sx = round(float(cents[k][0]) * area) + ox * area
-            sy = round(float(cents[k][1]) * area) + oy * area
-            out[obj] = (sx / area, sy / area, area, (x + ox, y + oy, w, h))
+            crop = image.crops.get(obj)
+            out[obj] = None if crop is None else self._largest(cr.mask(cv2.cvtColor(crop[2], cv2.COLOR_BGR2HSV)),
+                                                                crop[0], crop[1])
         return out
 
-    def step(self, image: np.ndarray, t: float, joints: dict | None = None) -> dict:
-        H, W = image.shape[:2]
+    def _largest(self, mask: np.ndarray, x0: int, y0: int):
+        """The largest blob of `mask`, whose pixel (0, 0) is the frame's (x0, y0), in frame pixels."""
+        # Label only the box around the mask's pixels: the components are the same,
+        # and labelling costs in proportion to the area scanned.
+        ox, oy, bw, bh = cv2.boundingRect(mask)
+        if bw == 0:
+            return None
+        n, _, stats, cents = cv2.connectedComponentsWithStats(mask[oy:oy + bh, ox:ox + bw], connectivity=8)
+        k = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        area = int(stats[k, cv2.CC_STAT_AREA])
+        if area < self.profile.min_area_px:
+            return None
+        ox, oy = ox + x0, oy + y0
+        x, y, w, h = (int(v) for v in stats[k, :4])
+        # Centroid in full-image pixels, as the same double a full-image labelling gives:
+        # recover the integer coordinate sums and shift them exactly.
+        sx = round(float(cents[k][0]) * area) + ox * area
+        sy = round(float(cents[k][1]) * area) + oy * area
+        return (sx / area, sy / area, area, (x + ox, y + oy, w, h))
+
+    def step(self, image, t: float, joints: dict | None = None) -> dict:
+        """`image`: a whole frame or its views (`blobs`)."""
+        H, W = image.shape[:2] if isinstance(image, np.ndarray) else (image.height, image.width)
         blobs = self.blobs(image)
         self.last_blobs = blobs
         obs = {"kind": self.kind}
@@ -150,6 +187,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="robograft-detector", description=__doc__.split("\n")[0])
     runtime.add_common_args(p)
     p.add_argument("--kind", default=None, help="robot kind whose camera this is (default: the robot name without digits)")
+    p.add_argument("--source", choices=("camera", "world"), default="camera",
+                   help="camera: search the simulator's frames; world: render the body's views from its world "
+                        "samples (the simulator's --world), the frame off the tick's path")
     args = p.parse_args(argv)
     core = Detector(runtime.robot_kind(args))
     svc = runtime.Service("detector", args, {"kind": core.kind, "profile": core.profile.name})
@@ -158,7 +198,12 @@ def main(argv=None) -> int:
 
     def observe(d, joints=None):
         img = np.frombuffer(d["data"], np.uint8).reshape(d["height"], d["width"], 3)
-        obs = core.step(img, d["stamp"], joints)
+        # The simulator's views: the parts of the frame the in-process detector is given.
+        views = d.get("views")
+        if views is not None:
+            frame = Views.of(img, {o: (views[o]["x"], views[o]["y"], views[o]["w"], views[o]["h"]) if o in views else None
+                                   for o in core.profile.colours})
+        obs = core.step(img if views is None else frame, d["stamp"], joints)
         out.put(obs, d["stamp"], d["tick"], d["episode"])
         rr = svc.rerun
         if rr.on:
@@ -174,6 +219,28 @@ def main(argv=None) -> int:
             for obj in ("target", "obstacle"):
                 rr.scalars(f"{svc.robot}/obs/{obj}", obs[obj])
         return obs
+
+    if args.source == "world":
+        if core.body is None:
+            p.error(f"--source world renders a declared body's view; {args.kind!r} is an observation format")
+        render = WorldViews(core.body)
+
+        def from_world(d):
+            obs = core.step(render(d), d["stamp"], d.get("joints"))
+            out.put(obs, d["stamp"], d["tick"], d["episode"])
+            rr = svc.rerun
+            if rr.on:
+                boxes = [(obj, b[3]) for obj, b in core.last_blobs.items() if b is not None]
+                if boxes:
+                    rr.log(f"{svc.robot}/camera/blobs", rr.rr.Boxes2D(
+                        array=[b for _, b in boxes], array_format=rr.rr.Box2DFormat.XYWH, labels=[o for o, _ in boxes],
+                        colors=[(255, 0, 0) if o == "target" else (0, 255, 0) for o, _ in boxes]))
+                else:
+                    rr.log(f"{svc.robot}/camera/blobs", rr.rr.Clear(recursive=False))
+                for obj in ("target", "obstacle"):
+                    rr.scalars(f"{svc.robot}/obs/{obj}", obs[obj])
+        svc.subscribe("world", from_world)
+        return svc.run()
 
     def again(topic, d, obs):
         # A re-sent frame is the same image at the same time: the same observation.

@@ -19,6 +19,8 @@ from sim.scenario import ARENA
 
 ROBOT, WALL, TARGET, OBSTACLE = 1, 2, 3, 4
 CONTACT_NAMES = {WALL: "wall", TARGET: "target", OBSTACLE: "obstacle"}
+DETECTED = ("target", "obstacle")
+"""the primitives a robot's detector looks for (by name), each with a colour of its own"""
 
 # True colours (BGR) before any camera's response.
 RED = (40, 30, 205)
@@ -149,3 +151,13 @@ class World:
 
     def step(self, substep_dt: float) -> None:
         self.space.step(substep_dt)
+
+
+def scene_primitives(target, obstacle=None, cfg: WorldConfig = WorldConfig()) -> tuple[list, list]:
+    """(background, objects): what a camera draws of the world with the target at (x, y, heading)
+    and the obstacle at (x, y) or none, the same primitives `World.build` makes (no physics)."""
+    w = World(cfg)
+    w.target_pose = tuple(float(v) for v in target)
+    w.obstacle_pos = None if obstacle is None else (float(obstacle[0]), float(obstacle[1]))
+    w._build_primitives()
+    return w.background, w.objects
