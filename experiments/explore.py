@@ -12,6 +12,13 @@ conversion; the Nao's are API vectors (forward, strafe, turn), its head follows 
 (gaze) and its observation goes through the chapter 4 adapter: the mappers are learned on
 rg/nao/obs_as/pioneer, the Pioneer's format.
 
+Any declared body explores the same way, read from its declaration (sim/bodies): the source
+(sim.bodies.SOURCE, the Pioneer) explores its decisions, every other body its own API (its
+command fields) through an adapter into the source's observation; the camera-forward offset
+of the positions is the body's. The Pioneer and the Nao run their hand-written stacks
+(stacks/explore-*.yaml); another body runs a stack derived from its declaration
+(`explore_stack`: recorder, detector, gaze where it has a head, adapter, explorer, simulator).
+
 A transition is (o_t, a_t, o_t+1) of one episode with the target seen at both ticks (a pair of
 the thesis's observation-action pairs): o = target (x, y, size, visible) in the Pioneer's
 format, a = the action of tick t. The MCAP files are the dataset; `load` reads them back.
@@ -31,8 +38,12 @@ from tqdm import tqdm
 from bus_schema import key
 
 ROBOTS = ("pioneer", "nao")
+"""the thesis's two robots (each has a hand-written stack, stacks/explore-<robot>.yaml)"""
 OBS = ("x", "y", "size", "visible")  # the thesis's exploration observation (5.3.3): the target's
-ACTIONS = {"pioneer": ("forward", "turn"), "nao": ("forward", "strafe", "turn")}
+DECISIONS = ("forward", "turn")
+"""what the source explores: the controller's output, through its own conversion"""
+THESIS_TARGET = "nao"
+"""whose pair count a target without one of its own collects (ExploreConfig.pairs)"""
 FACE_X = 1.45  # the notebook's face (sim/scenarios/generate.py: the stand at 1.6, facing -x)
 TARGET = [1.6, 0.0, math.pi]
 
@@ -54,13 +65,39 @@ class ExploreConfig:
 QUICK = ExploreConfig(pairs={"pioneer": 240, "nao": 240}, max_rounds=3, max_copies=8)
 
 
-def camera_forward(robot: str) -> float:
-    if robot == "pioneer":
-        from sim.pioneer import PioneerConfig
-        return PioneerConfig().camera_forward
-    from sim.nao import NaoConfig
-    c = NaoConfig()
-    return c.camera_forward
+def body_of(robot):
+    """The declared body `robot` (a name, a body file or a Body), as a ValueError naming it if
+    there is none."""
+    from sim.bodies import BodyError, load_body
+    try:
+        return load_body(robot)
+    except BodyError as e:
+        raise ValueError(f"no exploration for robot {str(robot)!r}: {e}") from None
+
+
+def is_source(robot) -> bool:
+    from sim.bodies import SOURCE
+    return body_of(robot).name == SOURCE
+
+
+def actions(robot) -> tuple:
+    """The action fields a robot explores: the source its decisions, any other body its API."""
+    return DECISIONS if is_source(robot) else body_of(robot).command_fields
+
+
+def pairs_wanted(cfg: "ExploreConfig", robot) -> int:
+    """Transitions wanted of `robot`: its own count in cfg.pairs, else the thesis's target's."""
+    name = body_of(robot).name
+    if name in cfg.pairs:
+        return cfg.pairs[name]
+    if is_source(name) or THESIS_TARGET not in cfg.pairs:
+        raise ValueError(f"no pair count for robot {name!r} in ExploreConfig.pairs ({cfg.pairs})")
+    return cfg.pairs[THESIS_TARGET]
+
+
+def camera_forward(robot) -> float:
+    """The body's camera ahead of its reference point (m): the positions are camera distances."""
+    return body_of(robot).config.camera_forward
 
 
 def scenarios(robot: str, cfg: ExploreConfig, need: dict[int, int], copies: dict[int, int], rnd: int) -> dict:
@@ -68,15 +105,17 @@ def scenarios(robot: str, cfg: ExploreConfig, need: dict[int, int], copies: dict
     with its own seed, each copy allowed the time its missing transitions take."""
     dt = 0.1
     out = []
+    src, forward = is_source(robot), camera_forward(robot)
+    robot = body_of(robot).name
     for i, d in enumerate(cfg.distances):
         if need.get(i, 0) <= 0:
             continue
-        x = FACE_X - d - camera_forward(robot)
+        x = FACE_X - d - forward
         ticks = need[i] + round(4 * cfg.hold_s / dt)
         for c in range(copies[i]):
             out.append({"name": f"explore-{robot}-r{rnd}c{c}-{i + 1}", "start": [round(x, 4), 0.0, 0.0],
                         "target": TARGET, "obstacle": None,
-                        "seed": 5000 + 10000 * rnd + 100 * c + 10 * i + (0 if robot == "pioneer" else 1),
+                        "seed": 5000 + 10000 * rnd + 100 * c + 10 * i + (0 if src else 1),
                         "timeout_s": round(min(3599.0, ticks * dt), 1), "task": "explore",
                         "start_jitter": [0.02, 0.02]})
     return {"scenarios": out}
@@ -125,8 +164,11 @@ class Transitions:
 def read_transitions(mcap: str | Path, robot: str, episode_offset: int = 0) -> Transitions:
     """The transitions of one exploration recording, matched by (episode, tick)."""
     from bus_schema import DecodeError, validate
-    obs_key = key(robot, "obs") if robot == "pioneer" else key(robot, "obs_as", "pioneer")
-    act_key = key(robot, "decision") if robot == "pioneer" else key(robot, "cmd")
+    from sim.bodies import SOURCE
+    src, fields = is_source(robot), actions(robot)
+    robot = body_of(robot).name
+    obs_key = key(robot, "obs") if src else key(robot, "obs_as", SOURCE)
+    act_key = key(robot, "decision") if src else key(robot, "cmd")
     ev_key = key(robot, "events")
     from services.recorder import read_messages
     obs, act, position = {}, {}, {}
@@ -139,7 +181,7 @@ def read_transitions(mcap: str | Path, robot: str, episode_offset: int = 0) -> T
             t = d["target"]
             obs[(d["episode"], d["tick"])] = [t["x"], t["y"], t["size"], float(t["visible"])]
         elif k == act_key:
-            act[(d["episode"], d["tick"])] = [d[f] for f in ACTIONS[robot]]
+            act[(d["episode"], d["tick"])] = [d[f] for f in fields]
         elif d["event"] == "episode_end":
             name = str(d["data"].get("scenario", ""))
             position[d["episode"]] = int(name.rsplit("-", 1)[-1]) - 1 if name[-1:].isdigit() else -1
@@ -163,26 +205,68 @@ def read_transitions(mcap: str | Path, robot: str, episode_offset: int = 0) -> T
             for name, v in (("o", o), ("a", a), ("o2", o2), ("position", position.get(ep, -1)),
                             ("episode", ep + episode_offset), ("held", held), ("tick", t0)):
                 rows[name].append(v)
-    n_a = len(ACTIONS[robot])
+    n_a = len(fields)
     return Transitions(robot, np.array(rows["o"], float).reshape(-1, 4), np.array(rows["a"], float).reshape(-1, n_a),
                        np.array(rows["o2"], float).reshape(-1, 4), np.array(rows["position"], int),
                        np.array(rows["episode"], int), np.array(rows["held"], int), np.array(rows["tick"], int))
 
 
+def explore_stack(robot) -> dict:
+    """The exploration stack of a body without a hand-written one, derived from its declaration
+    as robograft/bodystack.py derives its running stack: the explorer in place of controller and
+    mapper. Every service that models the body is told which declaration it is (`--kind`)."""
+    from robograft.bodystack import RECORDER
+    from sim.bodies import body_path
+    body = body_of(robot)
+    kind = str(body_path(robot).resolve()) if Path(str(robot)).suffix in (".yaml", ".yml") else body.name
+    k = ["--kind", kind]
+    services = [dict(RECORDER), {"name": "detector", "module": "services.detector", "args": list(k)}]
+    if body.head:
+        services.append({"name": "gaze", "module": "services.gaze", "args": list(k)})
+    src = is_source(body)
+    if not src:
+        services.append({"name": "adapter", "module": "services.adapter", "args": ["--model", "{adapter}", *k]})
+    services.append({"name": "explorer", "module": "services.explorer", "args": ["--seed", "{seed}", *k]})
+    if src:  # the decisions go through the body's own conversion
+        services.append({"name": "action_mapper", "module": "services.action_mapper", "args": list(k)})
+    sim_args = ["--scenarios", "{scenarios}", "--episodes", "{episodes}", "--sim-mode", "{mode}", *k]
+    if body.head:
+        sim_args += ["--await", "head_cmd"]
+    required = [s["name"] for s in services]
+    services.append({"name": "simulator", "module": "services.simulator", "restart": "never",
+                     "args": sim_args + ["--require", ",".join(required)]})
+    return {"robot": body.name, "services": services}
+
+
+def stack_of(robot, run_dir: Path) -> str:
+    """What Stack runs for `robot`'s exploration: the thesis robots' hand-written stack, else the
+    derived one, written beside the round's recording (what ran is kept with what it recorded)."""
+    import yaml
+    if str(robot) in ROBOTS:
+        return f"explore-{robot}"
+    path = Path(run_dir) / "explore-stack.yaml"
+    path.write_text(f"# derived from {body_of(robot).source} (experiments/explore.py explore_stack)\n"
+                    + yaml.safe_dump(explore_stack(robot), sort_keys=False))
+    return str(path)
+
+
 def explore(robot: str, out_dir: str | Path, cfg: ExploreConfig = ExploreConfig(), adapter: str = "models/adapter-best",
             progress: bool = True, listen: str | None = None) -> dict:
-    """Explore one robot over the bus; writes and returns ``<out_dir>/<robot>/explore.json``."""
+    """Explore one robot (a declared body's name or a body file) over the bus; writes and
+    returns ``<out_dir>/<name>/explore.json``. `adapter` is the one a body other than the
+    source sees through (models/NAME, or 'geometric' for a body without a head)."""
     from robograft.launcher import free_endpoint
     from robograft.launcher import Stack
-    if robot not in ROBOTS:
-        raise ValueError(f"unknown robot {robot!r}; known: {', '.join(ROBOTS)}")
-    out = Path(out_dir) / robot
+    body = body_of(robot)
+    src = is_source(body)
+    name = body.name
+    out = Path(out_dir) / name
+    per_pos = math.ceil(pairs_wanted(cfg, body) / len(cfg.distances))
     out.mkdir(parents=True, exist_ok=True)
-    per_pos = math.ceil(cfg.pairs[robot] / len(cfg.distances))
     have = {i: 0 for i in range(len(cfg.distances))}
     rounds, t0 = [], time.monotonic()
     per_episode = {i: None for i in have}  # transitions one episode of a position gave
-    bar = tqdm(total=per_pos * len(cfg.distances), desc=f"explore {robot}", unit="pair", file=sys.stderr,
+    bar = tqdm(total=per_pos * len(cfg.distances), desc=f"explore {name}", unit="pair", file=sys.stderr,
                leave=False, disable=not progress, dynamic_ncols=True)
     for rnd in range(cfg.max_rounds):
         need = {i: per_pos - n for i, n in have.items() if n < per_pos}
@@ -197,9 +281,9 @@ def explore(robot: str, out_dir: str | Path, cfg: ExploreConfig = ExploreConfig(
                   for i in need}
         scen.write_text(json.dumps(scenarios(robot, cfg, need, copies, rnd), indent=1))
         params = {"scenarios": str(scen), "episodes": 1, "mode": "lockstep", "seed": cfg.seed + rnd}
-        if robot == "nao":
+        if not src:
             params["adapter"] = adapter
-        st = Stack(f"explore-{robot}", endpoint=listen or free_endpoint(), rerun="off", run_dir=run_dir,
+        st = Stack(stack_of(robot, run_dir), endpoint=listen or free_endpoint(), rerun="off", run_dir=run_dir,
                    quiet=True, params=params)
         try:
             st.start()
@@ -208,7 +292,7 @@ def explore(robot: str, out_dir: str | Path, cfg: ExploreConfig = ExploreConfig(
         finally:
             paths = st.stop()
         if not paths.get("mcap"):
-            raise RuntimeError(f"explore {robot}, round {rnd}: the recorder wrote no MCAP (logs: {run_dir}/logs)")
+            raise RuntimeError(f"explore {name}, round {rnd}: the recorder wrote no MCAP (logs: {run_dir}/logs)")
         tr = read_transitions(paths["mcap"], robot)
         names = [s["name"] for s in json.loads(scen.read_text())["scenarios"]]
         got = {}
@@ -222,7 +306,8 @@ def explore(robot: str, out_dir: str | Path, cfg: ExploreConfig = ExploreConfig(
                        "transitions": {str(i): got[i] for i in got},
                        "outcomes": [r.get("outcome") for r in results]})
     bar.close()
-    manifest = {"robot": robot, "config": asdict(cfg), "adapter": adapter if robot == "nao" else None,
+    manifest = {"robot": robot if isinstance(robot, str) else name, "config": asdict(cfg),
+                "adapter": None if src else adapter,
                 "per_position": per_pos, "transitions": {str(i): n for i, n in have.items()},
                 "total": int(sum(have.values())), "rounds": rounds, "wall_s": round(time.monotonic() - t0, 1),
                 "created": time.strftime("%Y-%m-%d %H:%M:%S")}
@@ -248,9 +333,10 @@ def cmd_explore(args) -> int:
     from experiments.calibrate import QUICK_DIR
     cfg = QUICK if args.quick else ExploreConfig()
     if args.pairs:
-        cfg = ExploreConfig(**{**asdict(cfg), "pairs": {**cfg.pairs, args.robot: args.pairs}})
+        cfg = ExploreConfig(**{**asdict(cfg), "pairs": {**cfg.pairs, body_of(args.robot).name: args.pairs}})
     out = args.out or (f"{QUICK_DIR}/explore" if args.quick else "recordings/explore")
-    m = explore(args.robot, out, cfg, adapter=args.adapter, progress=not args.no_progress)
+    adapter = args.adapter or ("models/adapter-best" if body_of(args.robot).head else "geometric")
+    m = explore(args.robot, out, cfg, adapter=adapter, progress=not args.no_progress)
     print(f"{args.robot}: {m['total']} transitions from {len(m['rounds'])} round(s) in {m['wall_s']:.0f} s "
           f"(positions: {m['transitions']}); manifest {m['path']}")
     return 0
@@ -259,10 +345,13 @@ def cmd_explore(args) -> int:
 def add_parser(sub) -> None:
     from robograft.options import positive_int
     p = sub.add_parser("explore", help="random exploration of a robot over the bus, to MCAP (thesis 5.3.3)")
-    p.add_argument("--robot", choices=ROBOTS, required=True, help="the robot that explores")
+    p.add_argument("--robot", required=True,
+                   help="the robot that explores: a declared body's name (sim/bodies: pioneer, nao, omni) or a body file")
     p.add_argument("--quick", action="store_true", help="240 transitions, under recordings/quick/explore")
     p.add_argument("--pairs", type=positive_int, default=None, help="transitions to collect (default: the thesis's count)")
     p.add_argument("--out", default=None, help="where <robot>/round-N/<robot>.mcap go (default recordings/explore)")
-    p.add_argument("--adapter", default="models/adapter-best", help="nao: the chapter 4 adapter its observations go through")
+    p.add_argument("--adapter", default=None,
+                   help="a body other than the Pioneer: the adapter its observations go through (default "
+                        "models/adapter-best on a body with a head, geometric on one without)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(fn=cmd_explore)

@@ -30,6 +30,10 @@ action a decision (forward, turn), the Nao's an API command (forward, strafe, tu
                        slower walk cannot make. The components matched (x, size | x, y, size) are
                        chosen in closed loop on the validation starts.
 
+Any target whose commands are normalised (forward, strafe, turn in [-1, 1]: the Nao, omni) is
+learned the same way: `train_all` reads the command's width from the target's transitions and
+names the mappers' outputs by the target's command fields (sim/bodies: Body.command_fields).
+
 Splits are by episode, never by sample: 45 % training, 15 % validation (which epoch and which
 size is kept), 40 % test (the tables' errors, never used for a choice). Which mapper is
 "best" is decided in closed loop on validation starts and seeds (experiments/migrate.py).
@@ -46,6 +50,7 @@ from learning.data import Normalization
 OBS_NAMES = ("x", "y", "size", "visible")
 DEC = ("decision.forward", "decision.turn")
 API = ("forward", "strafe", "turn")
+"""the Nao's command fields (sim/bodies/nao.yaml): the default target's"""
 
 
 @dataclass(frozen=True)
@@ -274,11 +279,12 @@ def matched_pairs(nao, pioneer, metric: str) -> dict:
 
 
 # ---- saving ------------------------------------------------------------------------------------
-def save_mapper(stem: Path, state: dict, h: int, norm: Normalization, meta: dict) -> Path:
-    """An FFNN with `h` hidden units, or (h = 0) a linear map."""
+def save_mapper(stem: Path, state: dict, h: int, norm: Normalization, meta: dict, outputs=API) -> Path:
+    """An FFNN with `h` hidden units, or (h = 0) a linear map, decision -> the target's `outputs`."""
     from learning.policy import make_policy, save_policy
-    family, arch = ("linear", {"n_in": 2, "n_out": 3}) if h == 0 else ("ffnn", {"n_in": 2, "n_hidden": h, "n_out": 3})
-    pol = make_policy(family, arch, state, list(DEC), list(API), norm, meta)
+    n = len(outputs)
+    family, arch = ("linear", {"n_in": 2, "n_out": n}) if h == 0 else ("ffnn", {"n_in": 2, "n_hidden": h, "n_out": n})
+    pol = make_policy(family, arch, state, list(DEC), list(outputs), norm, meta)
     save_policy(pol, stem)
     return stem
 
@@ -355,14 +361,15 @@ def converter_through_model(pioneer, fm: dict, cfg: MapperConfig, tag: str = "mo
     import torch
     s = fm["chosen"]
     norm = fm["norm"]
-    model = _load_state(_torch_ffnn(7, s, 4, 0), fm["results"][s]["state"])
+    n_o, n_c = len(norm.y_mean), len(norm.x_mean) - len(norm.y_mean)  # (o, c) -> o'
+    model = _load_state(_torch_ffnn(n_o + n_c, s, n_o, 0), fm["results"][s]["state"])
     for p in model.parameters():
         p.requires_grad_(False)
     tr, va, te = split_by_episode(pioneer.episode, cfg.split, cfg.seed)
     xm = torch.tensor(norm.x_mean, dtype=torch.float32)
     xs = torch.tensor(norm.x_std, dtype=torch.float32)
     D = pioneer.a
-    dnorm = Normalization(D[tr].mean(0), np.maximum(D[tr].std(0), 1e-2), np.zeros(3), np.ones(3), 1e-2)
+    dnorm = Normalization(D[tr].mean(0), np.maximum(D[tr].std(0), 1e-2), np.zeros(n_c), np.ones(n_c), 1e-2)
     T = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
     sets = {"train": tr, "val": va, "test": te}
     O = {k: T(pioneer.o[v]) for k, v in sets.items()}
@@ -370,7 +377,7 @@ def converter_through_model(pioneer, fm: dict, cfg: MapperConfig, tag: str = "mo
     Dn = {k: T(dnorm.x(D[v])) for k, v in sets.items()}
     out, hist = {}, {"epoch": list(range(cfg.mapper_epochs + 1))}
     for h in cfg.mapper_sizes:
-        conv = _torch_ffnn(2, h, 3, cfg.seed)
+        conv = _torch_ffnn(2, h, n_c, cfg.seed)
         opt = torch.optim.Adam(conv.parameters(), lr=0.01)
 
         def loss(k):
@@ -443,7 +450,8 @@ def effect_converter(pioneer, nao, cfg: MapperConfig) -> dict:
     tr, va, te = split_by_episode(pioneer.episode, cfg.split, cfg.seed)
     T = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
     D = pioneer.a
-    dnorm = Normalization(D[tr].mean(0), np.maximum(D[tr].std(0), 1e-2), np.zeros(3), np.ones(3), 1e-2)
+    n_c = nao.a.shape[1]
+    dnorm = Normalization(D[tr].mean(0), np.maximum(D[tr].std(0), 1e-2), np.zeros(n_c), np.ones(n_c), 1e-2)
     Pn, Nn = P["norm"], N["norm"]
     w = T(1.0 / Pn.y_std)  # each component of the change in units of its spread on the Pioneer
 
@@ -462,7 +470,7 @@ def effect_converter(pioneer, nao, cfg: MapperConfig) -> dict:
     nxm, nxs = T(Nn.x_mean), T(Nn.x_std)
     out, hist = {}, {}
     for h in cfg.mapper_sizes:
-        conv = _torch_ffnn(2, h, 3, cfg.seed)
+        conv = _torch_ffnn(2, h, n_c, cfg.seed)
         opt = torch.optim.Adam(conv.parameters(), lr=0.01)
 
         def nao_change(o, c):
@@ -497,6 +505,11 @@ def linear_effects(tr, h: int) -> dict:
 
 IDENTITY_DNORM = Normalization(np.zeros(2), np.ones(2), np.zeros(3), np.ones(3), 1e-2)
 """the linear mappers' normalisation: none (decision and command in their own units)"""
+
+
+def identity_dnorm(n_c: int) -> Normalization:
+    """IDENTITY_DNORM for a command of `n_c` fields."""
+    return Normalization(np.zeros(2), np.ones(2), np.zeros(n_c), np.ones(n_c), 1e-2)
 
 
 def _effect_pair(pioneer, nao, cfg: MapperConfig) -> tuple:
@@ -538,9 +551,9 @@ def linear_effect(pioneer, nao, cfg: MapperConfig) -> dict:
         obs = (w.o2 - w.o)[:, :3]
         pred = (N["B"] @ np.clip(A @ w.a.T, -1, 1)).T
         return float(np.mean(((pred - obs) @ Wt) ** 2))
-    res = {"state": {"out.weight": A, "out.bias": np.zeros(3)}, "epoch": 0,
+    res = {"state": {"out.weight": A, "out.bias": np.zeros(len(A))}, "epoch": 0,
            "train": err(tr_p), "val": err(va_p), "test": err(te_p)}
-    return {"results": {0: res}, "history": {}, "chosen": 0, "dnorm": IDENTITY_DNORM,
+    return {"results": {0: res}, "history": {}, "chosen": 0, "dnorm": identity_dnorm(len(A)),
             "change_models": _change_models(P, N), "A": A.tolist()}
 
 
@@ -588,11 +601,11 @@ def reach_effect(pioneer, nao, cfg: MapperConfig) -> dict:
         bn, bp = BN[list(comps)], BP[list(comps)]
         G = bn.T @ bn
         A = np.linalg.solve(G + cfg.effort * np.trace(G) / len(G) * np.eye(len(G)), bn.T @ bp)  # (3 x 2)
-        out[k] = {"state": {"out.weight": A, "out.bias": np.zeros(3)}, "epoch": 0, "A": A.tolist(),
+        out[k] = {"state": {"out.weight": A, "out.bias": np.zeros(len(A))}, "epoch": 0, "A": A.tolist(),
                   "components": [COMPONENTS[i] for i in comps],
                   **{s: err(A, s) for s in ("train", "val", "test")}}
     return {"results": out, "history": {}, "chosen": min(out, key=lambda k: out[k]["val"]), "linear_map": True,
-            "dnorm": IDENTITY_DNORM, "change_models": _change_models(P, N, reach=(RP, RN))}
+            "dnorm": identity_dnorm(len(BN.T)), "change_models": _change_models(P, N, reach=(RP, RN))}
 
 
 def describe(stem: str | Path) -> dict:
@@ -611,13 +624,19 @@ def config_dict(cfg: MapperConfig) -> dict:
 METHODS = ("model", "euclid", "product", "effect", "linear", "reach")
 
 
-def train_all(pioneer, nao, cfg: MapperConfig, models_dir: Path, sources: dict, progress: bool = True) -> dict:
-    """Train every mapper of the chapter; save each size as models/mapper-<method>-<h>; returns
-    the results (errors, chosen sizes, what each was selected on) without the weights."""
+def train_all(pioneer, nao, cfg: MapperConfig, models_dir: Path, sources: dict, progress: bool = True,
+              outputs=API, target: str = "nao") -> dict:
+    """Train every mapper of the chapter from the source's (`pioneer`) and the target's (`nao`)
+    transitions; save each size as <models_dir>/mapper-<method>-<h>, its outputs named `outputs`
+    (the target's command fields); returns the results (errors, chosen sizes, what each was
+    selected on) without the weights."""
     import sys
 
     from tqdm import tqdm
     models_dir = Path(models_dir)
+    if nao.a.shape[1] != len(outputs):
+        raise ValueError(f"the {target}'s transitions have {nao.a.shape[1]} action fields, its commands "
+                         f"{len(outputs)} ({', '.join(outputs)})")
     out = {"config": config_dict(cfg), "data": {"pioneer": len(pioneer), "nao": len(nao), "sources": sources}}
     bar = tqdm(total=cfg.model_epochs + 1 + 4, desc="mappers", unit="step", file=sys.stderr, leave=False,
                disable=not progress, dynamic_ncols=True)
@@ -627,8 +646,9 @@ def train_all(pioneer, nao, cfg: MapperConfig, models_dir: Path, sources: dict, 
                             "chosen": fm["chosen"], "n": fm["n"], "history": fm["history"]}
     # Figure 5.2: the chosen model's predicted target size under forward / backward commands.
     o0 = np.array([0.0, -0.2, 0.1, 1.0])
-    out["figure_5_2"] = {str(s): {"forward": rollout(r["state"], fm["norm"], o0, np.array([1.0, 0, 0]), 40)[:, 2].tolist(),
-                                  "backward": rollout(r["state"], fm["norm"], o0, np.array([-1.0, 0, 0]), 40)[:, 2].tolist()}
+    ahead = np.eye(len(outputs))[list(outputs).index("forward") if "forward" in outputs else 0]
+    out["figure_5_2"] = {str(s): {"forward": rollout(r["state"], fm["norm"], o0, ahead, 40)[:, 2].tolist(),
+                                  "backward": rollout(r["state"], fm["norm"], o0, 0.0 - ahead, 40)[:, 2].tolist()}
                          for s, r in fm["results"].items()}
     runs = {"model": converter_through_model(pioneer, fm, cfg)}
     bar.update(1)
@@ -646,14 +666,14 @@ def train_all(pioneer, nao, cfg: MapperConfig, models_dir: Path, sources: dict, 
             stem = models_dir / f"mapper-{method}-{h}"
             norm = r.get("norm") or r["dnorm"]
             hidden = 0 if r.get("linear_map") else h
-            meta = {"mapper": {"method": method, "hidden": hidden, "thesis": {"model": "5.3.1", "euclid": "5.3.2 (a)",
+            meta = {"mapper": {"method": method, "hidden": hidden, "target": target, "thesis": {"model": "5.3.1", "euclid": "5.3.2 (a)",
                                                                                "product": "5.3.2 (b)"}.get(method, "beyond"),
                                "epoch_selected_on": "validation episodes of the exploration (15 %)",
                                "errors": {k: res.get(k) for k in ("train", "val", "test", "train_raw", "val_raw", "test_raw")},
                                "exploration": sources, "config": config_dict(cfg)}}
             if "components" in res:
                 meta["mapper"]["components_matched"] = res["components"]
-            save_mapper(stem, res["state"], hidden, norm, meta)
+            save_mapper(stem, res["state"], hidden, norm, meta, outputs)
             entry["sizes"][str(h)] = {"model": str(stem), "epoch": res["epoch"],
                                       **{k: res.get(k) for k in ("train", "val", "test", "train_raw", "val_raw", "test_raw",
                                                                  "components", "A")
@@ -664,8 +684,8 @@ def train_all(pioneer, nao, cfg: MapperConfig, models_dir: Path, sources: dict, 
                 entry[k] = r[k]
         if "score" in r:
             entry["score_sorted"] = np.sort(r["score"]).tolist()
-        if "change_models" in r:
-            entry["change_models"] = r["change_models"]
+        if "change_models" in r:  # named "pioneer" and "nao" where they are made: here by the bodies
+            entry["change_models"] = {(target if k == "nao" else k): v for k, v in r["change_models"].items()}
         if "forward_model" in r:
             entry["forward_model"] = r["forward_model"]
         entry["history"] = r["history"]

@@ -14,6 +14,14 @@ Which data does what (the report says it again):
 
 The adapter is models/adapter-best when it exists (made by `robograft calibrate` and
 `robograft adapt`); else migrate makes one first (calibrate + adapt, quick with --quick).
+
+`--to BODY` migrates onto any declared body whose commands are normalised forward/strafe/turn
+(a name in sim/bodies, or a body file): the same procedure, each part read from its declaration
+(experiments/explore.py explores its API, experiments/mapper.py names the mappers' outputs by
+its command fields). A body without a head sees through the geometric adapter (learned
+adapters read a head's angles); table 5.4's rows are named after it. The Nao's models and
+report stay where they always were; another body's go under <models-dir>/<body>/ (its
+mapper-best: models/<body>/mapper-best) and, for a full run, docs/migrations/<body>/.
 """
 from __future__ import annotations
 
@@ -106,6 +114,40 @@ def _exists(stem: str) -> bool:
     return model_exists(stem)
 
 
+THESIS_TARGET = "nao"
+"""the thesis's target: its models and report keep their paths (models/mapper-*, docs/chapter5.md)"""
+
+
+def target_body(ref: str):
+    """The body `ref` (a declared body's name or a body file) if it can be migrated onto: one
+    whose commands are normalised (a learned mapper drives them); else a ValueError saying why."""
+    from sim.bodies import SOURCE
+    body = explore_mod.body_of(ref)
+    if body.name == SOURCE:
+        raise ValueError(f"migrate --to {ref}: the {SOURCE} is the controllers' own body; migrate onto another one")
+    if body.cmd_format != "nao":
+        raise ValueError(f"migrate --to {ref}: the {body.name}'s commands are {', '.join(body.command_fields)}; "
+                         "migration learns mappers onto normalised forward/strafe/turn commands (the nao, omni)")
+    return body
+
+
+def target_models(models_dir: Path, body) -> Path:
+    """Where a migration's models for `body` go: the Nao's where they always were, another's under <body>/."""
+    return Path(models_dir) if body.name == THESIS_TARGET else Path(models_dir) / body.name
+
+
+def target_adapter(adapter: str | None, body) -> str:
+    """The adapter a migration onto `body` sees through: as given, else models/adapter-best on a
+    body with a head and the geometric one without; a learned one on a body without a head is refused."""
+    if adapter is None:
+        return MigrateConfig.adapter if body.head else "geometric"
+    if not body.head and adapter not in ("geometric", "identity"):
+        raise ValueError(f"migrate --to {body.name} --adapter {adapter}: a learned adapter maps a body with a head "
+                         f"(the Nao's observation format); the {body.name} has none: use 'geometric' (the default) "
+                         "or 'identity'")
+    return adapter
+
+
 def ensure_adapter(cfg: MigrateConfig, quick: bool, work: Path, progress: bool = True) -> dict:
     if cfg.adapter in ("geometric", "identity") or _exists(cfg.adapter):
         meta = {}
@@ -126,31 +168,36 @@ def ensure_adapter(cfg: MigrateConfig, quick: bool, work: Path, progress: bool =
     return {"adapter": str(models / "adapter-best"), "made": True}
 
 
-def explore_both(cfg: MigrateConfig, adapter: str, rec_dir: Path, fresh: bool, progress: bool) -> dict:
+def explore_both(cfg: MigrateConfig, adapter: str, rec_dir: Path, fresh: bool, progress: bool,
+                 target: str = THESIS_TARGET) -> dict:
+    """The source's and the target's explorations, keyed by body name (reused when one on disk
+    was made with the same configuration, and for the target the same adapter and body)."""
+    from sim.bodies import SOURCE
     out = {}
-    for robot in explore_mod.ROBOTS:
+    for ref in (SOURCE, target):
+        robot = explore_mod.body_of(ref).name
         man = rec_dir / robot / "explore.json"
         old = json.loads(man.read_text()) if man.exists() and not fresh else None
         if old and old.get("config") == json.loads(json.dumps(asdict(cfg.explore))) and \
-                (robot == "pioneer" or old.get("adapter") == adapter):
+                (robot == SOURCE or (old.get("adapter") == adapter and old.get("robot") == ref)):
             print(f"migrate: reusing the {robot}'s exploration {man} ({old['total']} transitions)", file=sys.stderr)
             old["path"], old["reused"] = str(man), True
             out[robot] = old
             continue
         if man.parent.exists():
             shutil.rmtree(man.parent)
-        out[robot] = explore_mod.explore(robot, rec_dir, cfg.explore, adapter=adapter, progress=progress)
+        out[robot] = explore_mod.explore(ref, rec_dir, cfg.explore, adapter=adapter, progress=progress)
     return out
 
 
-def validate(cfg: MigrateConfig, adapter: str, candidates: dict, progress: bool) -> dict:
+def validate(cfg: MigrateConfig, adapter: str, candidates: dict, progress: bool, target: str = THESIS_TARGET) -> dict:
     """Closed-loop success of each candidate mapper on the validation starts, per controller."""
     tasks = plan(cfg.val_scenarios, cfg.val_indices, cfg.scenario_limit)
     out = {}
     for method, stem in candidates.items():
         out[method] = {"model": stem}
         for c in cfg.controllers:
-            eps = run_row(Row("nao", c, adapter, stem), tasks, cfg.jobs, progress, f"val {method} {Path(c).name}")
+            eps = run_row(Row(target, c, adapter, stem), tasks, cfg.jobs, progress, f"val {method} {Path(c).name}")
             out[method][c] = row_summary(eps)
         out[method]["mean_rate"] = sum(out[method][c]["rate"] for c in cfg.controllers) / len(cfg.controllers)
     return out
@@ -199,21 +246,26 @@ def ship_best(val: dict, per_method: dict, best_method: str, candidates: dict, b
     return True
 
 
-def report_rows(cfg: MigrateConfig, adapter: str, best: str, candidates: dict) -> list[tuple[str, Row]]:
+def report_rows(cfg: MigrateConfig, adapter: str, best: str, candidates: dict,
+                target: str = THESIS_TARGET) -> list[tuple[str, Row]]:
+    """Table 5.4's rows: the source's, then the target's (`target` a body's name or file; each
+    row named after the body, e.g. nao_defined_best)."""
+    from sim.bodies import SOURCE
     primary = cfg.controllers[0]
-    rows = [("pioneer_defined", Row("pioneer", "defined"))]
+    t = explore_mod.body_of(target).name
+    rows = [(f"{SOURCE}_defined", Row(SOURCE, "defined"))]
     if _exists(primary) or primary != "defined":
-        rows.append(("pioneer_learned", Row("pioneer", primary)))
+        rows.append((f"{SOURCE}_learned", Row(SOURCE, primary)))
     for c in cfg.controllers:
         tag = "learned" if c == primary and c != "defined" else "defined"
-        rows.append((f"nao_{tag}_best", Row("nao", c, adapter, best)))
-        rows.append((f"nao_{tag}_modelled_mapper", Row("nao", c, adapter, "modelled")))
-        rows.append((f"nao_{tag}_baseline", Row("nao", c, "geometric", "modelled")))
+        rows.append((f"{t}_{tag}_best", Row(target, c, adapter, best)))
+        rows.append((f"{t}_{tag}_modelled_mapper", Row(target, c, adapter, "modelled")))
+        rows.append((f"{t}_{tag}_baseline", Row(target, c, "geometric", "modelled")))
     if cfg.report_every_method:
         for method, stem in candidates.items():
             if stem != best:
-                rows.append((f"nao_{'learned' if primary != 'defined' else 'defined'}_{method}",
-                             Row("nao", primary, adapter, stem)))
+                rows.append((f"{t}_{'learned' if primary != 'defined' else 'defined'}_{method}",
+                             Row(target, primary, adapter, stem)))
     seen, out = set(), []
     for name, row in rows:  # with --adapter geometric the baseline is the modelled-mapper row: once
         if row not in seen:
@@ -246,10 +298,20 @@ def envelope_controllers(cfg: MigrateConfig, models_dir: Path, progress: bool = 
 
 
 def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, quick: bool = False,
-        fresh: bool = False, progress: bool = True) -> dict:
+        fresh: bool = False, progress: bool = True, target: str = THESIS_TARGET) -> dict:
+    """Chapter 5's procedure from the source onto `target` (a body's name or file, target_body);
+    its models under target_models(models_dir), its report in docs_dir."""
+    from sim.bodies import SOURCE
     t0 = time.monotonic()
     stages = {}
-    docs_dir, models_dir, rec_dir = Path(docs_dir), Path(models_dir), Path(rec_dir)
+    body = target_body(target)
+    name = body.name
+    if not body.head and cfg.adapter == MigrateConfig.adapter:
+        cfg = replace(cfg, adapter="geometric")  # the default adapter where a learned one cannot map
+    target_adapter(cfg.adapter, body)
+    docs_dir, rec_dir = Path(docs_dir), Path(rec_dir)
+    models_dir = target_models(models_dir, body)
+    models_dir.mkdir(parents=True, exist_ok=True)
     for c in cfg.controllers:
         if c != "defined" and not _exists(c):
             raise FileNotFoundError(f"no controller {c!r}: expected {c}.pt and {c}.json "
@@ -265,11 +327,12 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
         ad = widen_adapter(cfg, ad, rec_dir, progress)
         adapter = ad["adapter"]
         stages["wide_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
-    ex = explore_both(cfg, adapter, rec_dir / "explore", fresh, progress)
+    ex = explore_both(cfg, adapter, rec_dir / "explore", fresh, progress, target)
     stages["explore_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
-    P, N = explore_mod.load(ex["pioneer"]), explore_mod.load(ex["nao"])
+    P, N = explore_mod.load(ex[SOURCE]), explore_mod.load(ex[name])
     sources = {r: ex[r]["path"] for r in ex}
-    trained = mapper_mod.train_all(P, N, cfg.mapper, models_dir, sources, progress)
+    trained = mapper_mod.train_all(P, N, cfg.mapper, models_dir, sources, progress,
+                                   outputs=body.command_fields, target=name)
     stages["train_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
     # Every size of every method in closed loop on the validation starts: within a method the
     # size that carries the controller best (ties: the lower validation error), then the best
@@ -277,7 +340,7 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     # Reach matching's candidates differ in what they match, not in size: always in closed loop.
     every = {f"{m}-{h}": v["model"] for m in mapper_mod.METHODS for h, v in trained[m]["sizes"].items()
              if cfg.validate_all_sizes or m in CLOSED_LOOP_ONLY or int(h) == int(trained[m]["chosen"])}
-    val = validate(cfg, adapter, every, progress)
+    val = validate(cfg, adapter, every, progress, target)
     validated = {m: {h: v.get("val") for h, v in trained[m]["sizes"].items() if f"{m}-{h}" in val}
                  for m in mapper_mod.METHODS}
     chosen, best_method = choose_mapper(validated, {k: v["mean_rate"] for k, v in val.items()})
@@ -286,7 +349,7 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
         candidates[m], per_method[m] = trained[m]["sizes"][h]["model"], {"size": int(h), **val[f"{m}-{h}"]}
     # The modelled mapper on the same validation episodes: a learned mapper becomes the
     # default (models/mapper-best) only if it carries the controllers at least as well.
-    val.update(validate(cfg, adapter, {"modelled": "modelled"}, progress))
+    val.update(validate(cfg, adapter, {"modelled": "modelled"}, progress, target))
     best = str(models_dir / "mapper-best")
     ships = ship_best(val, per_method, best_method, candidates, best, cfg, adapter)
     stages["validate_s"] = round(time.monotonic() - t0 - sum(stages.values()), 1)
@@ -296,12 +359,12 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     cache.mkdir(parents=True, exist_ok=True)
     docs_dir.mkdir(parents=True, exist_ok=True)
     rpath = docs_dir / "chapter5.json"
-    rows = report_rows(cfg, adapter, candidates[best_method], candidates)
-    results = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "quick": quick, "adapter": ad,
+    rows = report_rows(cfg, adapter, candidates[best_method], candidates, target)
+    results = {"config": json.loads(json.dumps(asdict(cfg), default=str)), "quick": quick, "target": name, "adapter": ad,
                "envelopes": envelopes,
                "exploration": {r: {k: ex[r].get(k) for k in ("total", "transitions", "rounds", "wall_s", "per_position",
                                                              "path", "reused")} for r in ex},
-               "used": {"pioneer": len(P), "nao": len(N)},
+               "used": {SOURCE: len(P), name: len(N)},
                "mappers": trained, "candidates": candidates, "validation": val, "per_method": per_method,
                "best": {"method": best_method, "model": candidates[best_method],
                         "ships": ships, "modelled_val": val["modelled"]["mean_rate"]},
@@ -322,10 +385,12 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
     return results
 
 
-def shipped_line(ships: bool, models: Path, validation: dict) -> str:
+def shipped_line(ships: bool, models: Path, validation: dict, target: str = THESIS_TARGET) -> str:
     """What the run wrote as the default mapper, where (`up` and `eval` read models/ only), and
-    whether validation told the mappers apart at all."""
-    best = models / "mapper-best"
+    whether validation told the mappers apart at all. `models`: the --models-dir (the target's
+    own folder of it for a body other than the Nao)."""
+    sub = Path() if target == THESIS_TARGET else Path(target)
+    best = Path(models) / sub / "mapper-best"
     if not ships:
         return f"the modelled mapper did better on validation, so no learned mapper ships ({best} removed if it was there)"
     said = f"it is copied to {best}"
@@ -338,21 +403,39 @@ def shipped_line(ships: bool, models: Path, validation: dict) -> str:
 
 def cmd_migrate(args) -> int:
     from experiments.calibrate import QUICK_DIR
+    from sim.bodies import SOURCE
+    source = getattr(args, "source", None) or SOURCE
+    if source != SOURCE:
+        print(f"robograft migrate: --from {source}: the controllers migrate from the body they were written for, "
+              f"the {SOURCE}, only (for now)", file=sys.stderr)
+        return 2
+    to = getattr(args, "to", None) or THESIS_TARGET
+    try:
+        body = target_body(to)
+        adapter = target_adapter(args.adapter, body)
+    except ValueError as e:
+        print(f"robograft migrate: {e}", file=sys.stderr)
+        return 2
+    # The Nao's report is the thesis's chapter 5 (docs/); another body's is a migration of its own.
+    own = "" if body.name == THESIS_TARGET else f"/{body.name}"
     controllers = [args.controller] + [c for c in (args.also if args.also is not None else
                                                    ([] if args.quick else ["defined"])) if c != args.controller]
     if args.quick:
         cfg = quick_config(controllers)
-        docs, models, rec = (args.out_dir or f"{QUICK_DIR}/docs", args.models_dir or f"{QUICK_DIR}/models",
+        docs, models, rec = (args.out_dir or f"{QUICK_DIR}/docs{own}", args.models_dir or f"{QUICK_DIR}/models",
                              args.recordings or f"{QUICK_DIR}/migrate")
     else:
         cfg = MigrateConfig(controllers=tuple(controllers))
-        docs, models, rec = args.out_dir or "docs", args.models_dir or "models", args.recordings or "recordings/migrate"
-    cfg = replace(cfg, adapter=args.adapter, jobs=args.jobs, report_every_method=not args.main_rows,
+        docs = args.out_dir or ("docs" if body.name == THESIS_TARGET else f"docs/migrations/{body.name}")
+        models, rec = args.models_dir or "models", args.recordings or "recordings/migrate"
+    cfg = replace(cfg, adapter=adapter, jobs=args.jobs, report_every_method=not args.main_rows,
                   envelope=args.envelope, wide=args.wide)
-    r = run(cfg, Path(docs), Path(models), Path(rec), quick=args.quick, fresh=args.fresh, progress=not args.no_progress)
+    r = run(cfg, Path(docs), Path(models), Path(rec), quick=args.quick, fresh=args.fresh, progress=not args.no_progress,
+            target=to)
     t = r["table_5_4"]
     b = r["best"]
-    print(f"\nbest learned mapper: {b['method']} ({b['model']}); " + shipped_line(b["ships"], Path(models), r["validation"])
+    print(f"\nbest learned mapper: {b['method']} ({b['model']}); "
+          + shipped_line(b["ships"], Path(models), r["validation"], body.name)
           + "\nvalidation: " + ", ".join(f"{m} {100 * v['mean_rate']:.0f} %" for m, v in r["validation"].items()))
     for name, row in t.items():
         lo, hi = row["ci95"]
@@ -364,13 +447,21 @@ def cmd_migrate(args) -> int:
 
 def add_parser(sub) -> None:
     from robograft.options import positive_int
-    p = sub.add_parser("migrate", help="the whole migration onto the Nao: adapters, exploration, mappers, table 5.4")
+    p = sub.add_parser("migrate", help="the whole migration onto the Nao (or --to another body): adapters, exploration, "
+                                       "mappers, table 5.4")
+    p.add_argument("--to", default=None,
+                   help="the body migrated onto: a declared body's name (sim/bodies) or a body file whose commands are "
+                        "normalised forward/strafe/turn (default nao; omni's models go under <models-dir>/omni/, its "
+                        "report under docs/migrations/omni/)")
+    p.add_argument("--from", dest="source", default=None,
+                   help="the body the controllers were written for: pioneer (the only one for now)")
     p.add_argument("--controller", default="models/controller-best",
                    help="the Pioneer controller to migrate: 'defined' or models/NAME")
     p.add_argument("--also", action="append", help="another controller measured beside it (repeatable)",
                    default=None)
-    p.add_argument("--adapter", default="models/adapter-best",
-                   help="the Nao's input adapter (made first by calibrate + adapt if it does not exist)")
+    p.add_argument("--adapter", default=None,
+                   help="the target's input adapter (default: on a body with a head models/adapter-best, made first by "
+                        "calibrate + adapt if it does not exist; on one without, geometric)")
     p.add_argument("--quick", action="store_true", help="minutes: small exploration and budgets, under recordings/quick/")
     p.add_argument("--fresh", action="store_true", help="explore again even if a matching exploration exists")
     p.add_argument("--main-rows", action="store_true",
@@ -383,8 +474,10 @@ def add_parser(sub) -> None:
                    help="also train `robograft adapt-wide`'s wider target nets on the adapter's calibration and let "
                         "validation choose between them and the adapter (docs/migrations.md)")
     p.add_argument("--jobs", type=positive_int, default=2, help="processes for the closed-loop episodes")
-    p.add_argument("--out-dir", default=None, help="where chapter5.md goes (default docs/, quick: recordings/quick/docs)")
-    p.add_argument("--models-dir", default=None, help="where mapper-* go (default models/, quick: recordings/quick/models)")
+    p.add_argument("--out-dir", default=None, help="where chapter5.md goes (default docs/, quick: recordings/quick/docs; "
+                                                  "another body than the Nao: docs/migrations/BODY, quick: .../docs/BODY)")
+    p.add_argument("--models-dir", default=None, help="where mapper-* go (default models/, quick: recordings/quick/models; "
+                                                     "another body's under its BODY/ folder of it)")
     p.add_argument("--recordings", default=None,
                    help="where the explorations (and a calibration, if one is made) go (default recordings/migrate, "
                         "quick: recordings/quick/migrate)")

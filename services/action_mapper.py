@@ -6,11 +6,13 @@ as the modelled baseline, the hand-written forward -> forward, turn -> turn.
 
 A learned mapper (`models/mapper-NAME`, saved by `learning.policy.save_policy`) is a
 feedforward net (ffnn, mffnn, or a composite of them) whose inputs are exactly
-["decision.forward", "decision.turn"] and whose outputs are exactly the Nao API
-["forward", "strafe", "turn"]. Anything else is refused at load, with a message naming
+["decision.forward", "decision.turn"] and whose outputs are exactly the body's command fields
+(the Nao API ["forward", "strafe", "turn"]; any declared body with normalised commands, such
+as omni, by its body file's `api`). Anything else is refused at load, with a message naming
 the fields, before the service announces itself: a swap to it fails and the old mapper
-stays active. Its outputs are clipped to the API's [-1, 1]; a non-finite output makes the
-robot stop (0, 0, 0) rather than act on it.
+stays active. A mapper whose metadata names the body it was learned for (`mapper.target`,
+written by `robograft migrate`) is refused on another body. Its outputs are clipped to the
+API's [-1, 1]; a non-finite output makes the robot stop (all zero) rather than act on it.
 """
 from __future__ import annotations
 
@@ -64,16 +66,23 @@ class NaoModelledMapper:
         return {"kind": "nao", "forward": clip(decision["forward"]), "strafe": 0.0, "turn": clip(decision["turn"])}
 
 
-class NaoLearnedMapper:
-    """A net learned from exploration: decision (forward, turn) -> Nao API (forward, strafe,
-    turn), each clipped to [-1, 1]; a non-finite output is a stop, counted in `stops`."""
-    kind = "nao"
+class LearnedMapper:
+    """A net learned from exploration: decision (forward, turn) -> the body's normalised API
+    command (its command fields, in order), each clipped to [-1, 1]; a non-finite output is a
+    stop, counted in `stops`. `body`: a declared body with normalised commands (name, body
+    file or Body; default the Nao)."""
 
-    def __init__(self, stem: str | Path):
+    def __init__(self, stem: str | Path, body="nao"):
         from learning.policy import load_policy
         from services.learned import resolve_model
+        from sim.bodies import load_body
+        body = load_body(body)
+        if body.cmd_format != "nao":
+            raise ValueError(f"a learned action mapper drives normalised commands (forward, strafe, turn); the "
+                             f"{body.name}'s are {', '.join(body.command_fields)}: its mapper is its fixed conversion")
+        self.body, self.kind, self.fields = body.name, body.cmd_format, list(body.command_fields)
         self.stem = resolve_model(stem, "action mapper model", "`robograft migrate`, thesis chapter 5")
-        self.policy = load_policy(self.stem, expect_inputs=MAPPER_INPUTS, expect_outputs=NAO_API)
+        self.policy = load_policy(self.stem, expect_inputs=MAPPER_INPUTS, expect_outputs=self.fields)
         families = [p.family for p in getattr(self.policy, "parts", [self.policy])]
         if any(f not in FEEDFORWARD for f in families):
             # One decision -> one command: a recurrent net's state would make a mapper
@@ -83,6 +92,11 @@ class NaoLearnedMapper:
                              "or a composite of them")
         info = self.policy.meta.get("mapper")
         self.info = dict(info) if isinstance(info, dict) else {}
+        learned_for = self.info.get("target")
+        if learned_for is not None and learned_for != body.name:
+            # Same field names, other speeds: a mapper learned for one body misdrives another.
+            raise ValueError(f"action mapper model {self.stem} was learned for the {learned_for} "
+                             f"(its json's mapper.target); this body is the {body.name}")
         self.method = self.info.get("method")
         self._x = np.zeros(len(MAPPER_INPUTS))
         self.stops = 0
@@ -93,11 +107,18 @@ class NaoLearnedMapper:
     def step(self, decision: dict) -> dict:
         x = self._x
         x[0], x[1] = decision["forward"], decision["turn"]
-        f, s, t = (float(v) for v in self.policy.step(x))
-        if not (math.isfinite(f) and math.isfinite(s) and math.isfinite(t)):
+        out = [float(v) for v in self.policy.step(x)]
+        if not all(math.isfinite(v) for v in out):
             self.stops += 1
-            return {"kind": "nao", "forward": 0.0, "strafe": 0.0, "turn": 0.0}
-        return {"kind": "nao", "forward": _clip(f), "strafe": _clip(s), "turn": _clip(t)}
+            return {"kind": self.kind, **{f: 0.0 for f in self.fields}}
+        return {"kind": self.kind, **{f: _clip(v) for f, v in zip(self.fields, out)}}
+
+
+class NaoLearnedMapper(LearnedMapper):
+    """The Nao's learned mapper (thesis chapter 5): LearnedMapper on the Nao's declaration."""
+
+    def __init__(self, stem: str | Path):
+        super().__init__(stem, "nao")
 
 
 def _clip(v: float) -> float:
@@ -130,7 +151,8 @@ MAPPERS = {"pioneer": PioneerMapper, "nao": NaoModelledMapper}
 def make_mapper(kind: str, model: str | Path | None = None):
     """The action mapper of robot `kind`: None or 'modelled' for today's (the Pioneer's fixed
     conversion, the Nao's modelled baseline, another declared body's speed-matched conversion),
-    else the Nao's learned models/mapper-NAME."""
+    else a learned models/mapper-NAME on a body with normalised commands (the Nao's, or
+    another's as `robograft migrate --to BODY` writes it)."""
     from sim.bodies import Body
     if isinstance(kind, Body):
         body, kind = kind, kind.name
@@ -142,11 +164,13 @@ def make_mapper(kind: str, model: str | Path | None = None):
             body = body or load_body(kind)
         except BodyError:
             raise ValueError(f"no action mapper for robot kind {kind!r}; known: {', '.join(known_bodies())}") from None
-        if model not in (None, "modelled"):
-            raise ValueError(f"the {body.name}'s action mapper is its modelled one, derived from its "
-                             f"declaration: it takes no model (got {str(model)!r})")
         if body.model == "differential":  # the Pioneer's conversion, within this body's limits
+            if model not in (None, "modelled"):
+                raise ValueError(f"the {body.name}'s action mapper is its fixed conversion, derived from its "
+                                 f"declaration: it takes no model (got {str(model)!r})")
             return PioneerMapper(PioneerConversion(max_v=body.config.max_v, max_w=body.config.max_w))
+        if model not in (None, "modelled"):
+            return LearnedMapper(model, body)
         return SpeedMatchedMapper(body)
     if model is None or str(model) == "modelled":
         return MAPPERS[kind]()
@@ -156,6 +180,15 @@ def make_mapper(kind: str, model: str | Path | None = None):
     return NaoLearnedMapper(model)
 
 
+def _takes_model(kind) -> bool:
+    """Whether robot `kind`'s mapper can be a learned one: a body with normalised commands."""
+    from sim.bodies import BodyError, load_body
+    try:
+        return load_body(kind).cmd_format == "nao"
+    except BodyError:
+        return False  # make_mapper names what is wrong with the kind
+
+
 def main(argv=None) -> int:
     from services import runtime
 
@@ -163,19 +196,20 @@ def main(argv=None) -> int:
     runtime.add_common_args(p)
     p.add_argument("--kind", default=None, help="robot kind (default: the robot name without digits)")
     p.add_argument("--model", default=None,
-                   help="nao: 'modelled' (hand-written baseline, the default) or models/mapper-NAME (learned)")
+                   help="a body with normalised commands (nao, omni): 'modelled' (the default) or models/mapper-NAME "
+                        "(learned)")
     args = p.parse_args(argv)
     kind = runtime.robot_kind(args)
-    if args.model is not None and kind != "nao":
+    if args.model is not None and not _takes_model(kind):
         p.error(f"--model {args.model!r}: the {kind}'s action mapper is its fixed original conversion and "
-                "takes no model (learned mappers are the Nao's)")
+                "takes no model (learned mappers drive normalised commands: the Nao's, omni's)")
     try:
         core = make_mapper(kind, args.model)
     except (OSError, ValueError) as e:
         # Refused before announcing: a swap to this instance fails and the old one stays.
         print(f"action_mapper: cannot use model {args.model!r}: {e}", file=sys.stderr)
         return 1
-    learned = isinstance(core, NaoLearnedMapper)
+    learned = isinstance(core, LearnedMapper)
     config = {"kind": kind, "mapper": type(core).__name__, "model": args.model or "modelled",
               "input": "decision", "output": "cmd"}
     if learned:
