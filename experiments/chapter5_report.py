@@ -199,7 +199,8 @@ def write_report(r: dict, docs_dir: Path) -> Path:
     w("FFNN (target x, y, size, visible + forward, strafe, turn) -> the observation 0.1 s later; online SGD, "
       f"lr {cfg['mapper']['model_lr']}, {cfg['mapper']['model_epochs']} epochs (compiled per-sample updates, "
       "learning/fastsgd.py), the epoch of lowest validation error kept.\n")
-    w("| hidden | test MSE (ours) | thesis | validation MSE | epoch kept |\n|---|---|---|---|---|")
+    thesis_col = "thesis" if tg == "nao" else "thesis (the Nao's)"
+    w(f"| hidden | test MSE (ours) | {thesis_col} | validation MSE | epoch kept |\n|---|---|---|---|---|")
     for s, v in fm["sizes"].items():
         w(f"| {s} | {_f(v['test_raw'])} | {THESIS_5_1.get(s, '-')} | {_f(v['val_raw'])} | {v['epoch']} |")
     w(f"\nThe converter (figure 5.1) is trained through FFNN-{fm['chosen']}h (lowest validation error). "
@@ -218,7 +219,7 @@ def write_report(r: dict, docs_dir: Path) -> Path:
           f"thesis: {'mean 8.849e-4, sd 0.026' if metric == 'euclid' else '4,473 kept'}). "
           f"FFNN decision -> API command, full-batch gradient descent, {cfg['mapper']['mapper_epochs']} epochs. "
           f"![figure {'5.3' if metric == 'euclid' else '5.4'}]({rel['5.3' if metric == 'euclid' else '5.4']})\n")
-        w("| hidden | test MSE (ours, raw) | thesis | validation | epoch kept |\n|---|---|---|---|---|")
+        w(f"| hidden | test MSE (ours, raw) | {thesis_col} | validation | epoch kept |\n|---|---|---|---|---|")
         for h, v in e["sizes"].items():
             w(f"| {h} | {_f(v.get('test_raw'))} | {thesis.get(h, '-')} | {_f(v.get('val_raw'))} | {v['epoch']} |")
         w("")
