@@ -176,7 +176,7 @@ def make_mapper(kind: str, model: str | Path | None = None):
         return MAPPERS[kind]()
     if kind != "nao":
         raise ValueError(f"the {kind}'s action mapper is its fixed original conversion: it takes no model "
-                         f"(got {str(model)!r}); learned mappers are the Nao's")
+                         f"(got {str(model)!r}); learned mappers drive normalised commands (the Nao's, omni's)")
     return NaoLearnedMapper(model)
 
 
