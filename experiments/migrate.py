@@ -394,7 +394,10 @@ def shipped_line(ships: bool, models: Path, validation: dict, target: str = THES
     if not ships:
         return f"the modelled mapper did better on validation, so no learned mapper ships ({best} removed if it was there)"
     said = f"it is copied to {best}"
-    if Path(models).resolve() != Path("models").resolve():
+    if target != THESIS_TARGET:
+        said += (f" (`up {target}` and `eval --robot {target}` still run its modelled mapper: they take no --mapper "
+                 "on a body without a head yet)")
+    elif Path(models).resolve() != Path("models").resolve():
         said += f" (not models/, which `up` and `eval` read: use it with --mapper {best})"
     if all(v["mean_rate"] == 0 for v in validation.values()):
         said += "; every mapper, the modelled one included, succeeded 0 % on validation, so that choice is a tie"

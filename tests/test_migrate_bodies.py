@@ -179,6 +179,8 @@ def test_table_rows_are_named_after_the_target_and_its_models_go_under_its_folde
     assert migrate.target_models(Path("models"), load_body("nao")) == Path("models")
     assert migrate.target_models(Path("models"), load_body("omni")) == Path("models/omni")
     assert migrate.shipped_line(False, Path("models"), {}, "omni").endswith("(models/omni/mapper-best removed if it was there)")
+    said = migrate.shipped_line(True, Path("recordings/quick/models"), {"effect-2": {"mean_rate": 0.5}}, "omni")
+    assert said.startswith("it is copied to recordings/quick/models/omni/mapper-best (`up omni`") and "not models/" not in said
     assert migrate.target_adapter(None, load_body("omni")) == "geometric"
     assert migrate.target_adapter(None, load_body("nao")) == "models/adapter-best"
     assert migrate.target_adapter("identity", load_body("omni")) == "identity"
