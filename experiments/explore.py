@@ -80,9 +80,16 @@ def is_source(robot) -> bool:
     return body_of(robot).name == SOURCE
 
 
+def in_decisions(robot) -> bool:
+    """Whether a robot explores decisions through its own conversion (a differential body, the
+    Pioneer: as services/explorer.py decides) rather than its API."""
+    return body_of(robot).model == "differential"
+
+
 def actions(robot) -> tuple:
-    """The action fields a robot explores: the source its decisions, any other body its API."""
-    return DECISIONS if is_source(robot) else body_of(robot).command_fields
+    """The action fields a robot explores: the Pioneer its decisions, a body with normalised
+    commands its API (its body file's fields)."""
+    return DECISIONS if in_decisions(robot) else body_of(robot).command_fields
 
 
 def pairs_wanted(cfg: "ExploreConfig", robot) -> int:
@@ -165,10 +172,10 @@ def read_transitions(mcap: str | Path, robot: str, episode_offset: int = 0) -> T
     """The transitions of one exploration recording, matched by (episode, tick)."""
     from bus_schema import DecodeError, validate
     from sim.bodies import SOURCE
-    src, fields = is_source(robot), actions(robot)
+    src, dec, fields = is_source(robot), in_decisions(robot), actions(robot)
     robot = body_of(robot).name
     obs_key = key(robot, "obs") if src else key(robot, "obs_as", SOURCE)
-    act_key = key(robot, "decision") if src else key(robot, "cmd")
+    act_key = key(robot, "decision") if dec else key(robot, "cmd")
     ev_key = key(robot, "events")
     from services.recorder import read_messages
     obs, act, position = {}, {}, {}
@@ -216,7 +223,7 @@ def explore_stack(robot) -> dict:
     as robograft/bodystack.py derives its running stack: the explorer in place of controller and
     mapper. Every service that models the body is told which declaration it is (`--kind`)."""
     from robograft.bodystack import RECORDER
-    from sim.bodies import body_path
+    from sim.bodies import SOURCE, body_path
     body = body_of(robot)
     kind = str(body_path(robot).resolve()) if Path(str(robot)).suffix in (".yaml", ".yml") else body.name
     k = ["--kind", kind]
@@ -226,8 +233,10 @@ def explore_stack(robot) -> dict:
     src = is_source(body)
     if not src:
         services.append({"name": "adapter", "module": "services.adapter", "args": ["--model", "{adapter}", *k]})
-    services.append({"name": "explorer", "module": "services.explorer", "args": ["--seed", "{seed}", *k]})
-    if src:  # the decisions go through the body's own conversion
+    # clocked by the observation recorded: the adapted one of a body other than the source
+    clock = [] if src else ["--input", f"obs_as/{SOURCE}"]
+    services.append({"name": "explorer", "module": "services.explorer", "args": ["--seed", "{seed}", *clock, *k]})
+    if in_decisions(body):  # the decisions go through the body's own conversion
         services.append({"name": "action_mapper", "module": "services.action_mapper", "args": list(k)})
     sim_args = ["--scenarios", "{scenarios}", "--episodes", "{episodes}", "--sim-mode", "{mode}", *k]
     if body.head:

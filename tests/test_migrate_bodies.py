@@ -24,6 +24,7 @@ def test_exploration_reads_the_source_and_the_target_from_their_declarations():
     assert explore.actions("pioneer") == ("forward", "turn")  # the source explores its decisions
     assert explore.actions("omni") == omni.command_fields == ("forward", "strafe", "turn")
     assert explore.actions("nao") == nao.command_fields
+    assert explore.in_decisions("pioneer") and not explore.in_decisions("omni")
     # a target without a pair count of its own collects the thesis's target's
     cfg = explore.ExploreConfig()
     assert explore.pairs_wanted(cfg, "omni") == cfg.pairs["nao"] == 5770
@@ -53,6 +54,7 @@ def test_a_body_without_a_hand_written_stack_explores_through_one_derived_from_i
     for n in ("detector", "adapter", "explorer", "simulator"):
         assert by[n]["args"][by[n]["args"].index("--kind") + 1] == "omni", n
     assert by["adapter"]["args"][:2] == ["--model", "{adapter}"]
+    assert by["explorer"]["args"][by["explorer"]["args"].index("--input") + 1] == "obs_as/pioneer"
     sim = by["simulator"]["args"]
     assert "--await" not in sim and sim[sim.index("--require") + 1] == "recorder,detector,adapter,explorer"
     # derived for a body with a head, the gaze runs and the simulator waits for it, as stacks/explore-nao.yaml
