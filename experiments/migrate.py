@@ -452,11 +452,11 @@ def add_parser(sub) -> None:
     from robograft.options import positive_int
     p = sub.add_parser("migrate", help="the whole migration onto the Nao (or --to another body): adapters, exploration, "
                                        "mappers, table 5.4")
-    p.add_argument("--to", default=None,
+    p.add_argument("--to", default=None, metavar="BODY",
                    help="the body migrated onto: a declared body's name (sim/bodies) or a body file whose commands are "
                         "normalised forward/strafe/turn (default nao; omni's models go under <models-dir>/omni/, its "
                         "report under docs/migrations/omni/)")
-    p.add_argument("--from", dest="source", default=None,
+    p.add_argument("--from", dest="source", default=None, metavar="BODY",
                    help="the body the controllers were written for: pioneer (the only one for now)")
     p.add_argument("--controller", default="models/controller-best",
                    help="the Pioneer controller to migrate: 'defined' or models/NAME")
