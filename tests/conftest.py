@@ -61,8 +61,9 @@ def start_tapped(st, make_tap):
 def pytest_configure(config):
     config.addinivalue_line("markers", "bus: starts a router, services or stacks as real processes (slower)")
     config.addinivalue_line("markers", "core: pure cores, nets and files, no bus: `pytest -m core` runs them alone in seconds")
-    config.addinivalue_line("markers", "reproduce: reads the one `robograft reproduce --quick` run of the session (the "
-                                       "fixture `reproduce_quick`, a few minutes): `-m 'not reproduce'` leaves it out")
+    config.addinivalue_line("markers", "reproduce: a procedure run end to end at its quick budget, minutes: the one "
+                                       "`robograft reproduce --quick` of the session (the fixture `reproduce_quick`) "
+                                       "or `migrate --quick --to omni`; `-m 'not reproduce'` leaves them out")
 
 
 @pytest.fixture
