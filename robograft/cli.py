@@ -215,10 +215,9 @@ def _run_body(ref: str):
         return None
 
 
-def _misfit_flags(args, robot_ref: str, cmd: str) -> int | None:
-    """An exit code (said on stderr) where --adapter or --mapper does not fit the body; else None."""
+def _misfit_flags(args, body, robot_ref: str, cmd: str) -> int | None:
+    """An exit code (said on stderr) where --adapter or --mapper does not fit `body` (_run_body's); else None."""
     from sim.bodies import SOURCE
-    body = _run_body(robot_ref)
     adapter, mapper = getattr(args, "adapter", None), getattr(args, "mapper", None)
     if body is None or body.name == SOURCE:
         if adapter:
@@ -234,13 +233,12 @@ def _misfit_flags(args, robot_ref: str, cmd: str) -> int | None:
     return None
 
 
-def _body_parts(args, robot_ref: str, advice: list[str]) -> tuple[str | None, str | None]:
+def _body_parts(args, body, advice: list[str]) -> tuple[str | None, str | None]:
     """(adapter, mapper) a run of `robot_ref` uses, from the flags and the body's declaration: none
     on the controllers' own body; on a body with a head (the learned adapters' and mappers' format)
     what was asked, else what validation chose; on another body the asked or the geometric adapter
     and its modelled mapper."""
     from sim.bodies import SOURCE
-    body = _run_body(robot_ref)
     adapter, mapper = getattr(args, "adapter", None), getattr(args, "mapper", None)
     if body is None or body.name == SOURCE:
         return None, None
@@ -249,21 +247,29 @@ def _body_parts(args, robot_ref: str, advice: list[str]) -> tuple[str | None, st
     return adapter or "geometric", "modelled"
 
 
+def _pass_parts(args, body, adapter: str | None, mapper: str | None) -> None:
+    """The stack's adapter and action mapper get their models: as extra arguments, and the
+    adapter as {adapter} too, which a stack derived from a body takes."""
+    if adapter is None:
+        return
+    args.adapter = adapter
+    args.extra_args = {"adapter": ["--model", adapter]}
+    if mapper != "modelled" or body.head:
+        args.extra_args["action_mapper"] = ["--model", mapper]
+
+
 def cmd_up(args) -> int:
     def show(d, bar):
         extra = f" ({d['crash_with']})" if d.get("crash_with") else ""
         bar.write(f"{d['scenario']:<14} #{d['index']}  {d['outcome']}{extra}  {d['time_s']:.1f} s")
     args.stack = args.stack_name
-    if (rc := _misfit_flags(args, args.stack, "up")) is not None:
+    body = _run_body(args.stack)
+    if (rc := _misfit_flags(args, body, args.stack, "up")) is not None:
         return rc
     check_run_args(args, args.stack, args.controller)
     advice: list[str] = []
-    adapter, mapper = _body_parts(args, args.stack, advice)
-    if adapter is not None:
-        args.adapter = adapter  # a stack derived from a body takes it as {adapter}
-        args.extra_args = {"adapter": ["--model", adapter]}
-        if mapper != "modelled" or _run_body(args.stack).head:
-            args.extra_args["action_mapper"] = ["--model", mapper]
+    adapter, mapper = _body_parts(args, body, advice)
+    _pass_parts(args, body, adapter, mapper)
     if getattr(args, "foxglove", None) is not None:  # the recorder serves its standard channels live
         args.extra_args = {**(getattr(args, "extra_args", None) or {}), "recorder": ["--foxglove", str(args.foxglove)]}
         print(f"Foxglove: open a connection to ws://127.0.0.1:{args.foxglove}", file=sys.stderr)
@@ -286,16 +292,13 @@ def cmd_up(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    if (rc := _misfit_flags(args, args.robot, "eval")) is not None:
+    body = _run_body(args.robot)
+    if (rc := _misfit_flags(args, body, args.robot, "eval")) is not None:
         return rc
     check_run_args(args, args.robot, args.controller)
     advice: list[str] = []
-    adapter, mapper = _body_parts(args, args.robot, advice)
-    if adapter is not None:
-        args.adapter = adapter
-        args.extra_args = {"adapter": ["--model", adapter]}
-        if mapper != "modelled" or _run_body(args.robot).head:
-            args.extra_args["action_mapper"] = ["--model", mapper]
+    adapter, mapper = _body_parts(args, body, advice)
+    _pass_parts(args, body, adapter, mapper)
     if args.in_process:
         from tqdm import tqdm
 

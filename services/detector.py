@@ -181,6 +181,19 @@ class Detector:
         return obs
 
 
+def log_detections(rr, robot: str, core: Detector, obs: dict) -> None:
+    """The detected blobs boxed on the camera, and the observation plotted (Rerun)."""
+    boxes = [(obj, b[3]) for obj, b in core.last_blobs.items() if b is not None]
+    if boxes:
+        rr.log(f"{robot}/camera/blobs", rr.rr.Boxes2D(
+            array=[b for _, b in boxes], array_format=rr.rr.Box2DFormat.XYWH, labels=[o for o, _ in boxes],
+            colors=[(255, 0, 0) if o == "target" else (0, 255, 0) for o, _ in boxes]))
+    else:
+        rr.log(f"{robot}/camera/blobs", rr.rr.Clear(recursive=False))
+    for obj in ("target", "obstacle"):
+        rr.scalars(f"{robot}/obs/{obj}", obs[obj])
+
+
 def main(argv=None) -> int:
     from services import runtime
 
@@ -209,15 +222,7 @@ def main(argv=None) -> int:
         if rr.on:
             if rr.camera:  # JPEG: a 230 KB frame is about 10 KB in the .rrd (services.rerun_view)
                 rr.log(f"{svc.robot}/camera", rr.rr.Image(img, color_model="BGR").compress(jpeg_quality=RERUN_JPEG_QUALITY))
-            boxes = [(obj, b[3]) for obj, b in core.last_blobs.items() if b is not None]
-            if boxes:
-                rr.log(f"{svc.robot}/camera/blobs", rr.rr.Boxes2D(
-                    array=[b for _, b in boxes], array_format=rr.rr.Box2DFormat.XYWH, labels=[o for o, _ in boxes],
-                    colors=[(255, 0, 0) if o == "target" else (0, 255, 0) for o, _ in boxes]))
-            else:
-                rr.log(f"{svc.robot}/camera/blobs", rr.rr.Clear(recursive=False))
-            for obj in ("target", "obstacle"):
-                rr.scalars(f"{svc.robot}/obs/{obj}", obs[obj])
+            log_detections(rr, svc.robot, core, obs)
         return obs
 
     if args.source == "world":
@@ -230,15 +235,7 @@ def main(argv=None) -> int:
             out.put(obs, d["stamp"], d["tick"], d["episode"])
             rr = svc.rerun
             if rr.on:
-                boxes = [(obj, b[3]) for obj, b in core.last_blobs.items() if b is not None]
-                if boxes:
-                    rr.log(f"{svc.robot}/camera/blobs", rr.rr.Boxes2D(
-                        array=[b for _, b in boxes], array_format=rr.rr.Box2DFormat.XYWH, labels=[o for o, _ in boxes],
-                        colors=[(255, 0, 0) if o == "target" else (0, 255, 0) for o, _ in boxes]))
-                else:
-                    rr.log(f"{svc.robot}/camera/blobs", rr.rr.Clear(recursive=False))
-                for obj in ("target", "obstacle"):
-                    rr.scalars(f"{svc.robot}/obs/{obj}", obs[obj])
+                log_detections(rr, svc.robot, core, obs)
         svc.subscribe("world", from_world)
         return svc.run()
 

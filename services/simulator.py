@@ -248,17 +248,22 @@ class SimulatorService:
         img, rois, noise, cam_pose, pose = rendered["frame"]
         h, w = img.shape[:2]
         t, k, ep = core.stamp, core.run_tick, core.k
+        joints = core.joints()
         if self.has_head:
-            joints = core.joints()
             self.pub_joints.put({"yaw": float(joints["yaw"]), "pitch": float(joints["pitch"])}, t, k, ep)
         if self.pub_world is not None:
-            self.pub_world.put(core.world_state(noise, cam_pose, core.joints()), t, k, ep)
+            self.pub_world.put(core.world_state(noise, cam_pose, joints), t, k, ep)
         # The pixels go to the encoder as a view of the rendered array: no copy before the
         # one into the sample (a render is a new array, and a retry re-sends this same one).
         data = img.data if img.flags.c_contiguous else img.tobytes()
         self.pub_cam.put({"width": w, "height": h, "encoding": "bgr8", "data": data,
                           "camera_pose": [float(a) for a in cam_pose],
                           "views": {o: dict(zip("xywh", r)) for o, r in rois.items() if r is not None}}, t, k, ep)
+        self.publish_pose(pose, cam_pose, joints, t, k, ep)
+
+    def publish_pose(self, pose, cam_pose, joints, t, k, ep):
+        """The tick's ground-truth pose on the bus, and with it the Rerun map and plots."""
+        core = self.core
         self.pub_pose.put({k_: float(v) for k_, v in pose.items()}, t, k, ep)
         rr = self.svc.rerun
         if rr.on:
@@ -282,15 +287,7 @@ class SimulatorService:
         if not rendered["queued"]:
             rendered["queued"] = True
             self.frames.offer((render, cam_pose, t, k, ep))
-        self.pub_pose.put({k_: float(v) for k_, v in pose.items()}, t, k, ep)
-        rr = self.svc.rerun
-        if rr.on:
-            rr.time(k, t, ep)
-            rerun_view.log_pose(rr.rr, rr.log, self.svc.robot, ep, pose, cam_pose, core.episode.camera.cfg.hfov_deg,
-                                core.episode.path)
-            rr.scalars(f"{self.svc.robot}/pose", pose)
-            if self.has_head:
-                rr.scalars(f"{self.svc.robot}/joints", joints)
+        self.publish_pose(pose, cam_pose, joints, t, k, ep)
 
     def log_scene(self):
         rr, core = self.svc.rerun, self.core

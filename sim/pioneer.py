@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import pymunk
 
 from sim.camera import CameraConfig
-from sim.world import ROBOT, body_pose
+from sim.world import add_driven_body, body_pose
 
 
 @dataclass(frozen=True)
@@ -46,23 +46,7 @@ class Pioneer:
 
     def add_to(self, space: pymunk.Space, x: float, y: float, heading: float) -> None:
         cfg = self.cfg
-        self.body = pymunk.Body(cfg.mass, pymunk.moment_for_circle(cfg.mass, 0, cfg.radius))
-        self.body.position = (x, y)
-        self.body.angle = heading
-        shape = pymunk.Circle(self.body, cfg.radius)
-        shape.collision_type = ROBOT
-        shape.friction = 0.7
-        self.ctl = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
-        self.ctl.position = (x, y)
-        self.ctl.angle = heading
-        pivot = pymunk.PivotJoint(self.ctl, self.body, (0, 0), (0, 0))
-        pivot.max_bias = 0
-        pivot.max_force = 400.0
-        gear = pymunk.GearJoint(self.ctl, self.body, 0.0, 1.0)
-        gear.error_bias = 0
-        gear.max_bias = 50
-        gear.max_force = 200.0
-        space.add(self.body, shape, self.ctl, pivot, gear)
+        self.body, self.ctl = add_driven_body(space, cfg.mass, cfg.radius, x, y, heading, 400.0, 200.0)
         self.v_cmd = self.w_cmd = self.v = self.w = 0.0
 
     def command(self, cmd: dict) -> dict:

@@ -54,6 +54,31 @@ def body_pose(b: pymunk.Body) -> dict:
     return {"x": b.position.x, "y": b.position.y, "heading": heading, "v": fwd, "w": b.angular_velocity}
 
 
+def add_driven_body(space: pymunk.Space, mass: float, radius: float, x: float, y: float, heading: float,
+                    pivot_force: float, gear_force: float) -> tuple[pymunk.Body, pymunk.Body]:
+    """A round robot body driven through a kinematic control body with a pivot and a gear joint
+    of limited force (pymunk's 'tank' pattern), so contacts push back and crashes are real
+    collisions rather than bodies tunnelling through walls. Returns (body, control body)."""
+    body = pymunk.Body(mass, pymunk.moment_for_circle(mass, 0, radius))
+    body.position = (x, y)
+    body.angle = heading
+    shape = pymunk.Circle(body, radius)
+    shape.collision_type = ROBOT
+    shape.friction = 0.7
+    ctl = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+    ctl.position = (x, y)
+    ctl.angle = heading
+    pivot = pymunk.PivotJoint(ctl, body, (0, 0), (0, 0))
+    pivot.max_bias = 0
+    pivot.max_force = pivot_force
+    gear = pymunk.GearJoint(ctl, body, 0.0, 1.0)
+    gear.error_bias = 0
+    gear.max_bias = 50
+    gear.max_force = gear_force
+    space.add(body, shape, ctl, pivot, gear)
+    return body, ctl
+
+
 def _box_faces(cx, cy, heading, w, d, z0, z1):
     """Quads (and outward normals) of an upright box: w across the face, d deep."""
     c, s = math.cos(heading), math.sin(heading)
