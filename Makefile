@@ -46,6 +46,8 @@ bench: $(STAMP)
 	$(BIN)/python -m bench
 	# then which test notices each rule broken on purpose: section 8 of docs/benchmarks.md
 	$(BIN)/python -m bench.mutations
+	# in-process ticks per body and the CLI's start-up: section 9
+	$(BIN)/python -m bench.ticks --out docs/benchmarks.md
 
 clean:
 	rm -rf $(VENV) $(LEROBOT_VENV) build *.egg-info

@@ -192,12 +192,13 @@ def render(res: dict) -> str:
     return "\n".join(L) + "\n"
 
 
-def write_section(md: str, path: Path = DOCS) -> None:
-    """Put the section in `path`, replacing an earlier one; the rest of the file is kept."""
+def write_section(md: str, path: Path = DOCS, begin: str = BEGIN, end: str = END) -> None:
+    """Put the section (`md`, from `begin` to `end`) in `path`, replacing an earlier one; the rest
+    of the file is kept."""
     text = path.read_text() if path.exists() else ""
-    if BEGIN in text and END in text:
-        head, rest = text.split(BEGIN, 1)
-        tail = rest.split(END, 1)[1].lstrip("\n")
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        tail = rest.split(end, 1)[1].lstrip("\n")
         text = head + md + ("\n" + tail if tail else "")
     else:
         text = text.rstrip("\n") + "\n\n" + md

@@ -22,6 +22,7 @@ import os
 import statistics
 import sys
 import time
+from pathlib import Path
 
 TARGET = 2000.0  # ticks/s in-process on one core, every body (issue 21)
 
@@ -124,6 +125,9 @@ def main(argv=None) -> int:
     p.add_argument("--sets", default="approach,combined", help="comma-separated shipped scenario sets")
     p.add_argument("--passes", type=int, default=3, help="timed runs per body (the median is reported)")
     p.add_argument("--json", default=None, help="also write the results to this file")
+    p.add_argument("--out", default=None,
+                   help="write section 9 of this markdown file (docs/benchmarks.md for `make bench`), with the CLI's "
+                        "start-up (bench.startup) measured in the same run")
     args = p.parse_args(argv)
     if args.passes < 1:
         p.error(f"--passes {args.passes}: expected >= 1")
@@ -140,7 +144,44 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"target_ticks_per_s": TARGET, "bodies": out}, f, indent=1)
+    if args.out:
+        from bench.mutations import write_section
+        from bench.startup import bench_startup
+        write_section(render(out, bench_startup(), args.sets), Path(args.out), BEGIN, END)
+        print(f"wrote section 9 of {args.out}", file=sys.stderr)
     return 0
+
+
+BEGIN, END = "<!-- bench.ticks -->", "<!-- /bench.ticks -->"
+
+
+def machine() -> str:
+    """The machine as measured now: CPU model, cores, load."""
+    import platform
+    model = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
+                 platform.processor() or "unknown CPU")
+    return f"{model}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at the start"
+
+
+def render(bodies: list, startup: dict, sets: str) -> str:
+    L = [BEGIN, "## 9. In-process ticks per body, and the CLI's start-up", "",
+         f"`python -m bench.ticks --out docs/benchmarks.md` ({time.strftime('%Y-%m-%d %H:%M')}; {machine()}). "
+         f"One core (pinned), the defined controller on the shipped `{sets}` sets, in-process; the median of "
+         f"the timed passes, measured in CPU time. Target {TARGET:.0f} ticks/s a body.", "",
+         "| body | ticks/s | passes | target | where a tick's time goes (us) |", "|---|---|---|---|---|"]
+    for r in bodies:
+        split = ", ".join(f"{k} {v:.0f}" for k, v in sorted(r["stages_us_per_tick"].items(), key=lambda kv: -kv[1]))
+        L.append(f"| {r['body']} | {r['ticks_per_s']:.0f} | {r['passes']} | {'met' if r['meets_target'] else 'missed'} "
+                 f"| {split} |")
+    L += ["", f"`robograft` start-up (`bench/startup.py`, {startup['runs']} runs each, target {startup['target_s']} s "
+              "for `--help`):", "", "| command | wall median (min-max) s | CPU median s | heavy modules imported |",
+          "|---|---|---|---|"]
+    for name, v in startup.items():
+        if isinstance(v, dict):
+            L.append(f"| `robograft {name}` | {v['median_s']} ({v['min_s']}-{v['max_s']}) | {v['cpu_median_s']} | "
+                     f"{', '.join(v['heavy_imports']) or 'none'} |")
+    L += ["", END]
+    return "\n".join(L) + "\n"
 
 
 if __name__ == "__main__":
