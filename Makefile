@@ -40,7 +40,8 @@ demo: $(STAMP)
 	$(BIN)/robograft demo
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -rs
+	# two workers (xdist), a shared setup kept on one (tests/conftest.py, _shared_setup)
+	$(BIN)/python -m pytest -q -rs -n 2 --dist loadgroup
 
 bench: $(STAMP)
 	$(BIN)/python -m bench

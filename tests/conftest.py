@@ -1,3 +1,4 @@
+import inspect
 import json
 import os
 import sys
@@ -107,10 +108,31 @@ def reproduce_quick(tmp_path_factory):
                            shipped_before=before)
 
 
+def _shared_setup(item) -> str | None:
+    """The xdist group of a test whose setup is shared with others: `reproduce` for the users of
+    the session's `reproduce_quick`, the module for a test taking one of its module's
+    module-scoped fixtures. `make test` runs the suite on two workers with `--dist loadgroup`,
+    and a group stays on one worker, so a shared setup still runs once; other tests spread one
+    by one."""
+    names = getattr(item, "fixturenames", ())
+    if "reproduce_quick" in names:
+        return "reproduce"
+    info = getattr(item, "_fixtureinfo", None)
+    for name in names:
+        for fd in (info.name2fixturedefs.get(name, ()) if info is not None else ()):
+            if fd.scope != "function" and Path(inspect.getfile(fd.func)).resolve().is_relative_to(ROOT / "tests"):
+                return item.module.__name__
+    return None
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist's own hook reads the groups
 def pytest_collection_modifyitems(config, items):
     """A test marked `bus` (or taking the `endpoint` fixture) is a bus test; every other test
     is a core test. `_markers_hold` below fails a core test that takes a port after all."""
     for item in items:
+        group = _shared_setup(item)
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
         if "reproduce_quick" in getattr(item, "fixturenames", ()):
             item.add_marker(pytest.mark.reproduce)
             item.add_marker(pytest.mark.bus)  # its stages record demonstrations and explorations over the bus
