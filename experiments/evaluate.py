@@ -37,19 +37,36 @@ class Row:
                 f"mapper {name(self.mapper)}")
 
 
+@dataclass(frozen=True)
+class ChainRow(Row):
+    """A row of a chained migration (thesis 4.5): the robot through the `via` body, whose own
+    adapter and mapper `adapter` and `mapper` are (Pipeline's via). A subclass, so that every
+    Row's fields, and the caches keyed by them, stay as they were."""
+    via: str = ""  # a body's name or file (a default only because Row's fields have them)
+
+    def __post_init__(self):
+        if not self.via:
+            raise ValueError("a chained row names the body it goes through (via)")
+
+    def label(self) -> str:
+        name = lambda spec: str(spec).rsplit("/", 1)[-1]  # noqa: E731 - models/NAME -> NAME
+        return (f"{Path(self.robot).stem.capitalize()} via the {Path(self.via).stem}, {name(self.controller)}, "
+                f"its adapter {name(self.adapter)}, mapper {name(self.mapper)}")
+
+
 def _init(row: dict) -> None:
     global _PIPE
     import cv2
 
     from robograft.pipeline import Pipeline
     cv2.setNumThreads(1)  # one process a core: a thread pool per process only oversubscribes
-    r = Row(**row)
+    r = ChainRow(**row) if "via" in row else Row(**row)
     kw = {"adapter": r.adapter} if r.robot != "pioneer" else {}
     robot = r.robot
     if r.footprint_of is not None:
         from sim.bodies import load_body
         robot = load_body(r.robot).with_footprint(load_body(r.footprint_of))
-    _PIPE = Pipeline(robot, r.controller, r.behaviour, mapper=r.mapper, **kw)
+    _PIPE = Pipeline(robot, r.controller, r.behaviour, mapper=r.mapper, via=r.via if isinstance(r, ChainRow) else None, **kw)
 
 
 def _episode(task) -> dict:

@@ -394,9 +394,9 @@ def shipped_line(ships: bool, models: Path, validation: dict, target: str = THES
     if not ships:
         return f"the modelled mapper did better on validation, so no learned mapper ships ({best} removed if it was there)"
     said = f"it is copied to {best}"
-    if target != THESIS_TARGET:
-        said += (f" (`up {target}` and `eval --robot {target}` still run its modelled mapper: they take no --mapper "
-                 "on a body without a head yet)")
+    if Path(models).resolve() == Path("models").resolve() and target != THESIS_TARGET:
+        said += (f" (`up {target}` and `eval --robot {target}` run it by default, and say so; `--mapper modelled` "
+                 "runs the modelled one)")
     elif Path(models).resolve() != Path("models").resolve():
         said += f" (not models/, which `up` and `eval` read: use it with --mapper {best})"
     if all(v["mean_rate"] == 0 for v in validation.values()):
@@ -404,15 +404,57 @@ def shipped_line(ships: bool, models: Path, validation: dict, target: str = THES
     return said
 
 
+def from_refusal(ref: str) -> str:
+    """Why `--from ref` (a body other than the source) cannot be migrated from: what it lacks."""
+    from bus_schema.samples import OBS_FIELDS
+    from sim.bodies import SOURCE, BodyError, load_body
+    try:
+        body = load_body(ref)
+    except BodyError as e:
+        return f"--from {ref}: {e}"
+    return (f"--from {ref}: the {body.name} has no controller of its own to migrate. Every controller here "
+            f"(defined, models/controller-*) reads the {SOURCE}'s observation ({', '.join(OBS_FIELDS[SOURCE])} "
+            f"per object) and decides the {SOURCE}'s forward/turn; the {body.name} observes in the "
+            f"{body.obs_format} format and drives {', '.join(body.command_fields)}. What the {body.name} has is the "
+            f"{SOURCE}'s controllers through its adapter and mapper: to carry those onto another body, chain "
+            f"through it with `migrate --to BODY --via {ref}`")
+
+
+def cmd_chain(args, to: str) -> int:
+    """`migrate --to B --via C` (experiments/chain.py): the chained rows beside the direct ones."""
+    from experiments import chain
+    try:
+        b, c = chain.chain_bodies(to, args.via)
+    except ValueError as e:
+        print(f"robograft migrate: {e}", file=sys.stderr)
+        return 2
+    controllers = [args.controller] + [x for x in (args.also if args.also is not None else ["defined"])
+                                       if x != args.controller]
+    for x in controllers:
+        if x != "defined" and not _exists(x):
+            print(f"robograft migrate: no controller {x!r}: expected {x}.pt and {x}.json", file=sys.stderr)
+            return 2
+    if args.quick:
+        out, indices, limit = args.out_dir or "recordings/quick/docs/migrations", (0,), 4
+    else:
+        out, indices, limit = args.out_dir or "docs/migrations", tuple(range(5)), None
+    r = chain.run(to, args.via, Path(out), indices=indices, jobs=args.jobs, limit=limit, controllers=controllers,
+                  progress=not args.no_progress)
+    print(Path(r["page"]).read_text())
+    print(f"report: {r['page']}\ntook {r['wall_s'] / 60:.1f} min")
+    return 0
+
+
 def cmd_migrate(args) -> int:
     from experiments.calibrate import QUICK_DIR
     from sim.bodies import SOURCE
     source = getattr(args, "source", None) or SOURCE
     if source != SOURCE:
-        print(f"robograft migrate: --from {source}: the controllers migrate from the body they were written for, "
-              f"the {SOURCE}, only (for now)", file=sys.stderr)
+        print(f"robograft migrate: {from_refusal(source)}", file=sys.stderr)
         return 2
     to = getattr(args, "to", None) or THESIS_TARGET
+    if getattr(args, "via", None):
+        return cmd_chain(args, to)
     try:
         body = target_body(to)
         adapter = target_adapter(args.adapter, body)
@@ -457,7 +499,13 @@ def add_parser(sub) -> None:
                         "normalised forward/strafe/turn (default nao; omni's models go under <models-dir>/omni/, its "
                         "report under docs/migrations/omni/)")
     p.add_argument("--from", dest="source", default=None, metavar="BODY",
-                   help="the body the controllers were written for: pioneer (the only one for now)")
+                   help="the body the controllers were written for: pioneer (another body has no controller of its "
+                        "own: chain through it with --via)")
+    p.add_argument("--via", default=None, metavar="BODY",
+                   help="chain the migration through this body (thesis 4.5: Pioneer -> BODY -> --to): the target's "
+                        "observation mapped into BODY's, BODY's own adapter and mapper, BODY's command mapped onto "
+                        "the target's; its rows beside the direct migration's, on report starts "
+                        "(docs/migrations/<to>-via-<BODY>.md; quick: recordings/quick/docs/migrations/)")
     p.add_argument("--controller", default="models/controller-best",
                    help="the Pioneer controller to migrate: 'defined' or models/NAME")
     p.add_argument("--also", action="append", help="another controller measured beside it (repeatable)",

@@ -226,10 +226,14 @@ def _misfit_flags(args, body, robot_ref: str, cmd: str) -> int | None:
             return 2
         if mapper:
             return _no_mapper(cmd, Path(robot_ref).stem)
-    elif mapper and not body.head:
-        print(f"robograft {cmd}: --mapper takes a learned mapper of a body with a head (the Nao's format); the "
-              f"{body.name}'s action mapper is its modelled one, derived from its declaration", file=sys.stderr)
-        return 2
+    elif mapper and mapper != "modelled" and not body.head:
+        # Loaded now, so that a mapper that cannot drive this body is refused before anything starts.
+        from services.action_mapper import make_mapper
+        try:
+            make_mapper(body, mapper)
+        except (ValueError, OSError) as e:
+            print(f"robograft {cmd}: --mapper {mapper}: {e}", file=sys.stderr)
+            return 2
     return None
 
 
@@ -244,7 +248,20 @@ def _body_parts(args, body, advice: list[str]) -> tuple[str | None, str | None]:
         return None, None
     if body.head:
         return _nao_parts(adapter, mapper, advice, getattr(args, "controller", None), body.name)
-    return adapter or "geometric", "modelled"
+    return adapter or "geometric", mapper or _headless_mapper(body)
+
+
+def _headless_mapper(body) -> str:
+    """A body without a head: the learned mapper `robograft migrate --to BODY` shipped
+    (models/<body>/mapper-best, written only when it beat the modelled mapper on validation)
+    when there is one, else its modelled mapper; said on stderr."""
+    from services.learned import model_exists
+    best = MODELS / body.name / "mapper-best"
+    if body.cmd_format == "nao" and model_exists(str(best)):
+        print(f"{body.name}: action mapper {best} (learned, chosen on validation by `robograft migrate --to "
+              f"{body.name}`; `--mapper modelled` for the one derived from its declaration)", file=sys.stderr)
+        return str(best)
+    return "modelled"
 
 
 def _pass_parts(args, body, adapter: str | None, mapper: str | None) -> None:

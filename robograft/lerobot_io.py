@@ -24,6 +24,7 @@ lerobot's own LeRobotDataset.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import tempfile
@@ -41,6 +42,8 @@ DEFAULT_PYTHON = ROOT / ".venv-lerobot" / "bin" / "python"
 DECISION_FIELDS = ("forward", "turn")
 CAMERA = "observation.images.camera"
 IMPORT_SOURCE = "import/lerobot"
+VCODECS = ("libsvtav1", "h264", "hevc")
+"""the software codecs lerobot 0.4.4 encodes with (libsvtav1: AV1, its default)"""
 
 
 class LeRobotError(ValueError):
@@ -103,22 +106,34 @@ def recorded_robot(paths) -> str:
 def read_episodes(path, robot: str, body, action: str) -> list[dict]:
     """The episodes of one recording as arrays: per (episode, tick) with an observation, an
     action and a frame (the first of each), in tick order."""
+    return list(iter_episodes(path, robot, body, action))
+
+
+def iter_episodes(path, robot: str, body, action: str):
+    """read_episodes one episode at a time: the file is read once with its frames left as
+    recorded (JPEG), and each episode's frames are decoded only when it is yielded, so that a
+    consumer (the export's lerobot process) works on one episode while the next is decoded."""
     import cv2
 
     from bus_schema import DecodeError, validate
-    from services.recorder import read_messages
+    from services.recorder import decompress_frame, read_messages
     act_topic = "decision" if action == "decision" else "cmd"
     keys = {key(robot, "obs"): "obs", key(robot, act_topic): "action", key(robot, "camera"): "camera",
             key(robot, "events"): "events"}
+    cam_key = key(robot, "camera")
     got: dict = {"obs": {}, "action": {}, "camera": {}}
     tasks: dict = {}
     onames, anames = obs_names(body), action_names(body, action)
-    for k, d, _t in read_messages(path, topics=list(keys), frames=True):
+    for k, d, _t in read_messages(path, topics=list(keys), frames=False):
+        what = keys[k]
+        if what == "camera":
+            # Validated once decoded (below); every copy of a re-sent tick kept till then.
+            got["camera"].setdefault(d.get("episode"), {}).setdefault(d.get("tick"), []).append(d)
+            continue
         try:
             validate(k, d)
         except DecodeError:
             continue  # a recording keeps what was sent; a dataset what validates
-        what = keys[k]
         if what == "events":
             if d["event"] in ("episode_start", "episode_end") and "scenario" in d["data"]:
                 tasks[d["episode"]] = str(d["data"]["scenario"])
@@ -126,32 +141,53 @@ def read_episodes(path, robot: str, body, action: str) -> list[dict]:
         slot = got[what].setdefault(d["episode"], {})
         if d["tick"] in slot:
             continue  # a re-sent tick: the first
-        if what == "obs":
-            slot[d["tick"]] = obs_vector(d, onames)
-        elif what == "action":
-            slot[d["tick"]] = [float(d[f]) for f in anames]
-        else:
+        slot[d["tick"]] = obs_vector(d, onames) if what == "obs" else [float(d[f]) for f in anames]
+
+    def frame(copies):
+        """The first copy of a tick's frame that decodes and validates, as RGB; or None."""
+        for d in copies:
+            d = decompress_frame(d)
+            if d is None:
+                continue
+            try:
+                validate(cam_key, d)
+            except DecodeError:
+                continue
             img = np.frombuffer(d["data"], np.uint8).reshape(d["height"], d["width"], 3)
-            slot[d["tick"]] = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    out = []
+            return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return None
+
+    want = (body.camera.height, body.camera.width, 3)
     for ep in sorted(got["obs"]):
         ticks = sorted(set(got["obs"][ep]) & set(got["action"].get(ep, {})) & set(got["camera"].get(ep, {})))
+        imgs = {t: frame(got["camera"][ep][t]) for t in ticks}
+        ticks = [t for t in ticks if imgs[t] is not None]
         if not ticks:
             continue
-        frames = np.stack([got["camera"][ep][t] for t in ticks])
-        want = (body.camera.height, body.camera.width, 3)
+        frames = np.stack([imgs[t] for t in ticks])
         if frames.shape[1:] != want:
             raise LeRobotError(f"{path}: episode {ep}'s frames are {frames.shape[2]}x{frames.shape[1]}, "
                                f"body {body.name} declares {want[1]}x{want[0]}")
-        out.append({"episode": ep, "ticks": ticks, "task": tasks.get(ep, f"robograft episode {ep}"),
-                    "state": np.asarray([got["obs"][ep][t] for t in ticks], np.float32),
-                    "action": np.asarray([got["action"][ep][t] for t in ticks], np.float32), "frames": frames})
-    return out
+        yield {"episode": ep, "ticks": ticks, "task": tasks.get(ep, f"robograft episode {ep}"),
+               "state": np.asarray([got["obs"][ep][t] for t in ticks], np.float32),
+               "action": np.asarray([got["action"][ep][t] for t in ticks], np.float32), "frames": frames}
+        del got["camera"][ep]  # its JPEGs: what is left to decode is the rest
+
+
+def _work_dir():
+    """Where episodes wait for lerobot: in memory (/dev/shm) where there is one, since each is
+    written once and read once (a Nao episode's frames are some 30 MB)."""
+    shm = Path("/dev/shm")
+    return tempfile.TemporaryDirectory(prefix="rg-lerobot-", dir=shm if shm.is_dir() else None)
 
 
 def export_lerobot(paths, out, robot: str | None = None, body_name: str | None = None, action: str = "decision",
-                   repo_id: str | None = None, python=None) -> dict:
-    """Recordings -> a LeRobotDataset v3 at `out` (which must not exist yet)."""
+                   repo_id: str | None = None, python=None, vcodec: str = "libsvtav1") -> dict:
+    """Recordings -> a LeRobotDataset v3 at `out` (which must not exist yet).
+
+    lerobot's process is started first and imports lerobot while the recordings are read; then
+    it is handed one episode at a time (a line on its stdin naming the episode's file) and adds
+    it while the next one is decoded here."""
     from sim.bodies import load_body
     paths = [Path(p) for p in paths]
     out = Path(out)
@@ -159,33 +195,64 @@ def export_lerobot(paths, out, robot: str | None = None, body_name: str | None =
         raise LeRobotError(f"{out} exists: a dataset is written into a new directory")
     if action not in ("decision", "cmd"):
         raise LeRobotError(f"--action {action!r}: decision or cmd")
+    if vcodec not in VCODECS:
+        raise LeRobotError(f"--vcodec {vcodec!r}: one of {', '.join(VCODECS)}")
     py = lerobot_python(python)
     t0 = time.monotonic()
     robot = robot or recorded_robot(paths)
     body = load_body(body_name or robot)
-    with tempfile.TemporaryDirectory(prefix="rg-lerobot-") as work:
+    with _work_dir() as work:
         work = Path(work)
-        episodes, frames, ticks = [], 0, 0
-        for p in paths:
-            for ep in read_episodes(p, robot, body, action):
-                f = f"episode-{len(episodes):04d}.npz"
-                np.savez(work / f, state=ep["state"], action=ep["action"], frames=ep["frames"])
-                episodes.append({"file": f, "task": ep["task"], "recording": str(p), "recorded_episode": ep["episode"],
-                                 "frames": len(ep["ticks"])})
-                frames += len(ep["ticks"])
-                ticks += ep["ticks"][-1] - ep["ticks"][0] + 1
-        if not episodes:
-            raise LeRobotError(f"no tick with an observation, a {action} and a camera frame of robot {robot!r} in "
-                               f"{', '.join(map(str, paths))} (a --record no-camera run has no frames)")
         spec = {"repo_id": repo_id or f"robograft/{out.name}", "fps": fps(), "robot_type": body.name,
-                "features": features(body, action), "episodes": episodes}
+                "features": features(body, action), "vcodec": vcodec}
         (work / "spec.json").write_text(json.dumps(spec))
-        res = _bridge(py, "write", work, out)
+        log = open(work / "lerobot.log", "w+")
+        proc = subprocess.Popen([str(py), str(BRIDGE), "write", str(work), str(out), "--stream"],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=log, text=True)
+        episodes, frames, ticks = [], 0, 0
+        try:
+            for p in paths:
+                for ep in iter_episodes(p, robot, body, action):
+                    f = f"episode-{len(episodes):04d}.npz"
+                    tmp = work / f"{f}.part"
+                    with open(tmp, "wb") as fh:
+                        np.savez(fh, state=ep["state"], action=ep["action"], frames=ep["frames"])
+                    tmp.rename(work / f)  # whole before lerobot hears of it
+                    entry = {"file": f, "task": ep["task"], "recording": str(p), "recorded_episode": ep["episode"],
+                             "frames": len(ep["ticks"])}
+                    episodes.append(entry)
+                    frames += len(ep["ticks"])
+                    ticks += ep["ticks"][-1] - ep["ticks"][0] + 1
+                    try:
+                        proc.stdin.write(json.dumps(entry) + "\n")
+                        proc.stdin.flush()
+                    except BrokenPipeError:
+                        break  # lerobot stopped: its log says why (below)
+            if not episodes:
+                proc.kill()
+                raise LeRobotError(f"no tick with an observation, a {action} and a camera frame of robot {robot!r} in "
+                                   f"{', '.join(map(str, paths))} (a --record no-camera run has no frames)")
+            with contextlib.suppress(BrokenPipeError):
+                proc.stdin.close()
+            res_line = proc.stdout.read()
+            rc = proc.wait()
+        except BaseException:
+            proc.kill()
+            proc.wait()
+            raise
+        finally:
+            log.seek(0)
+            err = log.read()
+            log.close()
+        if rc != 0:
+            raise LeRobotError(f"lerobot ({py}) failed writing {out}:\n{err.strip()[-3000:]}")
+        res = json.loads(res_line.strip().splitlines()[-1])
     wall = time.monotonic() - t0
     recorded_s = ticks / fps()
     return {"out": str(out), "robot_type": body.name, "episodes": len(episodes), "frames": frames,
             "recorded_s": round(recorded_s, 1), "seconds": round(wall, 2),
-            "times_real_time": round(recorded_s / wall, 1) if wall > 0 else None, "lerobot_s": res["seconds"]}
+            "times_real_time": round(recorded_s / wall, 1) if wall > 0 else None, "lerobot_s": res["seconds"],
+            "vcodec": res["vcodec"]}
 
 
 # ---- import --------------------------------------------------------------------------------
@@ -294,6 +361,8 @@ def add_parser(subparsers) -> None:
     ex.add_argument("--body", default=None, help="its body declaration, a name or a YAML file (default: the robot's name)")
     ex.add_argument("--action", choices=["decision", "cmd"], default="decision",
                     help="the dataset's action: the controller's decision (default) or the body's command")
+    ex.add_argument("--vcodec", choices=list(VCODECS), default="libsvtav1",
+                    help="the camera's video codec (lerobot's software encoders; default libsvtav1, AV1)")
     ex.add_argument("--repo-id", default=None, help="the dataset's repo id (default robograft/<out's name>)")
     ex.add_argument("--lerobot-python", default=None, help=f"lerobot's Python (default {DEFAULT_PYTHON.relative_to(ROOT)})")
     ex.set_defaults(fn=_cmd_export)
@@ -308,7 +377,8 @@ def add_parser(subparsers) -> None:
 
 
 def _cmd_export(args) -> int:
-    res = export_lerobot(args.mcap, args.out, args.robot, args.body, args.action, args.repo_id, args.lerobot_python)
+    res = export_lerobot(args.mcap, args.out, args.robot, args.body, args.action, args.repo_id, args.lerobot_python,
+                         args.vcodec)
     print(json.dumps(res, indent=1))
     return 0
 

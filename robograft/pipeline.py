@@ -20,14 +20,18 @@ as the thesis timed table 3.2; the result's time_s and ticks stay the success ju
 `settle` says when the robot came to rest and how (None without it).
 `command_source` replaces adapter, controller and mapper with any callable (observation,
 episode) -> API command.
+`via` (a body, thesis 4.5) chains the migration through that body: the robot's observation is
+mapped into the via body's (services.adapter.ViaAdapter), then `adapter` (the via body's own)
+takes it into the Pioneer's; the decision goes through `mapper` (the via body's own) and then
+from the via body's command to the robot's (services.action_mapper.ViaMapper).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from typing import Callable
 
-from services.action_mapper import make_mapper
-from services.adapter import Adapter
+from services.action_mapper import ChainedMapper, ViaMapper, make_mapper
+from services.adapter import Adapter, ChainedAdapter, ViaAdapter
 from services.controller import make_controller
 from services.detector import Detector
 from services.gaze import Gaze, GazeConfig, head_optics
@@ -64,7 +68,8 @@ class Pipeline:
     def __init__(self, robot: str = "pioneer", controller: str = "defined", behaviour: str = "combined",
                  gaze: GazeConfig | None = None,
                  command_source: Callable[[dict, Episode], dict] | None = None,
-                 adapter: str | None = "default", mapper: str = "modelled", settle: SettleConfig | None = None):
+                 adapter: str | None = "default", mapper: str = "modelled", settle: SettleConfig | None = None,
+                 via=None):
         # `robot`: a declared body's name, a body file, or a Body (e.g. one given another's footprint)
         body = load_body(robot)
         robot = body.name
@@ -73,7 +78,14 @@ class Pipeline:
         self.episode = Episode(bot, cam, settle=settle)
         self.detector = Detector(body)
         self.controller = make_controller(controller, behaviour)
-        self.mapper = make_mapper(body, mapper)
+        via_body = load_body(via) if via is not None else None
+        if via_body is not None and via_body.name in (robot, SOURCE_BODY):
+            what = "the robot itself" if via_body.name == robot else "the controllers' own body"
+            raise ValueError(f"a chained migration goes through a third body: the {via_body.name} is {what}")
+        self.via = via_body
+        self.mapper = make_mapper(via_body or body, mapper)
+        if via_body is not None:
+            self.mapper = ChainedMapper(self.mapper, ViaMapper(via_body, body))
         self.has_head = hasattr(bot, "joints")
         if gaze is not None and not self.has_head:
             raise ValueError(f"a gaze needs a head; a {robot} has none")
@@ -86,7 +98,13 @@ class Pipeline:
         if adapter is not None and robot == SOURCE_BODY:
             raise ValueError(f"an adapter maps another body's observation into the {SOURCE_BODY}'s; "
                              f"the {robot} needs none")
-        self.adapter = Adapter(adapter, body=body) if adapter is not None else None
+        if via_body is not None:
+            if adapter is None:
+                raise ValueError(f"a chain through the {via_body.name} needs its adapter into the {SOURCE_BODY}'s "
+                                 "observation ('geometric' or models/NAME)")
+            self.adapter = ChainedAdapter(ViaAdapter(body, via_body), Adapter(adapter, body=via_body))
+        else:
+            self.adapter = Adapter(adapter, body=body) if adapter is not None else None
 
     def run(self, scenario: Scenario, index: int = 0, record: bool = False, on_tick=None) -> EpisodeResult:
         ep = self.episode

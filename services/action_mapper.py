@@ -145,6 +145,57 @@ class SpeedMatchedMapper:
                 "turn": _clip(self.per_turn * float(decision["turn"]))}
 
 
+class ViaMapper:
+    """Hand-modelled, the last link of a chained migration: body C's normalised command -> body
+    B's, at the same speeds. Each field's fraction of C's top speed that way (forward, or the
+    backward speed of a body that declares one) becomes a fraction of B's, clipped to [-1, 1];
+    both bodies' speeds come from their declarations."""
+
+    AXES = (("forward", "max_forward", "max_backward"), ("strafe", "max_strafe", None), ("turn", "max_turn", None))
+
+    def __init__(self, via, target):
+        from sim.bodies import load_body
+        self.via, self.target = load_body(via), load_body(target)
+        for b in (self.via, self.target):
+            if b.cmd_format != "nao" or set(b.command_fields) != {a for a, _, _ in self.AXES}:
+                raise ValueError(f"a chained mapper maps normalised forward/strafe/turn commands; the {b.name}'s "
+                                 f"are {', '.join(b.command_fields)}")
+        self.kind = self.target.cmd_format
+        self.scale = {}
+        c, t = self.via.config, self.target.config
+        for axis, top, back in self.AXES:
+            ahead = getattr(c, top) / getattr(t, top)
+            behind = getattr(c, back, getattr(c, top)) / getattr(t, back, getattr(t, top)) if back else ahead
+            self.scale[axis] = (ahead, behind)
+
+    def reset(self) -> None:
+        pass
+
+    def step(self, cmd: dict) -> dict:
+        out = {"kind": self.kind}
+        for axis, (ahead, behind) in self.scale.items():
+            v = float(cmd[axis])
+            out[axis] = _clip(v * (ahead if v >= 0 else behind))
+        return out
+
+
+class ChainedMapper:
+    """Mappers in series (a chained migration): C's own mapper from the decision, then
+    ViaMapper from C's command to B's."""
+
+    def __init__(self, *links):
+        self.links = links
+
+    def reset(self) -> None:
+        for m in self.links:
+            m.reset()
+
+    def step(self, decision: dict) -> dict:
+        for m in self.links:
+            decision = m.step(decision)
+        return decision
+
+
 MAPPERS = {"pioneer": PioneerMapper, "nao": NaoModelledMapper}
 
 

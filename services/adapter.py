@@ -300,6 +300,32 @@ def _rot(yaw: float, pitch: float, roll: float = 0.0):
     return r, d, f
 
 
+def reproject(P, dist_src: float, mag_src: float, bsize: float, src: _Cam, dst: _Cam, pos, R):
+    """A point P (body frame) that camera `src` sees as a blob of size `bsize` at distance
+    `dist_src` (local lens magnification `mag_src`) -> (x, y, size) of its blob in camera `dst`
+    at `pos` with rotation `R` (_rot's rows); None behind it or at infinity. The size scales by
+    the squared distance ratio, the focal lengths, the resolutions and the two lenses' local
+    magnification."""
+    c = dst
+    r, d, f = R
+    q = tuple(P[i] - pos[i] for i in range(3))
+    zc = sum(q[i] * f[i] for i in range(3))
+    if zc < 0.05:
+        return None
+    xn = sum(q[i] * r[i] for i in range(3)) / zc
+    yn = sum(q[i] * d[i] for i in range(3)) / zc
+    xd, yd, mag_p = _distort(c, xn, yn)
+    x = xd * c.fx / (c.width / 2)
+    y = yd * c.fy / (c.height / 2)
+    dist_p = math.sqrt(sum(v * v for v in q))
+    nc = src
+    size = bsize * (dist_src / dist_p) ** 2 * (c.fx * c.fy) / (nc.fx * nc.fy) \
+        * (nc.width * nc.height) / (c.width * c.height) * mag_p / mag_src
+    if not all(math.isfinite(v) for v in (x, y, size)):  # a point at infinity: no place to put it
+        return None
+    return x, y, size
+
+
 class GeometricAdapter:
     """Hand-modelled: Nao camera (on its head, standing) -> the Pioneer's camera at the same
     body pose. Pure geometry from the robots' and the objects' dimensions; no data."""
@@ -403,25 +429,12 @@ class GeometricAdapter:
         if got is None:
             return {"x": 0.0, "y": 0.0, "size": 0.0, "visible": 0}
         P, dist_nao, mag_nao, bsize = got
-        c = self.pio_cam
-        r, d, f = self._pio_R
-        q = tuple(P[i] - self._pio_pos[i] for i in range(3))
-        zc = sum(q[i] * f[i] for i in range(3))
-        if zc < 0.05:
+        seen = reproject(P, dist_nao, mag_nao, bsize, self.nao_cam, self.pio_cam, self._pio_pos, self._pio_R)
+        if seen is None:
             return {"x": 0.0, "y": 0.0, "size": 0.0, "visible": 0}
-        xn = sum(q[i] * r[i] for i in range(3)) / zc
-        yn = sum(q[i] * d[i] for i in range(3)) / zc
-        xd, yd, mag_p = _distort(c, xn, yn)
-        x = xd * c.fx / (c.width / 2)
-        y = yd * c.fy / (c.height / 2)
-        dist_p = math.sqrt(sum(v * v for v in q))
-        nc = self.nao_cam
-        size = bsize * (dist_nao / dist_p) ** 2 * (c.fx * c.fy) / (nc.fx * nc.fy) \
-            * (nc.width * nc.height) / (c.width * c.height) * mag_p / mag_nao
         # Visible where the Pioneer's fixed wide camera would have the object in view, taking it to
         # be where the Nao last saw it: a Nao that looks elsewhere does not blind the Pioneer.
-        if not all(math.isfinite(v) for v in (x, y, size)):  # a point at infinity: no place to put it
-            return {"x": 0.0, "y": 0.0, "size": 0.0, "visible": 0}
+        x, y, size = seen
         inside = abs(x) <= 1.0 and abs(y) <= 1.0
         return {"x": x, "y": y, "size": size, "visible": 1 if inside else 0}
 
@@ -435,6 +448,102 @@ class GeometricAdapter:
             else:
                 out[obj] = finish(self.step_object(obj, o), o)
         return out
+
+
+class ViaAdapter:
+    """Hand-modelled, the first link of a chained migration (thesis 4.5: "map the new robot's
+    sensory input onto the Nao's sensory input and then use the already existing adapter"):
+    body B's observation -> the observation body C makes of the same world, in C's format, so
+    that C's own adapter (geometric or learned) takes it on into the Pioneer's.
+
+    Each object is located from B's camera as GeometricAdapter locates it, then projected into
+    C's camera. A C with a head is taken to look at each object (the head angles that centre it,
+    within the head's joint limits), as its gaze does with the target, and those angles are the
+    object's `yaw` and `pitch`; a C without one looks along its fixed mount. An object is visible
+    where B sees it and it falls in C's image; an object B only remembers keeps B's `time` and is
+    placed where B last saw it, not visible; one B never saw stays zeros."""
+
+    def __init__(self, source, via):
+        from sim.bodies import load_body
+        self.src, self.via = load_body(source), load_body(via)
+        self.locate = GeometricAdapter(body=self.src)
+        self.aim = GeometricAdapter(body=self.via)  # its nao_camera_pose: C's camera chain
+        self.cam = _cam(self.via.camera)
+        self.kind = self.via.obs_format
+        c = self.via.config
+        if self.via.head:
+            self._yaw = tuple(math.radians(v) for v in c.yaw_limits_deg)
+            self._pitch = tuple(math.radians(v) for v in c.pitch_limits_deg)
+
+    def reset(self) -> None:
+        pass
+
+    def head_towards(self, P) -> tuple[float, float]:
+        """C's head angles (yaw, pitch; pitch > 0 down) that centre the point P, clipped to the
+        joint limits: the camera's own position moves with the head, so a few fixed-point steps."""
+        tilt = math.radians(self.via.config.camera_tilt_deg)
+        yaw = pitch = 0.0
+        for _ in range(4):
+            x, y, z, _cy, _cp, _ = self.aim.nao_camera_pose(yaw, pitch)
+            dx, dy, dz = P[0] - x, P[1] - y, P[2] - z
+            yaw = _clip(math.atan2(dy, dx), *self._yaw)
+            pitch = _clip(math.atan2(-dz, math.hypot(dx, dy)) - tilt, *self._pitch)
+        return yaw, pitch
+
+    def step_object(self, obj: str, o: dict) -> dict:
+        out = {"x": 0.0, "y": 0.0, "size": 0.0, "visible": 0}
+        if self.kind == "nao":
+            out.update(yaw=0.0, pitch=0.0)
+        got = self.locate.object_point(obj, o)
+        if got is None:
+            return out
+        P, dist, mag, bsize = got
+        yaw = pitch = 0.0
+        if self.via.head:
+            yaw, pitch = self.head_towards(P)
+        x, y, z, cyaw, cpitch, _ = self.aim.nao_camera_pose(yaw, pitch)
+        seen = reproject(P, dist, mag, bsize, self.locate.nao_cam, self.cam, (x, y, z), _rot(cyaw, cpitch))
+        if self.kind == "nao":
+            out.update(yaw=yaw, pitch=pitch)
+        if seen is None:
+            return out
+        sx, sy, size = seen
+        inside = abs(sx) <= 1.0 and abs(sy) <= 1.0
+        out.update(x=_clip(sx, -1.0, 1.0), y=_clip(sy, -1.0, 1.0), size=_clip(size, 0.0, 1.0),
+                   visible=1 if (inside and o["visible"]) else 0)
+        return out
+
+    def step(self, obs: dict) -> dict:
+        if obs.get("kind") != self.src.obs_format:
+            raise ValueError(f"the {self.src.name} -> {self.via.name} adapter takes a {self.src.obs_format} "
+                             f"observation, got kind {obs.get('kind')!r}")
+        out = {"kind": self.kind}
+        for obj in OBJECTS:
+            o = obs[obj]
+            if not o["visible"] and o["size"] <= 0:
+                out[obj] = {"x": 0.0, "y": 0.0, "size": 0.0, "time": float(o["time"]), "visible": 0}
+                if self.kind == "nao":
+                    out[obj].update(yaw=0.0, pitch=0.0)
+            else:
+                out[obj] = {**self.step_object(obj, o), "time": float(o["time"])}
+        return out
+
+
+class ChainedAdapter:
+    """Adapters in series (a chained migration): B -> C's format (ViaAdapter), then C's own
+    adapter into the Pioneer's."""
+
+    def __init__(self, *links):
+        self.links = links
+
+    def reset(self) -> None:
+        for a in self.links:
+            a.reset()
+
+    def step(self, obs: dict) -> dict:
+        for a in self.links:
+            obs = a.step(obs)
+        return obs
 
 
 class IdentityAdapter:

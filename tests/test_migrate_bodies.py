@@ -182,7 +182,11 @@ def test_table_rows_are_named_after_the_target_and_its_models_go_under_its_folde
     assert migrate.target_models(Path("models"), load_body("omni")) == Path("models/omni")
     assert migrate.shipped_line(False, Path("models"), {}, "omni").endswith("(models/omni/mapper-best removed if it was there)")
     said = migrate.shipped_line(True, Path("recordings/quick/models"), {"effect-2": {"mean_rate": 0.5}}, "omni")
-    assert said.startswith("it is copied to recordings/quick/models/omni/mapper-best (`up omni`") and "not models/" not in said
+    # up and eval read models/ only: a quick run's mapper is named for --mapper, a full run's is the default
+    assert said.startswith("it is copied to recordings/quick/models/omni/mapper-best (not models/") and \
+        "--mapper recordings/quick/models/omni/mapper-best" in said
+    said = migrate.shipped_line(True, Path("models"), {"effect-2": {"mean_rate": 0.5}}, "omni")
+    assert said.startswith("it is copied to models/omni/mapper-best (`up omni` and `eval --robot omni` run it by default")
     assert migrate.target_adapter(None, load_body("omni")) == "geometric"
     assert migrate.target_adapter(None, load_body("nao")) == "models/adapter-best"
     assert migrate.target_adapter("identity", load_body("omni")) == "identity"
@@ -195,7 +199,14 @@ def _migrate_args(*argv):
 
 
 @pytest.mark.parametrize("argv, says", [
-    (["--from", "nao", "--to", "omni"], "--from nao: the controllers migrate from .* the pioneer, only"),
+    (["--from", "nao", "--to", "omni"], r"--from nao: the nao has no controller of its own to migrate\. .* reads the "
+                                         r"pioneer's observation \(x, y, size, time, visible per object\) .* the nao "
+                                         r"observes in the nao format and drives forward, strafe, turn\. .* "
+                                         r"`migrate --to BODY --via nao`"),
+    (["--from", "dog"], "--from dog: .*dog"),
+    (["--to", "omni", "--via", "omni"], "--via omni: the chain goes through a third body, not the target"),
+    (["--to", "omni", "--via", "pioneer"], "--via pioneer: the pioneer is where the controllers come from"),
+    (["--to", "nao", "--via", "dog"], "dog"),
     (["--to", "pioneer"], "--to pioneer: the pioneer is the controllers' own body"),
     (["--to", "dog"], "no exploration for robot 'dog'"),
     (["--to", "omni", "--adapter", "models/adapter-best"], "a learned adapter maps a body with a head.*omni has none"),

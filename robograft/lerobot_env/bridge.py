@@ -2,13 +2,17 @@
 Python (`make lerobot-venv`), never imported by robograft. It knows lerobot, numpy and the
 standard library only, and talks to robograft/lerobot_io.py through a work directory:
 
-  python bridge.py write WORK OUT   WORK/spec.json + WORK/episode-NNNN.npz -> LeRobotDataset v3 at OUT
+  python bridge.py write WORK OUT [--stream]
+                                    WORK/spec.json + WORK/episode-NNNN.npz -> LeRobotDataset v3 at OUT
+                                    (--stream: the episodes named one JSON line each on stdin, not in
+                                    spec.json, each added as it comes)
   python bridge.py read DATASET WORK [--frames]
                                     a LeRobotDataset at DATASET -> WORK/spec.json + WORK/episode-NNNN.npz
                                     (--frames: with the camera frames, decoded by the dataset, RGB uint8)
 
-Both go through lerobot's own LeRobotDataset: `create`, `add_frame`, `save_episode`, `finalize`
-to write (Parquet frames, the camera as AV1 video, meta/info.json with the features), and
+Both go through lerobot's own LeRobotDataset: `create` (with its streaming video encoder),
+`add_frame`, `save_episode`, `finalize` to write (Parquet frames, the camera as AV1 video by
+default, meta/info.json with the features), and
 `LeRobotDataset(repo_id, root)` to read (frames decoded by lerobot's video decoding).
 """
 from __future__ import annotations
@@ -23,24 +27,37 @@ import numpy as np
 CAMERA = "observation.images.camera"
 
 
-def write(work: Path, out: Path) -> dict:
+def write(work: Path, out: Path, stream: bool = False) -> dict:
+    """WORK/spec.json's dataset at OUT. Its episodes: spec["episodes"], or with `stream` one JSON
+    line per episode on stdin, each file read (and removed) as its line arrives, till stdin ends."""
+    t_import = time.monotonic()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     spec = json.loads((work / "spec.json").read_text())
     features = {k: {**v, "shape": tuple(v["shape"])} for k, v in spec["features"].items()}
     t0 = time.monotonic()
+    # Streaming encoding: each frame goes to lerobot's encoder thread as it is added, and the
+    # video's statistics are computed there; without it every frame is written as a PNG, waited
+    # for, and read back for the statistics and the encoder (most of an export's time: 49.6 s
+    # against 16.9 s for the same 1,132 frames here). Its queue is unbounded (maxsize 0): a full
+    # queue makes lerobot drop the frame, which a live camera wants and an export must not.
     ds = LeRobotDataset.create(spec["repo_id"], fps=spec["fps"], features=features, root=out,
-                               robot_type=spec["robot_type"], use_videos=True,
-                               image_writer_threads=2)  # the frames go to PNG files before the video: off the loop
-    frames = 0
-    for ep in spec["episodes"]:
+                               robot_type=spec["robot_type"], use_videos=True, vcodec=spec.get("vcodec", "libsvtav1"),
+                               streaming_encoding=True, encoder_queue_maxsize=0)
+    episodes = (json.loads(line) for line in sys.stdin if line.strip()) if stream else iter(spec["episodes"])
+    n_eps = frames = 0
+    for ep in episodes:
         with np.load(work / ep["file"]) as z:  # each z[name] reads the whole array again: once each
             state, action, images = z["state"], z["action"], z["frames"]
+        if stream:
+            (work / ep["file"]).unlink()
         for i in range(len(state)):
             ds.add_frame({"observation.state": state[i], "action": action[i], CAMERA: images[i], "task": ep["task"]})
         ds.save_episode()
+        n_eps += 1
         frames += len(state)
     ds.finalize()
-    return {"episodes": len(spec["episodes"]), "frames": frames, "seconds": round(time.monotonic() - t0, 3)}
+    return {"episodes": n_eps, "frames": frames, "vcodec": ds.vcodec, "import_s": round(t0 - t_import, 3),
+            "seconds": round(time.monotonic() - t0, 3)}
 
 
 def read(root: Path, work: Path, frames: bool = False) -> dict:
@@ -80,13 +97,13 @@ def _version() -> str:
 
 
 def main(argv: list[str]) -> int:
-    frames = "--frames" in argv
-    argv = [a for a in argv if a != "--frames"]
-    if len(argv) != 3 or argv[0] not in ("write", "read"):
+    flags = {a for a in argv if a.startswith("--")}
+    argv = [a for a in argv if not a.startswith("--")]
+    if len(argv) != 3 or argv[0] not in ("write", "read") or flags - {"--frames", "--stream"}:
         print(__doc__, file=sys.stderr)
         return 2
     a, b = Path(argv[1]), Path(argv[2])
-    out = write(a, b) if argv[0] == "write" else read(a, b, frames)
+    out = write(a, b, "--stream" in flags) if argv[0] == "write" else read(a, b, "--frames" in flags)
     print(json.dumps(out))
     return 0
 
