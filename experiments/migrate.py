@@ -434,10 +434,12 @@ def cmd_chain(args, to: str) -> int:
         if x != "defined" and not _exists(x):
             print(f"robograft migrate: no controller {x!r}: expected {x}.pt and {x}.json", file=sys.stderr)
             return 2
+    per_start = args.episodes_per_start or (1 if args.quick else 5)
     if args.quick:
-        out, indices, limit = args.out_dir or "recordings/quick/docs/migrations", (0,), 4
+        out, limit = args.out_dir or "recordings/quick/docs/migrations", 4
     else:
-        out, indices, limit = args.out_dir or "docs/migrations", tuple(range(5)), None
+        out, limit = args.out_dir or "docs/migrations", None
+    indices = tuple(range(per_start))
     r = chain.run(to, args.via, Path(out), indices=indices, jobs=args.jobs, limit=limit, controllers=controllers,
                   progress=not args.no_progress)
     print(Path(r["page"]).read_text())
@@ -455,6 +457,10 @@ def cmd_migrate(args) -> int:
     to = getattr(args, "to", None) or THESIS_TARGET
     if getattr(args, "via", None):
         return cmd_chain(args, to)
+    if getattr(args, "episodes_per_start", None):
+        print("robograft migrate: --episodes-per-start sets the report episodes of a chained migration: it goes "
+              "with --via", file=sys.stderr)
+        return 2
     try:
         body = target_body(to)
         adapter = target_adapter(args.adapter, body)
@@ -524,6 +530,8 @@ def add_parser(sub) -> None:
     p.add_argument("--wide", action="store_true",
                    help="also train `robograft adapt-wide`'s wider target nets on the adapter's calibration and let "
                         "validation choose between them and the adapter (docs/migrations.md)")
+    p.add_argument("--episodes-per-start", type=positive_int, default=None,
+                   help="with --via: seeded report episodes of each start (default 5, quick 1; quick: 4 starts)")
     p.add_argument("--jobs", type=positive_int, default=2, help="processes for the closed-loop episodes")
     p.add_argument("--out-dir", default=None, help="where chapter5.md goes (default docs/, quick: recordings/quick/docs; "
                                                   "another body than the Nao: docs/migrations/BODY, quick: .../docs/BODY)")

@@ -8,6 +8,7 @@ a JSON channel would reach Rerun as a raw blob):
 | raw key            | standard channel              | schema                                     |
 |--------------------|-------------------------------|--------------------------------------------|
 | camera             | view/<r>/camera               | foxglove.CompressedImage (JPEG)            |
+| camera (its pose)  | view/<r>/camera_tf            | foxglove.FrameTransform world -> <r>/camera (optical: x right, y down, z forward) |
 | pose               | view/<r>/tf                   | foxglove.FrameTransform world -> <r>/base_link |
 | pose               | view/<r>/pose                 | robograft.Pose (x, y, heading, v, w, z)    |
 | obs, obs_as/<kind> | view/<r>/obs, .../obs_as/<kind> | robograft.PioneerObservation / NaoObservation |
@@ -247,12 +248,15 @@ class StandardChannels:
         def put(t: str, schema: tuple, data: bytes) -> None:
             self._put(view_topic(robot, t), schema, data, log_ns, pub, seq)
         if topic == "camera":
+            # Where the camera is, each frame: a Nao's moves with its head and its gait, so a 3D
+            # panel can only put the image (frame_id <r>/camera) where it was taken from this.
+            put("camera_tf", _foxglove_schema(fm.FrameTransform), camera_transform(robot, d).encode())
             if self.camera == "no-camera":
-                return 0
+                return 1
             msg = fm.CompressedImage(timestamp=_timestamp(d["stamp"]), frame_id=f"{robot}/camera",
                                      data=jpeg if jpeg is not None else _jpeg(d), format="jpeg")
             put("camera", _foxglove_schema(fm.CompressedImage), msg.encode())
-            return 1
+            return 2
         if topic == "events":
             msg = fm.Log(timestamp=_timestamp(d["stamp"]), level=_log_level(d["event"], d["data"]),
                          message=d["text"] or d["event"], name=d["event"], file=d["source"])
@@ -269,6 +273,38 @@ class StandardChannels:
                                rotation=fm.Quaternion(x=0.0, y=0.0, z=math.sin(h / 2), w=math.cos(h / 2)))
         put("tf", _foxglove_schema(fm.FrameTransform), tf.encode())
         return 2
+
+
+def camera_transform(robot: str, d: dict):
+    """The camera's pose (the frame's `camera_pose`: world x, y, z, yaw, pitch, roll, as
+    sim.camera.rotation reads them) as a foxglove.FrameTransform world -> <robot>/camera, the
+    child frame an optical one as Foxglove's camera models take it: x right, y down, z forward."""
+    import foxglove.messages as fm
+
+    from sim.camera import rotation
+    x, y, z, yaw, pitch, roll = (float(v) for v in d["camera_pose"])
+    R = rotation(yaw, pitch, roll).T  # columns: the camera's right, down, forward in the world
+    qx, qy, qz, qw = _quaternion(R)
+    return fm.FrameTransform(timestamp=_timestamp(d["stamp"]), parent_frame_id=WORLD_FRAME,
+                             child_frame_id=f"{robot}/camera", translation=fm.Vector3(x=x, y=y, z=z),
+                             rotation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw))
+
+
+def _quaternion(R) -> tuple:
+    """(x, y, z, w) of a rotation matrix, by the largest of the four (Shepperd's method)."""
+    import math
+    t = R[0, 0] + R[1, 1] + R[2, 2]
+    if t > 0:
+        s = 2.0 * math.sqrt(1.0 + t)
+        return (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4
+    i = max(range(3), key=lambda k: R[k, k])
+    j, k = (i + 1) % 3, (i + 2) % 3
+    s = 2.0 * math.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
+    q = [0.0, 0.0, 0.0]
+    q[i] = s / 4
+    q[j] = (R[j, i] + R[i, j]) / s
+    q[k] = (R[k, i] + R[i, k]) / s
+    return q[0], q[1], q[2], (R[k, j] - R[j, k]) / s
 
 
 _FOXGLOVE: dict = {}

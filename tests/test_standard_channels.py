@@ -14,7 +14,7 @@ from services.recorder import McapRecorder, compress_frame, read_messages
 from tests.conftest import write_scenarios
 
 SRC = "simulator/simulator"
-VIEWED = ("camera", "joints", "pose", "tf", "obs", "decision", "cmd", "events")
+VIEWED = ("camera", "camera_tf", "joints", "pose", "tf", "obs", "decision", "cmd", "events")
 
 
 def record_nao(path, scen, standard: str = sc.DEFAULT):
@@ -130,7 +130,7 @@ def test_the_raw_channels_are_the_same_records_with_the_standard_ones_beside_the
     with open(runs["all"]["path"], "rb") as f:
         summary = make_reader(f).get_summary()
     topics = [c.topic for c in summary.channels.values()]
-    assert len(topics) == len(set(topics)) == 2 * 7 + 1, topics  # each raw channel, its standard one, and tf
+    assert len(topics) == len(set(topics)) == 2 * 7 + 2, topics  # each raw channel, its standard one, tf, camera_tf
     # read_messages and replay see the raw channels only
     assert {k for k, _, _ in read_messages(runs["all"]["path"])} == {key("nao", t) for t in
                                                                     ("events", "joints", "camera", "pose", "obs",
@@ -184,6 +184,24 @@ def test_rerun_imports_images_transforms_scalars_and_text_not_blobs(nao_run):
     assert np.allclose(xy, [(pose[t]["x"], pose[t]["y"]) for t in sorted(pose)], atol=1e-6, rtol=0)
     assert [r["heading"] for r in views["/view/nao/pose"]["robograft.Pose:message"]] == \
         [pose[t]["heading"] for t in sorted(pose)]
+    # the robot's heading as the transform's rotation: about z by the heading
+    q = np.array(tf["Transform3D:quaternion"], np.float64)
+    heading = np.array([pose[t]["heading"] for t in sorted(pose)])
+    assert np.allclose(q[:, :2], 0) and np.allclose(q[:, 2:], np.c_[np.sin(heading / 2), np.cos(heading / 2)], atol=1e-6)
+
+    # the camera's pose as a transform into an optical frame (x right, y down, z forward)
+    from sim.camera import rotation
+    ctf = views["/view/nao/camera_tf"]
+    assert set(ctf["Transform3D:parent_frame"]) == {"world"} and set(ctf["Transform3D:child_frame"]) == {"nao/camera"}
+    assert len(ctf["Transform3D:quaternion"]) == ticks
+    for frame, t, q in zip(raw_frames, ctf["Transform3D:translation"], ctf["Transform3D:quaternion"]):
+        x, y, z, yaw, pitch, roll = frame["camera_pose"]
+        assert np.allclose(t, (x, y, z), atol=1e-6, rtol=0)
+        qx, qy, qz, qw = q
+        R = np.array([[1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+                      [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+                      [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)]])
+        assert np.allclose(R, rotation(yaw, pitch, roll).T, atol=1e-5)  # columns: right, down, forward
     assert views["/view/nao/events"]["TextLog:text"] == ["start", "end"]
 
 
@@ -210,6 +228,7 @@ def test_the_schemas_in_the_file_decode_every_standard_message(nao_run):
                 MessageToDict(cls.FromString(m.data), preserving_proto_field_name=True))
     names = {t: n for t, n in got}
     assert names == {"view/nao/camera": "foxglove.CompressedImage", "view/nao/tf": "foxglove.FrameTransform",
+                     "view/nao/camera_tf": "foxglove.FrameTransform",
                      "view/nao/events": "foxglove.Log", "view/nao/pose": "robograft.Pose",
                      "view/nao/joints": "robograft.Joints", "view/nao/obs": "robograft.NaoObservation",
                      "view/nao/decision": "robograft.Decision", "view/nao/cmd": "robograft.NaoCommand"}
@@ -219,6 +238,9 @@ def test_the_schemas_in_the_file_decode_every_standard_message(nao_run):
                                                                         for t in sorted(joints)]
     cams = got[("view/nao/camera", "foxglove.CompressedImage")]
     assert {c["format"] for c in cams} == {"jpeg"} and {c["frame_id"] for c in cams} == {"nao/camera"}
+    # the image's frame is the one the camera's transform names, so a 3D panel places it
+    ctf = got[("view/nao/camera_tf", "foxglove.FrameTransform")]
+    assert len(ctf) == len(cams) and {c["child_frame_id"] for c in ctf} == {"nao/camera"}
 
 
 def test_the_derived_schemas_follow_the_sample_types():
@@ -286,7 +308,7 @@ def test_the_nao_stacks_recorder_writes_every_standard_channel_and_chunks_the_fi
     raw = {t.split("/", 2)[2]: n for t, n in counts.items() if t.startswith("rg/")}
     std = {t.split("/", 2)[2]: n for t, n in counts.items() if t.startswith("view/")}
     assert {"camera", "joints", "pose", "obs", "obs_as/pioneer", "decision", "cmd", "head_cmd", "events"} <= set(raw)
-    assert std == {**raw, "tf": raw["pose"]}  # one standard message per valid raw one (all valid here)
+    assert std == {**raw, "tf": raw["pose"], "camera_tf": raw["camera"]}  # one standard message per valid raw one (all valid here)
     ents = rerun_entities(paths["mcap"], tmp_path)
     blobs = sorted(e for e, c in ents.items() if e.startswith("/view/") and "McapMessage:data" in c)
     assert blobs == [] and "EncodedImage:blob" in ents["/view/nao/camera"]
