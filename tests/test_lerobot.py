@@ -121,3 +121,27 @@ def test_a_dataset_that_does_not_fit_the_body_is_refused_naming_the_fields(expor
         L.export_lerobot([exported["mcap"]], exported["tmp"] / "ds")
     with pytest.raises(L.LeRobotError, match="no meta/info.json"):
         L.import_lerobot(exported["tmp"], exported["tmp"] / "x.mcap")
+
+
+def test_export_refuses_a_codec_lerobot_has_no_software_encoder_for(exported):
+    with pytest.raises(L.LeRobotError, match=r"--vcodec 'vp9': one of libsvtav1, h264, hevc"):
+        L.export_lerobot([exported["mcap"]], exported["tmp"] / "vp9", vcodec="vp9")
+    assert not (exported["tmp"] / "vp9").exists()
+    assert exported["res"]["vcodec"] == "libsvtav1"  # lerobot's default, what the export ran with
+
+
+def test_the_bridge_refuses_what_it_does_not_know_and_a_stream_naming_a_missing_episode(exported, tmp_path):
+    """The export's lerobot side: an unknown flag is its usage and exit 2; an episode line naming
+    no file stops it with lerobot's error, which the export raises with the log's end."""
+    import subprocess
+    py = str(L.lerobot_python())
+    r = subprocess.run([py, str(L.BRIDGE), "write", str(tmp_path), str(tmp_path / "out"), "--fast"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "bridge.py write WORK OUT [--stream]" in r.stderr
+    spec = {"repo_id": "robograft/t", "fps": 10, "robot_type": "nao", "vcodec": "libsvtav1",
+            "features": L.features(exported["body"], "decision")}
+    (tmp_path / "spec.json").write_text(json.dumps(spec))
+    r = subprocess.run([py, str(L.BRIDGE), "write", str(tmp_path), str(tmp_path / "out"), "--stream"],
+                       input=json.dumps({"file": "episode-0000.npz", "task": "t"}) + "\n",
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0 and "episode-0000.npz" in r.stderr
