@@ -428,6 +428,15 @@ def cmd_chain(args, to: str) -> int:
     except ValueError as e:
         print(f"robograft migrate: {e}", file=sys.stderr)
         return 2
+    # The chain's parts are the via body's own (and its validated ones): nothing is trained here.
+    given = [f for f, v in (("--adapter", args.adapter), ("--envelope", args.envelope), ("--wide", args.wide),
+                            ("--main-rows", args.main_rows), ("--fresh", args.fresh),
+                            ("--models-dir", args.models_dir), ("--recordings", args.recordings)) if v]
+    if given:
+        print(f"robograft migrate: {', '.join(given)} do(es) not apply with --via: a chained migration runs the "
+              f"{c.name}'s own adapters and mappers (its modelled ones and those `robograft defaults --to {c.name}` "
+              "chose) and trains nothing", file=sys.stderr)
+        return 2
     controllers = [args.controller] + [x for x in (args.also if args.also is not None else ["defined"])
                                        if x != args.controller]
     for x in controllers:

@@ -207,6 +207,8 @@ def _migrate_args(*argv):
     (["--to", "omni", "--via", "omni"], "--via omni: the chain goes through a third body, not the target"),
     (["--to", "omni", "--via", "pioneer"], "--via pioneer: the pioneer is where the controllers come from"),
     (["--to", "nao", "--via", "dog"], "dog"),
+    (["--to", "omni", "--via", "nao", "--wide", "--adapter", "geometric"],
+     "--adapter, --wide, --models-dir, --recordings do\\(es\\) not apply with --via: .* runs the nao's own adapters and mappers"),
     (["--to", "omni", "--episodes-per-start", "2"], "--episodes-per-start sets the report episodes of a chained "
                                                     "migration: it goes with --via"),
     (["--to", "pioneer"], "--to pioneer: the pioneer is the controllers' own body"),
