@@ -280,14 +280,18 @@ def camera_transform(robot: str, d: dict):
     sim.camera.rotation reads them) as a foxglove.FrameTransform world -> <robot>/camera, the
     child frame an optical one as Foxglove's camera models take it: x right, y down, z forward."""
     import foxglove.messages as fm
-
-    from sim.camera import rotation
-    x, y, z, yaw, pitch, roll = (float(v) for v in d["camera_pose"])
-    R = rotation(yaw, pitch, roll).T  # columns: the camera's right, down, forward in the world
-    qx, qy, qz, qw = _quaternion(R)
+    (x, y, z), (qx, qy, qz, qw) = camera_frame(d["camera_pose"])
     return fm.FrameTransform(timestamp=_timestamp(d["stamp"]), parent_frame_id=WORLD_FRAME,
                              child_frame_id=f"{robot}/camera", translation=fm.Vector3(x=x, y=y, z=z),
                              rotation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw))
+
+
+def camera_frame(camera_pose) -> tuple:
+    """((x, y, z), (qx, qy, qz, qw)) of a camera pose (world x, y, z, yaw, pitch, roll): its
+    position and the rotation whose columns are the camera's right, down, forward in the world."""
+    from sim.camera import rotation
+    x, y, z, yaw, pitch, roll = (float(v) for v in camera_pose)
+    return (x, y, z), _quaternion(rotation(yaw, pitch, roll).T)
 
 
 def _quaternion(R) -> tuple:

@@ -2,6 +2,7 @@
 (`rerun mcap convert`) and a plain protobuf reader decode them as images, transforms, scalars
 and text, not blobs; the raw msgpack channels beside them are unchanged, byte for byte; and a
 Nao episode's file grows by at most 15 % with them."""
+import math
 import subprocess
 
 import msgpack
@@ -374,3 +375,27 @@ def test_the_live_view_serves_a_frame_over_the_foxglove_websocket_protocol(endpo
     msg = message_factory.GetMessageClass(pool.FindMessageTypeByName("foxglove.CompressedImage")).FromString(got)
     img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
     assert msg.format == "jpeg" and img.shape == (80, 80, 3)
+
+
+def test_the_camera_transform_is_the_cameras_rotation_for_any_pose():
+    """camera_frame's quaternion (what camera_transform writes), back to a matrix, is
+    sim.camera.rotation's transpose (the camera's right, down, forward in the world) for any yaw,
+    pitch and roll: every branch of the conversion (a trace above 0, and each diagonal element
+    the largest)."""
+    import random
+
+    from sim.camera import rotation
+    rng = random.Random(7)
+    branches = set()
+    for _ in range(2000):
+        yaw, pitch, roll = rng.uniform(-math.pi, math.pi), rng.uniform(-1.5, 1.5), rng.uniform(-math.pi, math.pi)
+        t, (qx, qy, qz, qw) = sc.camera_frame([1.0, -2.0, 0.5, yaw, pitch, roll])
+        assert math.isclose(qx ** 2 + qy ** 2 + qz ** 2 + qw ** 2, 1.0, rel_tol=1e-9)
+        R = np.array([[1 - 2 * (qy ** 2 + qz ** 2), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+                      [2 * (qx * qy + qz * qw), 1 - 2 * (qx ** 2 + qz ** 2), 2 * (qy * qz - qx * qw)],
+                      [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx ** 2 + qy ** 2)]])
+        Rt = rotation(yaw, pitch, roll).T
+        assert np.allclose(R, Rt, atol=1e-9)
+        branches.add("trace" if np.trace(Rt) > 0 else int(np.argmax(np.diag(Rt))))
+        assert t == (1.0, -2.0, 0.5)
+    assert branches == {"trace", 0, 1, 2}
