@@ -76,6 +76,17 @@ def rows_for(target: str, via: str, controller: str, models: Path = Path("models
     return out
 
 
+def missing_rows(target: str, models: Path = Path("models")) -> list[str]:
+    """The rows rows_for leaves out for want of a model, with why."""
+    from sim.bodies import load_body
+    b = load_body(target)
+    best = models / b.name / "mapper-best"
+    if best.with_suffix(".json").exists():
+        return []
+    return [f"direct, learned mapper: there is no {best} (`robograft migrate --to {b.name}` ships one only when it "
+            "beats the modelled mapper on validation)"]
+
+
 def measure(target: str, via: str, scenarios: str, indices, jobs: int, limit: int | None = None,
             controllers=CONTROLLERS, progress: bool = True, on_row=None) -> dict:
     """Every row of every controller (that exists) on the same report episodes; `on_row(results)`
@@ -91,6 +102,8 @@ def measure(target: str, via: str, scenarios: str, indices, jobs: int, limit: in
             continue
         rows, eps = {}, {}
         res["controllers"][controller] = rows
+        if controller == controllers[0]:
+            res.setdefault("skipped", []).extend(missing_rows(target))
         for name, row in rows_for(target, via, controller):
             eps[name] = run_row(row, tasks, jobs=jobs, progress=progress,
                                 desc=f"{controller.rsplit('/', 1)[-1]}: {name}")

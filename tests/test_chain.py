@@ -202,8 +202,11 @@ def test_migrate_via_measures_chained_and_direct_rows_on_the_same_episodes_and_w
     res = json.loads((tmp_path / "omni-via-nao.json").read_text())
     rows = res["controllers"]["defined"]
     assert list(res["controllers"]) == ["defined"]
-    assert list(rows) == ["source", chain.MATCHED, "direct, modelled parts", "chained, modelled parts",
-                          "chained, validated parts"]
+    shipped = Path("models/omni/mapper-best.json").exists()  # migrate --to omni's learned mapper, if it won
+    assert list(rows) == ["source", chain.MATCHED, "direct, modelled parts"] + \
+        (["direct, learned mapper"] if shipped else []) + ["chained, modelled parts", "chained, validated parts"]
+    assert [x.startswith("direct, learned mapper: there is no models/omni/mapper-best") for x in
+            res.get("skipped", [])] == ([] if shipped else [True])
     assert all(r["episodes"] == 4 for r in rows.values())  # --quick: the first 4 report starts, 1 episode each
     assert rows["chained, modelled parts"]["spec"]["via"] == "nao"
     # the Nao's validated parts are what `robograft defaults --to nao` chose for this controller
