@@ -80,7 +80,8 @@ def stages(pipe, plan) -> dict:
     ep, tm = pipe.episode, _Timer()
     bot = ep.robot
     # the render: the detector's views (Episode.views), or a whole frame on a build without them
-    hooks = [(ep, "views" if hasattr(ep, "views") else "render", "render"), (bot, "camera_pose", "camera pose"),
+    render = "blobs" if getattr(pipe, "render", "exact") == "geometric" else "views" if hasattr(ep, "views") else "render"
+    hooks = [(ep, render, "render"), (bot, "camera_pose", "camera pose"),
              (pipe.detector, "step", "detect"),
              (pipe.controller, "step", "controller"), (pipe.mapper, "step", "mapper"),
              (bot, "substep", "walk / drive"), (ep, "_judge", "judge")]
@@ -104,16 +105,16 @@ def stages(pipe, plan) -> dict:
     return {"us_per_tick": wall / 1e3 / ticks, "stages_us_per_tick": out}
 
 
-def bench_body(body: str, sets, passes: int) -> dict:
+def bench_body(body: str, sets, passes: int, render: str = "exact") -> dict:
     from robograft.pipeline import Pipeline
     plan = _plan(sets)
-    pipe = Pipeline(body, "defined", "combined")
+    pipe = Pipeline(body, "defined", "combined", render=render)
     pipe.run(*plan[0])  # warm: the camera's noise bank and lens tiles
     rates = []
     for _ in range(passes):
         r, ticks = rate(pipe, plan)
         rates.append(r)
-    return {"body": body, "sets": list(sets), "episodes": len(plan), "ticks": ticks,
+    return {"body": body, "render": render, "sets": list(sets), "episodes": len(plan), "ticks": ticks,
             "ticks_per_s": statistics.median(rates), "passes": [round(r) for r in rates],
             "meets_target": statistics.median(rates) >= TARGET, **stages(pipe, plan)}
 

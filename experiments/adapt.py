@@ -34,11 +34,9 @@ import argparse
 import dataclasses
 import json
 import math
-import multiprocessing
 import re
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -166,20 +164,16 @@ def train_all(cal_by_obj: dict, cfg: AdaptConfig, models_dir: Path, recordings: 
     jobs.sort(key=lambda j: -j["config"]["epochs"] * sum(len(d["X"]) for d in j["train"]) * (j["config"]["hidden"] + 4))
     results = {}
     bar = tqdm(total=len(jobs), desc="adapters", unit="net", disable=not progress, file=sys.stderr, leave=False)
-    if cfg.workers <= 1:
-        for j in jobs:
-            r = _train_job(j)
-            results[r["name"]] = r
-            bar.update()
-    else:
-        with ProcessPoolExecutor(cfg.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futs = [pool.submit(_train_job, j) for j in jobs]
-            for f in as_completed(futs):
-                r = f.result()
-                results[r["name"]] = r
-                bar.set_postfix_str(f"{r['name']} test {r['test_mse']:.4g}")
-                bar.update()
-    bar.close()
+    from robograft import pool
+
+    def done(i, r):
+        results[r["name"]] = r
+        bar.set_postfix_str(f"{r['name']} test {r['test_mse']:.4g}")
+        bar.update()
+    try:
+        pool.current(cfg.workers).map(_train_job, jobs, done=done)
+    finally:
+        bar.close()
     return results
 
 

@@ -128,10 +128,7 @@ _COLLECT = None
 
 def _collect_init(driver: str) -> None:
     global _COLLECT
-    import cv2
-
     from robograft.pipeline import Pipeline
-    cv2.setNumThreads(1)
     _COLLECT = Pipeline("nao", "defined", "combined", adapter=driver)
 
 
@@ -156,23 +153,18 @@ def _collect_episode(task) -> dict:
 def moving_calibration(cfg: MemoryConfig, progress: bool = True, driver: str | None = None) -> list[dict]:
     """The moving calibration: closed-loop episodes of the Nao (driven by `driver`, default
     cfg.moving_driver) with both robots' observations of every tick."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
     from tqdm import tqdm
 
+    from robograft import pool
     from sim import scenario as scenario_mod
     tasks = [(sc.to_dict(), i) for name, n in cfg.moving_sets for sc in scenario_mod.load(name) for i in range(n)]
     bar = tqdm(total=len(tasks), desc="moving calibration", unit="ep", disable=not progress, file=sys.stderr,
                leave=False)
-    out = []
-    with ProcessPoolExecutor(max(1, cfg.jobs), mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_collect_init, initargs=(driver or cfg.moving_driver,)) as pool:
-        for d in pool.map(_collect_episode, tasks, chunksize=2):
-            out.append(d)
-            bar.update()
-    bar.close()
-    return out
+    try:
+        return pool.current(max(1, cfg.jobs)).map(_collect_episode, tasks, init=_collect_init,
+                                                  initargs=(driver or cfg.moving_driver,), done=lambda i, d: bar.update())
+    finally:
+        bar.close()
 
 
 def moving_sequences(eps: list[dict], obj: str, outputs: tuple) -> list[dict]:
@@ -288,10 +280,9 @@ def _job_key(job: dict) -> str:
 def _run_jobs(jobs: list, cfg: MemoryConfig, progress: bool, desc: str) -> dict:
     """Train the jobs' nets; a net trained before from the same job and data is kept
     (<save>.job.json beside it holds the job and its summary)."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
     from tqdm import tqdm
+
+    from robograft import pool
     out, todo = {}, []
     for j in jobs:
         side = Path(j["save"] + ".job.json")
@@ -309,16 +300,13 @@ def _run_jobs(jobs: list, cfg: MemoryConfig, progress: bool, desc: str) -> dict:
         Path(r["path"] + ".job.json").write_text(json.dumps({"key": keys[r["name"]], "summary": r}))
         out[r["name"]] = r
     bar = tqdm(total=len(jobs), desc=desc, unit="net", disable=not progress, file=sys.stderr, leave=False)
-    if cfg.jobs <= 1 or len(jobs) <= 1:
-        for j in jobs:
-            keep(_train_job(j))
-            bar.update()
-    else:
-        with ProcessPoolExecutor(min(cfg.jobs, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
-            for f in as_completed([pool.submit(_train_job, j) for j in jobs]):
-                keep(f.result())
-                bar.update()
-    bar.close()
+    def done(i, r):
+        keep(r)
+        bar.update()
+    try:
+        pool.current(max(1, cfg.jobs)).map(_train_job, jobs, done=done)
+    finally:
+        bar.close()
     return out
 
 

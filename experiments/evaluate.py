@@ -7,8 +7,6 @@ row is a fixed set of episodes whatever the number of processes.
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
-import multiprocessing as mp
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -39,10 +37,7 @@ class Row:
 
 def _init(row: dict) -> None:
     global _PIPE
-    import cv2
-
     from robograft.pipeline import Pipeline
-    cv2.setNumThreads(1)  # one process a core: a thread pool per process only oversubscribes
     r = Row(**row)
     kw = {"adapter": r.adapter} if r.robot != "pioneer" else {}
     robot = r.robot
@@ -85,26 +80,17 @@ def plan(scenarios: str, indices, limit: int | None = None) -> list:
 
 
 def run_row(row: Row, tasks: list, jobs: int = 2, progress: bool = True, desc: str | None = None) -> list[dict]:
-    """The episodes of `tasks` ((scenario dict, index) pairs) for one row, in task order."""
+    """The episodes of `tasks` ((scenario dict, index) pairs) for one row, in task order, on the
+    sweep's pool (robograft.pool: `jobs` local processes, or Ray's workers after `--ray`)."""
+    from robograft import pool
     bar = tqdm(total=len(tasks), desc=desc or row.label()[:60], unit="ep", file=sys.stderr, leave=False,
                disable=not progress, dynamic_ncols=True)
-    if jobs <= 1 or len(tasks) < 4 * jobs:  # a pool's start-up (seconds) is not worth a few episodes
-        _init(asdict(row))
-        out = []
-        for t in tasks:
-            out.append(_episode(t))
-            bar.update(1)
-    else:
-        # A process pool that fails, rather than waits, if a worker dies (multiprocessing.Pool
-        # would wait for that worker's results for ever).
-        with cf.ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_init,
-                                    initargs=(asdict(row),)) as pool:
-            out = []
-            for d in pool.map(_episode, tasks, chunksize=2):
-                out.append(d)
-                bar.update(1)
-    bar.close()
-    return out
+    # 4 tasks a process at least: a pool's start-up (seconds) is not worth a few episodes
+    p = pool.current(jobs) if pool.ray_address() is not False else pool.LocalPool(jobs, min_per_job=4)
+    try:
+        return p.map(_episode, tasks, init=_init, initargs=(asdict(row),), done=lambda i, d: bar.update(1))
+    finally:
+        bar.close()
 
 
 def row_summary(eps: list[dict]) -> dict:

@@ -7,19 +7,17 @@ thesis's volume (experiments/volume.py), which trains the same nets the same way
 """
 from __future__ import annotations
 
-import concurrent.futures as cf
 import dataclasses
-import multiprocessing as mp
 import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 from tqdm import tqdm
 
-BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+from robograft.pool import BLAS_ENV  # noqa: F401 - lfd and volume set them before their pools
 
 A4 = ["target.x", "target.y", "target.size", "target.visible"]
 A5 = ["target.x", "target.y", "target.size", "target.time", "target.visible"]
@@ -107,58 +105,20 @@ def label(arch: str) -> str:
 
 
 # ---- worker plumbing --------------------------------------------------------------------------
-_PROGRESS: Any = None  # a queue (worker processes) or a callable (in-process)
-
-
-def _init_worker(q) -> None:
-    global _PROGRESS
-    _PROGRESS = q
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import cv2
-    import torch
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-
-
 def _tick(n: int = 1) -> None:
-    if _PROGRESS is None:
-        return
-    if callable(_PROGRESS):
-        _PROGRESS(n)
-    else:
-        _PROGRESS.put(n)
+    from robograft import pool
+    pool.tick(n)
 
 
 def run_tasks(fn: Callable, tasks: list, jobs: int, desc: str, total_units: int) -> list:
-    """fn(task) for every task, in `jobs` spawned processes (1: in this process); a bar over
-    the work units the tasks report (episodes, trainings)."""
-    global _PROGRESS
+    """fn(task) for every task, on the sweep's pool (robograft.pool: `jobs` spawned processes, 1:
+    in this process, or Ray's workers after `--ray`); a bar over the work units the tasks report
+    (episodes, trainings)."""
+    from robograft import pool
     bar = tqdm(total=total_units, desc=desc, unit="u", file=sys.stderr, leave=False, dynamic_ncols=True)
-    out: list = [None] * len(tasks)
     try:
-        if jobs <= 1:
-            _PROGRESS = bar.update
-            for i, t in enumerate(tasks):
-                out[i] = fn(t)
-            return out
-        mgr = mp.get_context("spawn").Manager()
-        q = mgr.Queue()
-        with cf.ProcessPoolExecutor(jobs, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                                    initargs=(q,)) as pool:
-            futs = {pool.submit(fn, t): i for i, t in enumerate(tasks)}
-            pending = set(futs)
-            while pending:
-                done, pending = cf.wait(pending, timeout=0.3)
-                while not q.empty():
-                    bar.update(q.get())
-                for f in done:
-                    out[futs[f]] = f.result()
-            while not q.empty():
-                bar.update(q.get())
-        mgr.shutdown()
-        return out
+        return pool.current(jobs).map(fn, tasks, progress=bar.update)
     finally:
-        _PROGRESS = None
         bar.close()
 
 

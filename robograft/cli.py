@@ -291,6 +291,22 @@ def cmd_up(args) -> int:
     return 0
 
 
+_RAY_PIPE = None  # a Ray worker's pipeline for `eval --ray`, built once by _ray_init
+
+
+def _ray_init(spec: tuple) -> None:
+    global _RAY_PIPE
+    from robograft.pipeline import Pipeline
+    robot, controller, behaviour, adapter, mapper = spec
+    _RAY_PIPE = Pipeline(robot, controller, behaviour, adapter=adapter, mapper=mapper)
+
+
+def _ray_episode(task) -> dict:
+    from sim.scenario import parse
+    sc, i = task
+    return _RAY_PIPE.run(parse({"scenarios": [sc]})[0], i).to_dict()
+
+
 def cmd_eval(args) -> int:
     body = _run_body(args.robot)
     if (rc := _misfit_flags(args, body, args.robot, "eval")) is not None:
@@ -299,6 +315,8 @@ def cmd_eval(args) -> int:
     advice: list[str] = []
     adapter, mapper = _body_parts(args, body, advice)
     _pass_parts(args, body, adapter, mapper)
+    if args.ray is not None:
+        args.in_process = True  # Ray runs the cores' episodes, not stacks: the bus stays zenoh's
     if args.in_process:
         from tqdm import tqdm
 
@@ -312,8 +330,16 @@ def cmd_eval(args) -> int:
         plan = [(s, i) for s in scenario.load(args.scenarios) for i in range(args.episodes)]
         results, interrupted = [], None
         try:
-            for s, i in tqdm(plan, desc="in-process", unit="ep", file=sys.stderr, leave=False):
-                results.append(pipe.run(s, i).to_dict())
+            if args.ray is not None:  # the same episodes on Ray's workers, each building this pipeline once
+                from robograft import pool
+                bar = tqdm(total=len(plan), desc="on Ray", unit="ep", file=sys.stderr, leave=False)
+                spec = (args.robot, args.controller, args.behaviour, adapter, mapper or "modelled")
+                results = pool.current().map(_ray_episode, [(s.to_dict(), i) for s, i in plan], init=_ray_init,
+                                             initargs=(spec,), done=lambda i, d: bar.update())
+                bar.close()
+            else:
+                for s, i in tqdm(plan, desc="in-process", unit="ep", file=sys.stderr, leave=False):
+                    results.append(pipe.run(s, i).to_dict())
         except KeyboardInterrupt:
             interrupted = f"run interrupted: {len(results)} of {len(plan)} episode(s)"  # the table's title says it
         paths = {}
@@ -322,7 +348,8 @@ def cmd_eval(args) -> int:
         results, paths = run_stack(args)
         interrupted = paths["interrupted"]
     summary = summarise(results)
-    where = "in-process" if args.in_process else f"over the bus ({args.mode})"
+    where = ("in-process" + (" on Ray" if args.ray is not None else "")) if args.in_process else \
+        f"over the bus ({args.mode})"
     via = f" via adapter {adapter}, mapper {mapper}" if adapter else ""
     print(format_table(summary, f"{args.robot}{via} / {args.controller} {args.behaviour} / {args.scenarios} / {where}"
                                 + (f" / {interrupted}" if interrupted else "")))
@@ -554,8 +581,17 @@ def build_parser(procedures: bool = True) -> argparse.ArgumentParser:
         m.add_parser(sub)
     for ep in procedure_commands() if procedures else ():
         ep.load()(sub)
+    from robograft import pool
+    for name in RAY_COMMANDS:
+        if name in sub.choices:
+            pool.add_ray_arg(sub.choices[name])
     show_defaults(p)
     return p
+
+
+RAY_COMMANDS = ("eval", "lfd", "adapt", "migrate", "reproduce")
+"""the commands that run many episodes or trainings, so take `--ray [ADDRESS]` (robograft.pool);
+one place adds it, so the procedures' parsers stay as they are"""
 
 
 def needs_procedures(argv: list[str], product: set[str]) -> bool:
@@ -640,6 +676,8 @@ def main(argv=None) -> int:
     if needs_procedures(argv, set(next(a for a in parser._actions if a.dest == "cmd").choices)):
         parser = build_parser()
     args = parse_args(parser, argv)
+    from robograft import pool
+    pool.apply_ray_arg(args)
     try:
         return args.fn(args) or 0
     except KeyboardInterrupt:

@@ -60,12 +60,23 @@ class EpisodeResult:
         return d
 
 
+RENDERS = ("exact", "geometric")
+"""how a tick's detections are made: `exact` (the default) renders the parts of the frame that can
+show each object and searches their pixels, bit-identical to the services over the bus;
+`geometric` computes them from the scene's geometry (sim.camera.geometric_blobs), several times
+faster, equal within the tolerance tests/test_geometric.py states"""
+
+
 class Pipeline:
     def __init__(self, robot: str = "pioneer", controller: str = "defined", behaviour: str = "combined",
                  gaze: GazeConfig | None = None,
                  command_source: Callable[[dict, Episode], dict] | None = None,
-                 adapter: str | None = "default", mapper: str = "modelled", settle: SettleConfig | None = None):
+                 adapter: str | None = "default", mapper: str = "modelled", settle: SettleConfig | None = None,
+                 render: str = "exact"):
         # `robot`: a declared body's name, a body file, or a Body (e.g. one given another's footprint)
+        if render not in RENDERS:
+            raise ValueError(f"render {render!r}: expected one of {', '.join(RENDERS)}")
+        self.render = render
         body = load_body(robot)
         robot = body.name
         self.robot_kind, self.body = robot, body
@@ -98,7 +109,7 @@ class Pipeline:
         while ep.outcome is None:
             # Only the parts of the frame that can show an object are rendered, unless a
             # caller wants the whole picture: the same pixels there, the same observation.
-            views = ep.views(full=on_tick is not None)
+            views = (ep.views if self.render == "exact" else ep.blobs)(full=on_tick is not None)
             img = views.frame
             joints = ep.robot.joints() if self.has_head else None
             obs = self.detector.step(views, ep.t, joints)

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from bus_schema import OBS_FIELDS
-from sim.camera import Views
+from sim.camera import Blobs, Views
 
 TIME_CAP = 60.0  # s: 'never seen' and 'seen long ago' look alike to every controller
 RERUN_JPEG_QUALITY = 80  # camera frames in the .rrd: the same picture for a person, ~20x smaller
@@ -126,6 +126,10 @@ class Detector:
         frame or its `sim.camera.Views`, where each object is looked for in its own part of
         the frame only (the same pixels, so the same blobs wherever no pixel outside that
         part has the object's colour: tests/test_views.py)."""
+        if isinstance(image, Blobs):  # found from the geometry (sim.camera.geometric_blobs), not the pixels
+            m = self.profile.min_area_px
+            return {obj: (b if b is not None and b[2] >= m else None)
+                    for obj, b in ((o, image.blobs.get(o)) for o in self.profile.colours)}
         if isinstance(image, np.ndarray):
             hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
             return {obj: self._largest(cr.mask(hsv), 0, 0) for obj, cr in self.profile.colours.items()}

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.camera import Camera, CameraConfig, Views
+from sim.camera import Blobs, Camera, CameraConfig, Views
 from sim.scenario import Scenario
 from sim.world import DETECTED, World, WorldConfig
 
@@ -126,6 +126,13 @@ class Episode:
         of `names`, the same pixels as those of `render()` and drawing the same noise
         (`sim.camera.Camera.views`); `full` renders the whole frame too (`Views.frame`)."""
         return self.camera.views(self.robot.camera_pose(), self.world.background, self.world.objects, names,
+                                 noise, full)
+
+    def blobs(self, full: bool = False, names=DETECTED, noise=True) -> Blobs:
+        """What a colour detector finds of each object of `names`, computed from the geometry
+        (`sim.camera.geometric_blobs`), drawing the same noise as `views`: the fast path, equal
+        to the detections of `views` within a stated tolerance, not pixel for pixel."""
+        return self.camera.blobs(self.robot.camera_pose(), self.world.background, self.world.objects, names,
                                  noise, full)
 
     def judge_pose(self) -> tuple:
