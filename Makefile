@@ -48,6 +48,8 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.mutations
 	# in-process ticks per body and the CLI's start-up: section 9
 	$(BIN)/python -m bench.ticks --out docs/benchmarks.md
+	# the geometric render, the bus tick against its hops, RSS per service, Ray vs local: section 10
+	$(BIN)/python -m bench.scale --out docs/benchmarks.md
 
 clean:
 	rm -rf $(VENV) $(LEROBOT_VENV) build *.egg-info
