@@ -42,6 +42,14 @@ def _robograft(*args) -> list[str]:
     return [sys.executable, "-m", "robograft", *args]
 
 
+def _free_endpoint() -> str:
+    """A loopback endpoint of our own, so that benches and tests can run side by side."""
+    import socket
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sk.getsockname()[1]}"
+
+
 # ---- the fast path ------------------------------------------------------------------------------
 def bench_renders(bodies, passes: int) -> list[dict]:
     """bench.ticks in a child pinned to one core: the same as section 9, with each render."""
@@ -72,11 +80,7 @@ def raw_hop(n: int = 300) -> dict:
 
     from bench.run import PEER_LISTEN, _wait_matching, open_router
     from services.runtime import zenoh_config
-    import socket
-    with socket.socket() as sk:  # a port of our own, so that benches can run side by side
-        sk.bind(("127.0.0.1", 0))
-        port = sk.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = _free_endpoint()
     router = open_router(endpoint)
     spec = {"mode": "peer", "connect": endpoint, "key": "rg/bench-scale/ping", "key_out": "rg/bench-scale/pong"}
     relay = subprocess.Popen([sys.executable, "-m", "bench", "worker", "relay", json.dumps(spec)], cwd=ROOT,
@@ -112,7 +116,8 @@ def _eval_over_bus(body: str, episodes: int, session: str, tmp: Path) -> tuple[f
     f = tmp / f"{body}-{session}-{episodes}.json"
     t = time.monotonic()
     subprocess.run(_robograft("eval", "--robot", body, "--scenarios", "approach", "--episodes", str(episodes),
-                              "--session", session, "--record", "none", "--json", str(f)),
+                              "--session", session, "--record", "none", "--listen", _free_endpoint(),
+                              "--json", str(f)),
                    check=True, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     wall = time.monotonic() - t
     return wall, sum(e["ticks"] for e in json.loads(f.read_text())["episodes"])
@@ -184,7 +189,7 @@ def bench_rss(bodies) -> list[dict]:
     out = []
     for body in bodies:
         p = subprocess.Popen(_robograft("up", body, "--scenarios", "approach", "--episodes", "2", "--rerun", "off",
-                                        "--record", "none"),
+                                        "--record", "none", "--listen", _free_endpoint()),
                              cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         peak: dict = {}
         launcher = 0

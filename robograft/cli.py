@@ -308,6 +308,8 @@ def _ray_episode(task) -> dict:
 
 
 def cmd_eval(args) -> int:
+    if args.ray is not None:
+        args.in_process = True  # Ray runs the cores' episodes, not stacks: the bus stays zenoh's
     body = _run_body(args.robot)
     if (rc := _misfit_flags(args, body, args.robot, "eval")) is not None:
         return rc
@@ -315,8 +317,6 @@ def cmd_eval(args) -> int:
     advice: list[str] = []
     adapter, mapper = _body_parts(args, body, advice)
     _pass_parts(args, body, adapter, mapper)
-    if args.ray is not None:
-        args.in_process = True  # Ray runs the cores' episodes, not stacks: the bus stays zenoh's
     if args.in_process:
         from tqdm import tqdm
 

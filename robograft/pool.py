@@ -32,7 +32,6 @@ BLAS_ENV = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 _RAY: list = []  # [address or None] once `use_ray` was called: every pool of this process is then Ray's
 _PROGRESS: Any = None  # in a worker: a queue (local processes), a callable (in-process), or None (Ray)
 _UNITS = 0  # units a task reported with `tick` while _PROGRESS is None (Ray: returned with its result)
-_INIT_DONE: set = set()  # (init, initargs) pairs already run in this Ray worker
 
 
 def one_thread() -> None:
@@ -169,8 +168,9 @@ class LocalPool:
 
 
 class RayPool:
-    """Tasks spread over a Ray cluster's CPUs: one actor a CPU, each running `init` once, so a
-    worker builds its pipeline once as a local process does."""
+    """Tasks spread over a Ray cluster's CPUs: one actor a CPU, kept for the Ray session, each
+    running a sweep's `init` once before that sweep's first task, so that a worker builds its
+    pipeline once as a local process does, and starts (imports) once for every sweep."""
 
     def __init__(self, address: str | None = None):
         self.address = address
@@ -190,6 +190,18 @@ class RayPool:
         ray = self._ray()
         return max(1, min(n_tasks, int(ray.cluster_resources().get("CPU", 1))))
 
+    def _actors(self, n: int) -> list:
+        ray = self._ray()
+        job = ray.get_runtime_context().get_job_id()
+        if _ACTORS.get("job") != job:  # a new Ray session: the old actors went with the old one
+            _ACTORS.clear()
+            _ACTORS.update(job=job, actors=[])
+        actors = _ACTORS["actors"]
+        remote = ray.remote(num_cpus=1)(_RayWorker)
+        while len(actors) < n:
+            actors.append(remote.remote())
+        return actors[:n]
+
     def map(self, fn: Callable, tasks: Sequence, init: Callable | None = None, initargs: tuple = (),
             progress: Callable[[int], Any] | None = None, done: Callable[[int, Any], Any] | None = None) -> list:
         tasks = list(tasks)
@@ -197,18 +209,23 @@ class RayPool:
         if not tasks:
             return out
         ray = self._ray()
-        actor = ray.remote(num_cpus=1)(_RayWorker)
-        actors = [actor.remote(init, initargs) for _ in range(self.workers(len(tasks)))]
+        actors = self._actors(self.workers(len(tasks)))
+        # which sweep an actor last set up for: its `init` runs again only for another sweep
+        key = None if init is None else (getattr(init, "__module__", None), getattr(init, "__qualname__", None),
+                                         repr(initargs))
+        # Each actor holds at most two tasks: one running, one queued behind it, so that a fast
+        # actor is never left idle waiting for the driver.
+        todo = list(enumerate(tasks))[::-1]
+        running = {}
+
+        def submit(a):
+            i, t = todo.pop()
+            running[a.run.remote(fn, t, init, initargs, key)] = (i, a)
+        for a in actors:
+            for _ in range(2):
+                if todo:
+                    submit(a)
         try:
-            # Each actor holds at most two tasks: one running, one queued behind it, so that a fast
-            # actor is never left idle waiting for the driver.
-            todo = list(enumerate(tasks))[::-1]
-            running = {}
-            for a in actors:
-                for _ in range(2):
-                    if todo:
-                        i, t = todo.pop()
-                        running[a.run.remote(fn, t)] = (i, a)
             while running:
                 ready, _ = ray.wait(list(running), num_returns=1)
                 i, a = running.pop(ready[0])
@@ -219,19 +236,28 @@ class RayPool:
                 if done is not None:
                     done(i, res)
                 if todo:
-                    j, t = todo.pop()
-                    running[a.run.remote(fn, t)] = (j, a)
+                    submit(a)
         finally:
-            for a in actors:
-                ray.kill(a)
+            for ref in running:  # a failed sweep leaves no task of its own queued on the cluster
+                try:
+                    ray.cancel(ref)
+                except Exception:  # noqa: BLE001 - the sweep's own error is the one to see
+                    pass
         return out
 
 
-class _RayWorker:
-    def __init__(self, init, initargs):
-        _worker_init(None, init, initargs)
+_ACTORS: dict = {}  # the Ray session's job id and its actors (RayPool._actors)
 
-    def run(self, fn, task):
+
+class _RayWorker:
+    def __init__(self):
+        _worker_init(None, None, ())
+        self.ready_for = None
+
+    def run(self, fn, task, init, initargs, key):
+        if init is not None and key != self.ready_for:
+            init(*initargs)
+            self.ready_for = key
         return _call(fn, task)
 
 
