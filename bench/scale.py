@@ -2,14 +2,14 @@
 service, Ray against the local pool, and migrate's wall time; each measured in this run.
 
 - **geometric vs exact**: in-process ticks/s per body with either render (bench.ticks, one core).
-- **lockstep over the bus per body** (`robograft eval`, lockstep, peer and client sessions): the
-  rate is the difference of two runs (`--episodes 1` and `2` of the approach set), so that the
-  stack's start-up cancels out; beside it the in-process compute per tick and the raw zenoh hop
-  (a bare relay, `python -m bench worker relay`, half the median round trip of an observation-sized
-  sample), measured in the same run: budget = compute + hops x raw hop, where hops is the chain
-  simulator -> detector -> (adapter) -> controller -> mapper -> simulator.
-- **RSS per service** of each body's stack (`robograft up BODY`), sampled from /proc while it
-  runs (the peak per service), and the RSS of a bare interpreter after each heavy import, which says
+- **lockstep over the bus per body** (`robograft up BODY`, lockstep, peer and client sessions):
+  ticks/s from the first printed episode end to the last, so that the stack's start-up is left
+  out; beside it the in-process compute per tick and the raw zenoh hop (a bare relay, `python -m
+  bench worker relay`, half the median round trip of an observation-sized sample), measured in
+  the same run: budget = compute + hops x raw hop, where hops is the chain simulator -> detector
+  -> (adapter) -> controller -> mapper -> simulator.
+- **memory per service** of each body's stack, sampled from /proc during the peer run (the peak
+  RSS and PSS per process), and the RSS of a bare interpreter after each heavy import, which says
   where a service's memory goes.
 - **Ray against the local pool** on the same sweep (experiments.evaluate.run_row, the Pioneer on
   the approach set): wall time, Ray on this machine (`ray.init`, its CPUs), and whether the
@@ -17,13 +17,14 @@ service, Ray against the local pool, and migrate's wall time; each measured in t
 - **migrate** for an existing controller (`robograft migrate --quick`, or the full budget with
   `--migrate full`): its wall time; off by default (minutes).
 
-    python -m bench.scale [--bodies pioneer,nao,omni] [--skip rss,...] [--migrate quick|full] [--out docs/benchmarks.md]
+    python -m bench.scale [--bodies pioneer,nao,omni] [--skip lockstep,...] [--migrate quick|full] [--out docs/benchmarks.md]
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import re
 import statistics
 import subprocess
 import sys
@@ -35,7 +36,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 BEGIN, END = "<!-- bench.scale -->", "<!-- /bench.scale -->"
 HEAVY = ("numpy", "cv2", "zenoh", "msgspec", "pymunk", "torch", "rerun")
-SECTIONS = ("ticks", "lockstep", "rss", "pool", "migrate")
+SECTIONS = ("ticks", "lockstep", "pool", "migrate")
 
 
 def _robograft(*args) -> list[str]:
@@ -112,49 +113,93 @@ def raw_hop(n: int = 300) -> dict:
     return {"n": n, "hop_us_median": rtts[len(rtts) // 2] / 2 * 1e6, "hop_us_p90": rtts[int(0.9 * len(rtts))] / 2 * 1e6}
 
 
-def _eval_over_bus(body: str, episodes: int, session: str, tmp: Path) -> tuple[float, int]:
-    f = tmp / f"{body}-{session}-{episodes}.json"
-    t = time.monotonic()
-    subprocess.run(_robograft("eval", "--robot", body, "--scenarios", "approach", "--episodes", str(episodes),
-                              "--session", session, "--record", "none", "--listen", _free_endpoint(),
-                              "--json", str(f)),
-                   check=True, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    wall = time.monotonic() - t
-    return wall, sum(e["ticks"] for e in json.loads(f.read_text())["episodes"])
+EPISODE_LINE = re.compile(r"^\S+\s+#\d+\s+(success|crash|lost|timeout)\s+([0-9.]+) s")
 
 
-def bench_lockstep(bodies, hop: dict, inproc: dict) -> list[dict]:
-    from sim.bodies import SOURCE, load_body
-    out = []
-    with tempfile.TemporaryDirectory() as d:
-        tmp = Path(d)
-        for body in bodies:
-            hops = 4 if body == SOURCE else 5  # + the adapter into the source body's observation
-            row = {"body": body, "hops": hops, "head": bool(load_body(body).head)}
+def _mem_kb(pid: int) -> tuple[int, int] | None:
+    """(RSS, PSS) of a process in kB: PSS shares each shared page (torch's libraries, say) among
+    the processes that map it, so a stack's PSS adds up to what it takes."""
+    try:
+        rss = pss = None
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Rss:"):
+                rss = int(line.split()[1])
+            elif line.startswith("Pss:"):
+                pss = int(line.split()[1])
+        return (rss, pss) if rss is not None and pss is not None else None
+    except OSError:
+        return None
+
+
+def _up(body: str, session: str, dt: float = 0.1) -> dict:
+    """One `robograft up BODY` on the approach set in lockstep: ticks/s between the first and the
+    last episode's end as printed (the stack's start-up left out), and the peak RSS / PSS of the
+    launcher and of each service, sampled every 0.2 s from /proc."""
+    p = subprocess.Popen(_robograft("up", body, "--scenarios", "approach", "--rerun", "off", "--record", "none",
+                                    "--session", session, "--listen", _free_endpoint()),
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, bufsize=1)
+    ends, peak = [], {}
+
+    def sample():
+        while p.poll() is None:
+            for pid, name in [(p.pid, "launcher")] + [(c, _name(c)) for c in _children(p.pid)]:
+                m = _mem_kb(pid) if name else None
+                if m:
+                    old = peak.get(name, (0, 0))
+                    peak[name] = (max(old[0], m[0]), max(old[1], m[1]))
+            time.sleep(0.2)
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    for line in p.stdout:
+        m = EPISODE_LINE.match(line.strip())
+        if m:
+            ends.append((time.monotonic(), round(float(m.group(2)) / dt)))
+    p.wait()
+    th.join(5)
+    if p.returncode != 0 or len(ends) < 2:
+        raise RuntimeError(f"robograft up {body} --session {session} exited {p.returncode} after {len(ends)} episodes")
+    ticks = sum(t for _, t in ends[1:])
+    return {"episodes": len(ends), "ticks": ticks, "ticks_per_s": ticks / (ends[-1][0] - ends[0][0]),
+            "mem_mb": {k: (v[0] / 1024, v[1] / 1024) for k, v in sorted(peak.items(), key=lambda kv: -kv[1][1])}}
+
+
+def bench_lockstep(bodies, hop: dict, inproc: dict) -> tuple[list[dict], list[dict]]:
+    """Per body, lockstep over the bus on peer and client sessions against the budget; and the
+    memory of the peer run's stack (what a local stack runs by default)."""
+    from sim.bodies import SOURCE
+    out, mem = [], []
+    for body in bodies:
+        hops = 4 if body == SOURCE else 5  # + the adapter into the source body's observation
+        row = {"body": body, "hops": hops}
+        for session in ("peer", "client"):
+            r = _up(body, session)
+            if session == "peer":
+                mm = r.pop("mem_mb")
+                mem.append({"body": body, "session": session, "mem_mb": mm,
+                            "total_rss_mb": sum(v[0] for v in mm.values()),
+                            "total_pss_mb": sum(v[1] for v in mm.values())})
+            else:
+                r.pop("mem_mb")
+            row[session] = r
+        us = inproc.get(body)
+        row["inprocess_us_per_tick"] = us
+        if us is not None:
+            budget = us + hops * hop["hop_us_median"]
+            row["budget_us"] = budget
             for session in ("peer", "client"):
-                w1, t1 = _eval_over_bus(body, 1, session, tmp)
-                w2, t2 = _eval_over_bus(body, 2, session, tmp)
-                rate = (t2 - t1) / (w2 - w1) if w2 > w1 else float("nan")
-                row[session] = {"ticks": [t1, t2], "wall_s": [round(w1, 2), round(w2, 2)], "ticks_per_s": rate}
-            us = inproc.get(body)
-            row["inprocess_us_per_tick"] = us
-            if us is not None:
-                budget = us + hops * hop["hop_us_median"]
-                row["budget_us"] = budget
-                for session in ("peer", "client"):
-                    r = row[session]["ticks_per_s"]
-                    row[session]["over_budget"] = (1e6 / r) / budget if r == r and r > 0 else None
-                    row[session]["vs_inprocess"] = r / (1e6 / us) if r == r else None
-            out.append(row)
-    return out
+                rate = row[session]["ticks_per_s"]
+                row[session]["over_budget"] = (1e6 / rate) / budget
+                row[session]["vs_inprocess"] = rate / (1e6 / us)
+        out.append(row)
+    return out, mem
 
 
 # ---- memory per service ----------------------------------------------------------------------------
 def _children(pid: int) -> list[int]:
     out, todo = [], [pid]
     while todo:
-        p = todo.pop()
-        for t in Path(f"/proc/{p}/task").glob("*"):
+        q = todo.pop()
+        for t in Path(f"/proc/{q}/task").glob("*"):
             try:
                 kids = [int(k) for k in (t / "children").read_text().split()]
             except OSError:
@@ -162,16 +207,6 @@ def _children(pid: int) -> list[int]:
             out += kids
             todo += kids
     return out
-
-
-def _rss_kb(pid: int) -> int | None:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    except OSError:
-        return None
-    return None
 
 
 def _name(pid: int) -> str | None:
@@ -183,29 +218,6 @@ def _name(pid: int) -> str | None:
     if "-m" in argv:
         return argv[argv.index("-m") + 1]
     return None
-
-
-def bench_rss(bodies) -> list[dict]:
-    out = []
-    for body in bodies:
-        p = subprocess.Popen(_robograft("up", body, "--scenarios", "approach", "--episodes", "2", "--rerun", "off",
-                                        "--record", "none", "--listen", _free_endpoint()),
-                             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        peak: dict = {}
-        launcher = 0
-        while p.poll() is None:
-            launcher = max(launcher, _rss_kb(p.pid) or 0)
-            for c in _children(p.pid):
-                name, kb = _name(c), _rss_kb(c)
-                if name and kb:
-                    peak[name] = max(peak.get(name, 0), kb)
-            time.sleep(0.2)
-        if p.returncode != 0:
-            raise RuntimeError(f"robograft up {body} exited {p.returncode}")
-        services = {k: v / 1024 for k, v in sorted(peak.items(), key=lambda kv: -kv[1])}
-        out.append({"body": body, "launcher_mb": launcher / 1024, "services_mb": services,
-                    "total_mb": launcher / 1024 + sum(services.values())})
-    return out
 
 
 _IMPORTS = """
@@ -304,11 +316,12 @@ def render(res: dict) -> str:
         L.append("")
     if "lockstep" in res:
         h = res["hop"]
-        L += [f"Lockstep over the bus (`robograft eval --robot BODY --scenarios approach`, `--record none`): ticks/s "
-              "from the difference of a 1-episode and a 2-episode run (start-up cancels out). Raw hop: half the "
-              f"median round trip through a bare zenoh relay, peer sessions: {h['hop_us_median']:.0f} us (p90 "
-              f"{h['hop_us_p90']:.0f}, {h['n']} pings). Budget = in-process us/tick (exact render, above) + hops x "
-              "raw hop; targets: bus >= 0.5x in-process, bus tick <= 1.2x the budget.", "",
+        L += [f"Lockstep over the bus (`robograft up BODY --scenarios approach --rerun off --record none`, 9 episodes): "
+              "ticks/s from the first episode's end to the last's, as printed (the stack's start-up left out; ticks "
+              "from each episode's printed time). Raw hop: half the median round trip of a 220-byte sample through a "
+              f"bare zenoh relay, peer sessions: {h['hop_us_median']:.0f} us (p90 {h['hop_us_p90']:.0f}, {h['n']} "
+              "pings). Budget = in-process us/tick (exact render, above) + hops x raw hop; targets: bus >= 0.5x "
+              "in-process, bus tick <= 1.2x the budget.", "",
               "| body | hops | session | ticks/s | x in-process | tick / budget |", "|---|---|---|---|---|---|"]
         for r in res["lockstep"]:
             for s in ("peer", "client"):
@@ -316,21 +329,21 @@ def render(res: dict) -> str:
                 vs = f"{x['vs_inprocess']:.2f}" if x.get("vs_inprocess") is not None else "-"
                 ob = f"{x['over_budget']:.2f}" if x.get("over_budget") is not None else "-"
                 L.append(f"| {r['body']} | {r['hops']} | {s} | {x['ticks_per_s']:.0f} | {vs} | {ob} |")
-        L.append("")
-    if "rss" in res:
-        L += ["Peak RSS per service (`robograft up BODY --scenarios approach --episodes 2 --rerun off`, sampled every "
-              "0.2 s from /proc; the embedded router runs in the launcher). Target: a Nao stack under 400 MB.", "",
-              "| body | total MB | launcher MB | services (MB) |", "|---|---|---|---|"]
+        L += ["", "Memory of each stack in the peer run above: the peak per process, RSS and PSS (PSS shares a shared "
+              "page among the processes that map it, so it adds up; RSS counts torch's libraries once a process). "
+              "Target: a Nao stack under 400 MB.", "",
+              "| body | total RSS MB | total PSS MB | per process, PSS (RSS) MB |", "|---|---|---|---|"]
         for r in res["rss"]:
-            sv = ", ".join(f"{k.rsplit('.', 1)[-1]} {v:.0f}" for k, v in r["services_mb"].items())
-            L.append(f"| {r['body']} | {r['total_mb']:.0f} | {r['launcher_mb']:.0f} | {sv} |")
+            sv = ", ".join(f"{k.rsplit('.', 1)[-1]} {v[1]:.0f} ({v[0]:.0f})" for k, v in r["mem_mb"].items())
+            L.append(f"| {r['body']} | {r['total_rss_mb']:.0f} | {r['total_pss_mb']:.0f} | {sv} |")
         imp = res["imports"]
         prev, steps = None, []
         for k, v in imp.items():
-            steps.append(f"{k} {v:.0f}" if prev is None else f"+{k} {v - prev:+.0f}")
+            steps.append(f"{k} {v:.0f}" if prev is None else f"{k} {v - prev:+.0f}")
             prev = v
         L += ["", "Where a service's memory goes: one interpreter's RSS after each import in turn (MB): "
-              + ", ".join(steps) + ".", "", "Heavy modules each service's module imports: "
+              + ", ".join(steps) + ". Heavy modules each service's module imports at start-up (a learned "
+              "model's torch comes later, when it loads): "
               + "; ".join(f"`{k}` {', '.join(v) or 'none'}" for k, v in res["service_imports"].items()) + ".", ""]
     if "pool" in res:
         p = res["pool"]
@@ -379,14 +392,13 @@ def main(argv=None) -> int:
         res["hop"] = raw_hop()
         say(f"raw hop {res['hop']['hop_us_median']:.0f} us")
         inproc = {r["body"]: r["us_per_tick"] for r in res.get("ticks", []) if r["render"] == "exact"}
-        res["lockstep"] = bench_lockstep(bodies, res["hop"], inproc)
+        res["lockstep"], res["rss"] = bench_lockstep(bodies, res["hop"], inproc)
         say("lockstep: " + ", ".join(f"{r['body']} peer {r['peer']['ticks_per_s']:.0f} client "
                                      f"{r['client']['ticks_per_s']:.0f}" for r in res["lockstep"]))
-    if "rss" not in skip:
-        res["rss"] = bench_rss(bodies)
+        say("memory: " + ", ".join(f"{r['body']} RSS {r['total_rss_mb']:.0f} MB, PSS {r['total_pss_mb']:.0f} MB"
+                                   for r in res["rss"]))
         res["imports"] = import_rss()
         res["service_imports"] = service_imports()
-        say("rss: " + ", ".join(f"{r['body']} {r['total_mb']:.0f} MB" for r in res["rss"]))
     if "pool" not in skip:
         res["pool"] = bench_pool(args.pool_episodes)
         say(f"pool: {res['pool']}")
