@@ -83,7 +83,8 @@ def raw_hop(n: int = 300) -> dict:
     from services.runtime import zenoh_config
     endpoint = _free_endpoint()
     router = open_router(endpoint)
-    spec = {"mode": "peer", "connect": endpoint, "key": "rg/bench-scale/ping", "key_out": "rg/bench-scale/pong"}
+    from bus_schema import key
+    spec = {"mode": "peer", "connect": endpoint, "key": key("bench-scale", "obs"), "key_out": key("bench-scale-out", "obs")}
     relay = subprocess.Popen([sys.executable, "-m", "bench", "worker", "relay", json.dumps(spec)], cwd=ROOT,
                              stdout=subprocess.PIPE, text=True)
     try:
