@@ -191,7 +191,10 @@ class NavEnv(gym.Env):
     # ---- internals ------------------------------------------------------------------------
     def _observe(self) -> None:
         ep = self.episode
-        views = ep.views(full=True)  # the whole picture for rgb_array; the detector reads its views
+        # The whole picture only where someone looks at it (rgb_array, the dict observation): the
+        # detector reads its views, the same pixels either way, and a training run (robograft
+        # finetune) spends half its tick on a frame nobody would see.
+        views = ep.views(full=self.render_mode is not None or self.obs_mode == "dict")
         self._img = views.frame
         self._joints = ep.robot.joints() if self.has_head else None
         self._obs = self.detector.step(views, ep.t, self._joints)

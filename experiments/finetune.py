@@ -1,0 +1,811 @@
+"""Fine-tune the migrated pipeline end to end on the target body (issue 23), and learn the body from
+scratch with the same RL as the baseline a user would pick instead.
+
+    robograft finetune --to nao [--methods dagger,ppo,scratch] [--train controller] [--steps N]
+                       [--report] [--quick]
+
+The starting point is the migrated pipeline as `robograft defaults --to BODY` chose it for the
+controller (models/<body>/defaults.json; the geometric adapter and the modelled mapper where the
+body has no choice): adapter -> controller -> mapper. Each learned part becomes a torch layer
+(learning/layers.py) with its own normalisation held fixed, so the trained part is saved as the
+part it was: same family, sizes, fields; a normal model file with `selected_on`.
+
+Methods:
+  * **dagger**: the footprint-matched source expert (the Pioneer's defined controller, which on the
+    Pioneer given the target's footprint is the fair score's source row) reads the observation the
+    target's adapter makes and labels every tick the migrated target visits; the controller copy is
+    retrained on the aggregate of all rounds (each net of the combined controller on its own
+    behaviour's label: approach on the target's fields, avoid on the ball's). The adapter is not
+    retrained: DAgger has no label for it (the Pioneer's own observation of the Nao's world is not a
+    thing the target body can see).
+  * **ppo**: PPO (CleanRL-style, in torch) whose policy is the pipeline, the parts its layers: the
+    Gaussian's mean is mapper(controller(adapter(observation))); `--train` says which parts learn
+    (the rest stay frozen), the log-std is learned. The critic is a small net of its own on the
+    body's observation vector.
+  * **scratch**: the same PPO, env, budget and seeds, with a plain 64-64 tanh policy from the
+    body's observation vector to its API command: learning the body from nothing.
+
+Reward: the env's task outcome (robograft/envs.py: +1 success, -1 crash, -0.5 lost, -0.01 a tick)
+plus potential-based shaping F = gamma * phi(s') - phi(s) with phi = -(distance of the camera to
+the target's face) / 1 m, and phi = 0 at the end of an episode. Shaping of that form leaves the
+optimal policies of the task unchanged (Ng, Harada and Russell 1999); it only says "closer is
+better" on the ticks between outcomes that are 200-400 ticks apart.
+
+Scenarios: training episodes come from a draw of its own (`combined_train`, generated here with
+seed 41 from the combined set's starts, as combined_val/report/fresh are with theirs); every choice
+(the DAgger round, the PPO checkpoint) is made on `combined_val`; `--report` measures the chosen
+parts on `combined_report` and `combined_fresh`, which nothing chose on.
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from bus_schema import OBS_FIELDS
+
+OBJECTS = ("target", "obstacle")
+P_FIELDS = [f"{o}.{f}" for o in OBJECTS for f in OBS_FIELDS["pioneer"]]
+PARTS = ("adapter", "controller", "mapper")
+METHODS = ("dagger", "ppo", "scratch")
+TRAIN_SET = {"n": 60, "seed": 41, "prefix": "combined-train", "seed0": 10000}
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    to: str = "nao"
+    """the target body (a declared body's name or a body file)"""
+    controller: str = "models/controller-best-env"
+    """the migrated controller (its learned copy: DAgger retrains it)"""
+    methods: tuple = METHODS
+    train: tuple = ("controller",)
+    """the parts PPO trains (adapter, controller, mapper)"""
+    seed: int = 0
+    dagger_iters: int = 4
+    dagger_episodes: int = 30
+    """training episodes the migrated target drives per DAgger round"""
+    dagger_epochs: int = 40
+    dagger_lr: float = 1e-3
+    steps: int = 60000
+    """PPO's budget of environment steps (fine-tune and scratch alike)"""
+    rollout: int = 1024
+    epochs: int = 4
+    minibatch: int = 256
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip: float = 0.2
+    lr_finetune: float = 1e-4
+    """a working policy moves in small steps (CleanRL's 3e-4 for a random one)"""
+    lr_scratch: float = 3e-4
+    lr_critic: float = 1e-3
+    critic_warmup: int = 2
+    """fine-tune: rollouts in which only the critic learns (a random critic's advantages would
+    push a working policy anywhere); their steps count in the budget"""
+    init_std: float = 0.2
+    shaping: float = 1.0
+    val_starts: int | None = None
+    """first N starts of combined_val (None: all 20)"""
+    val_indices: tuple = (0, 1)
+    evals: int = 6
+    """evaluations on validation across PPO's budget (the curve's points)"""
+    report_indices: tuple = (0, 1, 2, 3, 4)
+    fresh_indices: tuple = (0, 1)
+    models_dir: str = "models"
+    recordings: str = "recordings/finetune"
+
+
+def quick(cfg: FinetuneConfig) -> FinetuneConfig:
+    """A smoke run of every stage in seconds (tests): a few episodes, one PPO rollout each."""
+    return replace(cfg, dagger_iters=1, dagger_episodes=1, dagger_epochs=2, steps=256, rollout=128, minibatch=64,
+                   critic_warmup=1, val_starts=1, val_indices=(0,), evals=1)
+
+
+# ---- scenarios -----------------------------------------------------------------------------------
+def train_scenarios():
+    from sim.scenario import parse
+    from sim.scenarios.generate import combined_moved
+    t = TRAIN_SET
+    return parse({"scenarios": combined_moved(t["n"], t["seed"], t["prefix"], t["seed0"])}, "combined_train")
+
+
+def val_tasks(cfg: FinetuneConfig) -> list:
+    from sim import scenario
+    return [(s, i) for s in scenario.load("combined_val")[:cfg.val_starts] for i in cfg.val_indices]
+
+
+# ---- the starting pipeline -----------------------------------------------------------------------
+@dataclass
+class Start:
+    body: object
+    adapter: str
+    controller: str
+    mapper: str
+    chosen_by: str
+
+
+def starting_pipeline(to: str, controller: str) -> Start:
+    """What the migrated target runs with `controller`: defaults.json's validated pair, else the
+    expert-modelled parts (geometric adapter, modelled mapper)."""
+    from robograft.bodystack import body_defaults
+    from sim.bodies import SOURCE, load_body
+    body = load_body(to)
+    if body.name == SOURCE:
+        raise ValueError(f"finetune --to {to}: the {SOURCE} is the source body; fine-tuning moves a migrated "
+                         "pipeline on a target body (nao, omni, or a body file)")
+    if controller == "defined":
+        raise ValueError("finetune --controller defined: the defined controller has no weights to train; "
+                         "give its learned copy (e.g. models/controller-best-env)")
+    d = body_defaults(body.name, controller)
+    if d is not None:
+        return Start(body, d["adapter"], controller, d["mapper"], f"models/{body.name}/defaults.json ({d['for']})")
+    return Start(body, "geometric", controller, "modelled", "no validated choice: the expert-modelled parts")
+
+
+def modelled_as_linear(body):
+    """The body's modelled mapper as a linear part (decision -> command): its slopes measured on
+    decisions small enough that nothing clips, so a trained mapper can start from it."""
+    from learning.data import Normalization
+    from learning.policy import make_policy
+    from services.action_mapper import make_mapper
+    m = make_mapper(body, "modelled")
+    fields = list(body.command_fields)
+    eps = 1e-3
+
+    def cmd(f, t):
+        c = m.step({"forward": f, "turn": t})
+        return np.array([c[k] for k in fields], np.float64)
+    b = cmd(0.0, 0.0)
+    w = np.stack([(cmd(eps, 0.0) - b) / eps, (cmd(0.0, eps) - b) / eps], axis=1)
+    norm = Normalization(np.zeros(2), np.ones(2), np.zeros(len(fields)), np.ones(len(fields)), 0.01)
+    return make_policy("linear", {"n_in": 2, "n_out": len(fields)}, {"out.weight": w, "out.bias": b},
+                       ["decision.forward", "decision.turn"], fields, norm,
+                       {"mapper": {"method": "modelled, as a linear part", "target": body.name}})
+
+
+class PipelineAgent:
+    """The migrated pipeline as a policy whose layers are its parts.
+
+    A tick's features: the adapted (Pioneer-format) observation the numpy adapter core made, and,
+    where the adapter learns, the adapter net's inputs and which adapted fields came from the net
+    this tick (an object the Pioneer's hold rule shows as held is a constant of the history, not of
+    the weights). Re-evaluated on them, the layers give the rollout's own actions to rounding.
+    """
+
+    kind = "pipeline"
+
+    def __init__(self, start: Start, train=("controller",), init_std: float = 0.2):
+        import torch
+
+        from learning.layers import PartLayer
+        from learning.policy import load_policy
+        from services.action_mapper import LearnedMapper
+        from services.adapter import Adapter
+        from services.learned import parse_envelope, resolve_model
+        self.start, self.body = start, start.body
+        bad = [p for p in train if p not in PARTS]
+        if bad:
+            raise ValueError(f"--train {','.join(train)}: {bad} not parts of the pipeline; choose from {', '.join(PARTS)}")
+        self.train = tuple(train)
+        ctl = load_policy(resolve_model(start.controller), expect_outputs=["forward", "turn"])
+        env = parse_envelope(ctl.meta.get("input_envelope"), list(ctl.input_fields), start.controller)
+        self.controller = PartLayer(ctl, P_FIELDS, env)
+        self.adapter = None
+        if start.adapter not in ("geometric", "identity"):
+            if "," in start.adapter:
+                raise ValueError(f"adapter {start.adapter!r}: fine-tuning takes one adapter model, not a list")
+            pol = load_policy(resolve_model(start.adapter))
+            self.adapter = PartLayer(pol, pol.input_fields)
+            self._adapter_out = [P_FIELDS.index(f) if f in P_FIELDS else -1 for f in self.adapter.output_fields]
+        elif "adapter" in self.train:
+            raise ValueError(f"--train adapter: the {self.body.name}'s adapter is the {start.adapter} one, derived "
+                             "from the two declarations; it has no weights (train controller and/or mapper)")
+        if start.mapper == "modelled":
+            self.mapper = PartLayer(modelled_as_linear(self.body), ["decision.forward", "decision.turn"])
+        else:
+            LearnedMapper(start.mapper, self.body)  # refuses a mapper of another body, naming it
+            self.mapper = PartLayer(load_policy(resolve_model(start.mapper)), ["decision.forward", "decision.turn"])
+        self.command_fields = list(self.body.command_fields)
+        self.log_std = torch.nn.Parameter(torch.full((len(self.command_fields),), math.log(init_std), dtype=torch.float64))
+        self.adapter_spec = start.adapter
+        self.sync()
+
+    def layers(self) -> dict:
+        return {"adapter": self.adapter, "controller": self.controller, "mapper": self.mapper}
+
+    def parameters(self) -> list:
+        out = [self.log_std]
+        for name, layer in self.layers().items():
+            if layer is None:
+                continue
+            for p in layer.parameters():
+                p.requires_grad_(name in self.train)
+                if name in self.train:
+                    out.append(p)
+        return out
+
+    def state_dict(self) -> dict:
+        return {"log_std": self.log_std.detach().clone(),
+                **{n: l.state_dict() for n, l in self.layers().items() if l is not None}}
+
+    def load_state_dict(self, sd: dict) -> None:
+        import torch
+        with torch.no_grad():
+            self.log_std.copy_(sd["log_std"])
+        for n, l in self.layers().items():
+            if l is not None:
+                l.load_state_dict(sd[n])
+        self.sync()
+
+    def sync(self) -> None:
+        """The numpy cores from the layers' current weights: rollouts run them (a torch call per
+        tick costs more than the nets), updates run the layers. The adapter's hold state is its
+        core's, per episode."""
+        from services.adapter import Adapter, LearnedAdapter
+        if self.adapter is None:
+            self.core = Adapter(self.adapter_spec, body=self.body).core
+        else:
+            self.core = LearnedAdapter([self.adapter.to_policy(dtype=np.float64)])
+        c = self.controller
+        self._ctl = c.to_policy(dtype=np.float64)
+        self._ctl_idx = np.array([P_FIELDS.index(f) for f in self._ctl.input_fields])
+        self._ctl_lo, self._ctl_hi = c.lo.numpy()[self._ctl_idx], c.hi.numpy()[self._ctl_idx]
+        self._map = self.mapper.to_policy(dtype=np.float64)
+        self.std = np.exp(self.log_std.detach().numpy())
+
+    def act(self, f: dict) -> np.ndarray:
+        """The Gaussian's mean for one tick's features, in numpy (the layers' forward, to rounding)."""
+        x = np.clip(f["p"][self._ctl_idx], self._ctl_lo, self._ctl_hi)
+        return self._map.step(self._ctl.step(x))
+
+    def reset(self) -> None:
+        self.core.reset()
+
+    def features(self, vec, obs: dict) -> dict:
+        adapted = self.core.step(obs)
+        f = {"p": np.array([adapted[o][k] for o in OBJECTS for k in OBS_FIELDS["pioneer"]], np.float64),
+             "native": np.asarray(vec, np.float64)}
+        if self.adapter is not None and "adapter" in self.train:
+            f["ax"] = np.array([obs[o][k] for o, _, k in (fl.partition(".") for fl in self.adapter.input_fields)],
+                               np.float64)
+            f["amask"] = np.array([i >= 0 and P_FIELDS[i].split(".")[1] in ("x", "y", "size")
+                                   and adapted[P_FIELDS[i].split(".")[0]]["visible"] == 1 for i in self._adapter_out])
+        f["adapted"] = adapted
+        return f
+
+    def decision_input(self, batch: dict):
+        import torch
+        p = batch["p"]
+        if "ax" in batch:
+            y = self.adapter(batch["ax"])
+            lo = torch.tensor([-1.0 if P_FIELDS[i].endswith((".x", ".y")) else 0.0 for i in self._adapter_out],
+                              dtype=torch.float64)
+            y = torch.maximum(torch.minimum(y, torch.ones_like(lo)), lo)
+            cols = [j for j, i in enumerate(self._adapter_out) if i >= 0]
+            idx = torch.tensor([self._adapter_out[j] for j in cols])
+            m = batch["amask"][:, cols]
+            p = p.clone()
+            p[:, idx] = torch.where(m, y[:, cols], p[:, idx])
+        return p
+
+    def mean(self, batch: dict):
+        return self.mapper(self.controller(self.decision_input(batch)))
+
+    def save(self, stem_dir: Path, selected_on: dict, note: str) -> dict:
+        """The trained parts as normal parts under stem_dir (adapter, controller, mapper): the ones
+        that did not move are named as they were, not copied."""
+        from learning.policy import save_policy
+        stem_dir.mkdir(parents=True, exist_ok=True)
+        out = {"adapter": self.start.adapter, "controller": self.start.controller, "mapper": self.start.mapper}
+        for name in self.train:
+            layer = self.layers()[name]
+            pol = layer.to_policy()
+            extra = {"selected_on": selected_on, "note": note, "selected_from": str(getattr(self.start, name))}
+            if name == "mapper":
+                info = dict(pol.meta.get("mapper") or {})
+                info.update(target=self.body.name, finetuned_from=self.start.mapper)
+                extra["mapper"] = info
+            save_policy(pol, stem_dir / name, extra)
+            out[name] = str(stem_dir / name)
+        return out
+
+
+class ScratchAgent:
+    """The baseline: a 64-64 tanh net from the body's observation vector (scaled into [-1, 1] by the
+    env's bounds) to its API command, initialised at random, the output layer small (CleanRL)."""
+
+    kind = "scratch"
+
+    def __init__(self, env, init_std: float = 0.2, seed: int = 0):
+        import torch
+        from torch import nn
+        torch.manual_seed(seed)
+        n_in, n_out = env.observation_space.shape[0], env.action_space.shape[0]
+        self.net = nn.Sequential(nn.Linear(n_in, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, n_out)).double()
+        with torch.no_grad():
+            self.net[-1].weight.mul_(0.01)
+            self.net[-1].bias.zero_()
+        self.log_std = nn.Parameter(torch.full((n_out,), math.log(init_std), dtype=torch.float64))
+        self.lo = torch.tensor(env.observation_space.low, dtype=torch.float64)
+        self.hi = torch.tensor(env.observation_space.high, dtype=torch.float64)
+        self.train = ("policy",)
+        self.sync()
+
+    def parameters(self):
+        return [self.log_std, *self.net.parameters()]
+
+    def state_dict(self):
+        return {"log_std": self.log_std.detach().clone(), "net": self.net.state_dict()}
+
+    def load_state_dict(self, sd):
+        import torch
+        with torch.no_grad():
+            self.log_std.copy_(sd["log_std"])
+        self.net.load_state_dict(sd["net"])
+        self.sync()
+
+    def sync(self):
+        self._w = [(m.weight.detach().numpy().T.copy(), m.bias.detach().numpy().copy())
+                   for m in self.net if hasattr(m, "weight")]
+        self._lo, self._hi = self.lo.numpy(), self.hi.numpy()
+        self.std = np.exp(self.log_std.detach().numpy())
+
+    def act(self, f: dict) -> np.ndarray:
+        x = 2 * (f["native"] - self._lo) / (self._hi - self._lo) - 1
+        for k, (w, b) in enumerate(self._w):
+            x = x @ w + b
+            if k < len(self._w) - 1:
+                x = np.tanh(x)
+        return x
+
+    def reset(self):
+        pass
+
+    def features(self, vec, obs):
+        return {"native": np.asarray(vec, np.float64)}
+
+    def mean(self, batch):
+        x = 2 * (batch["native"] - self.lo) / (self.hi - self.lo) - 1
+        return self.net(x)
+
+
+def _batch(feats: list[dict]) -> dict:
+    import torch
+    out = {}
+    for k in feats[0]:
+        if k == "adapted":
+            continue
+        a = np.stack([f[k] for f in feats])
+        out[k] = torch.from_numpy(a) if a.dtype != bool else torch.from_numpy(a)
+    return out
+
+
+def make_env(body):
+    from robograft.envs import NavEnv
+    return NavEnv(robot=body)
+
+
+def potential(ep) -> float:
+    return -ep.distance_to_target()
+
+
+# ---- evaluation on validation (in-process, the env's episodes) ------------------------------------
+def run_episodes(agent, env, tasks, progress: str | None = None) -> list[dict]:
+    """Deterministic episodes (the Gaussian's mean) of `agent` on (scenario, index) tasks."""
+    from tqdm import tqdm
+    out = []
+    for sc, i in tqdm(tasks, desc=progress, disable=progress is None, file=sys.stderr, leave=False, unit="ep"):
+        vec, info = env.reset(options={"scenario": sc, "index": i})
+        agent.reset()
+        done = False
+        while not done:
+            vec, _, term, trunc, info = env.step(agent.act(agent.features(vec, info["obs"])))
+            done = term or trunc
+        out.append({"scenario": sc.name, "index": i, "outcome": info["outcome"], "ticks": info["tick"]})
+    return out
+
+
+def rate(eps: list[dict]) -> dict:
+    from robograft.evaluation import wilson
+    k, n = sum(e["outcome"] == "success" for e in eps), len(eps)
+    lo, hi = wilson(k, n)
+    return {"successes": k, "episodes": n, "rate": k / n if n else 0.0, "ci95": [round(lo, 4), round(hi, 4)]}
+
+
+# ---- DAgger --------------------------------------------------------------------------------------
+def expert_labels(agent: PipelineAgent, adapted: dict) -> list[np.ndarray]:
+    """The footprint-matched source expert's decision on the adapted observation, split per net of
+    the controller where its nets are the combined behaviour's (approach reads the target, avoid the
+    ball): each net learns its own behaviour's label; otherwise one label for the whole."""
+    from services.controller import ControllerConfig, approach, avoid
+    cfg = ControllerConfig()
+    nets = agent.controller.nets
+    objs = [{f.partition(".")[0] for f in n.input_fields} for n in nets]
+    if agent.controller.composite == "sum" and objs == [{"target"}, {"obstacle"}]:
+        return [np.array(approach(adapted["target"], cfg)), np.array(avoid(adapted["obstacle"], cfg))]
+    f1, t1 = approach(adapted["target"], cfg)
+    f2, t2 = avoid(adapted["obstacle"], cfg)
+    return [np.array([f1 + f2, t1 + t2])]
+
+
+def dagger(cfg: FinetuneConfig, start: Start, log) -> dict:
+    import torch
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    agent = PipelineAgent(start, train=("controller",), init_std=cfg.init_std)
+    env = make_env(start.body)
+    train = train_scenarios()
+    vt = val_tasks(cfg)
+    ck = Path(cfg.recordings) / start.body.name / "dagger"
+    ck.mkdir(parents=True, exist_ok=True)
+    X, Ys = [], None
+    steps, curve, states = 0, [], []
+    opt = torch.optim.Adam(agent.controller.parameters(), lr=cfg.dagger_lr)
+    for it in range(cfg.dagger_iters + 1):
+        v = rate(run_episodes(agent, env, vt, progress=f"dagger round {it}: validation"))
+        curve.append({"round": it, "env_steps": steps, **v})
+        states.append(agent.state_dict())
+        torch.save(agent.state_dict(), ck / f"round-{it}.pt")
+        log(f"dagger round {it}: {steps} env steps, validation {v['successes']}/{v['episodes']}")
+        if it == cfg.dagger_iters:
+            break
+        for k in range(cfg.dagger_episodes):
+            sc = train[int(rng.integers(len(train)))]
+            vec, info = env.reset(options={"scenario": sc, "index": int(rng.integers(1000))})
+            agent.reset()
+            done = False
+            while not done:
+                f = agent.features(vec, info["obs"])
+                labels = expert_labels(agent, f["adapted"])
+                X.append(f["p"])
+                Ys = [[] for _ in labels] if Ys is None else Ys
+                for y, lab in zip(Ys, labels):
+                    y.append(lab)
+                vec, _, term, trunc, info = env.step(agent.act(f))
+                steps += 1
+                done = term or trunc
+        Xt = torch.from_numpy(np.stack(X))
+        Yt = [torch.from_numpy(np.stack(y)) for y in Ys]
+        n = len(Xt)
+        for _ in range(cfg.dagger_epochs):
+            perm = torch.from_numpy(rng.permutation(n))
+            for b in range(0, n, cfg.minibatch):
+                idx = perm[b:b + cfg.minibatch]
+                outs = agent.controller.part_outputs(Xt[idx]) if len(Yt) > 1 else [agent.controller(Xt[idx])]
+                loss = sum(((o - y[idx]) ** 2).mean() for o, y in zip(outs, Yt))
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+        agent.sync()
+        log(f"dagger round {it + 1}: aggregate {n} labelled ticks, loss {float(loss.detach()):.4f}")
+    best = max(range(len(curve)), key=lambda i: (curve[i]["successes"], i))
+    agent.load_state_dict(states[best])
+    return {"agent": agent, "curve": curve, "chosen": best, "env_steps": steps, "labelled_ticks": len(X)}
+
+
+# ---- PPO -----------------------------------------------------------------------------------------
+def ppo(cfg: FinetuneConfig, agent, env, lr: float, tag: str, log) -> dict:
+    """CleanRL's PPO (one env, GAE, clipped surrogate) on `agent`'s Gaussian; validation at `evals`
+    points across the budget; the best checkpoint on validation is kept (ties: the latest, which has
+    learned from more of the body's experience)."""
+    import torch
+    from torch import nn
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    n_obs = env.observation_space.shape[0]
+    critic = nn.Sequential(nn.Linear(n_obs, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, 1)).double()
+    lo = torch.tensor(env.observation_space.low, dtype=torch.float64)
+    hi = torch.tensor(env.observation_space.high, dtype=torch.float64)
+    value = lambda b: critic(2 * (b["native"] - lo) / (hi - lo) - 1).squeeze(-1)  # noqa: E731
+    opt_a = torch.optim.Adam(agent.parameters(), lr=lr)
+    opt_c = torch.optim.Adam(critic.parameters(), lr=cfg.lr_critic)
+    train = train_scenarios()
+    vt = val_tasks(cfg)
+    ck = Path(cfg.recordings) / agent_body(agent, env) / tag
+    ck.mkdir(parents=True, exist_ok=True)
+    every = max(cfg.rollout, cfg.steps // max(cfg.evals, 1))
+    curve, states = [], []
+
+    def evaluate(steps):
+        v = rate(run_episodes(agent, env, vt, progress=f"{tag}: validation at {steps} steps"))
+        curve.append({"env_steps": steps, **v})
+        states.append(agent.state_dict())
+        torch.save({"agent": agent.state_dict(), "critic": critic.state_dict()}, ck / f"steps-{steps}.pt")
+        log(f"{tag}: {steps} env steps, validation {v['successes']}/{v['episodes']}")
+
+    evaluate(0)
+    steps, rollouts, next_eval, episodes, outcomes = 0, 0, every, 0, {}
+
+    def new_episode():
+        sc = train[int(rng.integers(len(train)))]
+        vec, info = env.reset(options={"scenario": sc, "index": int(rng.integers(1000))})
+        agent.reset()
+        return vec, info, potential(env.episode)
+
+    vec, info, phi = new_episode()
+    while steps < cfg.steps:
+        feats, acts, logps, rews, dones, vals = [], [], [], [], [], []
+        for _ in range(min(cfg.rollout, cfg.steps - steps)):
+            f = agent.features(vec, info["obs"])
+            mu, std = agent.act(f), agent.std
+            a = mu + std * rng.standard_normal(mu.shape)
+            logp = float(np.sum(-0.5 * ((a - mu) / std) ** 2 - np.log(std) - 0.5 * math.log(2 * math.pi)))
+            with torch.no_grad():
+                v = value({"native": torch.from_numpy(f["native"][None])})[0]
+            vec, r, term, trunc, info = env.step(a)
+            steps += 1
+            done = term or trunc
+            phi2 = 0.0 if done else potential(env.episode)
+            r += cfg.shaping * (cfg.gamma * phi2 - phi)
+            phi = phi2
+            f.pop("adapted", None)
+            feats.append(f)
+            acts.append(a)
+            logps.append(logp)
+            rews.append(r)
+            dones.append(done)
+            vals.append(v)
+            if done:
+                episodes += 1
+                outcomes[info["outcome"]] = outcomes.get(info["outcome"], 0) + 1
+                vec, info, phi = new_episode()
+        with torch.no_grad():  # the critic reads the body's own vector: no adapter tick is spent on it
+            last_v = value({"native": torch.from_numpy(np.asarray(vec, np.float64)[None])})[0]
+        T = len(rews)
+        adv = torch.zeros(T, dtype=torch.float64)
+        gae = 0.0
+        for t in reversed(range(T)):
+            nv = last_v if t == T - 1 else vals[t + 1]
+            nonterm = 0.0 if dones[t] else 1.0
+            delta = rews[t] + cfg.gamma * nv * nonterm - vals[t]
+            gae = delta + cfg.gamma * cfg.lam * nonterm * gae
+            adv[t] = gae
+        V = torch.stack(vals)
+        ret = adv + V
+        B = _batch(feats)
+        A = torch.from_numpy(np.stack(acts))
+        LP = torch.tensor(logps, dtype=torch.float64)
+        policy_learns = not (tag != "scratch" and rollouts < cfg.critic_warmup)
+        for _ in range(cfg.epochs):
+            perm = torch.from_numpy(rng.permutation(T))
+            for s in range(0, T, cfg.minibatch):
+                idx = perm[s:s + cfg.minibatch]
+                mb = {k: v[idx] for k, v in B.items()}
+                vloss = 0.5 * ((value(mb) - ret[idx]) ** 2).mean()
+                opt_c.zero_grad()
+                vloss.backward()
+                nn.utils.clip_grad_norm_(critic.parameters(), 0.5)
+                opt_c.step()
+                if not policy_learns:
+                    continue
+                mu = agent.mean(mb)
+                dist = torch.distributions.Normal(mu, agent.log_std.exp())
+                ratio = (dist.log_prob(A[idx]).sum(-1) - LP[idx]).exp()
+                a_n = adv[idx]
+                a_n = (a_n - a_n.mean()) / (a_n.std() + 1e-8)
+                ploss = torch.max(-a_n * ratio, -a_n * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
+                opt_a.zero_grad()
+                ploss.backward()
+                nn.utils.clip_grad_norm_(agent.parameters(), 0.5)
+                opt_a.step()
+        agent.sync()
+        rollouts += 1
+        log(f"{tag}: {steps}/{cfg.steps} steps, {episodes} episodes {outcomes}, std "
+            f"{[round(float(x), 3) for x in agent.std]}")
+        if steps >= next_eval or steps >= cfg.steps:
+            evaluate(steps)
+            next_eval += every
+    best = max(range(len(curve)), key=lambda i: (curve[i]["successes"], i))
+    agent.load_state_dict(states[best])
+    return {"agent": agent, "curve": curve, "chosen": best, "env_steps": steps, "episodes": episodes,
+            "outcomes": outcomes}
+
+
+def agent_body(agent, env) -> str:
+    return env.body.name
+
+
+# ---- the run -------------------------------------------------------------------------------------
+def selected_on(cfg: FinetuneConfig, method: str, res: dict) -> dict:
+    from sim import scenario
+    starts = [s.name for s in scenario.load("combined_val")[:cfg.val_starts]]
+    key = "round" if method == "dagger" else "env_steps"
+    return {"what": f"closed-loop success on validation starts and seeds of every {method} checkpoint "
+                    "(experiments/finetune.py); the best, ties to the latest",
+            "scenarios": "combined_val", "starts": starts, "indices": list(cfg.val_indices),
+            "candidates": {f"{key} {c[key]}": {k: c[k] for k in ("successes", "episodes", "ci95")} for c in res["curve"]},
+            "chosen": f"{key} {res['curve'][res['chosen']][key]}",
+            "trained_on": f"combined_train (sim.scenarios.generate.combined_moved{tuple(TRAIN_SET.values())})",
+            "env_steps": res["env_steps"], "seed": cfg.seed,
+            "never_used_for": "any reported rate (combined_report, combined_fresh)"}
+
+
+def run(cfg: FinetuneConfig, log=None) -> dict:
+    import torch
+    torch.set_num_threads(1)
+    import cv2
+    cv2.setNumThreads(1)
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    start = starting_pipeline(cfg.to, cfg.controller)
+    body = start.body.name
+    log(f"finetune --to {body}: start = adapter {start.adapter}, controller {start.controller}, mapper "
+        f"{start.mapper} ({start.chosen_by})")
+    out_models = Path(cfg.models_dir) / body / "finetune"
+    res = {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
+           "start": {"adapter": start.adapter, "controller": start.controller, "mapper": start.mapper,
+                     "chosen_by": start.chosen_by}, "methods": {}}
+    before = PipelineAgent(start, train=PARTS if start.adapter not in ("geometric", "identity") else
+                           ("controller", "mapper"))
+    for method in cfg.methods:
+        t0 = time.monotonic()
+        if method == "dagger":
+            r = dagger(cfg, start, log)
+        elif method == "ppo":
+            agent = PipelineAgent(start, train=cfg.train, init_std=cfg.init_std)
+            r = ppo(cfg, agent, make_env(start.body), cfg.lr_finetune, "ppo", log)
+        elif method == "scratch":
+            env = make_env(start.body)
+            r = ppo(cfg, ScratchAgent(env, cfg.init_std, cfg.seed), env, cfg.lr_scratch, "scratch", log)
+        else:
+            raise ValueError(f"--methods: {method!r} is not one of {', '.join(METHODS)}")
+        agent = r.pop("agent")
+        sel = selected_on(cfg, method, r)
+        entry = {k: v for k, v in r.items()} | {"wall_s": round(time.monotonic() - t0, 1), "selected_on": sel}
+        if isinstance(agent, PipelineAgent):
+            note = (f"robograft finetune --to {body}: {method} from adapter {start.adapter}, controller "
+                    f"{start.controller}, mapper {start.mapper}")
+            entry["parts"] = agent.save(out_models / method, sel, note)
+            entry["moved"] = moved_parts(before, agent)
+        else:
+            import torch as _t
+            d = out_models / method
+            d.mkdir(parents=True, exist_ok=True)
+            _t.save(agent.state_dict(), d / "policy.pt")
+            entry["policy"] = str(d / "policy.pt")
+        res["methods"][method] = entry
+    return res
+
+
+def moved_parts(before: PipelineAgent, after: PipelineAgent) -> dict:
+    from learning.layers import moved
+    out = {}
+    for name in PARTS:
+        a, b = before.layers()[name], after.layers()[name]
+        if a is None:
+            out[name] = None
+            continue
+        m = moved(a.to_policy(dtype=np.float64), b.to_policy(dtype=np.float64))
+        out[name] = {"relative": round(m["relative"], 5), "trained": name in after.train}
+    return out
+
+
+# ---- report --------------------------------------------------------------------------------------
+def report(cfg: FinetuneConfig, res: dict, jobs: int = 1, log=None) -> dict:
+    """The chosen parts of each method on report starts (combined_report, combined_fresh), beside
+    the migrated pipeline before fine-tuning and the footprint-matched source, with retention."""
+    from experiments.evaluate import Row, plan, row_summary, run_row
+    from experiments.fairscore import retention
+    from sim.bodies import SOURCE
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    body = res["start"]
+    target = Path(cfg.to).stem
+    out = {}
+    for set_name, indices in (("combined_report", cfg.report_indices), ("combined_fresh", cfg.fresh_indices)):
+        tasks = plan(set_name, indices)
+        rows = {}
+        matched = run_row(Row(SOURCE, cfg.controller, footprint_of=target), tasks, jobs=jobs,
+                          desc=f"{set_name}: source, target's footprint")
+        rows["source, target's footprint"] = {"row": f"Pioneer with the {target}'s footprint", **row_summary(matched)}
+        specs = {"before": body}
+        for m, e in res["methods"].items():
+            if "parts" in e:
+                specs[m] = e["parts"]
+        for name, p in specs.items():
+            eps = run_row(Row(target, p["controller"], adapter=p["adapter"], mapper=p["mapper"]), tasks, jobs=jobs,
+                          desc=f"{set_name}: {name}")
+            rows[name] = {"row": name, "parts": p, **row_summary(eps), "retention": retention(matched, eps)}
+            log(f"{set_name} {name}: {rows[name]['successes']}/{rows[name]['episodes']}")
+        if "scratch" in res["methods"]:
+            eps = scratch_episodes(cfg, res["methods"]["scratch"]["policy"], tasks)
+            rows["scratch"] = {"row": "scratch", **row_summary(eps), "retention": retention(matched, eps)}
+            log(f"{set_name} scratch: {rows['scratch']['successes']}/{rows['scratch']['episodes']}")
+        out[set_name] = {"indices": list(indices), "episodes_a_row": len(tasks), "rows": rows}
+    return out
+
+
+def scratch_episodes(cfg: FinetuneConfig, policy_pt: str, tasks: list) -> list[dict]:
+    import torch
+
+    from sim.scenario import parse
+    from sim.bodies import load_body
+    body = load_body(cfg.to)
+    env = make_env(body)
+    agent = ScratchAgent(env, cfg.init_std, cfg.seed)
+    agent.load_state_dict(torch.load(policy_pt, weights_only=True))
+    return run_episodes(agent, env, [(parse({"scenarios": [sc]})[0], i) for sc, i in tasks],
+                        progress="report: scratch")
+
+
+# ---- the page ------------------------------------------------------------------------------------
+def plot_curves(res_by_body: dict, path: Path) -> Path:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, len(res_by_body), figsize=(6 * len(res_by_body), 4), squeeze=False)
+    for ax, (body, res) in zip(axes[0], res_by_body.items()):
+        for m, e in res["methods"].items():
+            xs = [c["env_steps"] for c in e["curve"]]
+            ys = [100 * c["rate"] for c in e["curve"]]
+            lo = [100 * c["ci95"][0] for c in e["curve"]]
+            hi = [100 * c["ci95"][1] for c in e["curve"]]
+            ax.plot(xs, ys, marker="o", label={"dagger": "DAgger (fine-tune)", "ppo": "PPO fine-tune",
+                                               "scratch": "PPO from scratch"}[m])
+            ax.fill_between(xs, lo, hi, alpha=0.15)
+        ax.set_title(f"{body}: success on validation starts")
+        ax.set_xlabel("environment steps on the target body")
+        ax.set_ylabel("success (%)")
+        ax.set_ylim(0, 100)
+        ax.legend()
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def cmd_finetune(args) -> int:
+    methods = tuple(m for m in args.methods.split(",") if m)
+    bad = [m for m in methods if m not in METHODS]
+    if bad:
+        raise SystemExit(f"finetune --methods {args.methods}: {bad} not among {', '.join(METHODS)}")
+    train = tuple(p for p in args.train.split(",") if p)
+    bad = [p for p in train if p not in PARTS]
+    if bad or not train:
+        raise SystemExit(f"finetune --train {args.train}: {bad or 'nothing'} not parts of the pipeline; choose from "
+                         f"{', '.join(PARTS)}")
+    cfg = FinetuneConfig(to=args.to, controller=args.controller, methods=methods, train=train, seed=args.seed,
+                         models_dir=args.models_dir, recordings=args.recordings)
+    if args.steps is not None:
+        cfg = replace(cfg, steps=args.steps)
+    if args.quick:
+        cfg = quick(cfg)
+    out = Path(args.out_dir)
+    body = Path(args.to).stem
+    stem = out / f"finetune-{body}"
+    res = run(cfg)
+    if args.report:
+        res["report"] = report(cfg, res, jobs=args.jobs)
+    out.mkdir(parents=True, exist_ok=True)
+    stem.with_suffix(".json").write_text(json.dumps(res, indent=1, default=str) + "\n")
+    png = plot_curves({body: res}, out / "figures" / f"finetune-{body}.png")
+    for m, e in res["methods"].items():
+        c = e["curve"][e["chosen"]]
+        print(f"{m}: chosen at {c['env_steps']} env steps, validation {c['successes']}/{c['episodes']}"
+              + (f"; parts {e['parts']}" if "parts" in e else f"; policy {e['policy']}"))
+    print(f"wrote {stem}.json and {png}", file=sys.stderr)
+    return 0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("finetune", help="fine-tune the migrated pipeline on the target body (DAgger, PPO), and "
+                                        "PPO from scratch as the baseline")
+    p.add_argument("--to", default="nao", help="the target body: a declared body's name or a body file")
+    p.add_argument("--controller", default=FinetuneConfig.controller, help="the migrated learned controller (models/NAME)")
+    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, of {', '.join(METHODS)}")
+    p.add_argument("--train", default="controller", help=f"the parts PPO trains, comma-separated, of {', '.join(PARTS)}")
+    p.add_argument("--steps", type=int, default=None, help=f"PPO's environment steps (default {FinetuneConfig.steps})")
+    p.add_argument("--seed", type=int, default=0, help="the run's seed (torch, scenario draws, action noise)")
+    p.add_argument("--report", action="store_true", help="also measure the chosen parts on combined_report and "
+                                                         "combined_fresh (no choice used them)")
+    p.add_argument("--quick", action="store_true", help="every stage on a few episodes (a smoke run)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes for --report's episodes")
+    p.add_argument("--models-dir", default="models", help="where models/<body>/finetune/<method>/ are written "
+                                                         "(the starting pipeline is read from models/)")
+    p.add_argument("--recordings", default="recordings/finetune", help="where the checkpoints go")
+    p.add_argument("--out-dir", default="docs", help="where finetune-<body>.json and figures/finetune-<body>.png go")
+    p.set_defaults(fn=cmd_finetune)
