@@ -90,7 +90,7 @@ class FinetuneConfig:
     shaping: float = 1.0
     val_starts: int | None = None
     """first N starts of combined_val (None: all 20)"""
-    val_indices: tuple = (0, 1)
+    val_indices: tuple = (0,)
     evals: int = 6
     """evaluations on validation across PPO's budget (the curve's points)"""
     report_indices: tuple = (0, 1, 2, 3, 4)
@@ -695,6 +695,8 @@ def report(cfg: FinetuneConfig, res: dict, jobs: int = 1, log=None) -> dict:
     target = Path(cfg.to).stem
     out = {}
     for set_name, indices in (("combined_report", cfg.report_indices), ("combined_fresh", cfg.fresh_indices)):
+        if not indices:
+            continue
         tasks = plan(set_name, indices)
         rows = {}
         matched = run_row(Row(SOURCE, cfg.controller, footprint_of=target), tasks, jobs=jobs,
@@ -769,20 +771,32 @@ def cmd_finetune(args) -> int:
         raise SystemExit(f"finetune --train {args.train}: {bad or 'nothing'} not parts of the pipeline; choose from "
                          f"{', '.join(PARTS)}")
     cfg = FinetuneConfig(to=args.to, controller=args.controller, methods=methods, train=train, seed=args.seed,
-                         models_dir=args.models_dir, recordings=args.recordings)
-    if args.steps is not None:
-        cfg = replace(cfg, steps=args.steps)
+                         models_dir=args.models_dir, recordings=args.recordings,
+                         report_indices=tuple(range(args.episodes_per_start)),
+                         fresh_indices=tuple(range(args.fresh_episodes_per_start)))
+    for k in ("steps", "val_starts", "dagger_iters", "dagger_episodes", "evals"):
+        if getattr(args, k) is not None:
+            cfg = replace(cfg, **{k: getattr(args, k)})
     if args.quick:
         cfg = quick(cfg)
     out = Path(args.out_dir)
+    if args.render:
+        results = {p.stem.removeprefix("finetune-"): json.loads(p.read_text()) for p in sorted(out.glob("finetune-*.json"))}
+        if not results:
+            raise SystemExit(f"finetune --render: no finetune-<body>.json in {out}")
+        plot_curves(results, out / "figures" / "finetune.png")
+        print(write_doc(results, out / "finetune.md").read_text())
+        return 0
     body = Path(args.to).stem
     stem = out / f"finetune-{body}"
-    res = run(cfg)
-    if args.report:
-        res["report"] = report(cfg, res, jobs=args.jobs)
     out.mkdir(parents=True, exist_ok=True)
+    res = run(cfg)
+    # written before the report's episodes: a report cut short leaves the training's results
     stem.with_suffix(".json").write_text(json.dumps(res, indent=1, default=str) + "\n")
     png = plot_curves({body: res}, out / "figures" / f"finetune-{body}.png")
+    if args.report:
+        res["report"] = report(cfg, res, jobs=args.jobs)
+        stem.with_suffix(".json").write_text(json.dumps(res, indent=1, default=str) + "\n")
     for m, e in res["methods"].items():
         c = e["curve"][e["chosen"]]
         print(f"{m}: chosen at {c['env_steps']} env steps, validation {c['successes']}/{c['episodes']}"
@@ -800,12 +814,130 @@ def add_parser(sub) -> None:
     p.add_argument("--train", default="controller", help=f"the parts PPO trains, comma-separated, of {', '.join(PARTS)}")
     p.add_argument("--steps", type=int, default=None, help=f"PPO's environment steps (default {FinetuneConfig.steps})")
     p.add_argument("--seed", type=int, default=0, help="the run's seed (torch, scenario draws, action noise)")
+    p.add_argument("--val-starts", type=int, default=None, help="only the first N starts of combined_val for the "
+                                                               "choices (default all 20)")
+    p.add_argument("--dagger-iters", type=int, default=None, help=f"DAgger rounds (default {FinetuneConfig.dagger_iters})")
+    p.add_argument("--dagger-episodes", type=int, default=None,
+                   help=f"training episodes a DAgger round (default {FinetuneConfig.dagger_episodes})")
+    p.add_argument("--evals", type=int, default=None, help=f"validations across PPO's budget (default {FinetuneConfig.evals})")
+    p.add_argument("--episodes-per-start", type=int, default=5, help="--report: seeded episodes of each combined_report start")
+    p.add_argument("--fresh-episodes-per-start", type=int, default=2,
+                   help="--report: seeded episodes of each combined_fresh start (0: not measured)")
     p.add_argument("--report", action="store_true", help="also measure the chosen parts on combined_report and "
                                                          "combined_fresh (no choice used them)")
     p.add_argument("--quick", action="store_true", help="every stage on a few episodes (a smoke run)")
+    p.add_argument("--render", action="store_true", help="only write finetune.md and figures/finetune.png again from "
+                                                         "the finetune-<body>.json files of --out-dir (no episodes)")
     p.add_argument("--jobs", type=int, default=1, help="worker processes for --report's episodes")
     p.add_argument("--models-dir", default="models", help="where models/<body>/finetune/<method>/ are written "
                                                          "(the starting pipeline is read from models/)")
     p.add_argument("--recordings", default="recordings/finetune", help="where the checkpoints go")
     p.add_argument("--out-dir", default="docs", help="where finetune-<body>.json and figures/finetune-<body>.png go")
     p.set_defaults(fn=cmd_finetune)
+
+
+# ---- docs/finetune.md ------------------------------------------------------------------------------
+THESIS_NAO = {"rate": 0.78, "runs": 23, "what": "thesis table 5.4: the Nao with the learned controller, learned mapper"}
+LABELS = {"source, target's footprint": "Pioneer with the target's footprint (fair score's source)",
+          "before": "migrated pipeline, before fine-tuning", "dagger": "DAgger fine-tune", "ppo": "PPO fine-tune",
+          "scratch": "PPO from scratch"}
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+def _target(rate: float) -> str:
+    return "met" if rate >= 0.95 else f"missed by {100 * (0.95 - rate):.1f} points"
+
+
+def first_reaching(curve: list[dict], level: float):
+    """The env steps of the first validation point at or above `level` (None: never)."""
+    return next((c["env_steps"] for c in curve if c["rate"] >= level - 1e-12), None)
+
+
+def write_doc(results: dict, path: Path) -> Path:
+    """docs/finetune.md from the runs' results (finetune-<body>.json), numbers only from them."""
+    w = []
+    w.append("# Fine-tuning the migrated pipeline on the target body (issue 23)\n")
+    w.append("Generated by `robograft finetune --render` from " + ", ".join(f"`finetune-{b}.json`" for b in results)
+             + " (`robograft finetune --to BODY ... --report`, experiments/finetune.py). Every choice (the DAgger "
+             "round, the PPO checkpoint) was made on `combined_val` starts; the rates below are on `combined_report` "
+             "(and `combined_fresh` where measured), which no choice used. Training episodes come from "
+             f"`combined_train`, a draw of its own (`combined_moved{tuple(TRAIN_SET.values())}`). In-process, the "
+             "services' cores (experiments/evaluate.py's rows), one worker.\n")
+    w.append("![success against environment steps](figures/finetune.png)\n")
+    for body, res in results.items():
+        cfg, st = res["config"], res["start"]
+        w.append(f"\n## {body.capitalize()}\n")
+        w.append(f"Start (the migrated pipeline, {st['chosen_by']}): adapter `{st['adapter']}`, controller "
+                 f"`{st['controller']}`, mapper `{st['mapper']}`. Seed {cfg['seed']}; PPO trains "
+                 f"`{','.join(cfg['train'])}`; budget {cfg['steps']} environment steps for PPO fine-tune and for PPO "
+                 f"from scratch alike; DAgger {cfg['dagger_iters']} rounds of {cfg['dagger_episodes']} episodes. "
+                 f"Validation: the first {cfg['val_starts'] or 20} starts of combined_val, episodes "
+                 f"{cfg['val_indices']} ({res['methods'][next(iter(res['methods']))]['curve'][0]['episodes']} episodes "
+                 "a point).\n")
+        for set_name, rep in (res.get("report") or {}).items():
+            w.append(f"\n### {set_name}: episodes {rep['indices']} of each start ({rep['episodes_a_row']} a row)\n")
+            w.append("| row | success | 95 % interval | crash: ball | crash: notebook | crash: other | lost | timeout "
+                     "| retention |")
+            w.append("|---|---|---|---|---|---|---|---|---|")
+            for name, r in rep["rows"].items():
+                k, ret = r["kinds"], r.get("retention")
+                ret_s = "-" if ret is None else f"{_pct(ret['retention'])} ({ret['kept']} of {ret['source_successes']})"
+                w.append(f"| {LABELS.get(name, name)} | {_pct(r['rate'])} ({r['successes']}/{r['episodes']}) | "
+                         f"{_pct(r['ci95'][0])} - {_pct(r['ci95'][1])} | {k['crash: ball']} | {k['crash: notebook']} | "
+                         f"{k['crash: other']} | {k['lost']} | {k['timeout']} | {ret_s} |")
+            if body == "nao" and set_name == "combined_report":
+                w.append(f"| {THESIS_NAO['what']} (quoted, not measured here) | {_pct(THESIS_NAO['rate'])} "
+                         f"({THESIS_NAO['runs']} runs) | - | - | - | - | - | - | - |")
+            before = rep["rows"]["before"]["rate"]
+            for name in ("dagger", "ppo", "scratch"):
+                if name in rep["rows"]:
+                    r = rep["rows"][name]
+                    w.append(f"\n{LABELS[name]}: {100 * (r['rate'] - before):+.1f} points against the migrated pipeline; "
+                             f"the 95 % target is {_target(r['rate'])}"
+                             f", Wilson lower bound {_pct(r['ci95'][0])} (target: above 90 % at 200+ episodes; "
+                             f"{r['episodes']} measured).")
+        w.append(f"\n### Success against environment steps (validation, {body})\n")
+        w.append("| method | env steps: validation success |")
+        w.append("|---|---|")
+        for m, e in res["methods"].items():
+            pts = ", ".join(f"{c['env_steps']}: {c['successes']}/{c['episodes']}" for c in e["curve"])
+            w.append(f"| {LABELS[m]} | {pts} (chosen: {e['selected_on']['chosen']}) |")
+        ms = res["methods"]
+        if "ppo" in ms and "scratch" in ms:
+            v0 = ms["ppo"]["curve"][0]["rate"]
+            level = v0 + 0.10
+            ft, sc = first_reaching(ms["ppo"]["curve"], level), first_reaching(ms["scratch"]["curve"], level)
+            dg = first_reaching(ms["dagger"]["curve"], level) if "dagger" in ms else None
+            if level > 1.0:
+                w.append(f"\nSample efficiency: the migrated pipeline validates at {_pct(v0)}; +10 points is above "
+                         "100 %, so no method can show the target's sample efficiency on these validation episodes.")
+            else:
+                w.append(f"\nSample efficiency: the migrated pipeline validates at {_pct(v0)}; the bar is {_pct(level)} "
+                     "(+10 points). " + (f"PPO fine-tune reached it at {ft} steps" if ft is not None else
+                                         f"PPO fine-tune did not reach it in {ms['ppo']['env_steps']} steps")
+                     + "; " + (f"DAgger at {dg} steps" if dg is not None else "DAgger did not")
+                     + "; " + (f"PPO from scratch at {sc} steps." if sc is not None else
+                               f"PPO from scratch did not reach it in its {ms['scratch']['env_steps']} steps "
+                               f"(best {_pct(max(c['rate'] for c in ms['scratch']['curve']))}); its curve is above."))
+            if level <= 1.0 and ft is not None and sc is not None:
+                w.append(f" Ratio fine-tune / scratch: {ft / sc:.2f} (target at most 0.1)." if sc else "")
+        w.append(f"\n### Which parts moved ({body})\n")
+        w.append("Relative change of each part's weights, ||after - before|| / ||before|| over all its weights; "
+                 "\"frozen\" parts were not trained by that method.\n")
+        w.append("| method | adapter | controller | mapper |")
+        w.append("|---|---|---|---|")
+        for m, e in ms.items():
+            if "moved" not in e:
+                continue
+            cells = []
+            for part in PARTS:
+                mv = e["moved"].get(part)
+                cells.append("- (no weights: geometric/modelled)" if mv is None and part == "adapter" else
+                             "-" if mv is None else (f"{100 * mv['relative']:.2f} %" if mv["trained"] else "frozen"))
+            w.append(f"| {LABELS[m]} | " + " | ".join(cells) + " |")
+        w.append("\nWall time: " + ", ".join(f"{LABELS[m]} {e['wall_s']:.0f} s" for m, e in ms.items()) + ".")
+    path.write_text("\n".join(w) + "\n")
+    return path

@@ -154,6 +154,10 @@ def test_finetune_quick_writes_parts_that_load_as_parts_with_what_chose_them(qui
     make_mapper("nao", res["methods"]["ppo"]["parts"]["mapper"])
     assert res["methods"]["ppo"]["env_steps"] == res["methods"]["scratch"]["env_steps"] == 256
     assert Path(res["methods"]["scratch"]["policy"]).exists()
+    from robograft.cli import main
+    assert main(["finetune", "--render", "--out-dir", str(d / "docs")]) == 0
+    page = (d / "docs" / "finetune.md").read_text()
+    assert "## Nao" in page and "| DAgger fine-tune | frozen |" in page and (d / "docs" / "figures" / "finetune.png").exists()
 
 
 @pytest.mark.bus
