@@ -405,7 +405,10 @@ def run_episodes(agent, env, tasks, progress: str | None = None) -> list[dict]:
         while not done:
             vec, _, term, trunc, info = env.step(agent.act(agent.features(vec, info["obs"])))
             done = term or trunc
-        out.append({"scenario": sc.name, "index": i, "outcome": info["outcome"], "ticks": info["tick"]})
+        ep = env.episode
+        out.append({"scenario": sc.name, "index": i, "outcome": info["outcome"], "ticks": info["tick"],
+                    "time_s": ep.success_t if ep.success_t is not None else info["t"],
+                    "crash_with": info.get("crash_with")})
     return out
 
 

@@ -190,3 +190,25 @@ def test_a_fine_tuned_controller_over_the_bus_equals_in_process(quick_run, tmp_p
     assert [poses[t] for t in sorted(poses)] == [tuple(p) for p in local.path]
     for tick, _, dec, _ in local.steps:
         assert {k: decisions[tick][k] for k in dec} == dec
+
+
+def test_the_rollouts_numpy_actions_are_the_layers_actions():
+    """Rollouts act through numpy cores, PPO's update through the layers: at the rollout's weights
+    both give the same mean, so the update's first probability ratio is 1 (not a hidden off-policy step)."""
+    from experiments.finetune import PipelineAgent, ScratchAgent, _batch, make_env
+    from sim import scenario
+    for body in ("nao", "omni"):
+        env = make_env(body)
+        agents = [PipelineAgent(start(body), train=("controller", "mapper")), ScratchAgent(env, seed=3)]
+        for agent in agents:
+            vec, info = env.reset(options={"scenario": scenario.load("combined_val")[2], "index": 0})
+            agent.reset()
+            feats = []
+            for _ in range(40):
+                f = agent.features(vec, info["obs"])
+                feats.append(f)
+                vec, *_, info = env.step(agent.act(f))
+            with torch.no_grad():
+                mu = agent.mean(_batch(feats)).numpy()
+            np.testing.assert_allclose(mu, np.stack([agent.act(f) for f in feats]), rtol=0, atol=1e-9)
+            assert np.ptp(mu, axis=0).max() > 1e-6  # the episode's commands vary: not a constant compared
