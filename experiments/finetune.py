@@ -79,14 +79,18 @@ class FinetuneConfig:
     gamma: float = 0.99
     lam: float = 0.95
     clip: float = 0.2
-    lr_finetune: float = 1e-4
-    """a working policy moves in small steps (CleanRL's 3e-4 for a random one)"""
+    lr_finetune: float = 3e-5
+    """a working policy moves in small steps (CleanRL's 3e-4 for a random one): at 1e-4 with all three
+    parts training, the Nao's pipeline fell from 8/10 to 0/10 on validation in 10 rollouts"""
     lr_scratch: float = 3e-4
     lr_critic: float = 1e-3
-    critic_warmup: int = 2
+    critic_warmup: int = 3
     """fine-tune: rollouts in which only the critic learns (a random critic's advantages would
     push a working policy anywhere); their steps count in the budget"""
-    init_std: float = 0.2
+    init_std: float = 0.1
+    """fine-tune: the exploration noise's first std (normalised command units); the migrated robot
+    passes the ball by a few centimetres, and a wider noise turns its successes into crashes"""
+    init_std_scratch: float = 0.3
     shaping: float = 1.0
     val_starts: int | None = None
     """first N starts of combined_val (None: all 20)"""
@@ -102,7 +106,7 @@ class FinetuneConfig:
 def quick(cfg: FinetuneConfig) -> FinetuneConfig:
     """A smoke run of every stage in seconds (tests): a few episodes, one PPO rollout each."""
     return replace(cfg, dagger_iters=1, dagger_episodes=1, dagger_epochs=2, steps=256, rollout=128, minibatch=64,
-                   critic_warmup=1, val_starts=1, val_indices=(0,), evals=1)
+                   critic_warmup=1, val_starts=1, val_indices=(0,), evals=2)
 
 
 # ---- scenarios -----------------------------------------------------------------------------------
@@ -513,8 +517,10 @@ def ppo(cfg: FinetuneConfig, agent, env, lr: float, tag: str, log) -> dict:
     every = max(cfg.rollout, cfg.steps // max(cfg.evals, 1))
     curve, states = [], []
 
+    val_env = make_env(env.body)  # validation episodes must not end the training episode under way
+
     def evaluate(steps):
-        v = rate(run_episodes(agent, env, vt, progress=f"{tag}: validation at {steps} steps"))
+        v = rate(run_episodes(agent, val_env, vt, progress=f"{tag}: validation at {steps} steps"))
         curve.append({"env_steps": steps, **v})
         states.append(agent.state_dict())
         torch.save({"agent": agent.state_dict(), "critic": critic.state_dict()}, ck / f"steps-{steps}.pt")
@@ -652,7 +658,7 @@ def run(cfg: FinetuneConfig, log=None) -> dict:
             r = ppo(cfg, agent, make_env(start.body), cfg.lr_finetune, "ppo", log)
         elif method == "scratch":
             env = make_env(start.body)
-            r = ppo(cfg, ScratchAgent(env, cfg.init_std, cfg.seed), env, cfg.lr_scratch, "scratch", log)
+            r = ppo(cfg, ScratchAgent(env, cfg.init_std_scratch, cfg.seed), env, cfg.lr_scratch, "scratch", log)
         else:
             raise ValueError(f"--methods: {method!r} is not one of {', '.join(METHODS)}")
         agent = r.pop("agent")
@@ -729,7 +735,7 @@ def scratch_episodes(cfg: FinetuneConfig, policy_pt: str, tasks: list) -> list[d
     from sim.bodies import load_body
     body = load_body(cfg.to)
     env = make_env(body)
-    agent = ScratchAgent(env, cfg.init_std, cfg.seed)
+    agent = ScratchAgent(env, cfg.init_std_scratch, cfg.seed)
     agent.load_state_dict(torch.load(policy_pt, weights_only=True))
     return run_episodes(agent, env, [(parse({"scenarios": [sc]})[0], i) for sc, i in tasks],
                         progress="report: scratch")
@@ -870,6 +876,24 @@ def write_doc(results: dict, path: Path) -> Path:
              f"`combined_train`, a draw of its own (`combined_moved{tuple(TRAIN_SET.values())}`). In-process, the "
              "services' cores (experiments/evaluate.py's rows), one worker.\n")
     w.append("![success against environment steps](figures/finetune.png)\n")
+    w.append("## Method\n")
+    w.append("* **DAgger**: the migrated target drives training episodes; on every tick the footprint-matched source "
+             "expert (the Pioneer's defined controller, the expert of the fair score's source row) reads the observation "
+             "the target's own adapter made and gives its decision. The learned controller's two nets are retrained on "
+             "the aggregate of every round, each on its own behaviour's part of the label (approach on the target's "
+             "fields, avoid on the ball's), from the weights they had. The adapter and mapper are not retrained: DAgger "
+             "has no label for them.")
+    w.append("* **PPO fine-tune**: the policy's mean is mapper(controller(adapter(observation))), the parts as torch "
+             "layers (learning/layers.py) with their normalisation fixed; `--train` says which learn. Where the adapter "
+             "learns, an object the Pioneer's hold rule shows as held is a constant of the episode's history, not of "
+             "the weights. The critic is its own 64-64 net on the body's observation vector; in the first rollouts "
+             "(`critic_warmup`) only the critic learns, and those steps count in the budget.")
+    w.append("* **PPO from scratch**: the same PPO, env, budget, seeds, reward and validation, with a 64-64 tanh policy "
+             "from the body's observation vector to its API command.")
+    w.append("* **Reward**: the env's outcome reward plus potential-based shaping on the camera's distance to the "
+             "target's face (zero at an episode's end), which leaves the task's optimal policies unchanged.")
+    w.append("* **Choices**: every DAgger round and PPO checkpoint is validated; the best validation success is kept, "
+             "ties to the latest. The validation points are also the curves below and in the figure.\n")
     for body, res in results.items():
         cfg, st = res["config"], res["start"]
         w.append(f"\n## {body.capitalize()}\n")
@@ -942,5 +966,8 @@ def write_doc(results: dict, path: Path) -> Path:
                              "-" if mv is None else (f"{100 * mv['relative']:.2f} %" if mv["trained"] else "frozen"))
             w.append(f"| {LABELS[m]} | " + " | ".join(cells) + " |")
         w.append("\nWall time: " + ", ".join(f"{LABELS[m]} {e['wall_s']:.0f} s" for m, e in ms.items()) + ".")
+        missing = [n for n in ("combined_report", "combined_fresh") if n not in (res.get("report") or {})]
+        if missing:
+            w.append(f"\nNot measured in this run: {', '.join(missing)} (`--report`, `--fresh-episodes-per-start`).")
     path.write_text("\n".join(w) + "\n")
     return path

@@ -153,6 +153,9 @@ def test_finetune_quick_writes_parts_that_load_as_parts_with_what_chose_them(qui
         assert e["curve"][0]["env_steps"] == 0 and list(d.glob(f"rec/nao/{m}/*.pt"))
     make_mapper("nao", res["methods"]["ppo"]["parts"]["mapper"])
     assert res["methods"]["ppo"]["env_steps"] == res["methods"]["scratch"]["env_steps"] == 256
+    # validated mid-budget too, and training went on after it (a validation episode on the training env ended
+    # the episode under way once)
+    assert [c["env_steps"] for c in res["methods"]["ppo"]["curve"]] == [0, 128, 256]
     assert Path(res["methods"]["scratch"]["policy"]).exists()
     from robograft.cli import main
     assert main(["finetune", "--render", "--out-dir", str(d / "docs")]) == 0
