@@ -621,11 +621,14 @@ def agent_body(agent, env) -> str:
 # ---- the run -------------------------------------------------------------------------------------
 def selected_on(cfg: FinetuneConfig, method: str, res: dict) -> dict:
     from sim import scenario
-    starts = [s.name for s in scenario.load("combined_val")[:cfg.val_starts]]
+    from sim.episode import episode_seed
+    val = scenario.load("combined_val")[:cfg.val_starts]
+    starts = [s.name for s in val]
     key = "round" if method == "dagger" else "env_steps"
     return {"what": f"closed-loop success on validation starts and seeds of every {method} checkpoint "
                     "(experiments/finetune.py); the best, ties to the latest",
             "scenarios": "combined_val", "starts": starts, "indices": list(cfg.val_indices),
+            "episode_seeds": [episode_seed(sc, i) for sc in val for i in cfg.val_indices],
             "candidates": {f"{key} {c[key]}": {k: c[k] for k in ("successes", "episodes", "ci95")} for c in res["curve"]},
             "chosen": f"{key} {res['curve'][res['chosen']][key]}",
             "trained_on": f"combined_train (sim.scenarios.generate.combined_moved{tuple(TRAIN_SET.values())})",
@@ -799,6 +802,16 @@ def cmd_finetune(args) -> int:
     body = Path(args.to).stem
     stem = out / f"finetune-{body}"
     out.mkdir(parents=True, exist_ok=True)
+    if args.report_only:
+        # the report again, on the episodes asked for, of the parts a run chose (its json)
+        res = json.loads(stem.with_suffix(".json").read_text())
+        if res["config"]["to"] != args.to or res["config"]["controller"] != cfg.controller:
+            raise SystemExit(f"finetune --report-only: {stem}.json is a run of --to {res['config']['to']} with "
+                             f"{res['config']['controller']}, not --to {args.to} with {cfg.controller}")
+        res["report"] = report(replace(cfg, seed=res["config"]["seed"]), res, jobs=args.jobs)
+        stem.with_suffix(".json").write_text(json.dumps(res, indent=1, default=str) + "\n")
+        print(f"wrote the report into {stem}.json", file=sys.stderr)
+        return 0
     res = run(cfg)
     # written before the report's episodes: a report cut short leaves the training's results
     stem.with_suffix(".json").write_text(json.dumps(res, indent=1, default=str) + "\n")
@@ -834,6 +847,8 @@ def add_parser(sub) -> None:
                    help="--report: seeded episodes of each combined_fresh start (0: not measured)")
     p.add_argument("--report", action="store_true", help="also measure the chosen parts on combined_report and "
                                                          "combined_fresh (no choice used them)")
+    p.add_argument("--report-only", action="store_true", help="only --report's episodes, of the parts the run in "
+                                                              "--out-dir's finetune-<body>.json chose")
     p.add_argument("--quick", action="store_true", help="every stage on a few episodes (a smoke run)")
     p.add_argument("--render", action="store_true", help="only write finetune.md and figures/finetune.png again from "
                                                          "the finetune-<body>.json files of --out-dir (no episodes)")

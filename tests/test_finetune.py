@@ -146,7 +146,7 @@ def test_finetune_quick_writes_parts_that_load_as_parts_with_what_chose_them(qui
         assert Path(ctl).parent == d / "models" / "nao" / "finetune" / m
         make_controller(ctl)  # loads as the controller service loads it
         sel = load_policy(ctl).meta["selected_on"]
-        assert sel["scenarios"] == "combined_val" and sel["chosen"] in sel["candidates"]
+        assert sel["scenarios"] == "combined_val" and sel["chosen"] in sel["candidates"] and len(sel["episode_seeds"]) == 1
         assert "combined_report" in sel["never_used_for"]
         assert e["moved"]["controller"]["trained"] and e["moved"]["adapter"]["trained"] is False
         assert e["moved"]["adapter"]["relative"] == 0.0
