@@ -941,7 +941,10 @@ def write_doc(results: dict, path: Path) -> Path:
                              f"the 95 % target is {_target(r['rate'])}"
                              f", Wilson lower bound {_pct(r['ci95'][0])} (target: above 90 % at 200+ episodes; "
                              f"{r['episodes']} measured).")
+        n_val = res["methods"][next(iter(res["methods"]))]["curve"][0]["episodes"]
         w.append(f"\n### Success against environment steps (validation, {body})\n")
+        w.append(f"A point is {n_val} validation episodes: one episode moves it by {100 / n_val:.0f} points, so a "
+                 "choice between points a few episodes apart is a choice within the noise.\n")
         w.append("| method | env steps: validation success |")
         w.append("|---|---|")
         for m, e in res["methods"].items():
