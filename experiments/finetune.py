@@ -967,6 +967,12 @@ def write_doc(results: dict, path: Path) -> Path:
                      + "; " + (f"PPO from scratch at {sc} steps." if sc is not None else
                                f"PPO from scratch did not reach it in its {ms['scratch']['env_steps']} steps "
                                f"(best {_pct(max(c['rate'] for c in ms['scratch']['curve']))}); its curve is above."))
+            rep = (res.get("report") or {}).get("combined_report")
+            for m, at in (("dagger", dg), ("ppo", ft)):
+                if at is not None and rep and m in rep["rows"] and rep["rows"][m]["rate"] < rep["rows"]["before"]["rate"] + 0.10:
+                    w.append(f" On report starts {LABELS[m]} is {100 * (rep['rows'][m]['rate'] - rep['rows']['before']['rate']):+.1f} "
+                             "points against the migrated pipeline: its validation point does not carry to the report "
+                             "set, so the +10-point bar is not met there.")
             if level <= 1.0 and ft is not None and sc is not None:
                 w.append(f" Ratio fine-tune / scratch: {ft / sc:.2f} (target at most 0.1)." if sc else "")
         w.append(f"\n### Which parts moved ({body})\n")
