@@ -808,7 +808,8 @@ def cmd_finetune(args) -> int:
         if res["config"]["to"] != args.to or res["config"]["controller"] != cfg.controller:
             raise SystemExit(f"finetune --report-only: {stem}.json is a run of --to {res['config']['to']} with "
                              f"{res['config']['controller']}, not --to {args.to} with {cfg.controller}")
-        res["report"] = report(replace(cfg, seed=res["config"]["seed"]), res, jobs=args.jobs)
+        # a set asked for is measured again; a set not asked for (0 episodes a start) keeps its rows
+        res["report"] = {**(res.get("report") or {}), **report(replace(cfg, seed=res["config"]["seed"]), res, jobs=args.jobs)}
         stem.with_suffix(".json").write_text(json.dumps(res, indent=1, default=str) + "\n")
         print(f"wrote the report into {stem}.json", file=sys.stderr)
         return 0
