@@ -15,6 +15,16 @@ net. `--fields time` (the default) bounds only the memory inputs (`*.time`), `al
 input. The weights are the same file (the same sha256); the copy's `.json` says what the
 envelope was measured on. Nothing is retrained, and no reported episode is used: the
 envelope is measured on `combined_val`, the set the controller was chosen on.
+
+What the envelope does with an input past its range is one rule for every body (issue 20,
+item 7), chosen on validation episodes of the target bodies by `robograft envelope --choose`:
+RULES below, each the same weights with no envelope, the memory inputs or every input held in
+the range, and an object whose memory runs past it either held (`beyond: hold`: a ball out of
+view 27 s on the Nao reads as seen 4.3 s ago, with its last size) or let go (`beyond: forget`,
+services/learned.py). Every rule carries the controller on each target body through the same
+`combined_val` episodes (indices 0-4: 100 a body), the rule with the most successes over the
+bodies wins (ties: the simpler, listed first), and the enveloped copy's `selected_on` records
+every candidate's counts and intervals and how close the call was (docs/envelope-rule.md).
 """
 from __future__ import annotations
 
@@ -71,8 +81,10 @@ def measure(controller: str, scenarios: str = "combined_val", indices=(0, 1, 2),
                             "ticks": len(X), "outcomes": outcomes}}
 
 
-def write(controller: str, out: str | Path, envelope: dict) -> Path:
-    """A copy of the model `controller` at `out` (.pt and .json) with `envelope` in its .json."""
+def write(controller: str, out: str | Path, envelope: dict | None, selected_on: dict | None = None) -> Path:
+    """A copy of the model `controller` at `out` (.pt and .json) with `envelope` in its .json
+    (None: none, the weights alone), and `selected_on` in place of the source's when given (the
+    source's is kept inside it)."""
     from services.learned import LearnedController, resolve_model
     src, out = resolve_model(controller), Path(out)
     if out.suffix in (".pt", ".json"):
@@ -80,8 +92,12 @@ def write(controller: str, out: str | Path, envelope: dict) -> Path:
     if out.resolve() == src.resolve():
         raise ValueError(f"--out {out} is the controller itself: write the enveloped copy under another name")
     meta = json.loads(src.with_suffix(".json").read_text())
-    meta["input_envelope"] = {**envelope, "source_model": str(controller),
-                              "made": time.strftime("%Y-%m-%d %H:%M:%S")}
+    meta.pop("input_envelope", None)
+    if envelope is not None:
+        meta["input_envelope"] = {**envelope, "source_model": str(controller),
+                                  "made": time.strftime("%Y-%m-%d %H:%M:%S")}
+    if selected_on is not None:
+        meta["selected_on"] = {**selected_on, "controller_selected_on": meta.get("selected_on")}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp_js = out.with_suffix(".json.tmp")
     shutil.copyfile(src.with_suffix(".pt"), out.with_suffix(".pt"))
@@ -89,6 +105,187 @@ def write(controller: str, out: str | Path, envelope: dict) -> Path:
     tmp_js.replace(out.with_suffix(".json"))
     LearnedController(out)  # it loads, and its envelope is valid
     return out
+
+
+# ---- the rule: one for every body, chosen on the target bodies' validation episodes ----------
+RULES = (
+    # name, which inputs have a range, what an object whose memory runs past it becomes;
+    # simplest first: a tie goes to the earlier
+    ("none", None, None),
+    ("hold-time", "time", "hold"),
+    ("forget-time", "time", "forget"),
+    ("hold-all", "all", "hold"),
+    ("forget-all", "all", "forget"),
+)
+RULE_SCENARIOS, RULE_INDICES = "combined_val", (0, 1, 2, 3, 4)
+RULE_BODIES = ("nao", "omni")
+
+
+def rule_parts(body: str, controller: str = "models/controller-best-env") -> dict:
+    """How the learned controller runs on `body` on validation: the pair `robograft defaults`
+    chose for it there (what `up BODY` runs), else the modelled parts."""
+    from robograft.bodystack import body_defaults
+    chosen = body_defaults(Path(body).stem, controller)
+    if chosen is None:
+        return {"adapter": "geometric", "mapper": "modelled"}
+    return {"adapter": chosen["adapter"], "mapper": chosen["mapper"]}
+
+
+def rule_envelope(ranges: dict, fields: str | None, beyond: str | None) -> dict | None:
+    """The envelope of a rule from `ranges` (every input's, measured on the source): None for
+    no envelope, else the memory inputs' or every input's range with `beyond`."""
+    if fields is None:
+        return None
+    if fields not in FIELD_SETS:
+        raise ValueError(f"a rule's fields must be one of {', '.join(FIELD_SETS)}, not {fields!r}")
+    kept = {f: r for f, r in ranges.items() if fields == "all" or f.endswith(".time")}
+    return {"ranges": kept, "fields": fields, "beyond": beyond}
+
+
+def measure_rules(controller: str, work: Path, bodies=RULE_BODIES, limit: int | None = None, jobs: int = 1,
+                  progress: bool = True, done: dict | None = None, on_row=None) -> dict:
+    """Every rule of RULES on every body's validation row: the envelope measured once on the
+    source (every input), each rule's copy of `controller` written under `work`, and per rule
+    and body the successes of RULE_INDICES of each `combined_val` start. `done`: rows already
+    measured ({rule: {body: row}}), kept; `on_row(res)` after each row (to save progress)."""
+    from experiments.evaluate import Row, plan, row_summary, run_row
+    env = measure(controller, fields="all", limit=limit, progress=progress)
+    tasks = plan(RULE_SCENARIOS, RULE_INDICES, limit)
+    res = {"controller": controller, "scenarios": RULE_SCENARIOS, "indices": list(RULE_INDICES),
+           "scenario_limit": limit, "episodes_a_body": len(tasks), "ranges_measured_on": env["measured_on"],
+           "ranges": env["ranges"], "bodies": {b: rule_parts(b) for b in bodies}, "rules": {}}
+    for name, fields, beyond in RULES:
+        e = rule_envelope(env["ranges"], fields, beyond)
+        model = controller if e is None else str(write(controller, work / f"rule-{name}",
+                                                       {**e, "measured_on": env["measured_on"]}))
+        per = dict((done or {}).get(name, {}))
+        for b in bodies:
+            if b in per:
+                continue
+            eps = run_row(Row(b, model, **res["bodies"][b]), tasks, jobs=jobs, progress=progress,
+                          desc=f"rule {name} on {b}")
+            s = row_summary(eps)
+            per[b] = {k: s[k] for k in ("successes", "episodes", "rate", "ci95", "kinds")} | (
+                {"envelope": s["envelope"]} if "envelope" in s else {})
+            res["rules"][name] = {"fields": fields, "beyond": beyond, "per_body": per}
+            if on_row is not None:
+                on_row(res)
+        res["rules"][name] = {"fields": fields, "beyond": beyond, "per_body": per}
+    return decide_rule(res)
+
+
+def decide_rule(res: dict) -> dict:
+    """res with its choice: the rule with the most successes summed over the bodies (every body
+    the same episodes), ties to the earlier listed, with the runner-up and whether the 95 %
+    intervals separate; and per body the rule that would have won there alone."""
+    from experiments.bodydefaults import choose
+    from robograft.evaluation import wilson
+    order = [r[0] for r in RULES if r[0] in res["rules"]]
+    counts = {}
+    for name in order:
+        per = res["rules"][name]["per_body"]
+        k, n = sum(p["successes"] for p in per.values()), sum(p["episodes"] for p in per.values())
+        res["rules"][name].update(successes=k, episodes=n, rate=k / n, ci95=list(wilson(k, n)))
+        counts[name] = (k, n)
+    res["choice"] = choose(counts)
+    res["by_body"] = {b: choose({name: (res["rules"][name]["per_body"][b]["successes"],
+                                        res["rules"][name]["per_body"][b]["episodes"]) for name in order})
+                      for b in res["bodies"]}
+    return res
+
+
+def rule_selected_on(res: dict) -> dict:
+    """What the shipped copy's selected_on says of the rule's choice."""
+    ch = res["choice"]
+    r4 = lambda v: [round(x, 4) for x in v]  # noqa: E731
+    return {"what": "the envelope's rule (experiments/envelope.py RULES): closed-loop success of the learned "
+                    "controller on the target bodies' validation starts and seeds, summed over the bodies",
+            "scenarios": res["scenarios"], "indices": res["indices"], "bodies": res["bodies"],
+            "candidates": {name: {"successes": r["successes"], "episodes": r["episodes"], "ci95": r4(r["ci95"]),
+                                  "per_body": {b: {"successes": p["successes"], "episodes": p["episodes"],
+                                                   "ci95": r4(p["ci95"])} for b, p in r["per_body"].items()}}
+                           for name, r in res["rules"].items()},
+            "chosen": ch["chosen"], "runner_up": ch.get("runner_up"),
+            "separated_from_runner_up": ch.get("separated"),
+            "never_used_for": "any reported rate (combined_report, combined_fresh)"}
+
+
+def ship_rule(res: dict, out: str | Path) -> Path:
+    """The copy of the controller with the chosen rule's envelope (ranges as measured on the
+    source), its selected_on saying what chose it."""
+    name = res["choice"]["chosen"]
+    r = res["rules"][name]
+    e = rule_envelope(res["ranges"], r["fields"], r["beyond"])
+    if e is not None:
+        e["measured_on"] = res["ranges_measured_on"]
+    return write(res["controller"], out, e, rule_selected_on(res))
+
+
+def render_rule(res: dict) -> str:
+    """docs/envelope-rule.md from its .json: every number and verdict read from it."""
+    pct = lambda x: f"{100 * x:.1f} %"  # noqa: E731
+    bodies = list(res["bodies"])
+    lines = ["# The envelope's rule: one for every body, chosen on validation", "",
+             "<!-- generated by `robograft envelope --choose` from envelope-rule.json: edit the code, not this file -->",
+             "",
+             f"`{res['controller']}` (the same weights in every row) under each rule, on `{res['scenarios']}` "
+             f"episodes {res['indices']} of each start ({res['episodes_a_body']} a body), each body through what "
+             "`up BODY` runs with the learned controller: "
+             + "; ".join(f"{b}: adapter {Path(p['adapter']).name}, mapper {Path(p['mapper']).name}"
+                         for b, p in res["bodies"].items())
+             + f". The ranges are what the source fed the controller on {res['ranges_measured_on']['episodes']} "
+             f"`{res['ranges_measured_on']['scenarios']}` episodes ({res['ranges_measured_on']['ticks']} ticks). "
+             "No reported rate uses these episodes.", "",
+             "| rule | inputs with a range | past the range | " + " | ".join(bodies) + " | all bodies | 95 % interval |",
+             "|---|---|---|" + "---|" * len(bodies) + "---|---|"]
+    for name, r in res["rules"].items():
+        mark = "**" if name == res["choice"]["chosen"] else ""
+        per = " | ".join(f"{r['per_body'][b]['successes']}/{r['per_body'][b]['episodes']}" for b in bodies)
+        lines.append(f"| {mark}{name}{mark} | {r['fields'] or '-'} | {r['beyond'] or '-'} | {per} | "
+                     f"{pct(r['rate'])} ({r['successes']}/{r['episodes']}) | {pct(r['ci95'][0])} - {pct(r['ci95'][1])} |")
+    lines.append("")
+    lines.append("Failures of each rule on each body (crash: ball / notebook / other, lost, timeout):\n")
+    lines.append("| rule | " + " | ".join(bodies) + " |")
+    lines.append("|---|" + "---|" * len(bodies))
+    for name, r in res["rules"].items():
+        cells = []
+        for b in bodies:
+            k = r["per_body"][b]["kinds"]
+            cells.append(f"{k['crash: ball']} / {k['crash: notebook']} / {k['crash: other']}, {k['lost']}, {k['timeout']}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+
+    def said(who: str, c: dict) -> str:
+        line = f"- {who}: **{c['chosen']}** ({pct(c['rate'])})"
+        if c.get("runner_up"):
+            line += (f"; runner-up {c['runner_up']} ({pct(c['runner_up_rate'])}): the intervals "
+                     + ("separate." if c["separated"] else "overlap, so the call is within the noise of these episodes."))
+        return line
+    lines += ["", "The call:", "", said("over the bodies (what ships, models/controller-best-env)", res["choice"])]
+    for b, c in res["by_body"].items():
+        lines.append(said(f"on the {b} alone (not used: one rule for every body)", c))
+    return "\n".join(lines) + "\n"
+
+
+def cmd_choose(args) -> int:
+    out_dir = Path(args.choose)
+    js = out_dir / "envelope-rule.json"
+    if args.render:
+        res = decide_rule(json.loads(js.read_text()))
+    else:
+        work = Path(args.work_dir)
+        done = {}
+        if args.resume and js.exists():
+            done = {n: r["per_body"] for n, r in json.loads(js.read_text()).get("rules", {}).items()}
+        out_dir.mkdir(parents=True, exist_ok=True)
+        save = lambda r: js.write_text(json.dumps(r, indent=1) + "\n")  # noqa: E731
+        res = measure_rules(args.controller, work, tuple(args.bodies), args.limit, args.jobs,
+                            progress=not args.no_progress, done=done, on_row=save)
+    js.write_text(json.dumps(res, indent=1) + "\n")
+    (out_dir / "envelope-rule.md").write_text(render_rule(res))
+    shipped = ship_rule(res, args.out)
+    print((out_dir / "envelope-rule.md").read_text())
+    print(f"wrote {out_dir / 'envelope-rule.md'} and .json; {shipped}: rule {res['choice']['chosen']}")
+    return 0
 
 
 # ---- the report: the enveloped controller on the report episodes, beside controller-best -----
@@ -193,6 +390,12 @@ def render_report(res: dict) -> str:
 
 def cmd_envelope(args) -> int:
     from services.learned import model_exists
+    if args.choose:
+        if not model_exists(args.controller):
+            print(f"robograft envelope --choose: --controller must be a learned model (models/NAME with .pt and "
+                  f".json), not {args.controller!r}", file=sys.stderr)
+            return 2
+        return cmd_choose(args)
     if args.report:
         if not model_exists(args.out):
             print(f"robograft envelope --report: no enveloped model {args.out!r} to report on (make it first: "
@@ -250,6 +453,14 @@ def add_parser(sub) -> None:
                         "DIR/envelope.json and .md (default: none)")
     p.add_argument("--report-limit", type=positive_int, default=None,
                    help="--report: the first N report scenarios only (default: all 40)")
-    p.add_argument("--jobs", type=positive_int, default=2, help="--report: episode processes")
+    p.add_argument("--choose", default=None, metavar="DIR",
+                   help="instead: carry --controller under every rule (RULES) through the target bodies' validation "
+                        "episodes, ship the best as --out, and write DIR/envelope-rule.json and .md")
+    p.add_argument("--bodies", type=lambda s: [b for b in s.split(",") if b], default=list(RULE_BODIES),
+                   help="--choose: the target bodies, comma-separated (default: %(default)s)")
+    p.add_argument("--work-dir", default="models/envelope-rules", help="--choose: where each rule's copy goes")
+    p.add_argument("--resume", action="store_true", help="--choose: keep the rows DIR/envelope-rule.json has")
+    p.add_argument("--render", action="store_true", help="--choose: choose and ship again from DIR's .json, no episodes")
+    p.add_argument("--jobs", type=positive_int, default=2, help="--report, --choose: episode processes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(fn=cmd_envelope)

@@ -13,6 +13,13 @@ such as "seconds since the target was seen" runs far beyond anything the source 
 (docs/migrations.md), and the net then extrapolates. The envelope is data of the model file,
 checked at load like its fields (a range on a field the net does not read, a reversed or
 non-finite range, is refused naming it).
+
+What happens to an object whose memory input (`<object>.time`) runs past its range is the
+envelope's `beyond`: "hold" (the default, and every envelope made before it was a choice) holds
+it at the bound with everything else the object shows, so a ball out of view for 27 s on a slow
+body reads as a ball seen 4.3 s ago, with its last size, for ever; "forget" presents such an
+object as gone: its time at the bound and its size 0, so the net's memory of it lets go at the
+same point on every body, whatever the body's own time out of view.
 """
 from __future__ import annotations
 
@@ -26,6 +33,7 @@ from bus_schema import obs_field_names
 from learning.policy import FieldMismatch, load_policy
 
 DECISION_FIELDS = ["forward", "turn"]
+BEYOND = ("hold", "forget")
 
 
 def resolve_model(stem: str | Path, what: str = "model", make_with: str = "`robograft lfd`") -> Path:
@@ -61,6 +69,15 @@ class LearnedController:
         self.envelope = parse_envelope(self.policy.meta.get("input_envelope"), self.fields, str(self.stem))
         self._lo = np.array([self.envelope.get(f, (-math.inf, math.inf))[0] for f in self.fields])
         self._hi = np.array([self.envelope.get(f, (-math.inf, math.inf))[1] for f in self.fields])
+        self.beyond = parse_beyond(self.policy.meta.get("input_envelope"), str(self.stem))
+        # forget: (index of an object's time input, index of its size input) for each object
+        # whose time has a range and whose size the net reads
+        self._forget = []
+        if self.beyond == "forget":
+            for f in self.envelope:
+                obj, _, name = f.partition(".")
+                if name == "time" and f"{obj}.size" in self.fields:
+                    self._forget.append((self.fields.index(f), self.fields.index(f"{obj}.size")))
         self.reset_clamps()
 
     def reset(self) -> None:
@@ -82,9 +99,20 @@ class LearnedController:
         self.ticks += 1
         if self.envelope:
             self._clamped += (x < self._lo) | (x > self._hi)
+            for it, isz in self._forget:
+                if x[it] > self._hi[it]:
+                    x[isz] = 0.0
             np.clip(x, self._lo, self._hi, out=x)
         y = self.policy.step(x)
         return {"forward": float(y[0]), "turn": float(y[1])}
+
+
+def parse_beyond(env, model: str) -> str:
+    """A model's `input_envelope.beyond`: "hold" when absent; anything else but BEYOND is refused."""
+    b = env.get("beyond", "hold") if isinstance(env, dict) else "hold"
+    if b not in BEYOND:
+        raise ValueError(f"model {model}: input_envelope beyond must be one of {', '.join(BEYOND)}, not {b!r}")
+    return b
 
 
 def parse_envelope(env, fields: list[str], model: str) -> dict[str, tuple[float, float]]:

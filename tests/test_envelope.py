@@ -220,3 +220,79 @@ def test_the_envelope_counts_the_ticks_it_held_each_input_on_any_body():
     plain = LearnedController("models/controller-best")
     plain.step({"target": dict(obj), "obstacle": dict(obj, time=20.0)})
     assert plain.clamp_counts() == {"ticks": 1}
+
+
+def _stale(t, size=0.004, x=-0.6, y=0.9):
+    """An observation whose ball was last seen `t` s ago at (x, y) with `size`."""
+    return {"target": {"x": 0.1, "y": -0.3, "size": 0.1, "time": 0.0, "visible": 1},
+            "obstacle": {"x": x, "y": y, "size": size, "time": t, "visible": 0}}
+
+
+def _net_inputs(ctl):
+    """What `ctl`'s net reads on each step (the inputs after the envelope)."""
+    seen, inner = [], ctl.policy.step
+    ctl.policy.step = lambda x: (seen.append(list(x)), inner(x))[1]
+    return seen
+
+
+@pytest.mark.core
+def test_forget_lets_go_of_an_object_past_its_range_however_long_it_has_been_gone(tmp_path):
+    """beyond: forget: an object whose memory runs past the range reads as gone (its size 0,
+    its time at the bound), the same for a ball out of view 5 s (as long as the Pioneer's ever
+    is, just past it) and 27 s (the Nao's), where hold feeds the net the last size for ever."""
+    rng = {"target.time": [0.0, 0.3], "obstacle.time": [0.0, 4.3]}
+    forget = LearnedController(_copy(tmp_path, {"ranges": rng, "beyond": "forget"}, "f"))
+    hold = LearnedController(_copy(tmp_path, {"ranges": rng, "beyond": "hold"}, "h"))
+    plain = LearnedController(SRC)
+    fields = forget.fields
+    i_time, i_size = fields.index("obstacle.time"), fields.index("obstacle.size")
+    seen = _net_inputs(forget)
+    answers = [forget.step(_stale(t)) for t in (4.4, 5.0, 11.0, 27.0, 60.0)]
+    assert all(a == answers[0] for a in answers)
+    assert all(x[i_size] == 0.0 and x[i_time] == 4.3 for x in seen)
+    assert answers[0] == plain.step(_stale(4.3, size=0.0))
+    assert hold.step(_stale(27.0)) == plain.step(_stale(4.3)) != answers[0]
+    # inside the range both rules are the source itself
+    for t in (0.0, 2.0, 4.3):
+        assert forget.step(_stale(t)) == hold.step(_stale(t)) == plain.step(_stale(t))
+    # the target's memory the same way, each object on its own
+    seen.clear()
+    obs = _stale(2.0)
+    obs["target"] = {"x": 0.4, "y": -0.2, "size": 0.2, "time": 12.0, "visible": 0}
+    forget.step(obs)
+    x = seen[-1]
+    assert x[fields.index("target.size")] == 0.0 and x[fields.index("target.time")] == 0.3
+    assert x[i_size] == 0.004 and x[i_time] == 2.0
+    assert forget.clamp_counts()["target.time"] == 1
+
+
+@pytest.mark.core
+@pytest.mark.parametrize("beyond", ["drop", "", None, 1, True])
+def test_a_bad_beyond_is_refused_naming_it(tmp_path, beyond):
+    with pytest.raises(ValueError, match="beyond"):
+        LearnedController(_copy(tmp_path, {"ranges": {"target.time": [0.0, 0.3]}, "beyond": beyond}))
+
+
+@pytest.mark.core
+def test_the_rule_is_chosen_over_the_bodies_ties_to_the_simpler():
+    from experiments.envelope import RULES, decide_rule, render_rule
+
+    def body(k, n=100):
+        return {"successes": k, "episodes": n, "rate": k / n, "ci95": [0.0, 1.0],
+                "kinds": {"crash: ball": n - k, "crash: notebook": 0, "crash: other": 0, "lost": 0, "timeout": 0}}
+    per = {"none": (60, 20), "hold-time": (85, 25), "forget-time": (80, 60), "hold-all": (84, 30), "forget-all": (90, 50)}
+    res = {"controller": "models/x", "scenarios": "combined_val", "indices": [0, 1, 2, 3, 4], "episodes_a_body": 100,
+           "ranges_measured_on": {"episodes": 60, "scenarios": "combined_val", "ticks": 3515},
+           "bodies": {"nao": {"adapter": "a", "mapper": "m"}, "omni": {"adapter": "geometric", "mapper": "modelled"}},
+           "rules": {n: {"fields": f, "beyond": b, "per_body": {"nao": body(per[n][0]), "omni": body(per[n][1])}}
+                     for n, f, b in RULES}}
+    res = decide_rule(res)
+    # forget-time 140 = forget-all 140 (summed): the simpler, listed first, wins; alone the nao
+    # would have taken forget-all (90) and the omni forget-time (60)
+    assert res["choice"]["chosen"] == "forget-time" and res["choice"]["runner_up"] == "forget-all"
+    assert res["by_body"]["nao"]["chosen"] == "forget-all" and res["by_body"]["omni"]["chosen"] == "forget-time"
+    assert res["rules"]["forget-time"]["successes"] == 140 and res["rules"]["forget-time"]["episodes"] == 200
+    assert res["choice"]["separated"] is False
+    md = render_rule(res)
+    assert "| **forget-time** | time | forget | 80/100 | 60/100 | 70.0 % (140/200) |" in md
+    assert "runner-up forget-all (70.0 %): the intervals overlap" in md
