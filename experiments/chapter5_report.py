@@ -315,6 +315,22 @@ def write_report(r: dict, docs_dir: Path) -> Path:
           f"carried the controllers worse than the modelled mapper ({100 * b['modelled_val']:.0f} %) on these episodes, so "
           f"**no learned mapper ships**: `{best_path}` is not written and `robograft up {tg}` / `eval` keep the "
           "modelled mapper by default. Table 5.4 still measures every learned mapper.\n")
+    calls = b.get("calls") or {}
+
+    def _call(what: str, c: dict) -> str:
+        a, z = c["between"]
+        return (f"{what}: {a} {c[a]['successes']}/{c[a]['episodes']} [{100 * c[a]['ci95'][0]:.0f}, "
+                f"{100 * c[a]['ci95'][1]:.0f}] against {z} {c[z]['successes']}/{c[z]['episodes']} "
+                f"[{100 * c[z]['ci95'][0]:.0f}, {100 * c[z]['ci95'][1]:.0f}] (summed over the controllers): the 95 % "
+                "intervals " + ("separate." if c["separated"] else "overlap, so the call is within the noise of these "
+                                                                    "episodes."))
+    if calls.get("method") or calls.get("ships"):
+        w("How close the calls were:\n")
+        if calls.get("method"):
+            w("- " + _call("the method", calls["method"]))
+        if calls.get("ships"):
+            w("- " + _call("learned against modelled", calls["ships"]))
+        w("")
     w("## Table 5.4: the migration in closed loop\n")
     w(f"`{cfg['report_scenarios']}`, {next(iter(t.values()))['episodes']} seeded episodes a row, 95 % Wilson intervals; "
       "ball side counted over the successful episodes.\n")

@@ -19,7 +19,7 @@ envelope is measured on `combined_val`, the set the controller was chosen on.
 What the envelope does with an input past its range is one rule for every body (issue 20,
 item 7), chosen on validation episodes of the target bodies by `robograft envelope --choose`:
 RULES below, each the same weights with no envelope, the memory inputs or every input held in
-the range, and an object whose memory runs past it either held (`beyond: hold`: a ball out of
+the range, and an object whose memory runs past the range either held (`beyond: hold`: a ball out of
 view 27 s on the Nao reads as seen 4.3 s ago, with its last size) or let go (`beyond: forget`,
 services/learned.py). Every rule carries the controller on each target body through the same
 `combined_val` episodes (indices 0-4: 100 a body), the rule with the most successes over the
@@ -115,7 +115,8 @@ RULES = (
     ("hold-time", "time", "hold"),
     ("forget-time", "time", "forget"),
     ("hold-all", "all", "hold"),
-    ("forget-all", "all", "forget"),
+    # not ("forget-all", "all", "forget"): letting go lost 32 points to holding on the Nao's
+    # validation episodes (forget-time 53/100, hold-time 85/100), so it was not measured further
 )
 RULE_SCENARIOS, RULE_INDICES = "combined_val", (0, 1, 2, 3, 4)
 RULE_BODIES = ("nao", "omni")
@@ -247,12 +248,29 @@ def render_rule(res: dict) -> str:
     lines.append("Failures of each rule on each body (crash: ball / notebook / other, lost, timeout):\n")
     lines.append("| rule | " + " | ".join(bodies) + " |")
     lines.append("|---|" + "---|" * len(bodies))
+    taken = []
     for name, r in res["rules"].items():
         cells = []
         for b in bodies:
-            k = r["per_body"][b]["kinds"]
-            cells.append(f"{k['crash: ball']} / {k['crash: notebook']} / {k['crash: other']}, {k['lost']}, {k['timeout']}")
+            p = r["per_body"][b]
+            k = p.get("kinds")
+            cells.append("-" if not k else
+                         f"{k['crash: ball']} / {k['crash: notebook']} / {k['crash: other']}, {k['lost']}, {k['timeout']}")
+            if p.get("from"):
+                taken.append(f"{name} on the {b}: the count is {p['from']}")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    if taken:
+        lines += [""] + [f"- {t}" for t in taken]
+    held = [(name, b, r["per_body"][b]["envelope"]) for name, r in res["rules"].items() for b in bodies
+            if r["per_body"][b].get("envelope")]
+    if held:
+        cols = list(dict.fromkeys(f for _, _, env in held for f in env if f != "ticks"))
+        lines += ["", "What each rule's envelope did on each body: the share of ticks an input was past its range "
+                      "(- : no range on it).\n",
+                  "| rule | body | ticks | " + " | ".join(cols) + " |", "|---|---|---|" + "---|" * len(cols)]
+        for name, b, env in held:
+            lines.append(f"| {name} | {b} | {env['ticks']} | " + " | ".join(
+                pct(env[f]["share"]) if f in env else "-" for f in cols) + " |")
 
     def said(who: str, c: dict) -> str:
         line = f"- {who}: **{c['chosen']}** ({pct(c['rate'])})"

@@ -50,7 +50,9 @@ class MigrateConfig:
     chosen on their mean validation success"""
     adapter: str = "models/adapter-best"
     val_scenarios: str = "combined_val"
-    val_indices: tuple = (0,)
+    val_indices: tuple = (0, 1, 2, 3, 4)
+    """each candidate mapper carries each controller through 5 seeded episodes of every
+    validation start (100 on the 20 of combined_val): fewer let 17 against 16 successes decide"""
     report_scenarios: str = "combined_report"
     report_indices: tuple = (0, 1, 2, 3, 4)
     validate_all_sizes: bool = False
@@ -219,6 +221,31 @@ def _cached_row(cache: Path, row: Row, tasks: list, cfg: MigrateConfig, progress
     return eps
 
 
+def mapper_calls(val: dict, per_method: dict, best_method: str) -> dict:
+    """How close the mapper's two calls were, from the validation counts: the best method
+    against the runner-up method, and the best learned mapper against the modelled one (what
+    decides whether it ships). Each candidate's successes and episodes summed over the
+    controllers, with their 95 % Wilson intervals, and whether the two intervals separate."""
+    from robograft.evaluation import wilson
+
+    def count(v: dict) -> dict:
+        rows = [x for x in v.values() if isinstance(x, dict) and "successes" in x and "episodes" in x]
+        k, n = sum(x["successes"] for x in rows), sum(x["episodes"] for x in rows)
+        return {"successes": k, "episodes": n, "ci95": [round(c, 4) for c in wilson(k, n)]}
+
+    def call(a: str, va: dict, b: str, vb: dict) -> dict:
+        ca, cb = count(va), count(vb)
+        hi, lo = (ca, cb) if ca["successes"] / max(ca["episodes"], 1) >= cb["successes"] / max(cb["episodes"], 1) else (cb, ca)
+        return {"between": [a, b], a: ca, b: cb, "separated": hi["ci95"][0] > lo["ci95"][1]}
+    others = sorted((m for m in per_method if m != best_method), key=lambda m: -per_method[m]["mean_rate"])
+    out = {"counts": {name: count(v) for name, v in val.items()}}
+    if others:
+        out["method"] = call(best_method, per_method[best_method], others[0], per_method[others[0]])
+    if "modelled" in val:
+        out["ships"] = call(best_method, per_method[best_method], "modelled", val["modelled"])
+    return out
+
+
 def ship_best(val: dict, per_method: dict, best_method: str, candidates: dict, best: str, cfg: MigrateConfig,
               adapter: str) -> bool:
     """Copy the best learned mapper to `best` (models/mapper-best, the default of `up` and
@@ -238,6 +265,7 @@ def ship_best(val: dict, per_method: dict, best_method: str, candidates: dict, b
                            "scenarios": cfg.val_scenarios, "episode_indices": list(cfg.val_indices),
                            "controllers": list(cfg.controllers), "adapter": adapter,
                            "rates": {m: round(v["mean_rate"], 4) for m, v in val.items()},
+                           "calls": mapper_calls(val, per_method, best_method),
                            "size_within_method": "the size with the highest validation success",
                            "chosen": best_method, "copied_from": candidates[best_method],
                            "epoch_within_size": "lowest error on the exploration's validation episodes",
@@ -367,7 +395,8 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
                "used": {SOURCE: len(P), name: len(N)},
                "mappers": trained, "candidates": candidates, "validation": val, "per_method": per_method,
                "best": {"method": best_method, "model": candidates[best_method],
-                        "ships": ships, "modelled_val": val["modelled"]["mean_rate"]},
+                        "ships": ships, "modelled_val": val["modelled"]["mean_rate"],
+                        "calls": mapper_calls(val, per_method, best_method)},
                "table_5_4": table, "rows_planned": [name for name, _ in rows], "stages": stages}
     from experiments.chapter5_report import write_report
     for name, row in rows:

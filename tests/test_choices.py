@@ -176,3 +176,23 @@ def test_select_ships_the_candidates_its_rule_chooses_from_the_rows(tmp_path, mo
     assert c["selected_on"]["candidates"] == ctl and c["selected_on"]["chosen"] == "b"
     assert (a["from"], a["val_rate"]) == ("adapter-t5-o5", 0.6)
     assert a["selected_on"]["candidates"] == pairs
+
+
+@pytest.mark.core
+def test_the_mapper_calls_say_how_close_they_were():
+    """migrate's two mapper calls (the method, and learned against modelled) with the counts
+    summed over the controllers and whether their 95 % intervals separate."""
+    from experiments.migrate import mapper_calls
+
+    def row(k, n=100):
+        return {"successes": k, "episodes": n, "rate": k / n}
+    val = {"effect-7": {"model": "m/e", "a": row(17, 20), "b": row(16, 20), "mean_rate": 0.825},
+           "model-5": {"model": "m/m", "a": row(16, 20), "b": row(14, 20), "mean_rate": 0.75},
+           "modelled": {"model": "modelled", "a": row(60), "b": row(10), "mean_rate": 0.35}}
+    per = {"effect": {"size": 7, **val["effect-7"]}, "model": {"size": 5, **val["model-5"]}}
+    c = mapper_calls(val, per, "effect")
+    assert c["counts"]["effect-7"] == {"successes": 33, "episodes": 40, "ci95": pytest.approx([0.6805, 0.9125], abs=1e-3)}
+    assert c["method"]["between"] == ["effect", "model"] and c["method"]["separated"] is False  # 33/40 vs 30/40
+    assert c["ships"]["between"] == ["effect", "modelled"] and c["ships"]["modelled"]["successes"] == 70
+    assert c["ships"]["separated"] is True  # 33/40 vs 70/200
+    assert "method" not in mapper_calls(val, {"effect": per["effect"]}, "effect")

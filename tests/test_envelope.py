@@ -280,19 +280,54 @@ def test_the_rule_is_chosen_over_the_bodies_ties_to_the_simpler():
     def body(k, n=100):
         return {"successes": k, "episodes": n, "rate": k / n, "ci95": [0.0, 1.0],
                 "kinds": {"crash: ball": n - k, "crash: notebook": 0, "crash: other": 0, "lost": 0, "timeout": 0}}
-    per = {"none": (60, 20), "hold-time": (85, 25), "forget-time": (80, 60), "hold-all": (84, 30), "forget-all": (90, 50)}
+    per = {"none": (60, 20), "hold-time": (85, 25), "forget-time": (80, 60), "hold-all": (90, 50)}
     res = {"controller": "models/x", "scenarios": "combined_val", "indices": [0, 1, 2, 3, 4], "episodes_a_body": 100,
            "ranges_measured_on": {"episodes": 60, "scenarios": "combined_val", "ticks": 3515},
            "bodies": {"nao": {"adapter": "a", "mapper": "m"}, "omni": {"adapter": "geometric", "mapper": "modelled"}},
            "rules": {n: {"fields": f, "beyond": b, "per_body": {"nao": body(per[n][0]), "omni": body(per[n][1])}}
                      for n, f, b in RULES}}
     res = decide_rule(res)
-    # forget-time 140 = forget-all 140 (summed): the simpler, listed first, wins; alone the nao
-    # would have taken forget-all (90) and the omni forget-time (60)
-    assert res["choice"]["chosen"] == "forget-time" and res["choice"]["runner_up"] == "forget-all"
-    assert res["by_body"]["nao"]["chosen"] == "forget-all" and res["by_body"]["omni"]["chosen"] == "forget-time"
+    # forget-time 140 = hold-all 140 (summed): the simpler, listed first, wins; alone the nao
+    # would have taken hold-all (90) and the omni forget-time (60)
+    assert res["choice"]["chosen"] == "forget-time" and res["choice"]["runner_up"] == "hold-all"
+    assert res["by_body"]["nao"]["chosen"] == "hold-all" and res["by_body"]["omni"]["chosen"] == "forget-time"
     assert res["rules"]["forget-time"]["successes"] == 140 and res["rules"]["forget-time"]["episodes"] == 200
     assert res["choice"]["separated"] is False
     md = render_rule(res)
     assert "| **forget-time** | time | forget | 80/100 | 60/100 | 70.0 % (140/200) |" in md
-    assert "runner-up forget-all (70.0 %): the intervals overlap" in md
+    assert "runner-up hold-all (70.0 %): the intervals overlap" in md
+
+
+@pytest.mark.parametrize("body", ["pioneer", "nao", "omni"])
+def test_the_shipped_envelope_does_the_same_thing_on_every_body(body):
+    """The shipped controller's rule is one rule of the observation alone: on every body the net
+    reads each input inside the range measured on the source, and an input past it exactly as
+    the rule makes it (held at the bound; a forgotten object's size 0), never a range or a
+    treatment of the body's own. A body-relative range (a slower body's times scaled, a wider
+    range for a body that loses sight longer) fails here on that body."""
+    from robograft.pipeline import Pipeline
+    from sim import scenario
+    shipped = "models/controller-best-env"
+    pipe = Pipeline(body, shipped, "combined", adapter=None if body == "pioneer" else "geometric")
+    ctl = pipe.controller
+    assert ctl.envelope, f"{shipped} has no envelope: this test is of one"
+    fields = ctl.fields
+    raw, fed = [], _net_inputs(ctl)
+    inner = ctl.step
+    ctl.step = lambda obs: (raw.append(_inputs(obs, fields)), inner(obs))[1]
+    pipe.run(scenario.load("combined_val")[0], 0)
+    assert len(raw) == len(fed) > 20
+    past = 0
+    for r, x in zip(raw, fed):
+        want = dict(r)
+        for f, (lo, hi) in ctl.envelope.items():
+            obj = f.partition(".")[0]
+            if ctl.beyond == "forget" and f.endswith(".time") and r[f] > hi and f"{obj}.size" in want:
+                want[f"{obj}.size"] = 0.0
+            past += not lo <= r[f] <= hi
+        for f, (lo, hi) in ctl.envelope.items():
+            want[f] = min(hi, max(lo, want[f]))
+        assert x == pytest.approx([want[f] for f in fields], abs=1e-12)
+        assert all(lo <= x[fields.index(f)] <= hi for f, (lo, hi) in ctl.envelope.items())
+    if body == "nao":  # the Nao loses sight of the ball for longer than the Pioneer ever does
+        assert past > 10, "no input left the range on the nao: the test did not test"
