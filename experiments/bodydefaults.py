@@ -2,9 +2,10 @@
 adapter or mapper is named, chosen on validation starts, saved per body with what chose it.
 
 Candidates are (adapter, mapper) pairs that exist: the expert-modelled parts (the geometric adapter
-derived from the two declarations and the modelled mapper) first, then each learned adapter with
-the modelled mapper, then each learned mapper with the adapter it was learned through (its
-`selected_on.adapter`). Each candidate carries every controller of `--controller` on the same
+derived from the two declarations and the modelled mapper) first, the geometric adapter with
+PioneerHold ('geometric-hold') and the modelled mapper, then each learned adapter with the
+modelled mapper, then each learned mapper with the adapter it was learned through (its
+`selected_on.adapter`; one learned through the geometric adapter also with 'geometric-hold'). Each candidate carries every controller of `--controller` on the same
 validation episodes (`combined_val`, indices 0-4: 100 a controller, so at least 100 a candidate);
 the pair with the most successes over all of them wins, ties to the earlier listed (the simpler).
 How close the call was is written beside it: the winner's and the runner-up's Wilson intervals
@@ -30,6 +31,9 @@ from experiments.evaluate import Row, plan, row_summary, run_row
 VAL_SCENARIOS, VAL_INDICES = "combined_val", (0, 1, 2, 3, 4)
 CONTROLLERS = ("defined", "models/controller-best-env")
 MODELLED = ("geometric", "modelled")
+BUILT_IN_ADAPTERS = ("geometric", "geometric-hold")
+"""adapters that are no file: the geometric one, and the same with PioneerHold (services/adapter.py)"""
+BUILT_IN = (*BUILT_IN_ADAPTERS, "modelled")
 
 
 def _exists(stem) -> bool:
@@ -40,7 +44,7 @@ def _exists(stem) -> bool:
 def candidates(models: Path = Path("models")) -> list[tuple[str, str]]:
     """(adapter, mapper) pairs for the Nao-format body: modelled parts, learned adapters with the
     modelled mapper, and every learned mapper with the adapter validation chose it through."""
-    out = [MODELLED]
+    out = [MODELLED, ("geometric-hold", "modelled")]
     for js in sorted(models.glob("adapter-*.json")):
         stem = str(js.with_suffix(""))
         if _exists(stem) and js.stem in ("adapter-best", "adapter-wide", "adapter-memory"):
@@ -48,8 +52,10 @@ def candidates(models: Path = Path("models")) -> list[tuple[str, str]]:
     for js in sorted(models.glob("mapper-*.json")):
         sel = json.loads(js.read_text()).get("selected_on") or {}
         ad = sel.get("adapter")
-        if isinstance(ad, str) and (ad == "geometric" or _exists(ad)) and _exists(js.with_suffix("")):
+        if isinstance(ad, str) and (ad in BUILT_IN_ADAPTERS or _exists(ad)) and _exists(js.with_suffix("")):
             out.append((ad, str(js.with_suffix(""))))
+            if ad == "geometric":  # the same geometry, an object out of view held as the Pioneer holds it
+                out.append(("geometric-hold", str(js.with_suffix(""))))
     seen, uniq = set(), []
     for c in out:
         if c not in seen:
@@ -159,7 +165,7 @@ def _save_pair(res: dict, choice: dict, out: Path, how: str, controllers: list) 
         dst = out / f"{part}-best"
         for suf in (".pt", ".json"):
             dst.with_suffix(suf).unlink(missing_ok=True)
-        if stem in MODELLED:
+        if stem in BUILT_IN:
             written[part] = stem
             continue
         shutil.copyfile(Path(stem).with_suffix(".pt"), dst.with_suffix(".pt"))

@@ -73,7 +73,7 @@ def body_defaults(robot: str, controller: str | None = None, models: Path = Path
             refuse_unknown(entry, ("adapter", "mapper", "selected_on"), f"{path}: by_controller[{controller!r}]")
     except (OSError, ValueError, UserFileError, AttributeError):
         return None
-    ok = {"adapter": ("geometric",), "mapper": ("modelled",)}
+    ok = {"adapter": ("geometric", "geometric-hold"), "mapper": ("modelled",)}
     if all(isinstance(entry.get(k), str) and (entry[k] in ok[k] or model_exists(entry[k])) for k in ok):
         return {"adapter": entry["adapter"], "mapper": entry["mapper"], "selected_on": entry.get("selected_on"),
                 "for": str(controller) if entry is not d else "any controller"}

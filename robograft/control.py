@@ -153,7 +153,7 @@ def cmd_swap(args) -> int:
     if args.model is not None:
         from robograft.errors import check_model
         check_model(args.model, "--model", args.service,
-                    {"action_mapper": ("modelled",), "adapter": ("geometric", "identity"), "controller": ("defined",)}.get(args.service, ()))
+                    {"action_mapper": ("modelled",), "adapter": ("geometric", "geometric-hold", "identity"), "controller": ("defined",)}.get(args.service, ()))
     targets = find_targets(args.connect, args.robot, service=None if args.connect else args.service)
     if len(targets) > 1:
         raise UsageError(f"{len(targets)} running stacks have a {args.service}: {_up_list([t.run for t in targets])}; "

@@ -116,7 +116,8 @@ def check_run_args(args, robot: str, controller: str) -> None:
         check_model(controller, "--controller", "controller",
                     ("defined",))
     if "adapter" in part:
-        check_model(getattr(args, "adapter", None), "--adapter", "input adapter", ("geometric", "identity"))
+        check_model(getattr(args, "adapter", None), "--adapter", "input adapter",
+                    ("geometric", "geometric-hold", "identity"))
     if "action_mapper" in part:
         check_model(getattr(args, "mapper", None), "--mapper", "action mapper", ("modelled",))
     if getattr(args, "json", None):

@@ -29,7 +29,7 @@ from robograft.stackfile import StackError
 
 # Values of a model argument that are built into a service (no file): `--policy defined`,
 # `--model geometric|identity|modelled`. Anything else is a models/NAME pair on disk.
-BUILT_IN_MODELS = {"defined", "geometric", "identity", "modelled"}
+BUILT_IN_MODELS = {"defined", "geometric", "geometric-hold", "identity", "modelled"}
 
 
 class PartError(RuntimeError):

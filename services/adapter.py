@@ -305,10 +305,18 @@ class GeometricAdapter:
     body pose. Pure geometry from the robots' and the objects' dimensions; no data."""
 
     def __init__(self, objects: dict | None = None, nao_cfg=None, nao_camera=None, pioneer_cfg=None,
-                 pioneer_camera=None, body=None):
+                 pioneer_camera=None, body=None, hold: bool = False):
         """`body`: the observing body's declaration (sim.bodies.Body), in place of the Nao's: its
         camera and mount, and its head if it has one; a body without a head looks along its
-        fixed mount, so its observation needs no head angles."""
+        fixed mount, so its observation needs no head angles.
+
+        `hold` ('geometric-hold'): an object the body does not see now is reported as the
+        Pioneer's detector reports one it does not see (PioneerHold: its last adapted values,
+        visible 0, the time since). Without it, an object out of the body's view is put where
+        the body last saw it, in the body's frame of that moment, and called visible wherever
+        that falls in the Pioneer's view: a ball the Nao lost 10 s ago stays "visible, ahead"
+        while the Nao walks past it (measured on the Nao's validation episodes: the defined
+        controller then avoids a ball that is no longer there)."""
         from sim.nao import NAO_CAMERA, NaoConfig
         from sim.pioneer import PIONEER_CAMERA, PioneerConfig
         if body is not None:
@@ -322,9 +330,11 @@ class GeometricAdapter:
         p = self.pio_cfg
         self._pio_pos = (p.camera_forward, 0.0, p.camera_height)
         self._pio_R = _rot(0.0, math.radians(p.camera_tilt_deg))
+        self.hold = PioneerHold() if hold else None
 
     def reset(self) -> None:
-        pass
+        if self.hold is not None:
+            self.hold.reset()
 
     def nao_camera_pose(self, yaw: float, pitch: float) -> tuple:
         """The standing Nao's camera (x, y, z, yaw, pitch, roll) in its body frame: sim/nao.py's
@@ -434,6 +444,8 @@ class GeometricAdapter:
                 out[obj] = {"x": 0.0, "y": 0.0, "size": 0.0, "time": float(o["time"]), "visible": 0}
             else:
                 out[obj] = finish(self.step_object(obj, o), o)
+            if self.hold is not None:
+                out[obj] = self.hold(obj, out[obj], o)
         return out
 
 
@@ -458,8 +470,8 @@ class Adapter:
 
     def __post_init__(self):
         self.expects = "nao" if self.body is None else self.body.obs_format
-        if self.spec == "geometric":
-            self.core = GeometricAdapter(body=self.body)
+        if self.spec in ("geometric", "geometric-hold"):
+            self.core = GeometricAdapter(body=self.body, hold=self.spec == "geometric-hold")
         elif self.spec == "identity":
             self.core = IdentityAdapter()
         else:
@@ -484,7 +496,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="robograft-adapter", description=__doc__.split("\n")[0])
     runtime.add_common_args(p)
     p.add_argument("--model", default="geometric",
-                   help="'geometric' (hand-modelled), 'identity', or models/NAME[,models/NAME2] (learned)")
+                   help="'geometric' (hand-modelled), 'geometric-hold' (the same, an object out of view held as the "
+                        "Pioneer's detector holds it), 'identity', or models/NAME[,models/NAME2] (learned)")
     p.add_argument("--kind", default=None,
                    help="the observing body: a declared body or a body file (default: the robot name without digits)")
     args = p.parse_args(argv)

@@ -252,3 +252,27 @@ def test_eval_takes_the_nao_adapter_and_refuses_one_for_the_pioneer(tmp_path, ca
         assert f"nao via adapter {adapter}" in capsys.readouterr().out
     assert main(["eval", "--robot", "pioneer", "--adapter", "geometric", "--scenarios", str(scen), "--in-process"]) == 2
     assert "--adapter maps another body's observation into the pioneer's" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("body", ["nao", "omni"])
+def test_geometric_hold_reports_an_object_out_of_view_as_the_pioneer_does(body):
+    """'geometric-hold': the geometric adapter's projection while the body sees the object; once
+    it does not, the Pioneer detector's semantics (its last adapted values, visible 0, the time
+    since), where 'geometric' keeps a lost ball "visible" where the body last saw it."""
+    from services.adapter import Adapter
+    from sim.bodies import load_body
+    b = load_body(body)
+    geo, held = Adapter("geometric", body=b), Adapter("geometric-hold", body=b)
+    extra = {"yaw": 0.0, "pitch": math.radians(25)} if b.head else {}
+    never = {"x": 0.0, "y": 0.0, "size": 0.0, **({"yaw": 0.0, "pitch": 0.0} if b.head else {}), "time": 60.0, "visible": 0}
+    seen = {"x": 0.1, "y": 0.2, "size": 0.002, **extra, "time": 0.0, "visible": 1}  # the ball ahead on the floor
+    obs = lambda o: {"kind": b.obs_format, "target": dict(never), "obstacle": dict(o)}  # noqa: E731
+    a, h = geo.step(obs(seen)), held.step(obs(seen))
+    assert a == h and a["obstacle"]["visible"] == 1, "while seen the two are the same projection"
+    lost = {**seen, "time": 7.5, "visible": 0}
+    a, h = geo.step(obs(lost)), held.step(obs(lost))
+    assert a["obstacle"]["visible"] == 1 and a["obstacle"]["time"] == 7.5  # no Pioneer reports this
+    first = geo.step(obs(seen))["obstacle"]
+    assert h["obstacle"] == {**{k: first[k] for k in ("x", "y", "size")}, "time": 7.5, "visible": 0}
+    held.reset()
+    assert held.step(obs(lost))["obstacle"] == {"x": 0.0, "y": 0.0, "size": 0.0, "time": 7.5, "visible": 0}
