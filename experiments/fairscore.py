@@ -62,20 +62,53 @@ def retention(matched: list[dict], target: list[dict]) -> dict:
     return {"source_successes": len(wins), "kept": kept, "retention": kept / len(wins) if wins else None}
 
 
-def measure(target: str, scenarios: str, indices, jobs: int, limit: int | None = None) -> dict:
+def _outcomes(eps: list[dict]) -> list:
+    """A row's episodes, kept in its results so that a later run can take retention against them."""
+    return [[e["scenario"], e["index"], e["outcome"]] for e in eps]
+
+
+def _episodes(kept: list) -> list[dict]:
+    return [{"scenario": sc, "index": i, "outcome": o} for sc, i, o in kept]
+
+
+def measure(target: str, scenarios: str, indices, jobs: int, limit: int | None = None,
+            earlier: dict | None = None, only: set | None = None) -> dict:
+    """Every row of every controller on the episodes; with `only` ({(controller, row name)}),
+    only those rows, every other row carried from `earlier` (the same set's results, the same
+    episodes) and marked so. Retention of a measured target row is taken against the
+    footprint-matched row's episodes, which must then be measured too or carry its outcomes."""
     tasks = plan(scenarios, indices, limit)
     res = {"target": target, "scenarios": scenarios, "indices": list(indices), "scenario_limit": limit,
            "episodes_a_row": len(tasks), "controllers": {}}
+    if only is not None:
+        if earlier is None:
+            raise ValueError("fairscore --rows re-measures some rows of an earlier run: there is none to keep the rest of")
+        same = {k: earlier.get(k) for k in ("target", "scenarios", "indices", "scenario_limit", "episodes_a_row")}
+        if same != {k: res[k] for k in same}:
+            raise ValueError(f"fairscore --rows: the earlier run is of other episodes ({same}), not {res}")
     for controller in CONTROLLERS:
         if controller != "defined" and not Path(f"{controller}.json").exists():
             continue
         rows, eps = {}, {}
         for name, row in rows_for(target, controller):
+            before = ((earlier or {}).get("controllers") or {}).get(controller, {}).get(name)
+            if only is not None and (controller, name) not in only:
+                if before is None or before.get("spec") != asdict(row):
+                    raise ValueError(f"fairscore --rows: {controller} {name!r} is not in the earlier run as it is now "
+                                     f"({asdict(row)}): measure it too")
+                rows[name] = {**before, "carried": True}
+                if before.get("outcomes"):
+                    eps[name] = _episodes(before["outcomes"])
+                continue
             eps[name] = run_row(row, tasks, jobs=jobs, desc=f"{controller.rsplit('/', 1)[-1]}: {name}")
-            rows[name] = {"row": row.label(), "spec": asdict(row), **row_summary(eps[name])}
-        matched = eps["source, target's footprint"]
+            rows[name] = {"row": row.label(), "spec": asdict(row), **row_summary(eps[name]),
+                          "outcomes": _outcomes(eps[name])}
+        matched = eps.get("source, target's footprint")
         for name in rows:
-            if name.startswith("target"):
+            if name.startswith("target") and not rows[name].get("carried"):
+                if matched is None:
+                    raise ValueError(f"fairscore --rows: retention of {controller} {name!r} needs the footprint-matched "
+                                     "row's episodes: measure it too")
                 rows[name]["retention"] = retention(matched, eps[name])
         res["controllers"][controller] = rows
     return res
@@ -118,6 +151,8 @@ def write_doc(res: dict, path: Path) -> None:
             copies = [_copied_from(r["spec"].get(part)) for part in ("adapter", "mapper")] if "spec" in r else []
             if any(copies):
                 label += " (" + ", ".join(f"{part} = {c}" for part, c in zip(("adapter", "mapper"), copies) if c) + ")"
+            if r.get("carried"):
+                label += " (from the earlier run)"
             lines.append(f"| {label} | {pct(r['rate'])} ({r['successes']}/{r['episodes']}) | "
                          f"{pct(r['ci95'][0])} - {pct(r['ci95'][1])} | {k['crash: ball']} | {k['crash: notebook']} | "
                          f"{k['crash: other']} | {k['lost']} | {k['timeout']} | {ret_s} |")
@@ -149,7 +184,17 @@ def cmd_fairscore(args) -> int:
     if args.render:
         res = json.loads(stem.with_suffix(".json").read_text())
     else:
-        res = measure(args.to, args.scenarios, range(args.episodes_per_start), args.jobs, args.limit)
+        only = earlier = None
+        if args.rows:
+            only = set()
+            for item in args.rows:
+                ctl, sep, name = item.partition(":")
+                if not sep or ctl not in CONTROLLERS:
+                    raise SystemExit(f"robograft fairscore: --rows takes CONTROLLER:ROW with CONTROLLER one of "
+                                     f"{', '.join(CONTROLLERS)}, not {item!r}")
+                only.add((ctl, name))
+            earlier = json.loads(stem.with_suffix(".json").read_text())
+        res = measure(args.to, args.scenarios, range(args.episodes_per_start), args.jobs, args.limit, earlier, only)
         out.mkdir(parents=True, exist_ok=True)
         stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
     write_doc(res, stem.with_suffix(".md"))
@@ -167,5 +212,8 @@ def add_parser(sub) -> None:
     p.add_argument("--limit", type=int, default=None, help="only the first N starts (a quick look)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes")
     p.add_argument("--render", action="store_true", help="only write the page again from its .json (no episodes)")
+    p.add_argument("--rows", action="append", default=None, metavar="CONTROLLER:ROW",
+                   help="re-measure only this row (repeatable; e.g. 'defined:target, validated configuration'), "
+                        "every other row kept from the page's .json, whose episodes they are")
     p.add_argument("--out-dir", default="docs", help="where fairscore-<target>[-<set>].md and .json go")
     p.set_defaults(fn=cmd_fairscore)
