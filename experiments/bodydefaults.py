@@ -91,11 +91,24 @@ def choose(counts: dict) -> dict:
     return out
 
 
-def measure(body: str, cands: list, controllers, jobs: int, limit: int | None = None) -> dict:
+def measure(body: str, cands: list, controllers, jobs: int, limit: int | None = None,
+            earlier: dict | None = None) -> dict:
+    """Every candidate carries every controller through the validation episodes; with
+    `earlier` (this body's results on the same episodes and controllers) a candidate it has
+    is carried from it (marked so) and only the others are measured."""
     tasks = plan(VAL_SCENARIOS, VAL_INDICES, limit)
     res = {"body": body, "scenarios": VAL_SCENARIOS, "indices": list(VAL_INDICES), "scenario_limit": limit,
            "episodes_a_controller": len(tasks), "controllers": list(controllers), "candidates": []}
+    kept = {}
+    if earlier is not None:
+        same = {k: earlier.get(k) for k in ("scenarios", "indices", "scenario_limit", "episodes_a_controller", "controllers")}
+        if same != {k: res[k] for k in same}:
+            raise ValueError(f"defaults --add: the earlier results are of other episodes or controllers ({same})")
+        kept = {(c["adapter"], c["mapper"]): c for c in earlier["candidates"]}
     for adapter, mapper in cands:
+        if (adapter, mapper) in kept:
+            res["candidates"].append({**kept[(adapter, mapper)], "carried": True})
+            continue
         per = {}
         for c in controllers:
             eps = run_row(Row(body, c, adapter, mapper), tasks, jobs=jobs,
@@ -191,7 +204,8 @@ def write_doc(res: dict, path: Path) -> None:
     for c in res["candidates"]:
         mark = "**" if [c["adapter"], c["mapper"]] == ch["chosen"] else ""
         per = " | ".join(f"{p['successes']}/{p['episodes']}" for p in c["per_controller"].values())
-        lines.append(f"| {mark}{Path(c['adapter']).name}{mark} | {mark}{Path(c['mapper']).name}{mark} | "
+        carried = " (from the earlier run)" if c.get("carried") else ""
+        lines.append(f"| {mark}{Path(c['adapter']).name}{mark} | {mark}{Path(c['mapper']).name}{mark}{carried} | "
                      f"{pct(c['rate'])} ({c['successes']}/{c['episodes']}) | {pct(c['ci95'][0])} - {pct(c['ci95'][1])} | "
                      f"{per} |")
     def said(who: str, c: dict) -> str:
@@ -223,8 +237,11 @@ def cmd_defaults(args) -> int:
         written = save(res, Path(args.models_dir))
     else:
         cands = candidates(Path(args.models_dir))
-        print(f"defaults: {len(cands)} candidates x {len(args.controller or CONTROLLERS)} controllers", file=sys.stderr)
-        res = measure(args.to, cands, tuple(args.controller or CONTROLLERS), args.jobs, args.limit)
+        earlier = json.loads(stem.with_suffix(".json").read_text()) if args.add else None
+        print(f"defaults: {len(cands)} candidates x {len(args.controller or CONTROLLERS)} controllers"
+              + (f", {sum((tuple(c) in {(e['adapter'], e['mapper']) for e in earlier['candidates']}) for c in cands)} "
+                 "carried from the earlier results" if earlier else ""), file=sys.stderr)
+        res = measure(args.to, cands, tuple(args.controller or CONTROLLERS), args.jobs, args.limit, earlier)
         out.mkdir(parents=True, exist_ok=True)
         stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
         written = save(res, Path(args.models_dir))
@@ -244,5 +261,8 @@ def add_parser(sub) -> None:
     p.add_argument("--jobs", type=int, default=2, help="worker processes")
     p.add_argument("--render", action="store_true",
                    help="choose and save again from the counts in its .json, and rewrite the page (no episodes)")
+    p.add_argument("--add", action="store_true",
+                   help="measure only the candidates the earlier results (defaults-<body>.json) do not have, on the "
+                        "same episodes, and carry the rest from them")
     p.add_argument("--out-dir", default="docs", help="where defaults-<body>.md and .json go")
     p.set_defaults(fn=cmd_defaults)

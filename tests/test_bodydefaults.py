@@ -112,3 +112,28 @@ def test_eval_on_the_nao_runs_what_validation_chose_for_the_controller_and_says_
     assert first.startswith(f"nao: running the configuration validation chose for {who} (models/nao/defaults.json")
     assert f"adapter {want['adapter']}, mapper {want['mapper']}" in first
     assert f"via adapter {want['adapter']}, mapper {want['mapper']}" in r.stdout
+
+
+def test_add_measures_only_the_new_candidates_and_carries_the_rest(monkeypatch):
+    from experiments import bodydefaults as bd
+    ran = []
+
+    def run_row(row, tasks, jobs=1, desc=None):
+        ran.append((row.adapter, row.mapper, row.controller))
+        return [{"scenario": "s", "index": i, "outcome": "success" if i < 7 else "crash"} for i in range(10)]
+    monkeypatch.setattr(bd, "run_row", run_row)
+    monkeypatch.setattr(bd, "plan", lambda s, i, limit=None: list(range(10)))
+    monkeypatch.setattr(bd, "row_summary", lambda eps: {"successes": sum(e["outcome"] == "success" for e in eps),
+                                                        "episodes": len(eps), "rate": 0.7, "ci95": [0.4, 0.9]})
+    ctls = ("defined", "models/controller-best-env")
+    earlier = {"scenarios": "combined_val", "indices": [0, 1, 2, 3, 4], "scenario_limit": None, "episodes_a_controller": 10,
+               "controllers": list(ctls), "candidates": [
+                   {"adapter": "geometric", "mapper": "modelled", "successes": 9, "episodes": 20, "rate": 0.45,
+                    "ci95": [0.2, 0.6], "per_controller": {c: {"successes": 4 + i, "episodes": 10} for i, c in enumerate(ctls)}}]}
+    res = bd.measure("nao", [("geometric", "modelled"), ("geometric-hold", "modelled")], ctls, 1, earlier=earlier)
+    assert ran == [("geometric-hold", "modelled", c) for c in ctls]
+    assert res["candidates"][0]["carried"] and res["candidates"][0]["successes"] == 9
+    assert res["candidates"][1]["successes"] == 14 and not res["candidates"][1].get("carried")
+    assert res["by_controller"]["defined"]["chosen"] == ["geometric-hold", "modelled"]  # 7 of 10 against 4
+    with pytest.raises(ValueError, match="other episodes or controllers"):
+        bd.measure("nao", [("geometric", "modelled")], ("defined",), 1, earlier=earlier)
