@@ -114,6 +114,36 @@ def measure(target: str, scenarios: str, indices, jobs: int, limit: int | None =
     return res
 
 
+def calls_for(target: str, controller: str) -> dict:
+    """How close the choices behind a controller's target rows were, from what made them: the
+    (adapter, mapper) pair `robograft defaults` chose (models/<target>/defaults.json) and, for
+    a learned controller, the envelope's rule (its model's selected_on): each with the chosen
+    and the runner-up candidates' counts and intervals and whether these separate."""
+    from robograft.bodystack import body_defaults
+    out = {}
+    chosen = body_defaults(Path(target).stem, controller)
+    sel = (chosen or {}).get("selected_on") or {}
+    cands = sel.get("candidates") or {}
+    if sel.get("chosen") in cands:
+        out["configuration"] = {"what": "adapter + mapper (robograft defaults)", "chosen": sel["chosen"],
+                                "runner_up": sel.get("runner_up"), "separated": sel.get("separated_from_runner_up"),
+                                "counts": {k: cands[k] for k in (sel["chosen"], sel.get("runner_up")) if k in cands}}
+    try:
+        meta = json.loads(Path(controller).with_suffix(".json").read_text()) if controller != "defined" else {}
+    except (OSError, ValueError):
+        meta = {}
+    sel = meta.get("selected_on") or {}
+    cands = sel.get("candidates") or {}
+    if isinstance(meta.get("input_envelope"), dict) and sel.get("chosen") in cands and all(
+            isinstance(cands.get(k), dict) and {"successes", "episodes", "ci95"} <= set(cands[k])
+            for k in (sel["chosen"], sel.get("runner_up")) if k):
+        out["envelope"] = {"what": "the envelope's rule (robograft envelope --choose)", "chosen": sel["chosen"],
+                           "runner_up": sel.get("runner_up"), "separated": sel.get("separated_from_runner_up"),
+                           "counts": {k: {x: cands[k][x] for x in ("successes", "episodes", "ci95")}
+                                      for k in (sel["chosen"], sel.get("runner_up")) if k in cands}}
+    return out
+
+
 def _copied_from(stem) -> str | None:
     """The model a saved choice (models/<body>/.../adapter-best) is a copy of, from its selected_on."""
     if not stem:
@@ -168,6 +198,14 @@ def write_doc(res: dict, path: Path) -> None:
                 lines.append(f"| {label} | " + " | ".join(
                     f"{pct(v['share'])} of {env['ticks']} ticks ({v['episodes']} episodes)"
                     for f, v in env.items() if f != "ticks") + " |")
+        for c in (res.get("calls") or {}).get(controller, {}).values():
+            cnt = c["counts"]
+            said = "; ".join(f"{k} {v['successes']}/{v['episodes']} [{pct(v['ci95'][0])}, {pct(v['ci95'][1])}]"
+                             for k, v in cnt.items())
+            lines.append(f"\nHow close the call was, {c['what']}, on validation episodes: chosen {said} (the runner-up "
+                         "last): the 95 % intervals "
+                         + ("separate." if c.get("separated") else "overlap, so the call is within the noise of "
+                                                                    "these episodes."))
         src = rows["source, target's footprint"]["rate"]
         for name, r in rows.items():
             if name.startswith("target"):
@@ -195,6 +233,7 @@ def cmd_fairscore(args) -> int:
                 only.add((ctl, name))
             earlier = json.loads(stem.with_suffix(".json").read_text())
         res = measure(args.to, args.scenarios, range(args.episodes_per_start), args.jobs, args.limit, earlier, only)
+        res["calls"] = {c: calls_for(args.to, c) for c in res["controllers"]}
         out.mkdir(parents=True, exist_ok=True)
         stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
     write_doc(res, stem.with_suffix(".md"))

@@ -72,3 +72,18 @@ def test_rows_refuses_what_it_cannot_carry(fake):
                                                 for k, v in first["controllers"]["defined"].items()}}}
     with pytest.raises(ValueError, match="footprint-matched"):
         fs.measure("nao", "combined_report", [0], jobs=1, earlier=old, only={("defined", "target, validated configuration")})
+
+
+def test_the_page_says_how_close_each_call_was(fake, tmp_path):
+    res = fs.measure("nao", "combined_report", [0], jobs=1)
+    res["calls"] = {"defined": {"configuration": {
+        "what": "adapter + mapper (robograft defaults)", "chosen": "a + m", "runner_up": "b + m", "separated": False,
+        "counts": {"a + m": {"successes": 74, "episodes": 100, "ci95": [0.6463, 0.816]},
+                   "b + m": {"successes": 59, "episodes": 100, "ci95": [0.492, 0.6813]}}}}}
+    fs.write_doc(res, tmp_path / "page.md")
+    md = (tmp_path / "page.md").read_text()
+    assert ("How close the call was, adapter + mapper (robograft defaults), on validation episodes: chosen a + m 74/100 "
+            "[64.6 %, 81.6 %]; b + m 59/100 [49.2 %, 68.1 %] (the runner-up last): the 95 % intervals overlap") in md
+    res["calls"]["defined"]["configuration"]["separated"] = True
+    fs.write_doc(res, tmp_path / "page.md")
+    assert "the 95 % intervals separate." in (tmp_path / "page.md").read_text()
