@@ -154,11 +154,12 @@ def measure_rules(controller: str, work: Path, bodies=RULE_BODIES, limit: int | 
     tasks = plan(RULE_SCENARIOS, RULE_INDICES, limit)
     res = {"controller": controller, "scenarios": RULE_SCENARIOS, "indices": list(RULE_INDICES),
            "scenario_limit": limit, "episodes_a_body": len(tasks), "ranges_measured_on": env["measured_on"],
+           "quantile": env["quantile"],
            "ranges": env["ranges"], "bodies": {b: rule_parts(b) for b in bodies}, "rules": {}}
     for name, fields, beyond in RULES:
         e = rule_envelope(env["ranges"], fields, beyond)
         model = controller if e is None else str(write(controller, work / f"rule-{name}",
-                                                       {**e, "measured_on": env["measured_on"]}))
+                                                       {**e, "quantile": env["quantile"], "measured_on": env["measured_on"]}))
         per = dict((done or {}).get(name, {}))
         for b in bodies:
             if b in per:
@@ -218,7 +219,7 @@ def ship_rule(res: dict, out: str | Path) -> Path:
     r = res["rules"][name]
     e = rule_envelope(res["ranges"], r["fields"], r["beyond"])
     if e is not None:
-        e["measured_on"] = res["ranges_measured_on"]
+        e.update(quantile=res.get("quantile", 1.0), measured_on=res["ranges_measured_on"])
     return write(res["controller"], out, e, rule_selected_on(res))
 
 
@@ -236,7 +237,8 @@ def render_rule(res: dict) -> str:
                          for b, p in res["bodies"].items())
              + f". The ranges are what the source fed the controller on {res['ranges_measured_on']['episodes']} "
              f"`{res['ranges_measured_on']['scenarios']}` episodes ({res['ranges_measured_on']['ticks']} ticks). "
-             "No reported rate uses these episodes.", "",
+             "No reported rate uses these episodes."
+             + (f" Measured by {res['measured_by']}." if res.get("measured_by") else ""), "",
              "| rule | inputs with a range | past the range | " + " | ".join(bodies) + " | all bodies | 95 % interval |",
              "|---|---|---|" + "---|" * len(bodies) + "---|---|"]
     for name, r in res["rules"].items():
