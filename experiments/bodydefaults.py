@@ -41,10 +41,14 @@ def _exists(stem) -> bool:
     return model_exists(stem)
 
 
-def candidates(models: Path = Path("models")) -> list[tuple[str, str]]:
+def candidates(models: Path = Path("models"), head: bool = True) -> list[tuple[str, str]]:
     """(adapter, mapper) pairs for the Nao-format body: modelled parts, learned adapters with the
-    modelled mapper, and every learned mapper with the adapter validation chose it through."""
+    modelled mapper, and every learned mapper with the adapter validation chose it through. A
+    body without a head has only the built-in adapters (a learned one reads head angles) with
+    the modelled mapper."""
     out = [MODELLED, ("geometric-hold", "modelled")]
+    if not head:
+        return out
     for js in sorted(models.glob("adapter-*.json")):
         stem = str(js.with_suffix(""))
         if _exists(stem) and js.stem in ("adapter-best", "adapter-wide", "adapter-memory"):
@@ -225,10 +229,6 @@ def write_doc(res: dict, path: Path) -> None:
 def cmd_defaults(args) -> int:
     from sim.bodies import load_body
     body = load_body(args.to)
-    if not body.head:
-        print(f"robograft defaults: the learned adapters and mappers in {args.models_dir} map a Nao-format "
-              f"observation; the {body.name} has no head and runs its modelled parts", file=sys.stderr)
-        return 2
     out = Path(args.out_dir)
     stem = out / f"defaults-{body.name}"
     if args.render:  # the choices again from the recorded counts: no episodes
@@ -236,7 +236,7 @@ def cmd_defaults(args) -> int:
         stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
         written = save(res, Path(args.models_dir))
     else:
-        cands = candidates(Path(args.models_dir))
+        cands = candidates(Path(args.models_dir), head=bool(body.head))
         earlier = json.loads(stem.with_suffix(".json").read_text()) if args.add else None
         print(f"defaults: {len(cands)} candidates x {len(args.controller or CONTROLLERS)} controllers"
               + (f", {sum((tuple(c) in {(e['adapter'], e['mapper']) for e in earlier['candidates']}) for c in cands)} "

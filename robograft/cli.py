@@ -244,6 +244,14 @@ def _body_parts(args, body, advice: list[str]) -> tuple[str | None, str | None]:
         return None, None
     if body.head:
         return _nao_parts(adapter, mapper, advice, getattr(args, "controller", None), body.name)
+    if adapter is None and mapper is None:
+        from robograft.bodystack import body_defaults
+        d = body_defaults(body.name, getattr(args, "controller", None), MODELS)
+        if d is not None and d["mapper"] == "modelled":  # a body without a head runs its modelled mapper
+            print(f"{body.name}: running the configuration validation chose for {d['for']} "
+                  f"(models/{body.name}/defaults.json, docs/defaults-{body.name}.md): adapter {d['adapter']}, "
+                  "mapper modelled (--adapter runs another)", file=sys.stderr)
+            return d["adapter"], "modelled"
     return adapter or "geometric", "modelled"
 
 
