@@ -292,7 +292,7 @@ def cmd_choose(args) -> int:
     if args.render:
         res = decide_rule(json.loads(js.read_text()))
     else:
-        work = Path(args.work_dir)
+        work = Path(args.rule_models)
         done = {}
         if args.resume and js.exists():
             done = {n: r["per_body"] for n, r in json.loads(js.read_text()).get("rules", {}).items()}
@@ -478,7 +478,7 @@ def add_parser(sub) -> None:
                         "episodes, ship the best as --out, and write DIR/envelope-rule.json and .md")
     p.add_argument("--bodies", type=lambda s: [b for b in s.split(",") if b], default=list(RULE_BODIES),
                    help="--choose: the target bodies, comma-separated (default: %(default)s)")
-    p.add_argument("--work-dir", default="models/envelope-rules", help="--choose: where each rule's copy goes")
+    p.add_argument("--rule-models", default="recordings/envelope-rules", help="--choose: where each rule's copy goes")
     p.add_argument("--resume", action="store_true", help="--choose: keep the rows DIR/envelope-rule.json has")
     p.add_argument("--render", action="store_true", help="--choose: choose and ship again from DIR's .json, no episodes")
     p.add_argument("--jobs", type=positive_int, default=2, help="--report, --choose: episode processes")
