@@ -238,7 +238,9 @@ def render_rule(res: dict) -> str:
              + f". The ranges are what the source fed the controller on {res['ranges_measured_on']['episodes']} "
              f"`{res['ranges_measured_on']['scenarios']}` episodes ({res['ranges_measured_on']['ticks']} ticks). "
              "No reported rate uses these episodes."
-             + (f" Measured by {res['measured_by']}." if res.get("measured_by") else ""), "",
+             + (f" Measured by {res['measured_by']}." if res.get("measured_by") else "")
+             + (f" The rows of the {', '.join(res['carried']['bodies'])} are carried from earlier results (the same "
+                f"rows and episodes), measured by {res['carried']['measured_by']}." if res.get("carried") else ""), "",
              "| rule | inputs with a range | past the range | " + " | ".join(bodies) + " | all bodies | 95 % interval |",
              "|---|---|---|" + "---|" * len(bodies) + "---|---|"]
     for name, r in res["rules"].items():
@@ -295,11 +297,20 @@ def cmd_choose(args) -> int:
         work = Path(args.rule_models)
         done = {}
         if args.resume and js.exists():
-            done = {n: r["per_body"] for n, r in json.loads(js.read_text()).get("rules", {}).items()}
+            # a body's rows are kept only where it ran through what it runs now, on the same episodes
+            before = json.loads(js.read_text())
+            same = all(before.get(k) == v for k, v in (("scenarios", RULE_SCENARIOS), ("indices", list(RULE_INDICES)),
+                                                        ("scenario_limit", args.limit), ("controller", args.controller)))
+            keep = {b for b in args.bodies if same and (before.get("bodies") or {}).get(b) == rule_parts(b)}
+            done = {n: {b: row for b, row in r["per_body"].items() if b in keep}
+                    for n, r in before.get("rules", {}).items()}
         out_dir.mkdir(parents=True, exist_ok=True)
         save = lambda r: js.write_text(json.dumps(r, indent=1) + "\n")  # noqa: E731
         res = measure_rules(args.controller, work, tuple(args.bodies), args.limit, args.jobs,
                             progress=not args.no_progress, done=done, on_row=save)
+        carried = sorted({b for rows in done.values() for b in rows})
+        if carried:
+            res["carried"] = {"bodies": carried, "measured_by": before.get("measured_by") or "an earlier run"}
     js.write_text(json.dumps(res, indent=1) + "\n")
     (out_dir / "envelope-rule.md").write_text(render_rule(res))
     shipped = ship_rule(res, args.out)
