@@ -137,3 +137,21 @@ def test_add_measures_only_the_new_candidates_and_carries_the_rest(monkeypatch):
     assert res["by_controller"]["defined"]["chosen"] == ["geometric-hold", "modelled"]  # 7 of 10 against 4
     with pytest.raises(ValueError, match="other episodes or controllers"):
         bd.measure("nao", [("geometric", "modelled")], ("defined",), 1, earlier=earlier)
+
+
+def test_eval_on_a_body_without_a_head_runs_what_validation_chose_and_says_so_first():
+    d = json.loads((ROOT / "models" / "omni" / "defaults.json").read_text())
+    want = d["by_controller"]["defined"]
+    assert want["mapper"] == "modelled"
+    r = subprocess.run([sys.executable, "-m", "robograft", "eval", "--robot", "omni", "--in-process", "--controller",
+                        "defined", "--scenarios", "approach-5", "--episodes", "1"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    first = r.stderr.strip().splitlines()[0]
+    assert first.startswith("omni: running the configuration validation chose for defined (models/omni/defaults.json")
+    assert f"via adapter {want['adapter']}, mapper modelled" in r.stdout
+    # named flags still win
+    r = subprocess.run([sys.executable, "-m", "robograft", "eval", "--robot", "omni", "--in-process", "--controller",
+                        "defined", "--adapter", "geometric", "--scenarios", "approach-5", "--episodes", "1"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "via adapter geometric, mapper modelled" in r.stdout and "validation chose" not in r.stderr
