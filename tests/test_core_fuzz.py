@@ -67,7 +67,7 @@ def _valid_input(robot: str, topic: str, d: dict) -> bool:
 # Every shipped model is a case whether it is there or not: a missing one skips, naming itself
 # (and under CI a skip is an error: tests/conftest.py), rather than leaving the list unseen.
 CONTROLLERS = ["defined", "models/controller-best", "models/controller-best-env"]
-ADAPTERS = ["geometric", "identity", "models/adapter-best", "models/adapter-memory", "models/adapter-wide"]
+ADAPTERS = ["geometric", "geometric-hold", "identity", "models/adapter-best", "models/adapter-memory", "models/adapter-wide"]
 MAPPERS = ["modelled", "models/mapper-effect-7", "models/mapper-linear-0", "models/mapper-via-wide"]
 
 
