@@ -56,13 +56,13 @@ def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(reprod
         assert sel["rates"] == {k: round(v["mean_rate"], 4) for k, v in val.items()}
         assert sel["copied_from"] == best["model"]
         assert sel["calls"] == best["calls"]
+        assert (models / "mapper-best.pt").read_bytes() == Path(best["model"]).with_suffix(".pt").read_bytes()
     # how close the calls were: each candidate's counts over the controllers, from the rows themselves
     for name, v in val.items():
         n = sum(v[c]["episodes"] for c in r["config"]["controllers"])
         assert best["calls"]["counts"][name]["episodes"] == n > 0, name
         assert best["calls"]["counts"][name]["successes"] == sum(v[c]["successes"] for c in r["config"]["controllers"])
     assert best["calls"]["ships"]["between"] == [best["method"], "modelled"]
-        assert (models / "mapper-best.pt").read_bytes() == Path(best["model"]).with_suffix(".pt").read_bytes()
     assert r["config"]["val_scenarios"] != r["config"]["report_scenarios"]
     core = NaoLearnedMapper(best["model"])
     cmd = core.step({"forward": 0.5, "turn": 0.0})
