@@ -208,17 +208,20 @@ def test_the_envelope_counts_the_ticks_it_held_each_input_on_any_body():
     from services.learned import LearnedController
     ctl = LearnedController("models/controller-best-env")
     lo, hi = ctl.envelope["obstacle.time"]
-    obj = {"x": 0.1, "y": 0.0, "size": 0.01, "time": 0.0, "visible": 1}
+    # every other input in the middle of its range (where it has one): only the ball's time leaves it
+    mid = {f: (a + b) / 2 for f, (a, b) in ctl.envelope.items()}
+    obj = lambda o: {k: mid.get(f"{o}.{k}", v) for k, v in  # noqa: E731
+                     {"x": 0.1, "y": 0.0, "size": 0.001, "time": 0.0, "visible": 1}.items()}
     times = [lo, hi, hi + 0.5, 20.0, lo - 1.0 if lo > 0 else hi + 9.0]
     for t in times:
-        ctl.step({"target": dict(obj), "obstacle": dict(obj, time=t, visible=0)})
+        ctl.step({"target": obj("target"), "obstacle": dict(obj("obstacle"), time=t)})
     outside = sum(t < lo or t > hi for t in times)
     assert outside == 3
-    assert ctl.clamp_counts() == {"ticks": 5, "target.time": 0, "obstacle.time": outside}
+    assert ctl.clamp_counts() == {"ticks": 5, **{f: 0 for f in ctl.envelope}, "obstacle.time": outside}
     ctl.reset_clamps()
-    assert ctl.clamp_counts() == {"ticks": 0, "target.time": 0, "obstacle.time": 0}
+    assert ctl.clamp_counts() == {"ticks": 0, **{f: 0 for f in ctl.envelope}}
     plain = LearnedController("models/controller-best")
-    plain.step({"target": dict(obj), "obstacle": dict(obj, time=20.0)})
+    plain.step({"target": obj("target"), "obstacle": dict(obj("obstacle"), time=20.0)})
     assert plain.clamp_counts() == {"ticks": 1}
 
 
