@@ -2,9 +2,10 @@
 adapter or mapper is named, chosen on validation starts, saved per body with what chose it.
 
 Candidates are (adapter, mapper) pairs that exist: the expert-modelled parts (the geometric adapter
-derived from the two declarations and the modelled mapper) first, then each learned adapter with
-the modelled mapper, then each learned mapper with the adapter it was learned through (its
-`selected_on.adapter`). Each candidate carries every controller of `--controller` on the same
+derived from the two declarations and the modelled mapper) first, the geometric adapter with
+PioneerHold ('geometric-hold') and the modelled mapper, then each learned adapter with the
+modelled mapper, then each learned mapper with the adapter it was learned through (its
+`selected_on.adapter`; one learned through the geometric adapter also with 'geometric-hold'). Each candidate carries every controller of `--controller` on the same
 validation episodes (`combined_val`, indices 0-4: 100 a controller, so at least 100 a candidate);
 the pair with the most successes over all of them wins, ties to the earlier listed (the simpler).
 How close the call was is written beside it: the winner's and the runner-up's Wilson intervals
@@ -30,6 +31,9 @@ from experiments.evaluate import Row, plan, row_summary, run_row
 VAL_SCENARIOS, VAL_INDICES = "combined_val", (0, 1, 2, 3, 4)
 CONTROLLERS = ("defined", "models/controller-best-env")
 MODELLED = ("geometric", "modelled")
+BUILT_IN_ADAPTERS = ("geometric", "geometric-hold")
+"""adapters that are no file: the geometric one, and the same with PioneerHold (services/adapter.py)"""
+BUILT_IN = (*BUILT_IN_ADAPTERS, "modelled")
 
 
 def _exists(stem) -> bool:
@@ -37,10 +41,14 @@ def _exists(stem) -> bool:
     return model_exists(stem)
 
 
-def candidates(models: Path = Path("models")) -> list[tuple[str, str]]:
+def candidates(models: Path = Path("models"), head: bool = True) -> list[tuple[str, str]]:
     """(adapter, mapper) pairs for the Nao-format body: modelled parts, learned adapters with the
-    modelled mapper, and every learned mapper with the adapter validation chose it through."""
-    out = [MODELLED]
+    modelled mapper, and every learned mapper with the adapter validation chose it through. A
+    body without a head has only the built-in adapters (a learned one reads head angles) with
+    the modelled mapper."""
+    out = [MODELLED, ("geometric-hold", "modelled")]
+    if not head:
+        return out
     for js in sorted(models.glob("adapter-*.json")):
         stem = str(js.with_suffix(""))
         if _exists(stem) and js.stem in ("adapter-best", "adapter-wide", "adapter-memory"):
@@ -48,8 +56,10 @@ def candidates(models: Path = Path("models")) -> list[tuple[str, str]]:
     for js in sorted(models.glob("mapper-*.json")):
         sel = json.loads(js.read_text()).get("selected_on") or {}
         ad = sel.get("adapter")
-        if isinstance(ad, str) and (ad == "geometric" or _exists(ad)) and _exists(js.with_suffix("")):
+        if isinstance(ad, str) and (ad in BUILT_IN_ADAPTERS or _exists(ad)) and _exists(js.with_suffix("")):
             out.append((ad, str(js.with_suffix(""))))
+            if ad == "geometric":  # the same geometry, an object out of view held as the Pioneer holds it
+                out.append(("geometric-hold", str(js.with_suffix(""))))
     seen, uniq = set(), []
     for c in out:
         if c not in seen:
@@ -85,11 +95,24 @@ def choose(counts: dict) -> dict:
     return out
 
 
-def measure(body: str, cands: list, controllers, jobs: int, limit: int | None = None) -> dict:
+def measure(body: str, cands: list, controllers, jobs: int, limit: int | None = None,
+            earlier: dict | None = None) -> dict:
+    """Every candidate carries every controller through the validation episodes; with
+    `earlier` (this body's results on the same episodes and controllers) a candidate it has
+    is carried from it (marked so) and only the others are measured."""
     tasks = plan(VAL_SCENARIOS, VAL_INDICES, limit)
     res = {"body": body, "scenarios": VAL_SCENARIOS, "indices": list(VAL_INDICES), "scenario_limit": limit,
            "episodes_a_controller": len(tasks), "controllers": list(controllers), "candidates": []}
+    kept = {}
+    if earlier is not None:
+        same = {k: earlier.get(k) for k in ("scenarios", "indices", "scenario_limit", "episodes_a_controller", "controllers")}
+        if same != {k: res[k] for k in same}:
+            raise ValueError(f"defaults --add: the earlier results are of other episodes or controllers ({same})")
+        kept = {(c["adapter"], c["mapper"]): c for c in earlier["candidates"]}
     for adapter, mapper in cands:
+        if (adapter, mapper) in kept:
+            res["candidates"].append({**kept[(adapter, mapper)], "carried": True})
+            continue
         per = {}
         for c in controllers:
             eps = run_row(Row(body, c, adapter, mapper), tasks, jobs=jobs,
@@ -159,7 +182,7 @@ def _save_pair(res: dict, choice: dict, out: Path, how: str, controllers: list) 
         dst = out / f"{part}-best"
         for suf in (".pt", ".json"):
             dst.with_suffix(suf).unlink(missing_ok=True)
-        if stem in MODELLED:
+        if stem in BUILT_IN:
             written[part] = stem
             continue
         shutil.copyfile(Path(stem).with_suffix(".pt"), dst.with_suffix(".pt"))
@@ -185,7 +208,8 @@ def write_doc(res: dict, path: Path) -> None:
     for c in res["candidates"]:
         mark = "**" if [c["adapter"], c["mapper"]] == ch["chosen"] else ""
         per = " | ".join(f"{p['successes']}/{p['episodes']}" for p in c["per_controller"].values())
-        lines.append(f"| {mark}{Path(c['adapter']).name}{mark} | {mark}{Path(c['mapper']).name}{mark} | "
+        carried = " (from the earlier run)" if c.get("carried") else ""
+        lines.append(f"| {mark}{Path(c['adapter']).name}{mark} | {mark}{Path(c['mapper']).name}{mark}{carried} | "
                      f"{pct(c['rate'])} ({c['successes']}/{c['episodes']}) | {pct(c['ci95'][0])} - {pct(c['ci95'][1])} | "
                      f"{per} |")
     def said(who: str, c: dict) -> str:
@@ -205,10 +229,6 @@ def write_doc(res: dict, path: Path) -> None:
 def cmd_defaults(args) -> int:
     from sim.bodies import load_body
     body = load_body(args.to)
-    if not body.head:
-        print(f"robograft defaults: the learned adapters and mappers in {args.models_dir} map a Nao-format "
-              f"observation; the {body.name} has no head and runs its modelled parts", file=sys.stderr)
-        return 2
     out = Path(args.out_dir)
     stem = out / f"defaults-{body.name}"
     if args.render:  # the choices again from the recorded counts: no episodes
@@ -216,9 +236,12 @@ def cmd_defaults(args) -> int:
         stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
         written = save(res, Path(args.models_dir))
     else:
-        cands = candidates(Path(args.models_dir))
-        print(f"defaults: {len(cands)} candidates x {len(args.controller or CONTROLLERS)} controllers", file=sys.stderr)
-        res = measure(args.to, cands, tuple(args.controller or CONTROLLERS), args.jobs, args.limit)
+        cands = candidates(Path(args.models_dir), head=bool(body.head))
+        earlier = json.loads(stem.with_suffix(".json").read_text()) if args.add else None
+        print(f"defaults: {len(cands)} candidates x {len(args.controller or CONTROLLERS)} controllers"
+              + (f", {sum((tuple(c) in {(e['adapter'], e['mapper']) for e in earlier['candidates']}) for c in cands)} "
+                 "carried from the earlier results" if earlier else ""), file=sys.stderr)
+        res = measure(args.to, cands, tuple(args.controller or CONTROLLERS), args.jobs, args.limit, earlier)
         out.mkdir(parents=True, exist_ok=True)
         stem.with_suffix(".json").write_text(json.dumps(res, indent=1) + "\n")
         written = save(res, Path(args.models_dir))
@@ -238,5 +261,8 @@ def add_parser(sub) -> None:
     p.add_argument("--jobs", type=int, default=2, help="worker processes")
     p.add_argument("--render", action="store_true",
                    help="choose and save again from the counts in its .json, and rewrite the page (no episodes)")
+    p.add_argument("--add", action="store_true",
+                   help="measure only the candidates the earlier results (defaults-<body>.json) do not have, on the "
+                        "same episodes, and carry the rest from them")
     p.add_argument("--out-dir", default="docs", help="where defaults-<body>.md and .json go")
     p.set_defaults(fn=cmd_defaults)
