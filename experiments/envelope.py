@@ -445,6 +445,12 @@ def cmd_envelope(args) -> int:
         print(f"robograft envelope: --out {out} is the controller itself: write the enveloped copy under "
               "another name", file=sys.stderr)
         return 2
+    if model_exists(str(out)) and not args.overwrite:
+        # the shipped models/controller-best-env carries the rule `--choose` picked on validation;
+        # a plain run (one field set, no choice) must not replace it unasked
+        print(f"robograft envelope: {out} exists (its selected_on says how it was chosen); --out another name, "
+              "or --overwrite to replace it", file=sys.stderr)
+        return 2
     t0 = time.monotonic()
     env = measure(args.controller, args.scenarios, args.indices, args.limit, args.fields, args.quantile,
                   progress=not args.no_progress)
@@ -494,4 +500,5 @@ def add_parser(sub) -> None:
     p.add_argument("--render", action="store_true", help="--choose: choose and ship again from DIR's .json, no episodes")
     p.add_argument("--jobs", type=positive_int, default=2, help="--report, --choose: episode processes")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out model")
     p.set_defaults(fn=cmd_envelope)

@@ -133,6 +133,16 @@ def test_envelope_command_will_not_overwrite_its_source(tmp_path, capsys):
     assert src.with_suffix(".json").read_bytes() == before
 
 
+def test_a_plain_envelope_run_will_not_replace_an_existing_model_unasked(tmp_path, capsys):
+    """The shipped models/controller-best-env carries the rule `--choose` picked on validation: a
+    plain run (the default --out) must not overwrite it without --overwrite."""
+    src, out = _copy(tmp_path, None, "src"), _copy(tmp_path, None, "env")
+    before = out.with_suffix(".json").read_bytes()
+    assert main(["envelope", "--controller", str(src), "--out", str(out), "--no-progress"]) == 2
+    assert f"{out} exists" in capsys.readouterr().err
+    assert out.with_suffix(".json").read_bytes() == before
+
+
 @pytest.mark.parametrize("flag, value", [("--quantile", "0.3"), ("--quantile", "nan"), ("--quantile", "x"),
                                          ("--indices", "a,b"), ("--indices", "-1"), ("--fields", "some")])
 def test_envelope_command_option_errors_name_the_option(option_error, flag, value):
