@@ -32,6 +32,7 @@ from robograft.evaluation import disturbance_note, format_table, summarise
 from robograft.options import positive_float, positive_int, show_defaults
 
 INTERRUPTED = 130  # the shell's code for a command stopped by Ctrl-C (128 + SIGINT)
+_STOPPED_BY: list[int] = []  # the signal that stopped the command, when one did
 
 
 def _progress(total: int, desc: str):
@@ -625,7 +626,16 @@ def parse_args(parser: argparse.ArgumentParser, argv=None) -> argparse.Namespace
 
 
 def _interrupt(signum, frame):
+    _STOPPED_BY.append(signum)
     raise KeyboardInterrupt
+
+
+def exit_code(rc: int) -> int:
+    """A stop by signal exits 128 + its number, as the shell reports a process it killed:
+    143 for SIGTERM, 129 for SIGHUP, 130 for Ctrl-C. The commands say INTERRUPTED for all."""
+    if rc == INTERRUPTED and _STOPPED_BY:
+        return 128 + _STOPPED_BY[0]
+    return rc
 
 
 def main(argv=None) -> int:
@@ -635,13 +645,14 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _interrupt)
     signal.signal(signal.SIGHUP, _interrupt)  # a closed terminal: the same clean stop
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    _STOPPED_BY.clear()
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(procedures=False)
     if needs_procedures(argv, set(next(a for a in parser._actions if a.dest == "cmd").choices)):
         parser = build_parser()
     args = parse_args(parser, argv)
     try:
-        return args.fn(args) or 0
+        return exit_code(args.fn(args) or 0)
     except KeyboardInterrupt:
         if runs.CUT_SHORT:
             # A stop given up (Ctrl-C three times): the services end with this process (each
@@ -651,9 +662,9 @@ def main(argv=None) -> int:
             print("\nleaving now; the services stop with the launcher", file=sys.stderr)
             sys.stdout.flush()
             sys.stderr.flush()
-            os._exit(INTERRUPTED)
+            os._exit(exit_code(INTERRUPTED))
         print("\ninterrupted", file=sys.stderr)  # outside a run (which stops its stack itself)
-        return INTERRUPTED
+        return exit_code(INTERRUPTED)
     except BrokenPipeError:
         # Whoever read our output went away (`robograft ps | head`): not an error of ours.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

@@ -14,6 +14,12 @@ By default the simulator's outputs are replayed (camera, joints, pose, and the e
 that a part of a stack run with `robograft up ... --only` sees the recorded `run_end` and
 ends); `--keys` picks others, e.g. `--keys obs` feeds recorded observations to a new
 adapter with no detector. `--as ROBOT` republishes under rg/<ROBOT>/ instead.
+
+Without `--connect` it finds the running stack of the robot through its run file (as `ps`
+does), with the credentials and certificates of that run; `--connect EP` takes `--access DIR`
+and `--tls DIR` for a secure or TLS router. On a secure bus it authenticates as the role that
+owns the keys it republishes (the simulator's for the default keys: the ACL lets only the
+owner of a key put it), so keys of two owners cannot be replayed in one go.
 """
 from __future__ import annotations
 
@@ -131,11 +137,12 @@ def ticks(samples: list[Sample]) -> list[tuple[tuple[int, int], list[Sample]]]:
 class Replayer:
     """Publishes samples on a zenoh session (a client of the router at `connect`)."""
 
-    def __init__(self, connect: str = DEFAULT_ENDPOINT, quiet: bool = False):
+    def __init__(self, connect: str = DEFAULT_ENDPOINT, quiet: bool = False, auth=None, tls=None):
         try:
-            self.session = zenoh.open(zenoh_config("client", connect=[connect]))
+            self.session = zenoh.open(zenoh_config("client", connect=[connect], auth=auth, tls=tls))
         except zenoh.ZError as e:
-            raise ReplayError(f"no router at {connect}: {e}") from None
+            from robograft.access import refused_hint
+            raise ReplayError(f"no router at {connect}{refused_hint(auth, tls)}: {e}") from None
         self.pubs: dict[str, zenoh.Publisher] = {}
         self.quiet = quiet
         self.stats = Replayed()
@@ -234,6 +241,41 @@ class Replayer:
         return self.stats
 
 
+def replay_role(topics) -> str:
+    """The role whose credentials may put every topic of `topics` on a secure bus."""
+    from robograft.access import OWNERS
+    owners = {OWNERS[t] for t in topics if t in OWNERS}
+    if len(owners) > 1:
+        raise ReplayError(f"--keys {','.join(topics)}: on a secure bus each key is put by its owner only "
+                          f"({'; '.join(f'{t}: {OWNERS[t][0]}' for t in topics if t in OWNERS)}); replay the keys "
+                          "of one owner at a time")
+    return next(iter(owners))[0] if owners else "simulator"  # events alone: any service may put them
+
+
+def where_to(args, robot: str, topics) -> tuple[str, str | None, str | None]:
+    """(endpoint, credentials file, certificates directory) to replay through."""
+    from robograft.control import check_remote_flags, credentials_file
+    from robograft.runs import live_runs
+    check_remote_flags(args.connect, args.access, args.tls)
+    role = replay_role(topics)
+    if args.connect is not None:
+        from robograft.errors import parse_endpoint
+        parse_endpoint(args.connect, "--connect")
+        auth = credentials_file(args.access, robot, role)[1] if args.access is not None else None
+        return args.connect, auth, args.tls
+    mine = [r for r in live_runs() if r.robot == robot]
+    if not mine:
+        return DEFAULT_ENDPOINT, None, None  # no run file: the default stack's router, as `up` starts it
+    if len({r.connect for r in mine}) > 1:
+        raise ReplayError(f"{len(mine)} stacks of robot {robot} run: "
+                          f"{'; '.join(r.describe() for r in mine)}; say which with --connect EP")
+    run = mine[0]  # the parts of one stack share its router and one access directory
+    from pathlib import Path
+    own = Path(run.run_dir) / "access" / f"{role}.json"
+    auth = str(Path(run.auth).with_name(f"{role}.json")) if run.auth else (str(own) if own.exists() else None)
+    return run.connect, auth, run.tls
+
+
 def cmd_replay(args) -> int:
     keys = [k for k in args.keys.split(",") if k] if args.keys else list(DEFAULT_KEYS)
     try:
@@ -243,9 +285,10 @@ def cmd_replay(args) -> int:
         raise ReplayError(f"cannot read {args.file}: {e}") from None
     if not args.lockstep:
         timed_plan(samples[:1], args.speed)  # a bad --speed before any connection
-    rp = Replayer(args.connect)
+    robot = samples[0].key.split("/")[1]
+    connect, auth, tls = where_to(args, robot, sorted({s.topic for s in samples}))
+    rp = Replayer(connect, auth=auth, tls=tls)
     try:
-        robot = samples[0].key.split("/")[1]
         rp.wait_for(robot, [s for s in (args.require or "").split(",") if s], args.start_timeout)
         t0 = time.monotonic()
         if args.lockstep:
@@ -266,7 +309,9 @@ def cmd_replay(args) -> int:
 def add_parser(sub) -> None:
     p = sub.add_parser("replay", help="republish a recording (timed or tick by tick) to drive a new chain")
     p.add_argument("file", help="an MCAP recording (recordings/<run>/<robot>.mcap)")
-    p.add_argument("--connect", default=DEFAULT_ENDPOINT, metavar="EP", help="the router to publish through")
+    p.add_argument("--connect", default=None, metavar="EP",
+                   help=f"the router to publish through (default: the running stack of the recording's robot, "
+                        f"found through its run file; {DEFAULT_ENDPOINT} when none runs)")
     p.add_argument("--keys", default=None, metavar="TOPIC,...",
                    help=f"topics (or full keys) to replay (default {','.join(DEFAULT_KEYS)})")
     p.add_argument("--speed", type=float, default=1.0, help="timed: this many times the recorded pace")
@@ -278,4 +323,6 @@ def add_parser(sub) -> None:
     p.add_argument("--as", dest="robot_as", default=None, metavar="ROBOT", help="publish under rg/ROBOT/ instead")
     p.add_argument("--require", default=None, metavar="SVC,...", help="wait for these services' liveliness first")
     p.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the --require services")
+    from robograft.control import add_remote_flags
+    add_remote_flags(p, role="the role owning the replayed keys (the simulator's by default):")
     p.set_defaults(fn=cmd_replay)

@@ -79,8 +79,9 @@ def cmd_router(args) -> int:
         stacks = served_stacks(args.stack or ["pioneer"])
         acc = access.write(access.Layout(Path(args.access_dir), stacks, per_robot=True), args.listen[0], args.tls)
     stop = threading.Event()
+    got: list[int] = []
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, lambda n, _f: (got.append(n), stop.set()))
     session = open_router(args.listen, args.cfg, acc, args.tls)
     try:
         # The line a test or an orchestrator waits for before starting the parts.
@@ -93,7 +94,7 @@ def cmd_router(args) -> int:
     finally:
         session.close()
     print("router stopped", file=sys.stderr)
-    return 0
+    return 128 + got[0] if got else 0  # as the shell reports a process a signal ended: 143 for SIGTERM
 
 
 def add_parser(sub) -> None:

@@ -98,6 +98,15 @@ def session_credentials(path=None) -> dict | None:
     return {"user": d["user"], "password": d["password"]}
 
 
+def check_key_private(key: Path, where: str) -> None:
+    """A private key that anyone but its owner may read (or write) is refused, as ssh refuses
+    one: whoever read it can pose as this host to every router of the CA."""
+    mode = key.stat().st_mode & 0o777
+    if mode & 0o077:
+        raise ValueError(f"{where}: {key} has mode {mode:04o}: others than its owner can read or change this "
+                         f"private key; make it the owner's alone (chmod 600 {key})")
+
+
 def tls_config(tls_dir) -> dict:
     """zenoh's transport/link/tls section for the certificates in `tls_dir`: links verified
     against its ca.pem both ways (mutual TLS: a router accepts only sessions whose cert.pem the
@@ -116,6 +125,8 @@ def tls_config(tls_dir) -> dict:
         marker, what, line = _PEM_OF[name]
         if marker not in head:
             raise ValueError(f"--tls {tls_dir}: {f} is not {what} in PEM (no {line} line)")
+        if name == "key.pem":
+            check_key_private(f, f"--tls {tls_dir}")
     ca, cert, key = (str((d / n).resolve()) for n in TLS_FILES)
     return {"root_ca_certificate": ca, "enable_mtls": True, "listen_certificate": cert, "listen_private_key": key,
             "connect_certificate": cert, "connect_private_key": key}

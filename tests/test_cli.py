@@ -317,7 +317,8 @@ def test_ps_verbose_shows_timeouts_and_errors():
 
 # ---- one real run: found without flags, then Ctrl-C -------------------------------------------------
 @pytest.mark.bus
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP], ids=["ctrl-c", "terminal-closed"])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP, signal.SIGTERM], ids=["ctrl-c", "terminal-closed",
+                                                                                  "sigterm"])
 def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, tmp_path, monkeypatch, sig):
     import queue
     import threading
@@ -363,7 +364,7 @@ def test_a_running_stack_is_found_and_ctrl_c_stops_it_with_a_partial_table(cli, 
     while not lines.empty():
         out.append(lines.get())
     text = "".join(out) + (rest or "")
-    assert proc.returncode == 130, text
+    assert proc.returncode == 128 + sig, text  # as the shell reports it: 130 Ctrl-C, 129 SIGHUP, 143 SIGTERM
     assert "Traceback" not in (tmp_path / "stderr.txt").read_text()
     col = next(x.split() for x in ps_out.splitlines() if x.startswith("robot ")).index("pid")
     pids = [int(x.split()[col]) for x in ps_out.splitlines() if x.startswith("pioneer ") and x.split()[col].isdigit()]

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from robograft.compose import RUN_FLAGS, render, router_command, up_command
+from robograft.compose import ACCESS_DIR, RUN_FLAGS, render, router_command, up_command
 from robograft.launcher import load_stack
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -25,7 +25,7 @@ def test_one_container_per_service_plus_a_router_each_running_robograft():
     for n in names:
         cmd = d["services"][n]["command"]
         assert cmd[:4] == ["robograft", "up", "nao", "--connect"] and cmd[cmd.index("--only") + 1] == n
-        assert d["services"][n]["depends_on"] == ["router"]
+        assert list(d["services"][n]["depends_on"]) == ["router"]
     # the Nao's learned parts are named, never left to whatever models/*-best a host has
     assert "--adapter" in d["services"]["adapter"]["command"] and "--mapper" in d["services"]["action_mapper"]["command"]
 
@@ -48,9 +48,9 @@ def test_docker_compose_reads_the_file_and_takes_its_configuration_from_the_envi
                        env=env, cwd=tmp_path, timeout=60)
     assert r.returncode == 0, r.stderr
     services = yaml.safe_load(r.stdout)["services"]
-    assert services["router"]["command"] == router_command("tcp/0.0.0.0:7447")
+    assert services["router"]["command"] == router_command("tcp/0.0.0.0:7447", ACCESS_DIR, ["pioneer"])
     run = {**{f: d for f, (_, d) in RUN_FLAGS.items()}, "scenarios": "combined", "episodes": "3"}
     for svc in load_stack("pioneer")["services"]:
         # the very command tests/test_multihost.py runs a part with, one service a container
         assert services[svc["name"]]["command"] == up_command("pioneer", "tcp/router:7447", [svc["name"]], run,
-                                                              "recordings/compose"), svc["name"]
+                                                              "recordings/compose", access=ACCESS_DIR), svc["name"]

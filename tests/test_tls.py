@@ -218,6 +218,7 @@ def pem_shaped(tmp_path) -> Path:
         d.mkdir(parents=True)
         for f, kind in (("ca.pem", "CERTIFICATE"), ("cert.pem", "CERTIFICATE"), ("key.pem", "PRIVATE KEY")):
             (d / f).write_text(f"-----BEGIN {kind}-----\nMIIB\n-----END {kind}-----\n")
+        os.chmod(d / "key.pem", 0o600)  # as openssl writes a key: the owner's alone
     return tmp_path / "pem"
 
 
