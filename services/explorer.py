@@ -113,4 +113,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from services.runtime import service_main
+    service_main(main)  # exits without the interpreter's finalization: services/runtime.exit_process

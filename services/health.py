@@ -105,6 +105,10 @@ class Heartbeat:
         svc = self.svc
         while not svc.stop_event.is_set():  # the first beat at once: a restarted service is seen back sooner
             with svc.lock:  # a handler stuck in a loop holds it: no beat
+                if svc.stop_event.is_set():
+                    # The lock came after the stop (close() may have given up waiting for this
+                    # thread): no put on a session that is closing.
+                    return
                 beat = HeartbeatSample(source=svc.source, seq=self.seq, pid=os.getpid(),
                                        uptime_s=min(time.monotonic() - svc.started, 1e7), processed=svc.processed,
                                        last_tick=max(-1, svc.last_tick))

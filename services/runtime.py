@@ -625,6 +625,44 @@ class Service:
         log.info("%s %s stopped", self.name, self.instance)
 
 
+def exit_process(rc) -> None:
+    """End a service's process with `rc` without the interpreter's finalization.
+
+    Finalization ends every thread that is still running by `pthread_exit` when it next
+    takes the GIL; a thread inside zenoh then (a heartbeat's or handler's put returning, a
+    callback on zenoh's own thread) is unwound through zenoh's Rust frames, and glibc aborts
+    the process: SIGABRT, "FATAL: exception not rethrown" (issue 27: the mapper's shutdown
+    abort; tests/test_shutdown.py reproduces it). By the time a service's main returns, its
+    stop hooks have run, its files are closed and its session is; what is left to do is
+    flush stdio and the log, done here."""
+    code = rc if isinstance(rc, int) else (0 if rc is None else 1)
+    try:
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except Exception:  # noqa: BLE001 - a closed pipe: nothing left to say, exit all the same
+        pass
+    os._exit(code)
+
+
+def service_main(main) -> None:
+    """`main()` of a service run as its own process, then `exit_process` with its code (an
+    argparse error's 2 included; an exception's traceback printed, 1)."""
+    try:
+        rc = main()
+    except SystemExit as e:
+        rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if not isinstance(e.code, (int, type(None))):
+            print(e.code, file=sys.stderr)
+    except KeyboardInterrupt:
+        rc = 130
+    except BaseException:  # noqa: BLE001 - said as the interpreter would, then the same exit
+        import traceback
+        traceback.print_exc()
+        rc = 1
+    exit_process(rc)
+
+
 def query_status(session, pattern: str, timeout: float = 2.0) -> list[dict]:
     out = []
     # Every matching queryable, not only the best-matching one (zenoh's default).
@@ -638,4 +676,5 @@ def query_status(session, pattern: str, timeout: float = 2.0) -> list[dict]:
     return out
 
 
-__all__ = ["Service", "TickJoin", "JOIN_WINDOW", "robot_kind", "add_common_args", "zenoh_config", "query_status", "DEFAULT_ENDPOINT", "active_key"]
+__all__ = ["Service", "TickJoin", "JOIN_WINDOW", "robot_kind", "add_common_args", "zenoh_config", "query_status", "DEFAULT_ENDPOINT", "active_key",
+           "service_main", "exit_process"]
