@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench venv lerobot-venv clean
+.PHONY: demo test bench soak venv lerobot-venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -48,6 +48,12 @@ bench: $(STAMP)
 	$(BIN)/python -m bench.mutations
 	# in-process ticks per body and the CLI's start-up: section 9
 	$(BIN)/python -m bench.ticks --out docs/benchmarks.md
+
+# The long run of issue 27 (not in the suite; root and network namespaces): two stacks across
+# three namespaces for 30 minutes, a fault every 20-40 s; the report in recordings/soak.json.
+SOAK_SEED ?= 1
+soak: $(STAMP)
+	$(BIN)/robograft chaos --minutes 30 --seed $(SOAK_SEED) --json recordings/soak.json
 
 clean:
 	rm -rf $(VENV) $(LEROBOT_VENV) build *.egg-info

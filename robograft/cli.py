@@ -549,9 +549,10 @@ def build_parser(procedures: bool = True) -> argparse.ArgumentParser:
     de.set_defaults(fn=cmd_demo)
     catalog.add_parsers(sub)
     runs.add_parser(sub)
-    from robograft import compose, drive, lerobot_io, replay, router
+    from robograft import chaos, compose, drive, lerobot_io, replay, router
     drive.add_parser(sub)
-    for m in (router, compose, replay, lerobot_io):  # multi-host runs, docker-compose.yml, replays, LeRobot datasets
+    # multi-host runs, docker-compose.yml, replays, LeRobot datasets, faults across hosts
+    for m in (router, compose, replay, lerobot_io, chaos):
         m.add_parser(sub)
     for ep in procedure_commands() if procedures else ():
         ep.load()(sub)

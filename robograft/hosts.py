@@ -156,6 +156,11 @@ def remind_interval() -> float:
     return v
 
 
+GONE_S = 15.0
+"""seconds a simulator once seen must stay without a token before a part takes the run as ended
+without its run_end: longer than a router restart or a cut link takes to heal"""
+
+
 def serve_until_run_end(stack, poll: float = 0.5, quiet: bool = False, timeout: float | None = None,
                         remind_s: float | None = None) -> str:
     """Keep a part without the simulator running until the run has ended; returns how it ended.
@@ -165,7 +170,7 @@ def serve_until_run_end(stack, poll: float = 0.5, quiet: bool = False, timeout: 
     remind_s = remind_s or remind_interval()
     own = set(stack.only)
     watch = {"simulator", "recorder"} - own  # the parts that end the run, and record it
-    ended, seen = None, set()
+    ended, seen, gone_since = None, set(), None
     t0 = next_reminder = time.monotonic()
     next_reminder += remind_s
     if not quiet:
@@ -188,7 +193,13 @@ def serve_until_run_end(stack, poll: float = 0.5, quiet: bool = False, timeout: 
         alive = {t["service"] for t in (parse_key_or_none(str(r.ok.key_expr)) for r in
                  stack.session.liveliness().get(alive_pattern(stack.robot), timeout=2.0) if r.ok) if t}
         seen |= alive & watch
-        if ended is None and "simulator" in seen and "simulator" not in alive:
+        if "simulator" in alive:
+            gone_since = None
+        elif "simulator" in seen and gone_since is None:
+            gone_since = now
+        # A simulator whose token is gone for a moment may be rejoining a restarted router (or
+        # a link back up): gone only once it stays gone (issue 27).
+        if ended is None and gone_since is not None and now - gone_since >= GONE_S:
             ended = "simulator gone"
         if ended is not None and not (alive & watch):
             return ended

@@ -51,6 +51,9 @@ MAX_BACKOFF_S = 10.0
 START_TIMEOUT_S = 60.0  # a restarted service must beat within this
 PERIOD_S = 0.05  # the supervisor's check period
 PROBE_S = 0.5  # how long a service that missed its heartbeat deadline has to answer its @status
+REJOIN_S = 30.0
+"""seconds past its deadline a silent service without a token at the router (a part across
+hosts: the router restarting, a link down) is waited for before it counts as hung"""
 
 
 @dataclass(frozen=True)
@@ -194,6 +197,7 @@ class Supervisor:
         self.failure: str | None = None
         self.beats: dict[str, tuple[float, int]] = {}  # instance -> (monotonic time, pid) of its last beat
         self.bad_beats = 0
+        self.cut_off: set[str] = set()  # instances silent without a token at the router: held (REJOIN_S)
         self._stop = threading.Event()
         self._sub = stack.session.declare_subscriber(health_pattern(stack.robot), self._on_beat)
         self._thread = threading.Thread(target=self._loop, daemon=True, name="supervisor")
@@ -235,8 +239,19 @@ class Supervisor:
     def _spec(self, service: str) -> dict:
         return next(s for s in self.stack.spec["services"] if s["name"] == service)
 
+    def _tokens_at_router(self) -> set[str]:
+        """The instances of this robot whose liveliness token the router holds now (none when
+        the router is down or this host's link to it is cut)."""
+        from bus_schema import alive_pattern
+        try:
+            got = self.stack.session.liveliness().get(alive_pattern(self.stack.robot), timeout=1.0)
+            return {t["instance"] for t in (parse_key_or_none(str(r.ok.key_expr)) for r in got if r.ok) if t}
+        except Exception:  # noqa: BLE001 - a session that cannot even ask is cut off too
+            return set()
+
     def _check(self) -> None:
         now = time.monotonic()
+        missed = []
         for service, inst in list(self.stack.active.items()):
             proc = self.stack.procs.get(inst)
             life = self.lives.get(service)
@@ -256,7 +271,7 @@ class Supervisor:
                     if self.stack.active.get(service) == inst:  # not an instance a swap has just retired
                         self._down(life, exit_text(rc), rc)
                 elif now - life.last_beat > life.policy.deadline_s:
-                    self._missed(life, proc, now - life.last_beat)
+                    missed.append((life, proc, now - life.last_beat))
             elif life.state == "backoff" and now >= life.since:
                 self._respawn(life, proc)
             elif life.state == "starting":
@@ -270,6 +285,23 @@ class Supervisor:
                     proc.popen.kill()
                     proc.popen.wait(5)
                     self._down(life, f"not up within {START_TIMEOUT_S:.0f} s of its restart", None)
+        if missed and self.stack.connect:
+            # A part across hosts hears its services' beats through the router. A hung service
+            # keeps its token there (zenoh's own threads still run); one without a token is cut
+            # off (the router restarting, a link down: every service of the host at once) and
+            # rejoins by itself, so it is held, for REJOIN_S at most.
+            tokens = self._tokens_at_router()
+            held = [(life, proc, silent) for life, proc, silent in missed
+                    if life.instance not in tokens and silent < life.policy.deadline_s + REJOIN_S]
+            for life, _, silent in held:
+                if life.instance not in self.cut_off:
+                    print(f"[health] {life.instance} silent {silent:.1f} s and without a token at the router "
+                          f"{self.stack.connect}: cut off, not hung; waiting up to {REJOIN_S:.0f} s for it to rejoin",
+                          file=sys.stderr, flush=True)
+            self.cut_off = {life.instance for life, _, _ in held}
+            missed = [m for m in missed if m not in held]
+        for life, proc, silent in missed:
+            self._missed(life, proc, silent)
 
     def _missed(self, life: Life, proc, silent: float) -> None:
         """A missed heartbeat deadline: a health event; then the instance's @status is asked

@@ -398,6 +398,30 @@ def read_messages(path: str | Path, topics=None, frames: bool = True):
         log.warning("%s: %d message(s) that are not msgpack maps skipped", path, skipped)
 
 
+def segment_path(out: str) -> str:
+    """Where this recorder writes: `out`, or, when a recorder of the run wrote it already (one
+    killed and restarted by its launcher), the next free segment beside it, `NAME.1.mcap`,
+    `NAME.2.mcap`, ...: the killed one's file stays as it was, readable up to the kill."""
+    p = Path(out)
+    if not p.exists():
+        return out
+    n = 1
+    while (seg := p.with_name(f"{p.stem}.{n}{p.suffix}")).exists():
+        n += 1
+    return str(seg)
+
+
+def segments(path) -> list[Path]:
+    """A recording's segments in order: the file itself, then NAME.1.mcap, NAME.2.mcap, ..."""
+    p = Path(path)
+    out = [p] if p.exists() else []
+    n = 1
+    while (seg := p.with_name(f"{p.stem}.{n}{p.suffix}")).exists():
+        out.append(seg)
+        n += 1
+    return out
+
+
 def main(argv=None) -> int:
     from services import runtime
 
@@ -419,7 +443,7 @@ def main(argv=None) -> int:
     if args.foxglove is not None and (args.standard_channels == "none" or args.record == "none"):
         p.error("--foxglove serves the standard channels of the recording: not with --standard-channels none "
                 "or --record none")
-    out = args.out or f"recordings/{args.robot}-{time.strftime('%Y%m%d-%H%M%S')}.mcap"
+    out = segment_path(args.out or f"recordings/{args.robot}-{time.strftime('%Y%m%d-%H%M%S')}.mcap")
     pattern = args.keys or data_pattern(args.robot)
     keep = args.record
     svc = runtime.Service("recorder", args, {"out": out, "keys": pattern, "record": keep})

@@ -132,6 +132,9 @@ def tls_config(tls_dir) -> dict:
             "connect_certificate": cert, "connect_private_key": key}
 
 
+CLIENT_RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 1.5}
+
+
 def zenoh_config(mode: str = "client", connect=None, listen=None, extra=(), auth=None, tls=None) -> zenoh.Config:
     """A session's configuration; `auth` (a credentials file) and `tls` (a certificates
     directory) default to what RG_ZENOH_AUTH and RG_ZENOH_TLS name: the launcher hands its
@@ -149,6 +152,11 @@ def zenoh_config(mode: str = "client", connect=None, listen=None, extra=(), auth
     c.insert_json5("scouting/multicast/enabled", "false")
     if connect:
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if mode == "client":
+            # A client whose router went away (restarted, a link cut) dials it again every 0.2 s
+            # growing to 1 s, not zenoh's 1 s growing to 4 s: measured here, the first sample
+            # after a router restart came 0.02 s after it was up instead of 2.7 s (issue 27).
+            c.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
     if listen:
         c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     for kv in extra:
@@ -378,8 +386,7 @@ class Service:
         # only: zenoh's own default for a peer is tcp/[::]:0, every interface.
         connect = args.connect or [DEFAULT_ENDPOINT]
         listen = args.listen or (["tcp/127.0.0.1:0"] if args.mode == "peer" else None)
-        conf = zenoh_config(args.mode, connect, listen, args.cfg)
-        self.session = zenoh.open(conf)
+        self.session = _open_session(lambda: zenoh_config(args.mode, connect, listen, args.cfg), args.mode)
         self.rerun = Rerun(name, self.instance, args)
         self._status_key = status_key(self.robot, name, self.instance)
         self._status_q = self.session.declare_queryable(self._status_key, self._on_status)
@@ -623,6 +630,27 @@ class Service:
         except Exception:  # noqa: BLE001
             pass
         log.info("%s %s stopped", self.name, self.instance)
+
+
+OPEN_RETRY_S = 30.0
+"""seconds a client service retries its first connection: its router may be restarting (issue 27)"""
+
+
+def _open_session(make_config, mode: str):
+    """zenoh.open, retried for OPEN_RETRY_S in client mode: a service started (or restarted by its
+    launcher) while the router is down or its host's link is cut waits for it instead of dying."""
+    t_end = time.monotonic() + OPEN_RETRY_S
+    told = False
+    while True:
+        try:
+            return zenoh.open(make_config())  # a Config is consumed by one open
+        except zenoh.ZError:
+            if mode != "client" or time.monotonic() > t_end:
+                raise
+            if not told:
+                log.warning("no router at the endpoint given yet: trying again for %.0f s", OPEN_RETRY_S)
+                told = True
+            time.sleep(0.2)  # the router is not reachable yet
 
 
 def exit_process(rc) -> None:

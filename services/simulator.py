@@ -445,10 +445,14 @@ class SimulatorService:
             return 2
         (self.run_lockstep if args.sim_mode == "lockstep" else self.run_realtime)()
         done = max(0, min(core.k, len(core.plan)))
+        # The run's counters go with its end (scalars: an event is a map of them): what a
+        # restart or a cut link cost (held ticks) is in the recording, not only in @status.
+        counters = {k: self.counters[k] for k in ("held_ticks", "holds", "stale_stops", "cmd_timeouts")}
         if done < len(core.plan):  # told to stop (Ctrl-C at the launcher): say so, not "finished"
-            self.event("run_end", f"run stopped: {done} of {len(core.plan)} episode(s)", episodes=done)
+            self.event("run_end", f"run stopped: {done} of {len(core.plan)} episode(s)", episodes=done,
+                       **counters)
         else:
-            self.event("run_end", f"run finished: {done} episode(s)", episodes=done)
+            self.event("run_end", f"run finished: {done} episode(s)", episodes=done, **counters)
         # Stay up until told to stop, so late status queries still find the counters.
         stop.wait()
         return 0
