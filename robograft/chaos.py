@@ -117,7 +117,8 @@ def monitor_main(argv: list[str]) -> None:
     import msgpack
     import zenoh
 
-    from bus_schema import decode_heartbeat, parse_key_or_none
+    from bus_schema import decode_heartbeat, health_pattern, parse_key_or_none, topic_pattern
+    from bus_schema.keys import ANY
     from services.runtime import exit_process, zenoh_config
     endpoint, auth, out = argv
     stop = threading.Event()
@@ -144,7 +145,8 @@ def monitor_main(argv: list[str]) -> None:
     def on_event(s):
         try:
             d = msgpack.unpackb(s.payload.to_bytes(), raw=False)
-            write({"t": time.time(), "k": "ev", "r": str(s.key_expr).split("/")[1], "e": d.get("event"),
+            write({"t": time.time(), "k": "ev", "r": (parse_key_or_none(str(s.key_expr)) or {}).get("robot"),
+                   "e": d.get("event"),
                    "src": d.get("source"), "ep": d.get("episode"), "tick": d.get("tick"), "data": d.get("data"),
                    "text": d.get("text")})
         except Exception:  # noqa: BLE001 - garbage on the events key is the recording's business
@@ -154,7 +156,8 @@ def monitor_main(argv: list[str]) -> None:
         while not stop.is_set():
             try:
                 s = zenoh.open(zenoh_config("client", connect=[endpoint], auth=auth))
-                subs = [s.declare_subscriber("rg/*/@health/**", on_health), s.declare_subscriber("rg/*/events", on_event)]
+                subs = [s.declare_subscriber(health_pattern(), on_health),
+                        s.declare_subscriber(topic_pattern(ANY, "events"), on_event)]
                 return s, subs
             except zenoh.ZError:
                 stop.wait(0.2)  # the router is down (restarting): try again
@@ -620,6 +623,7 @@ class Chaos:
                     if e.get("e") == "fault" and "recorder" in str(e.get("src"))]
 
     def fault_hostile(self, f: Fault, rng) -> None:
+        from bus_schema import key
         robot = rng.choice([r for r, _ in STACKS])
         user = f"{robot}.action_mapper"
         f.target = f"a sender as {user} with a wrong password"
@@ -632,7 +636,7 @@ class Chaos:
                 "c.insert_json5('connect/timeout_ms', '3000')\n"
                 "try:\n    s = zenoh.open(c)\n"
                 "except zenoh.ZError:\n    print('refused'); raise SystemExit(0)\n"
-                f"for i in range(20):\n    s.put('rg/{robot}/cmd', msgpack.packb({{'stop': 1}}))\n"
+                f"for i in range(20):\n    s.put({key(robot, 'cmd')!r}, msgpack.packb({{'stop': 1}}))\n"
                 "print('let in'); s.close(); raise SystemExit(3)\n")
         f.injected_t = time.time()
         r = subprocess.run(self.hosts.argv("ctl", [sys.executable, "-c", code, self.endpoint, str(creds)]),
@@ -724,9 +728,11 @@ def tick_problems(msgs, robot: str) -> list[str]:
     before) run from its first to its last with none missing, and none twice: a tick whose
     poses differ was simulated twice. A frame re-sent while the tick is held carries the same
     pose again, and is one tick."""
+    from bus_schema import key
+    pose = key(robot, "pose")
     per: dict[int, dict[int, set]] = {}
     for k, d in msgs:
-        if k == f"rg/{robot}/pose" and isinstance(d.get("tick"), int):
+        if k == pose and isinstance(d.get("tick"), int):
             per.setdefault(d["episode"], {}).setdefault(d["tick"], set()).add((d.get("x"), d.get("y")))
     out = []
     for ep, ticks in sorted(per.items()):

@@ -192,6 +192,7 @@ READS_ONLY_OURS = {
                                "checked against the body by name); spec.json and the bridge's answer are written by "
                                "this module and robograft/lerobot_env/bridge.py",
     "robograft/lerobot_env/bridge.py": "spec.json, written for it by robograft/lerobot_io.py",
+    "robograft/chaos.py": "the lines of its own monitor (monitor.jsonl), written by the same module",
 }
 
 
