@@ -140,10 +140,15 @@ def acl(robot: str, services: list[str]) -> dict:
 
 
 def _write_private(path: Path, text: str) -> None:
-    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    os.fchmod(fd, 0o600)  # a file that was there (a router's directory written again) keeps no wider mode
+    """Write `text` to `path`, mode 0600, whole or not at all: a part starting while its router
+    restarts on the same directory reads the old file or the new one, never an empty one
+    (seen in a chaos run: `launcher.json: not JSON` from a file truncated for rewriting)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(text)
+    os.replace(tmp, path)
 
 
 def _private_dir(d: Path) -> None:

@@ -59,6 +59,7 @@ PORT = 7447
 RECOVERY_TIMEOUT_S = 30.0
 ROUTER_UP_S = 30.0
 DISK_MB = 256
+ORPHAN_S = 45.0  # a part still waiting this long after the other part of its round failed is stopped
 # (robot, mode, the sim host's services): the two bodies, one in each mode.
 STACKS = (("pioneer", "lockstep"), ("nao", "realtime"))
 SIM_PART = ("recorder", "simulator")
@@ -296,6 +297,14 @@ def chaos_stack(robot: str, dest: Path) -> Path:
     return p
 
 
+def _signal_groups(procs, sig) -> None:
+    for p in procs:
+        try:
+            os.killpg(p.pid, sig)
+        except ProcessLookupError:  # ended meanwhile
+            pass
+
+
 @dataclass
 class Round:
     robot: str
@@ -307,6 +316,7 @@ class Round:
     results: list = field(default_factory=list)
     error: str = ""
     killed: bool = False
+    stopped_after_failure: bool = False  # the other part failed: this one was stopped (ORPHAN_S)
 
 
 class Chaos:
@@ -405,14 +415,26 @@ class Chaos:
                      "sim": self.hosts.run("sim", self.part_cmd(robot, mode, list(SIM_PART), run_dir), logs["sim"],
                                            env=self.env)}
             self.live_parts[robot] = list(parts.values())
-            # A round ends on its own; one still going long after the run's end is stopped, and said.
+            # A round ends on its own; one still going long after the run's end is stopped, and
+            # said; so is a part left waiting once the other has failed (a part without the
+            # simulator serves until the run's end, and that end will not come).
             limit = deadline + max(600.0, self.minutes * 20.0)
+            orphan_at = None
+            while any(p.poll() is None for p in parts.values()):
+                now = time.time()
+                running = [p for p in parts.values() if p.poll() is None]
+                if orphan_at is None and not rd.stopped_after_failure and \
+                        any(p.poll() not in (None, 0) for p in parts.values()):
+                    orphan_at = now + ORPHAN_S
+                if now > limit:
+                    rd.killed = True
+                    _signal_groups(running, signal.SIGKILL)
+                elif orphan_at is not None and now > orphan_at:
+                    rd.stopped_after_failure, orphan_at = True, None
+                    limit = min(limit, now + 30.0)  # SIGKILL if SIGTERM is not enough
+                    _signal_groups(running, signal.SIGTERM)
+                time.sleep(0.2)  # the parts run their episodes
             for h, p in parts.items():
-                while p.poll() is None:
-                    if time.time() > limit:
-                        rd.killed = True
-                        os.killpg(p.pid, signal.SIGKILL)
-                    time.sleep(0.2)  # the part runs its episodes
                 rd.rc[h] = p.returncode
             rd.ended_t = time.time()
             sim_log = logs["sim"].read_text(errors="replace")
