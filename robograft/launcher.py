@@ -614,11 +614,37 @@ class Stack:
                 print(f"[{ev['event']}] {ev['text']}", file=sys.stderr)
             elif ev["event"] == "run_end":
                 ended = ev["data"]["episodes"]
+                if len(results) < ended:
+                    results = self._fill_from_simulator(results, ended, on_episode)
                 if len(results) != ended or (expect is not None and ended != expect):
                     raise StackError(f"run_end counts {ended} episode(s), {len(results)} episode_end event(s) came"
                                      + (f", {expect} were asked for" if expect is not None else "")
                                      + f" (episodes {[r['episode'] for r in results]})")
                 return results
+
+    def _fill_from_simulator(self, results: list[dict], ended: int, on_episode=None) -> list[dict]:
+        """The episodes whose episode_end never came (published while the router was out of
+        reach: restarting, a link cut), from the active simulator's @status, which keeps every
+        episode's; the events that came stay as they came. Each found is said."""
+        from bus_schema import event_data_problem
+        inst = self.active.get("simulator", "simulator")
+        got = {r["episode"] for r in results}
+        kept = []
+        try:
+            for st in query_status(self.session, status_key(self.robot, "simulator", inst), timeout=2.0):
+                kept = (st.get("config") or {}).get("results") or []
+        except Exception:  # noqa: BLE001 - no session, no answer: the count stays short, and is said
+            return results
+        found = [d for d in kept if isinstance(d, dict) and d.get("episode") not in got and d.get("episode", ended) < ended
+                 and event_data_problem("episode_end", d) is None]
+        for d in sorted(found, key=lambda d: d["episode"]):
+            got.add(d["episode"])
+            if not self.quiet:
+                print(f"[launcher] episode {d['episode']}'s episode_end did not come; taken from the simulator's "
+                      "@status", file=sys.stderr)
+            if on_episode:
+                on_episode(d)
+        return sorted(results + found, key=lambda d: d["episode"])
 
     def status(self) -> list[dict]:
         return query_status(self.session, status_pattern(self.robot))

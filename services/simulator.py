@@ -121,6 +121,7 @@ class SimulatorCore:
 
 
 STOPPED = {"v": 0.0, "w": 0.0, "forward": 0.0, "strafe": 0.0, "turn": 0.0}
+RESULTS_KEPT = 10000  # episode_end data the simulator's @status keeps for the launcher
 """The command of a robot told to stand still (either kind reads its own fields)."""
 
 
@@ -191,6 +192,10 @@ class SimulatorService:
             svc.on_stop.append(self.frames.close)
         svc.config["await"] = sorted(awaited)
         svc.config["counters"] = self.counters
+        # Every episode_end's data, also in @status: an event published while the router was
+        # unreachable (restarting, a link cut) is lost on the way, and the launcher finds the
+        # episode here at run_end instead (issue 27). The last RESULTS_KEPT of a long run.
+        self.results = svc.config["results"] = []  # a list: @status is msgpack
         self.presence = Presence(svc.session, svc.robot, args.require.split(","), on_change=self.wake)
         svc.on_stop.append(self.stop_robot)
         svc.subscribe("cmd", self.on_cmd)
@@ -363,9 +368,11 @@ class SimulatorService:
         if self.svc.rerun.on:
             rerun_view.end_path(self.svc.rerun.rr, self.svc.rerun.log, core.k, ep.path)
         extra = {"crash_with": getattr(ep, "crash_with", None)} if ep.outcome == "crash" else {}
-        self.event("episode_end", f"episode {core.k}: {s.name} #{i} -> {ep.outcome} after {ep.t:.1f} s",
-                   scenario=s.name, index=i, seed=ep.seed, episode=core.k, outcome=ep.outcome, time_s=ep.t,
-                   ticks=ep.tick, **self.per_episode, **extra)
+        data = dict(scenario=s.name, index=i, seed=ep.seed, episode=core.k, outcome=ep.outcome, time_s=ep.t,
+                    ticks=ep.tick, **self.per_episode, **extra)
+        self.results.append(data)
+        del self.results[:-RESULTS_KEPT]
+        self.event("episode_end", f"episode {core.k}: {s.name} #{i} -> {ep.outcome} after {ep.t:.1f} s", **data)
 
     def lockstep_command(self):
         """Tick core.run_tick's frame sent (again, up to --retries times; held while a required

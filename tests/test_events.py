@@ -177,3 +177,25 @@ def test_forged_events_on_a_running_stack_change_nothing(endpoint, tmp_path):
         [(i, p.outcome, p.ticks) for i, p in enumerate(local)]
     assert sent["n"] == 12
     assert st.rejected_events["not from the simulator"] == sent["n"]
+
+
+def test_an_episode_end_lost_on_the_way_is_taken_from_the_simulators_status(stack, monkeypatch):
+    """Issue 27: an episode_end published while the router was out of reach (restarting, a link
+    cut) never comes; the simulator's @status keeps every episode's data, and the launcher takes
+    the missing one from there at run_end. Data that is no episode_end is not taken."""
+    import robograft.launcher as launcher
+    asked = []
+
+    def status(session, pattern, timeout=2.0):
+        asked.append(pattern)
+        return [{"config": {"results": [episode_end(0), episode_end(1, "timeout"), {"episode": 2, "outcome": "win"}]}}]
+    monkeypatch.setattr(launcher, "query_status", status)
+    stack.session = object()
+    for d in (episode_end(0), episode_end(2)):
+        stack._on_event(_Sample(event("episode_end", **d)))
+    stack._on_event(_Sample(event("run_end", episodes=3)))
+    seen = []
+    results = stack.run_episodes(timeout=5, on_episode=seen.append)
+    assert [(r["episode"], r["outcome"]) for r in results] == [(0, "success"), (1, "timeout"), (2, "success")]
+    assert [r["episode"] for r in seen] == [0, 2, 1]  # the found one said when it was found
+    assert asked == ["rg/pioneer/@status/simulator/simulator"]
