@@ -198,6 +198,7 @@ class Supervisor:
         self.beats: dict[str, tuple[float, int]] = {}  # instance -> (monotonic time, pid) of its last beat
         self.bad_beats = 0
         self.cut_off: set[str] = set()  # instances silent without a token at the router: held (REJOIN_S)
+        self.cut_seen: dict[str, float] = {}  # instance -> when it was last seen cut off
         self._stop = threading.Event()
         self._sub = stack.session.declare_subscriber(health_pattern(stack.robot), self._on_beat)
         self._thread = threading.Thread(target=self._loop, daemon=True, name="supervisor")
@@ -290,13 +291,21 @@ class Supervisor:
             # keeps its token there (zenoh's own threads still run); one without a token is cut
             # off (the router restarting, a link down: every service of the host at once) and
             # rejoins by itself, so it is held, for REJOIN_S at most.
+            # Once seen cut off, a service stays held for REJOIN_S: after a link comes back, this
+            # launcher's session may be through while the service's is still stalled (TCP backs
+            # off its retransmissions), its old token still at the router (found in a chaos run).
             tokens = self._tokens_at_router()
+            now = time.monotonic()
+            for life, _, _ in missed:
+                if life.instance not in tokens:
+                    self.cut_seen[life.instance] = now
             held = [(life, proc, silent) for life, proc, silent in missed
-                    if life.instance not in tokens and silent < life.policy.deadline_s + REJOIN_S]
+                    if now - self.cut_seen.get(life.instance, -math.inf) < REJOIN_S
+                    and silent < life.policy.deadline_s + REJOIN_S]
             for life, _, silent in held:
                 if life.instance not in self.cut_off:
-                    print(f"[health] {life.instance} silent {silent:.1f} s and without a token at the router "
-                          f"{self.stack.connect}: cut off, not hung; waiting up to {REJOIN_S:.0f} s for it to rejoin",
+                    print(f"[health] {life.instance} silent {silent:.1f} s and lately cut off from the router "
+                          f"{self.stack.connect}: not hung; waiting up to {REJOIN_S:.0f} s for it to rejoin",
                           file=sys.stderr, flush=True)
             self.cut_off = {life.instance for life, _, _ in held}
             missed = [m for m in missed if m not in held]
