@@ -98,6 +98,15 @@ def session_credentials(path=None) -> dict | None:
     return {"user": d["user"], "password": d["password"]}
 
 
+def check_key_private(key: Path, where: str) -> None:
+    """A private key that anyone but its owner may read (or write) is refused, as ssh refuses
+    one: whoever read it can pose as this host to every router of the CA."""
+    mode = key.stat().st_mode & 0o777
+    if mode & 0o077:
+        raise ValueError(f"{where}: {key} has mode {mode:04o}: others than its owner can read or change this "
+                         f"private key; make it the owner's alone (chmod 600 {key})")
+
+
 def tls_config(tls_dir) -> dict:
     """zenoh's transport/link/tls section for the certificates in `tls_dir`: links verified
     against its ca.pem both ways (mutual TLS: a router accepts only sessions whose cert.pem the
@@ -116,9 +125,14 @@ def tls_config(tls_dir) -> dict:
         marker, what, line = _PEM_OF[name]
         if marker not in head:
             raise ValueError(f"--tls {tls_dir}: {f} is not {what} in PEM (no {line} line)")
+        if name == "key.pem":
+            check_key_private(f, f"--tls {tls_dir}")
     ca, cert, key = (str((d / n).resolve()) for n in TLS_FILES)
     return {"root_ca_certificate": ca, "enable_mtls": True, "listen_certificate": cert, "listen_private_key": key,
             "connect_certificate": cert, "connect_private_key": key}
+
+
+CLIENT_RETRY = {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 1.5}
 
 
 def zenoh_config(mode: str = "client", connect=None, listen=None, extra=(), auth=None, tls=None) -> zenoh.Config:
@@ -138,6 +152,11 @@ def zenoh_config(mode: str = "client", connect=None, listen=None, extra=(), auth
     c.insert_json5("scouting/multicast/enabled", "false")
     if connect:
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if mode == "client":
+            # A client whose router went away (restarted, a link cut) dials it again every 0.2 s
+            # growing to 1 s, not zenoh's 1 s growing to 4 s: measured here, the first sample
+            # after a router restart came 0.02 s after it was up instead of 2.7 s (issue 27).
+            c.insert_json5("connect/retry", json.dumps(CLIENT_RETRY))
     if listen:
         c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     for kv in extra:
@@ -367,8 +386,7 @@ class Service:
         # only: zenoh's own default for a peer is tcp/[::]:0, every interface.
         connect = args.connect or [DEFAULT_ENDPOINT]
         listen = args.listen or (["tcp/127.0.0.1:0"] if args.mode == "peer" else None)
-        conf = zenoh_config(args.mode, connect, listen, args.cfg)
-        self.session = zenoh.open(conf)
+        self.session = _open_session(lambda: zenoh_config(args.mode, connect, listen, args.cfg), args.mode)
         self.rerun = Rerun(name, self.instance, args)
         self._status_key = status_key(self.robot, name, self.instance)
         self._status_q = self.session.declare_queryable(self._status_key, self._on_status)
@@ -614,6 +632,65 @@ class Service:
         log.info("%s %s stopped", self.name, self.instance)
 
 
+OPEN_RETRY_S = 30.0
+"""seconds a client service retries its first connection: its router may be restarting (issue 27)"""
+
+
+def _open_session(make_config, mode: str):
+    """zenoh.open, retried for OPEN_RETRY_S in client mode: a service started (or restarted by its
+    launcher) while the router is down or its host's link is cut waits for it instead of dying."""
+    t_end = time.monotonic() + OPEN_RETRY_S
+    told = False
+    while True:
+        try:
+            return zenoh.open(make_config())  # a Config is consumed by one open
+        except zenoh.ZError:
+            if mode != "client" or time.monotonic() > t_end:
+                raise
+            if not told:
+                log.warning("no router at the endpoint given yet: trying again for %.0f s", OPEN_RETRY_S)
+                told = True
+            time.sleep(0.2)  # the router is not reachable yet
+
+
+def exit_process(rc) -> None:
+    """End a service's process with `rc` without the interpreter's finalization.
+
+    Finalization ends every thread that is still running by `pthread_exit` when it next
+    takes the GIL; a thread inside zenoh then (a heartbeat's or handler's put returning, a
+    callback on zenoh's own thread) is unwound through zenoh's Rust frames, and glibc aborts
+    the process: SIGABRT, "FATAL: exception not rethrown" (issue 27: the mapper's shutdown
+    abort; tests/test_shutdown.py reproduces it). By the time a service's main returns, its
+    stop hooks have run, its files are closed and its session is; what is left to do is
+    flush stdio and the log, done here."""
+    code = rc if isinstance(rc, int) else (0 if rc is None else 1)
+    try:
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except Exception:  # noqa: BLE001 - a closed pipe: nothing left to say, exit all the same
+        pass
+    os._exit(code)
+
+
+def service_main(main) -> None:
+    """`main()` of a service run as its own process, then `exit_process` with its code (an
+    argparse error's 2 included; an exception's traceback printed, 1)."""
+    try:
+        rc = main()
+    except SystemExit as e:
+        rc = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if not isinstance(e.code, (int, type(None))):
+            print(e.code, file=sys.stderr)
+    except KeyboardInterrupt:
+        rc = 130
+    except BaseException:  # noqa: BLE001 - said as the interpreter would, then the same exit
+        import traceback
+        traceback.print_exc()
+        rc = 1
+    exit_process(rc)
+
+
 def query_status(session, pattern: str, timeout: float = 2.0) -> list[dict]:
     out = []
     # Every matching queryable, not only the best-matching one (zenoh's default).
@@ -627,4 +704,5 @@ def query_status(session, pattern: str, timeout: float = 2.0) -> list[dict]:
     return out
 
 
-__all__ = ["Service", "TickJoin", "JOIN_WINDOW", "robot_kind", "add_common_args", "zenoh_config", "query_status", "DEFAULT_ENDPOINT", "active_key"]
+__all__ = ["Service", "TickJoin", "JOIN_WINDOW", "robot_kind", "add_common_args", "zenoh_config", "query_status", "DEFAULT_ENDPOINT", "active_key",
+           "service_main", "exit_process"]
