@@ -86,7 +86,7 @@ MUTATIONS = (
              '    return []\n    """Every episode of one MCAP recording with its matched pairs, in episode order.',
              ("tests/test_lfd.py::test_reader_matches_by_episode_and_tick_not_by_arrival",)),
     Mutation("pair-over-the-shorter", "adapt_memory's paired comparison zips two runs of unequal length",
-             "experiments/adapt_memory.py", "    if len(a) != len(b):\n", "    if False:\n",
+             "experiments/beyond/adapt_memory.py", "    if len(a) != len(b):\n", "    if False:\n",
              ("tests/test_adapter_memory.py::test_paired_comparison_counts_discordant_episodes",)),
     Mutation("pioneer-faster-than-itself", "the Pioneer's mapper lets v reach 1.5 m/s (inside the wire's +-2, "
              "beyond the robot's 0.75)", "services/action_mapper.py", "    max_v: float = 0.75", "    max_v: float = 1.5",

@@ -1,14 +1,17 @@
-"""The thesis's procedures, one module per procedure, in the order of the chapters.
+"""The thesis's procedures by chapter, the studies beyond it apart, and the whole on top.
 
-  chapter 3  demos.py      demonstrations over the bus (the defined controller drives, to MCAP)
-             lfd.py        learning from demonstration: training, evaluation, docs/chapter3.md
-  chapter 4  calibrate.py  the calibration positions and sweeps of both robots, to MCAP
-             adapt.py      the learned input adapters and docs/chapter4.md
-  chapter 5  explore.py    random exploration of both robots, over the bus, to MCAP
-             mapper.py     the action mappers learned from exploration
-             migrate.py    the whole migration in one command and docs/chapter5.md
+  common/   what every procedure shares: evaluate (closed loop on one pool of processes), tables
+            (the one table renderer and the one doc patcher), figures, shipping (a chosen model)
+  ch3/      demos, lfd (+ lfd_kit, its training kit): learning from demonstration, docs/chapter3.md
+  ch4/      calibrate, adapt: the input adapters, docs/chapter4.md
+  ch5/      explore, migrate (+ chapter5_report): the action mappers, docs/chapter5.md (the mapper
+            methods are library code, learning/mappers.py)
+  beyond/   the studies past the thesis, each its own command and report
+  select.py, reproduce.py   on top: every "best" chosen on validation episodes; every stage in order
 
-Procedures may import the product (robograft/) and everything below it; the product never
-imports them: the CLI finds their commands through the `robograft.commands` entry points
-declared in pyproject.toml.
+A module imports its own floor and the ones below (common < ch3 < ch4 < ch5 < beyond < the top);
+a chapter imports a study only where it is part of its method and its report says so
+(tests/test_layout.py). Procedures may import the product (robograft/) and everything below it;
+the product never imports them: the CLI finds their commands through the `robograft.commands`
+entry points declared in pyproject.toml.
 """

@@ -38,7 +38,7 @@ import sys
 import time
 from pathlib import Path
 
-from experiments.tables import cell, render, table
+from experiments.common.tables import cell, render, table
 from robograft.cli import VIA_WIDE_RESULTS
 
 THESIS = {
@@ -103,7 +103,7 @@ def _thesis_volume(docs: Path, ratio: float) -> tuple[str, str]:
     """Table 3.1 at the thesis's volume (docs/chapter3-extra.json, `robograft lfd --thesis-volume`):
     the 'ours' clause and the 'why' clause (`ratio`: the thesis's lowest MSE over chapter 3's), or
     two empty strings."""
-    from experiments.volume import from_extra
+    from experiments.beyond.volume import from_extra
     R = from_extra(docs)
     if not R:
         return "", ""
@@ -504,7 +504,7 @@ def run(mode: str, docs: Path, models: Path, rec: Path, progress: bool = True, s
             from experiments import select as sel
             sel.run(sel.SMOKE, models, docs / "selection.json", rec / "select", progress=False, ship_models=False)
         elif name == "figures":
-            from experiments.figures import make_all
+            from experiments.common.figures import make_all
             names = {"approach": "approach-best", "avoid": "avoid-best"} if mode == "quick" else {}
             make_all(docs, models, n=5 if mode == "smoke" else 41, anneal=0 if mode == "smoke" else
                      (QUICK_ANNEAL if mode == "quick" else 1000), **names)

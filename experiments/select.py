@@ -15,7 +15,7 @@ retrained here. The chosen model's `.json` gains `selected_on` (scenario file, e
 metric, value, the other candidates' values). Results go to docs/selection.json after every
 row (a stopped run resumes from the rows kept in recordings/select/rows).
 
-Chapter 5's mappers were already chosen this way (experiments/migrate.py: combined_val
+Chapter 5's mappers were already chosen this way (experiments/ch5/migrate.py: combined_val
 chooses, combined_report reports; exploration split by episode), so they are not touched.
 """
 from __future__ import annotations
@@ -24,13 +24,14 @@ import argparse
 import hashlib
 import json
 import os
-import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
-from experiments.evaluate import Row, plan, run_row
+from experiments.common.evaluate import Row, episode_seeds, plan, run_row, summary
+from experiments.common.shipping import file_hash, same_weights, ship
+from experiments.common.tables import patch
 from learning.selection import highest_rate
 
 CONTROLLERS = ("models/combined-learned", "models/combined-dagger")
@@ -94,13 +95,6 @@ def with_candidates(cfg: SelectConfig, models_dir: Path) -> SelectConfig:
     return replace(cfg, controllers=CONTROLLERS + ((extra,) if extra and extra not in CONTROLLERS else ()))
 
 
-def episode_seeds(scenarios: str, indices, limit: int | None = None) -> list[int]:
-    """The episode seeds (sim.episode.episode_seed) of a plan: what a model was chosen on."""
-    from sim import scenario as scenario_mod
-    from sim.episode import episode_seed
-    return [episode_seed(s, i) for s in scenario_mod.load(scenarios)[:limit] for i in indices]
-
-
 def _plan(cfg: SelectConfig, which: str) -> list:
     name, idx = {"val": (cfg.val_scenarios, cfg.val_indices),
                  "val_adapter": (cfg.val_scenarios, cfg.adapter_val_indices),
@@ -109,18 +103,6 @@ def _plan(cfg: SelectConfig, which: str) -> list:
     if cfg.timeout_s is not None:
         tasks = [({**s, "timeout_s": min(s["timeout_s"], cfg.timeout_s)}, i) for s, i in tasks]
     return tasks
-
-
-def _summary(eps: list[dict]) -> dict:
-    from robograft.evaluation import summarise
-    s = summarise(eps)["all"]
-    return {"episodes": s["episodes"], "successes": s["successes"], "rate": s["rate"], "ci95": s["ci95"],
-            "outcomes": s["outcomes"], "mean_time_s": s["mean_time_s"]}
-
-
-def _file_hash(stem: str) -> str:
-    p = Path(stem).with_suffix(".pt")
-    return hashlib.sha256(p.read_bytes()).hexdigest()[:16] if p.exists() else stem
 
 
 class Rows:
@@ -133,7 +115,7 @@ class Rows:
 
     def get(self, row: Row, which: str, desc: str) -> dict:
         tasks = _plan(self.cfg, which)
-        ident = json.dumps({"row": asdict(row), "ctl": _file_hash(row.controller), "ad": _file_hash(str(row.adapter)),
+        ident = json.dumps({"row": asdict(row), "ctl": file_hash(row.controller), "ad": file_hash(str(row.adapter)),
                             "tasks": [(s["name"], s["seed"], s["timeout_s"], i) for s, i in tasks]}, sort_keys=True)
         key = hashlib.sha256(ident.encode()).hexdigest()[:20]
         f = self.cache / f"{key}.json"
@@ -143,7 +125,7 @@ class Rows:
             return None
         eps = run_row(row, tasks, jobs=self.cfg.jobs, progress=self.progress, desc=desc)
         out = {"row": asdict(row), "scenarios": self.cfg.report_scenarios if which == "report" else self.cfg.val_scenarios,
-               "summary": _summary(eps), "episodes": eps}
+               "summary": summary(eps), "episodes": eps}
         f.write_text(json.dumps(out))
         return out
 
@@ -156,39 +138,6 @@ def _selected_on(cfg: SelectConfig, metric: str, value: float, candidates: dict,
             "episode_seeds": episode_seeds(cfg.val_scenarios, indices, cfg.scenario_limit),
             "metric": metric, "value": value, "candidates": candidates, "chosen": chosen,
             "never_used_for": f"any reported rate ({cfg.report_scenarios})"}
-
-
-def same_weights(a: str | Path, b: str | Path) -> bool:
-    """Whether two model files hold the same nets (weights, fields, normalisation), whatever their
-    files' bytes (a re-save writes other metadata)."""
-    from learning.policy import load_policy
-    import numpy as np
-    if not (Path(a).with_suffix(".pt").exists() and Path(b).with_suffix(".pt").exists()):
-        return False
-    pa, pb = load_policy(a), load_policy(b)
-
-    def flat(p):
-        parts = getattr(p, "parts", None) or [p]
-        out = []
-        for q in parts:
-            out += [np.asarray(v, float).ravel() for _, v in sorted(q.state.items())]
-            n = q.norm
-            out += [np.asarray(getattr(n, k), float).ravel() for k in ("x_mean", "x_std", "y_mean", "y_std")]
-        return out, list(p.input_fields), list(p.output_fields)
-    (xa, ia, oa), (xb, ib, ob) = flat(pa), flat(pb)
-    return ia == ib and oa == ob and len(xa) == len(xb) and all(
-        u.shape == v.shape and np.array_equal(u, v) for u, v in zip(xa, xb))
-
-
-def ship(src: str, dst: Path, selected_on: dict) -> None:
-    """Copy a model to `dst` with `selected_on` in its .json (the weights untouched)."""
-    src_p = Path(src)
-    if src_p.resolve() != dst.resolve():
-        shutil.copyfile(src_p.with_suffix(".pt"), dst.with_suffix(".pt"))
-    meta = json.loads(src_p.with_suffix(".json").read_text())
-    meta["selected_on"] = selected_on
-    meta["selected_from"] = src_p.name
-    dst.with_suffix(".json").write_text(json.dumps(meta, indent=1) + "\n")
 
 
 def make_adapter(models_dir: Path, pair: tuple, out_stem: Path) -> str:
@@ -358,8 +307,6 @@ def add_parser(sub) -> None:
 
 
 # ---- the chapters' rows, from docs/selection.json ------------------------------------------------
-BEGIN, END = "<!-- select: {name} (written by `robograft select --patch-docs` from docs/selection.json) -->", \
-    "<!-- /select: {name} -->"
 OLD_3_4 = {"defined": "0.60 [0.53, 0.66]", "controller-best": "0.66 [0.59, 0.72], chosen on them",
            "combined-learned": "0.60 [0.54, 0.67]", "combined-dagger": "0.64 [0.57, 0.70]"}
 """the rates docs/chapter3.md gave before: 207 episodes of combined.json, the same episodes that
@@ -382,7 +329,7 @@ def _oc(s: dict) -> str:
 
 
 def table_3_4(R: dict, ch5: dict | None = None) -> list[str]:
-    from experiments.tables import render
+    from experiments.common.tables import render
     rep, val = R["report"], R["validation"]
     best = R["chosen"]["controller-best"]["from"]
     rows = []
@@ -410,7 +357,7 @@ def table_migration(R: dict, ch5: dict | None = None) -> list[str]:
     """Chapter 4's closed-loop migration rows on the report set. A row this run did not measure is
     taken from docs/chapter5.json's table 5.4 when both choices kept the weights shipped before
     (`same_weights_as_before`: chapter 5 measured those, on the same episodes), and says so."""
-    from experiments.tables import render
+    from experiments.common.tables import render
     rep = R["report"]
     ch5_rows = {"pioneer | defined": "pioneer_defined", "pioneer | controller-best": "pioneer_learned",
                 "nao controller-best | adapter-best": "nao_learned_modelled_mapper",
@@ -454,29 +401,10 @@ def table_migration(R: dict, ch5: dict | None = None) -> list[str]:
     return lines
 
 
-def placeholder(name: str) -> list[str]:
-    """The markers for `name` around a line saying nothing was measured yet: what `robograft lfd`
-    (table-3.4) and `robograft adapt` (migration) write, so that `--patch-docs` can fill them in
-    a chapter they have just written (`robograft reproduce` runs it right after them)."""
-    return [BEGIN.format(name=name), "*Not measured yet: `robograft select`, then `robograft select --patch-docs`.*",
-            END.format(name=name)]
-
-
-def patch(doc: Path, name: str, lines: list[str], begin: str = BEGIN, end: str = END) -> None:
-    """Put `lines` between the doc's markers for `name` (the markers must be there)."""
-    b, e = begin.format(name=name), end.format(name=name)
-    text = Path(doc).read_text()
-    if b not in text or e not in text:
-        raise ValueError(f"{doc}: no markers for {name!r} ({b} ... {e})")
-    head, rest = text.split(b, 1)
-    _, tail = rest.split(e, 1)
-    Path(doc).write_text(head + b + "\n" + "\n".join(lines) + "\n" + e + tail)
-
-
 def patch_docs(R: dict, docs: Path) -> None:
     ch5p = Path(docs) / "chapter5.json"
     ch5 = json.loads(ch5p.read_text()) if ch5p.exists() else None
-    from experiments.tables import write_json
+    from experiments.common.tables import write_json
     patch(Path(docs) / "chapter3.md", "table-3.4", table_3_4(R, ch5))
     patch(Path(docs) / "chapter4.md", "migration", table_migration(R, ch5))
     for n in (3, 4):

@@ -4,7 +4,7 @@ The thesis trains with online SGD: one update per sample, 1,000 epochs (table 5.
 millions of tiny updates, where a numpy loop spends its time in call overhead (~20-400 us an
 update on a busy 2-core machine); compiled, the same arithmetic takes about a microsecond.
 `online_epoch` is plain SGD without momentum on the per-sample loss 0.5 * sum((y - t)^2), the
-gradient of the output layer masked (several nets side by side, see experiments/mapper.py);
+gradient of the output layer masked (several nets side by side, see learning/mappers.py);
 tests/test_mapper.py holds it to torch's SGD on the same samples in the same order.
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Action mappers learned from exploration (thesis 5.3.1, 5.3.2, and one beyond the thesis).
 
-Data: the two robots' exploration transitions (experiments/explore.py), o = target (x, y,
+Data: the two robots' exploration transitions (experiments/ch5/explore.py), o = target (x, y,
 size, visible) in the Pioneer's format (the Nao's through its chapter 4 adapter), the Pioneer's
 action a decision (forward, turn), the Nao's an API command (forward, strafe, turn).
 
@@ -36,7 +36,7 @@ names the mappers' outputs by the target's command fields (sim/bodies: Body.comm
 
 Splits are by episode, never by sample: 45 % training, 15 % validation (which epoch and which
 size is kept), 40 % test (the tables' errors, never used for a choice). Which mapper is
-"best" is decided in closed loop on validation starts and seeds (experiments/migrate.py).
+"best" is decided in closed loop on validation starts and seeds (experiments/ch5/migrate.py).
 """
 from __future__ import annotations
 
@@ -577,7 +577,7 @@ def reach_effect(pioneer, nao, cfg: MapperConfig) -> dict:
     move (strafe for y). Here a decision asks the Nao for the same share of what it can do:
     the Pioneer's full forward (all of its size reach) becomes as much of the Nao's size reach,
     whatever the two speeds. Which components are matched is a candidate (REACH_SETS), chosen
-    in closed loop on the validation starts (experiments/migrate.py), like a size; the errors
+    in closed loop on the validation starts (experiments/ch5/migrate.py), like a size; the errors
     here are on all three components, in each robot's reach units, so they compare."""
     (tr_p, va_p, te_p), P, N = _effect_pair(pioneer, nao, cfg)
     RP, RN = reach(P["B"]), reach(N["B"])

@@ -2,7 +2,7 @@
 
 Each is a pure function of numbers (success rates, errors, inputs seen), so that a test can
 hand it rates whose right answer is known, ties included (tests/test_choices.py). The
-procedures that call them (experiments/lfd.py, select.py, adapt.py, migrate.py, envelope.py)
+procedures that call them (experiments/ch3/lfd.py, select.py, adapt.py, migrate.py, envelope.py)
 only gather the numbers and write down what was chosen.
 """
 from __future__ import annotations

@@ -3,7 +3,7 @@ command's refusals (the training and closed-loop choice are the recorded run in
 docs/migrations/adapter-wide.json)."""
 import pytest
 
-from experiments.adapt_wide import EMPTY, NEAR_ROW, held_out
+from experiments.beyond.adapt_wide import EMPTY, NEAR_ROW, held_out
 from robograft.cli import main
 
 TRAIN = list(range(1, 14))

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from bus_schema import decode, obs_field_names
-from experiments import calibrate as cal
+from experiments.ch4 import calibrate as cal
 from services.adapter import (Adapter, AdapterFieldError, GeometricAdapter, LearnedAdapter, adapter_input_fields,
                               adapter_output_fields)
 from tests.conftest import ROOT, free_port
@@ -75,7 +75,7 @@ def test_calibration_is_recorded_to_mcap_and_read_back(small_calibration):
 
 
 def _mse(data, adapter, numbers):
-    from experiments.adapt import adapter_mse
+    from experiments.ch4.adapt import adapter_mse
     return adapter_mse(data, "target", adapter, numbers)
 
 
@@ -85,7 +85,7 @@ def small_nets(small_calibration, tmp_path_factory):
     shape) made of it and an untrained obstacle net."""
     from learning.policy import save_policy
     from learning.train import TrainConfig, train_policy
-    from experiments.adapt import combine, demos
+    from experiments.ch4.adapt import combine, demos
     _, data = small_calibration
     res = train_policy(demos(data, "target", "train"), demos(data, "target", "test"),
                        input_fields=adapter_input_fields("target"), output_fields=adapter_output_fields("target"),

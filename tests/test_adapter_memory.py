@@ -1,4 +1,4 @@
-"""The adapter that learns visibility and memory (experiments/adapt_memory.py): an RNN model
+"""The adapter that learns visibility and memory (experiments/beyond/adapt_memory.py): an RNN model
 file with `visibility` "learned" loads in the adapter core without PioneerHold, keeps its
 state within an episode and forgets it at reset, may say `time` itself, runs in the Nao's
 pipeline, and a crafted or malformed file is refused with a message that names the problem."""
@@ -163,8 +163,8 @@ def test_the_shipped_memory_adapter_loads_without_torch_and_says_how_it_was_chos
 
 
 def test_calibration_sequences_say_not_visible_before_the_naos_first_sight():
-    from experiments import adapt_memory as am
-    from experiments.calibrate import PositionData
+    from experiments.beyond import adapt_memory as am
+    from experiments.ch4.calibrate import PositionData
     nao = [{"target": {**NEVER}}, {"target": {**NEVER}}, {"target": {**SEEN}},
            {"target": {**SEEN, "visible": 0, "time": 0.1}}]
     pio = [{"target": {"x": 0.2, "y": 0.5, "size": 0.05, "time": 0.0, "visible": 1}}]
@@ -176,7 +176,7 @@ def test_calibration_sequences_say_not_visible_before_the_naos_first_sight():
 
 
 def test_paired_comparison_counts_discordant_episodes():
-    from experiments.adapt_memory import paired
+    from experiments.beyond.adapt_memory import paired
     r = paired(["success", "crash", "success", "timeout"], ["crash", "crash", "success", "success"])
     assert (r["only_first"], r["only_second"], r["episodes"]) == (1, 1, 4) and r["mcnemar_p"] == 1.0
     assert paired(["success"] * 10, ["crash"] * 10)["mcnemar_p"] == pytest.approx(2 / 1024)

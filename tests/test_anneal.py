@@ -34,7 +34,7 @@ def test_anneal_records_every_move():
 
 
 def test_mesn_parts_have_their_own_reservoirs():
-    from experiments.lfd_kit import _train_arch, per_output_seed
+    from experiments.ch3.lfd_kit import _train_arch, per_output_seed
     from learning.train import TrainConfig
     rng = np.random.default_rng(1)
     X, Y = _seqs(rng, n=3, n_in=4)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.bodydefaults import choose, save
+from experiments.beyond.bodydefaults import choose, save
 
 ROOT = Path(__file__).resolve().parent.parent
 

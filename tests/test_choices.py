@@ -65,7 +65,7 @@ def test_lowest_error_size(errors, want):
     assert sel.lowest_error_size(errors) == want
 
 
-# ---- chapter 5's mapper (experiments/migrate.py) ----------------------------------------------
+# ---- chapter 5's mapper (experiments/ch5/migrate.py) ----------------------------------------------
 @pytest.mark.parametrize("rates, errors, want", [
     ({"2": 0.25, "5": 0.75, "7": 0.5}, {"2": 0.1, "5": 0.3, "7": 0.2}, "5"),
     ({"2": 0.25, "5": 0.5, "7": 0.5}, {"2": 0.1, "5": 0.3, "7": 0.2}, "7"),  # tie: the lower held-out error
@@ -109,7 +109,7 @@ def test_mapper_ships(learned, modelled, ships):
     assert sel.mapper_ships(learned, modelled) is ships
 
 
-# ---- the envelope (experiments/envelope.py): min/max, or quantiles, per input ------------------
+# ---- the envelope (experiments/beyond/envelope.py): min/max, or quantiles, per input ------------------
 def test_envelope_ranges_are_min_and_max_per_field():
     X = np.array([[0.0, 5.0], [3.0, -1.0], [1.0, 2.0], [2.0, 2.0]])
     lo, hi = sel.envelope_ranges(X)
@@ -136,11 +136,11 @@ def test_envelope_ranges_refuse_what_bounds_nothing(X, q, says):
 
 # ---- the procedures choose with these rules, not with a copy of them ----------------------------
 @pytest.mark.parametrize("module, rules", [
-    ("experiments/migrate.py", {"choose_mapper", "mapper_ships"}),
+    ("experiments/ch5/migrate.py", {"choose_mapper", "mapper_ships"}),
     ("experiments/select.py", {"highest_rate"}),
-    ("experiments/lfd.py", {"best_controller_stage"}),
-    ("experiments/adapt.py", {"lowest_error_size"}),
-    ("experiments/envelope.py", {"envelope_ranges"}),
+    ("experiments/ch3/lfd.py", {"best_controller_stage"}),
+    ("experiments/ch4/adapt.py", {"lowest_error_size"}),
+    ("experiments/beyond/envelope.py", {"envelope_ranges"}),
 ])
 def test_each_procedure_calls_its_rule(module, rules):
     tree = ast.parse((ROOT / module).read_text())

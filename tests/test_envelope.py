@@ -66,7 +66,7 @@ def test_envelope_command_measures_on_validation_and_holds_the_inputs_elsewhere(
     was measured on (recomputed here from those episodes' observations), and on other
     episodes, whose inputs leave that range, the copy answers what the source answers to the
     inputs held in it: different answers from the source's where an input was out."""
-    from experiments.evaluate import Row, plan, run_row
+    from experiments.common.evaluate import Row, plan, run_row
     from robograft.pipeline import Pipeline
     from sim import scenario
     out = tmp_path / "ctl-env"
@@ -148,7 +148,7 @@ def test_models_command_shows_the_envelope(tmp_path, capsys):
 
 @pytest.mark.core
 def test_report_verdicts_are_computed_from_the_numbers():
-    from experiments.envelope import render_report
+    from experiments.beyond.envelope import render_report
 
     def row(label, k, n=200, before=None):
         return {"label": label, "rate": k / n, "ci95": [0.0, 1.0], "episodes": n, "successes": k,
@@ -174,7 +174,7 @@ def test_report_needs_the_enveloped_model(tmp_path, capsys):
 
 
 def test_migrate_envelope_stage_replaces_only_learned_controllers(tmp_path):
-    from experiments.migrate import MigrateConfig, envelope_controllers
+    from experiments.ch5.migrate import MigrateConfig, envelope_controllers
     cfg = MigrateConfig(controllers=(SRC, "defined"), scenario_limit=1)
     new, made = envelope_controllers(cfg, tmp_path, progress=False)
     assert new.controllers == (str(tmp_path / "controller-best-env"), "defined")

@@ -161,7 +161,7 @@ def test_no_import_circles():
     # the graph sees module-level, function-local and `from package import module` imports
     assert "robograft.hosts" in graph["robograft.launcher"]
     assert "robograft.launcher" in graph["robograft.errors"]  # check_stack's, inside the function
-    assert "experiments.lfd_kit" in graph["experiments.volume"]
+    assert "experiments.ch3.lfd_kit" in graph["experiments.beyond.volume"]
     cycle = find_cycle(graph)
     assert cycle is None, "import circle: " + " -> ".join(cycle)
 
@@ -170,3 +170,47 @@ def test_the_circle_finder_finds_circles():
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == ["a", "b", "c", "a"]
     assert find_cycle({"a": {"b"}, "b": {"c"}, "c": set(), "d": {"a", "c"}}) is None
     assert find_cycle({"x": {"x"}}) == ["x", "x"]
+
+
+# ---- inside experiments/: the procedures by chapter, the studies apart ---------------------------
+EXPERIMENT_FLOORS = ("common", "ch3", "ch4", "ch5", "beyond", None)
+"""experiments/'s own floors, lowest first (None: select and reproduce, on top): a module imports
+its own floor and the ones below; a later chapter may build on an earlier one."""
+STUDIES_IN_A_METHOD = {
+    ("experiments.ch3.lfd", "experiments.beyond.volume"):
+        ("experiments/beyond/volume.py", "written by `robograft lfd --thesis-volume`"),
+    ("experiments.ch5.migrate", "experiments.beyond.adapt_wide"):
+        ("experiments/ch5/chapter5_report.py", "explores and runs through (`--wide`)"),
+    ("experiments.ch5.migrate", "experiments.beyond.envelope"):
+        ("experiments/ch5/chapter5_report.py", "the input envelope of"),
+}
+"""The only studies a chapter's procedure imports, each part of its method: lfd --thesis-volume
+writes table 3.1b of chapter3.md; migrate --wide and its enveloped controllers are chapter 5's.
+Each is said in that report: (the file that writes it, the words it writes)."""
+
+
+def experiment_floor(module: str) -> int:
+    part = module.split(".")[1] if module.count(".") else None
+    return EXPERIMENT_FLOORS.index(part if part in EXPERIMENT_FLOORS else None)
+
+
+def floor_violations(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
+    return sorted((m, n) for m, ns in graph.items() if m.startswith("experiments.") for n in ns
+                  if n.startswith("experiments.") and experiment_floor(n) > experiment_floor(m))
+
+
+def test_a_procedure_imports_no_study_unless_its_method_and_its_report_say_so():
+    graph = import_graph(project_modules())
+    assert "experiments.ch4.adapt" in graph["experiments.beyond.adapt_memory"]  # the graph sees experiments/
+    wrong = [v for v in floor_violations(graph) if v not in STUDIES_IN_A_METHOD]
+    assert not wrong, "imports up experiments/' floors (common < ch3 < ch4 < ch5 < beyond < select, reproduce): " \
+        + ", ".join(f"{a} -> {b}" for a, b in wrong)
+    for (proc, study), (report, words) in STUDIES_IN_A_METHOD.items():
+        assert study in graph[proc], f"{proc} no longer imports {study}: drop it from STUDIES_IN_A_METHOD"
+        assert words in (ROOT / report).read_text(), f"{report} no longer says {proc} uses {study} ({words!r})"
+
+
+def test_the_floor_check_sees_a_procedure_importing_a_study_or_the_top():
+    assert floor_violations({"experiments.ch4.adapt": {"experiments.beyond.adapt_memory"}})
+    assert floor_violations({"experiments.common.tables": {"experiments.select"}})
+    assert not floor_violations({"experiments.ch5.migrate": {"experiments.ch4.adapt", "experiments.common"}})

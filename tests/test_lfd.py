@@ -15,7 +15,7 @@ from learning.data import split_demos
 from learning.datasets import read_demos, read_episodes
 from learning.policy import load_policy, make_composite, save_policy
 from learning.train import TrainConfig, train_policy
-from experiments import demos as demos_mod
+from experiments.ch3 import demos as demos_mod
 from robograft.launcher import Stack
 from services.controller import ControllerConfig, DefinedController
 from services.learned import LearnedController

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from experiments import mapper
-from experiments.explore import Transitions
+from learning import mappers as mapper
+from experiments.ch5.explore import Transitions
 from services.explorer import Explorer, ExplorerConfig
 from sim.scenario import ScenarioError, parse
 

@@ -12,7 +12,7 @@ import pytest
 
 
 def test_migrate_says_where_its_mapper_went_and_when_validation_told_nothing_apart():
-    from experiments.migrate import shipped_line
+    from experiments.ch5.migrate import shipped_line
     quick = shipped_line(True, Path("recordings/quick/models"), {"effect-2": {"mean_rate": 0.0}, "modelled": {"mean_rate": 0.0}})
     assert "models/mapper-best" not in quick.replace("recordings/quick/models/mapper-best", "")
     assert "copied to recordings/quick/models/mapper-best" in quick and "--mapper recordings/quick/models/mapper-best" in quick

@@ -74,8 +74,8 @@ def test_migrate_quick_runs_end_to_end_and_keeps_choice_apart_from_report(reprod
 
 
 def test_table_rows_are_measured_once_and_main_rows_leave_out_the_other_methods():
-    from experiments.evaluate import Row
-    from experiments.migrate import MigrateConfig, report_rows
+    from experiments.common.evaluate import Row
+    from experiments.ch5.migrate import MigrateConfig, report_rows
     cands = {"effect": "models/mapper-effect-7", "model": "models/mapper-model-5", "linear": "models/mapper-linear-0"}
     full = report_rows(MigrateConfig(), "models/adapter-best", cands["effect"], cands)
     names = [n for n, _ in full]
@@ -92,7 +92,7 @@ def test_table_rows_are_measured_once_and_main_rows_leave_out_the_other_methods(
 def test_migrate_wide_refuses_what_it_cannot_widen_naming_it(tmp_path, monkeypatch):
     """`migrate --wide` trains wider target nets on the adapter's calibration: a hand-written
     adapter cannot be widened, and a given learned adapter needs the target's calibration."""
-    from experiments import migrate
+    from experiments.ch5 import migrate
     cfg = migrate.MigrateConfig(controllers=("defined",), wide=True)
     with pytest.raises(ValueError, match="widens a learned adapter.*'geometric' is not one"):
         migrate.widen_adapter(cfg, {"adapter": "geometric", "made": False}, tmp_path, progress=False)
@@ -105,7 +105,7 @@ def test_migrate_wide_refuses_what_it_cannot_widen_naming_it(tmp_path, monkeypat
 
 
 def test_adapt_wide_takes_the_obstacle_net_the_incumbent_carries(tmp_path):
-    from experiments.adapt_wide import obstacle_net
+    from experiments.beyond.adapt_wide import obstacle_net
     assert obstacle_net("models/adapter-best") == Path("models/adapter-obstacle-5")  # its parts say so
     (tmp_path / "adapter-x.json").write_text(json.dumps({"parts": {"obstacle": {"from": "adapter-obstacle-10"}}}))
     assert obstacle_net(str(tmp_path / "adapter-x")) == tmp_path / "adapter-obstacle-10"

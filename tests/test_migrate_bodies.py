@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import explore, mapper, migrate
-from experiments.evaluate import Row
-from experiments.explore import Transitions
+from experiments.ch5 import explore, migrate
+from learning import mappers as mapper
+from experiments.common.evaluate import Row
+from experiments.ch5.explore import Transitions
 from services.action_mapper import LearnedMapper, NaoLearnedMapper, SpeedMatchedMapper, make_mapper
 from sim.bodies import BODY_DIR, load_body
 

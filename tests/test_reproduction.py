@@ -31,7 +31,7 @@ def test_benchmarks_section_7_is_its_results_files():
 
 
 def test_chapter_json_twins_match_their_reports():
-    from experiments.tables import parse
+    from experiments.common.tables import parse
     for n in (3, 4):
         md = (ROOT / "docs" / f"chapter{n}.md").read_text()
         assert json.loads((ROOT / "docs" / f"chapter{n}.json").read_text())["tables"] == parse(md)
@@ -63,8 +63,8 @@ def test_reproduce_quick_runs_every_stage_into_its_own_root(reproduce_quick):
     models/ included). Stages 1 and 4 are checked further by tests/test_lfd.py and
     tests/test_migrate.py; how long it took goes to docs/benchmarks.md, not here."""
     from experiments.reproduce import SOURCES, build
-    from experiments.select import placeholder
-    from experiments.tables import parse
+    from experiments.common.tables import placeholder
+    from experiments.common.tables import parse
     from tests.conftest import shipped_files
     q = reproduce_quick
     assert q.result.returncode == 0, q.result.stderr[-3000:]

@@ -9,7 +9,7 @@ from sim import scenario as scenario_mod
 from sim.episode import episode_seed
 from sim.scenarios.generate import SETS, VAL_REPORT
 
-VAL_INDICES, REPORT_INDICES = range(3), range(5)  # experiments/select.py, experiments/migrate.py
+VAL_INDICES, REPORT_INDICES = range(3), range(5)  # experiments/select.py, experiments/ch5/migrate.py
 
 
 def _starts(name):

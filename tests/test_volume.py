@@ -1,4 +1,4 @@
-"""Table 3.1 at the thesis's volume (issue 10, experiments/volume.py): the part that decides how
+"""Table 3.1 at the thesis's volume (issue 10, experiments/beyond/volume.py): the part that decides how
 many runs per position the approach grid needs to hold the thesis's 8,254 pairs, its split at
 chapter 3's test fraction, and the section written from the results."""
 from __future__ import annotations
@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from experiments import volume
-from experiments.volume import POSITIONS, THESIS_PAIRS, n_test_for, runs_needed
+from experiments.beyond import volume
+from experiments.beyond.volume import POSITIONS, THESIS_PAIRS, n_test_for, runs_needed
 
 
 def record_until(per_run, target=THESIS_PAIRS, first=volume.PILOT_RUNS):
@@ -86,7 +86,7 @@ def test_bad_values_are_refused(kw, match):
 
 
 def test_runs_stay_below_the_evaluation_episodes():
-    from experiments.lfd import APPROACH_EVAL_INDEX
+    from experiments.ch3.lfd import APPROACH_EVAL_INDEX
     # 100 runs are episodes 0-99: allowed; one more would reuse evaluation episode 100
     assert runs_needed(grid([10]), target=9000) == APPROACH_EVAL_INDEX
     with pytest.raises(ValueError, match="evaluation episodes"):
@@ -102,7 +102,7 @@ def test_section_is_computed_from_the_results():
     def s(m, n=3):
         return {"test_mse": m, "sd": 0.0001 if n > 1 else None, "per_seed": [m] * n, "seeds": list(range(n)),
                 "lr": [0.05], "best_epochs": [90] * n, "train_mse": m / 2, "train_s": 1.0}
-    from experiments.lfd import THESIS
+    from experiments.ch3.lfd import THESIS
     nets = {a: {"label": a.upper(), "thesis": THESIS["3.1"].get(a), "shipped": [0.0011, 0.0001],
                 "volume": s(0.0008 + 0.0001 * k, 3 if a in volume.FEEDFORWARD else 1),
                 "control": s(0.0011, 3 if a in volume.FEEDFORWARD else 1)} for k, a in enumerate(volume.NETS)}

@@ -46,7 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import calibrate as cal_mod
+from experiments.common import QUICK_DIR
+from experiments.ch4 import calibrate as cal_mod
 
 NAO_IN = ("x", "y", "size", "yaw", "pitch", "visible", "time")
 PIO_OUT = ("x", "y", "size", "visible")
@@ -353,15 +354,15 @@ def open_loop(cal_by_obj: dict, spec: str) -> dict:
 
 # ---- closed loop -------------------------------------------------------------------------------
 def _plan(cfg: MemoryConfig, which: str) -> list:
-    from experiments.evaluate import plan
+    from experiments.common.evaluate import plan
     name, idx = ((cfg.val_scenarios, cfg.val_indices) if which == "val" else (cfg.report_scenarios, cfg.report_indices))
     return plan(name, idx, cfg.scenario_limit)
 
 
 def closed_loop(adapter: str, tasks: list, cfg: MemoryConfig, progress: bool, desc: str,
                 controller: str = "defined") -> dict:
-    from experiments.evaluate import Row, run_row
-    from experiments.select import _summary
+    from experiments.common.evaluate import Row, run_row
+    from experiments.common.evaluate import summary as _summary
     t0 = time.monotonic()
     eps = run_row(Row("nao", controller, adapter), tasks, jobs=cfg.jobs, progress=progress, desc=desc)
     s = _summary(eps)
@@ -478,13 +479,14 @@ def plot_sizes(traces: dict, path: Path) -> Path:
 # ---- the run -------------------------------------------------------------------------------------
 def run(cfg: MemoryConfig, calibration: Path, models_dir: Path, docs_dir: Path, quick: bool, progress: bool = True
         ) -> dict:
-    from experiments.select import episode_seeds, ship
+    from experiments.common.evaluate import episode_seeds
+    from experiments.common.shipping import ship
     t_start = time.monotonic()
     mcap = {o: str(calibration / f"calibration-{o}.mcap") for o in OBJECTS}
     missing = [p for p in mcap.values() if not Path(p).exists()]
     if missing:
         raise SystemExit(f"no calibration at {missing}: run `robograft calibrate{' --quick' if quick else ''}` first")
-    work = Path(cal_mod.QUICK_DIR if quick else "recordings") / "adapt-memory"
+    work = Path(QUICK_DIR if quick else "recordings") / "adapt-memory"
     work.mkdir(parents=True, exist_ok=True)
     R: dict = {"config": asdict(cfg), "calibration": mcap, "quick": quick, "timing": {}}
     t0 = time.monotonic()
@@ -510,7 +512,7 @@ def run(cfg: MemoryConfig, calibration: Path, models_dir: Path, docs_dir: Path, 
            "value": rates[chosen], "candidates": rates, "chosen": chosen,
            "never_used_for": f"any reported rate ({cfg.report_scenarios})"}
     R["chosen"] = {"from": chosen, "selected_on": sel}
-    dst = (Path(cal_mod.QUICK_DIR) / "models" if quick else models_dir) / "adapter-memory"
+    dst = (Path(QUICK_DIR) / "models" if quick else models_dir) / "adapter-memory"
     dst.parent.mkdir(parents=True, exist_ok=True)
     ship(cands[chosen], dst, sel)
     R["chosen"]["path"] = str(dst)
@@ -539,7 +541,7 @@ def run(cfg: MemoryConfig, calibration: Path, models_dir: Path, docs_dir: Path, 
                                       4 if quick else None)
     R["timing"]["shared_s"] = round(time.monotonic() - t0, 1)
     R["timing"]["total_s"] = round(time.monotonic() - t_start, 1)
-    out_docs = Path(cal_mod.QUICK_DIR) / "docs" if quick else docs_dir
+    out_docs = Path(QUICK_DIR) / "docs" if quick else docs_dir
     plot_sizes({k: v for k, v in R["size_trace"].items()}, out_docs / "figures" / "ch4-memory-size.png")
     slim = json.loads(json.dumps(R))
     for v in slim["size_trace"].values():
@@ -552,7 +554,7 @@ def run(cfg: MemoryConfig, calibration: Path, models_dir: Path, docs_dir: Path, 
 
 
 def write_docs(R: dict, docs_dir: Path) -> None:
-    from experiments.adapt import thesis_values
+    from experiments.ch4.adapt import thesis_values
     md = docs_dir / "chapter4.md"
     if md.exists():
         patch_doc(md, section(R, thesis_values()["table41"]))
@@ -633,7 +635,7 @@ def add_parser(sub) -> None:
     p = sub.add_parser("adapt-memory", help="issue 10: an adapter that learns visibility and memory (RNN), against "
                        "PioneerHold", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="one small net, 8 epochs, 4 scenarios (smoke run; writes under "
-                   f"{cal_mod.QUICK_DIR})")
+                   f"{QUICK_DIR})")
     p.add_argument("--hidden", default=None, help="comma-separated RNN sizes (default 10,20)")
     p.add_argument("--seeds", default=None, help="comma-separated training seeds (default 0)")
     p.add_argument("--calibration", default=None, help="calibration dir (default recordings/calibration)")
@@ -668,7 +670,7 @@ def _oc(s: dict) -> str:
 def section(R: dict, thesis41: dict | None = None) -> str:
     c = R["config"]
     L = [SECTION[0], "", "## A learned alternative to PioneerHold (issue 10 item 3)", "",
-         "`robograft adapt-memory` (experiments/adapt_memory.py): one Elman RNN per object (thesis 2.3.2) reads the "
+         "`robograft adapt-memory` (experiments/beyond/adapt_memory.py): one Elman RNN per object (thesis 2.3.2) reads the "
          "Nao's observation stream (x, y, size, yaw, pitch, visible, time) and says what the Pioneer's detector "
          "reports at the same place: x, y, size and visible (and, variant *moving-time*, its `time`). No "
          "`PioneerHold`: the model's json says `visibility: learned` and the adapter service uses its outputs as "
@@ -808,5 +810,5 @@ def patch_doc(md: Path, text: str, marks: tuple = SECTION) -> None:
     else:
         doc = doc.rstrip("\n") + "\n\n" + text
     md.write_text(doc)
-    from experiments.tables import write_json
+    from experiments.common.tables import write_json
     write_json(md)  # docs/chapter4.json: the report's tables as data, kept equal to it

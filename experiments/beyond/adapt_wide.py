@@ -52,7 +52,7 @@ def obstacle_net(incumbent: str) -> Path:
 
 
 def train_candidate(cal, hidden: int, seed: int, out_stem: Path, calibration: str, incumbent: str = INCUMBENT) -> dict:
-    from experiments.adapt import demos
+    from experiments.ch4.adapt import demos
     from learning.combine import combine
     from learning.policy import load_policy, save_policy
     from learning.train import TrainConfig, train_policy
@@ -80,7 +80,7 @@ def train_candidate(cal, hidden: int, seed: int, out_stem: Path, calibration: st
 
 
 def validate(adapter: str, controllers, jobs: int, limit: int | None, progress: bool) -> dict:
-    from experiments.evaluate import Row, plan, row_summary, run_row
+    from experiments.common.evaluate import Row, plan, row_summary, run_row
     tasks = plan(VAL_SCENARIOS, VAL_INDICES, limit)
     out = {}
     for c in controllers:
@@ -92,8 +92,8 @@ def validate(adapter: str, controllers, jobs: int, limit: int | None, progress: 
 
 def run(hidden, seeds, controllers, calibration: str, work: Path, out: Path, json_path: Path, jobs: int = 2,
         limit: int | None = None, progress: bool = True, incumbent: str = INCUMBENT) -> dict:
-    from experiments.calibrate import load_calibration
-    from experiments.select import ship
+    from experiments.ch4.calibrate import load_calibration
+    from experiments.common.shipping import ship
     t0 = time.monotonic()
     cal = load_calibration(calibration)
     cands = [train_candidate(cal, h, s, work / f"adapter-wide-{h}-s{s}", calibration, incumbent)

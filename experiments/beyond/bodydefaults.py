@@ -25,7 +25,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from experiments.evaluate import Row, plan, row_summary, run_row
+from experiments.common.evaluate import Row, plan, row_summary, run_row
 
 VAL_SCENARIOS, VAL_INDICES = "combined_val", (0, 1, 2, 3, 4)
 CONTROLLERS = ("defined", "models/controller-best-env")
@@ -148,7 +148,7 @@ def _save_pair(res: dict, choice: dict, out: Path, how: str, controllers: list) 
         cand[f"{Path(c['adapter']).name} + {Path(c['mapper']).name}"] = {
             "successes": k, "episodes": n, "ci95": [round(x, 4) for x in wilson(k, n)]}
     selected_on = {"what": f"closed-loop success on validation starts and seeds, {how}, of every (adapter, mapper) "
-                           "candidate (experiments/bodydefaults.py)",
+                           "candidate (experiments/beyond/bodydefaults.py)",
                    "scenarios": res["scenarios"], "indices": res["indices"], "controllers": list(controllers),
                    "candidates": cand, "chosen": f"{Path(adapter).name} + {Path(mapper).name}",
                    "runner_up": " + ".join(Path(x).name for x in choice.get("runner_up") or []) or None,

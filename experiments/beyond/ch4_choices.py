@@ -6,7 +6,7 @@ controllers the thesis used (models/approach-best, the mFFNN-10h of 4.4; models/
 
 `robograft adapt` trains every adapter of table 4.1 once (seed 0); a single seed cannot say
 whether FFNN-10h's lower error than FFNN-5h's is the size or the draw. Here the same nets
-(experiments/adapt.py `train_all`: the thesis's online SGD, lr 0.1, momentum 0.8, decay x0.99,
+(experiments/ch4/adapt.py `train_all`: the thesis's online SGD, lr 0.1, momentum 0.8, decay x0.99,
 1000 epochs, the epoch with the lowest test error kept, 4.3.1; and the modern net, Adam with
 early stopping on held-out training positions) are trained with each seed, into
 recordings/adapt-seeds/s<seed>/ (models/ is not touched), and each row of table 4.1 is
@@ -15,7 +15,7 @@ The thesis-mode rows keep the thesis's selection (the test set picks the epoch),
 optimistic; the spread over seeds is still what the table could not show.
 
 Tables 4.2 / 4.3 (4.4): the controller output error against the defined controller on the
-Pioneer's observation at the same position (experiments/adapt.py `controller_errors`: mean
+Pioneer's observation at the same position (experiments/ch4/adapt.py `controller_errors`: mean
 squared difference over forward and turn, clipped to [-1, 1]; 13 positions as the thesis and
 the 9 test positions), with the learned controller the thesis used, for each seed's correct
 adapter (its best net of each object by test MSE, behind PioneerHold, as `models/adapter-best`)
@@ -36,8 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import adapt as adapt_mod
-from experiments import calibrate as cal_mod
+from experiments.ch4 import adapt as adapt_mod
+from experiments.common import QUICK_DIR
+from experiments.ch4 import calibrate as cal_mod
 
 
 CONTROLLERS = {"approach": "models/approach-best", "avoid": "models/avoid-best"}
@@ -82,7 +83,7 @@ def run(seeds: tuple, calibration: Path, out: Path, jobs: int = 2, progress: boo
         raise SystemExit(f"no calibration at {missing}: run `robograft calibrate` first")
     cals = {o: cal_mod.load_calibration(f) for o, f in files.items()}
     base = adapt_mod.QUICK if quick else adapt_mod.AdaptConfig()
-    work = Path(cal_mod.QUICK_DIR if quick else "recordings") / "adapt-seeds"
+    work = Path(QUICK_DIR if quick else "recordings") / "adapt-seeds"
     R = {"seeds": list(seeds), "calibration": {o: str(f) for o, f in files.items()}, "per_seed": {}, "timing": {}}
     t0 = time.monotonic()
     for s in seeds:
@@ -184,7 +185,7 @@ def summarise_tables(per_seed: dict) -> dict:
 def cmd_ch4_choices(args) -> int:
     seeds = tuple(int(s) for s in args.seeds.split(","))
     calib = Path(args.calibration or cal_mod.calibration_dir(args.quick))
-    out = Path(cal_mod.QUICK_DIR) / "docs" / "chapter4-choices.json" if args.quick else Path(args.out)
+    out = Path(QUICK_DIR) / "docs" / "chapter4-choices.json" if args.quick else Path(args.out)
     if args.shipped_only:
         from services.learned import LearnedController
         R = json.loads(out.read_text())
@@ -239,7 +240,7 @@ def section(R: dict) -> str:
     seeds = R["seeds"]
     th41 = R["thesis"]["table41"]
     L = [SECTION[0], "", "## Chapter 4 with the chapter's own choices (issue 10 item 3)", "",
-         f"`robograft ch4-choices` (experiments/ch4_choices.py). Wall time: {json.dumps(R['timing'])}.", "",
+         f"`robograft ch4-choices` (experiments/beyond/ch4_choices.py). Wall time: {json.dumps(R['timing'])}.", "",
          f"### Over seeds: table 4.1 for {len(seeds)} training seeds ({', '.join(map(str, seeds))})", "",
          "The adapters of table 4.1 above (4.3.1: online SGD, lr 0.1, momentum 0.8, decay x0.99, 1000 epochs, the "
          "lowest-test-error epoch kept, as the thesis; the modern net with early stopping on held-out training "
@@ -267,7 +268,7 @@ def section(R: dict) -> str:
               f"controller `{R['shipped']['controllers'][beh]}`", "",
               "Mean over observations of the squared difference (averaged over forward and turn, both clipped to "
               "[-1, 1]) from the defined controller on the Pioneer's observation at the same position, STD across "
-              "observations (experiments/adapt.py). *Shipped*: models/adapter-best (correct; the other object's "
+              "observations (experiments/ch4/adapt.py). *Shipped*: models/adapter-best (correct; the other object's "
               "net for wrong), models/adapter-memory, geometric, none. *Seeds*: each seed's correct and wrong "
               "adapter, mean ± sd of the error over the seeds.", "",
               "| | 13 positions (as the thesis) | STD | thesis | thesis STD | 13 positions, over seeds | 9 test positions | "
@@ -288,6 +289,6 @@ def section(R: dict) -> str:
 
 
 def write_docs(R: dict, md: Path) -> None:
-    from experiments.adapt_memory import patch_doc
+    from experiments.beyond.adapt_memory import patch_doc
     if md.exists():
         patch_doc(md, section(R), SECTION)

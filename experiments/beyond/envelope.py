@@ -132,7 +132,7 @@ def _earlier(ref: tuple, plan_ident: list) -> dict | None:
 def report(model: str, out_dir: Path, limit: int | None = None, jobs: int = 2, progress: bool = True) -> Path:
     """The enveloped controller on REPORT_ROWS over combined_report; writes envelope.json and
     envelope.md (rendered from it) in out_dir."""
-    from experiments.evaluate import Row, plan, row_summary, run_row
+    from experiments.common.evaluate import Row, plan, row_summary, run_row
     tasks = plan(REPORT_SCENARIOS, REPORT_INDICES, limit)
     ident = [REPORT_SCENARIOS, list(REPORT_INDICES), limit]
     meta = json.loads(Path(model).with_suffix(".json").read_text())
@@ -160,7 +160,7 @@ def _pct(r: dict | None) -> str:
 
 def render_report(res: dict) -> str:
     """envelope.md from envelope.json: every number and every verdict read from it."""
-    from experiments.tables import render
+    from experiments.common.tables import render
     env = res.get("envelope") or {}
     on = env.get("measured_on") or {}
     pioneer = res["rows"][0]

@@ -1,12 +1,12 @@
 """Issue 10 item 2, the thesis's chapter 3 nets not in docs/chapter3.md's run: mRNN 5/10/20,
 ESN 50/200 and mESN 50/100/200 (one reservoir per output, thesis 2.3), seed 0, the thesis's
-settings (experiments/lfd.train_arch), on the approach demonstrations made in-process (the
+settings (experiments/ch3/lfd.train_arch), on the approach demonstrations made in-process (the
 defined controller from the 9 positions, 5 runs each: the same episodes `robograft demos`
 records over the bus, tests/test_stack.py holding bus and in-process runs together), split as
 chapter 3 (test: approach-3#1, -3#3, -5#1, -6#1, -7#4). Each net then drives the Pioneer from
 the 9 positions once (approach.json, evaluation index 100) in-process: how many reach the band.
 
-    python -m experiments.extra_ch3 [--out docs/chapter3-extra.json]
+    python -m experiments.beyond.extra_ch3 [--out docs/chapter3-extra.json]
 
 Results are written after every net.
 """
@@ -31,8 +31,8 @@ def main(argv=None) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import torch
     torch.set_num_threads(1)
-    from experiments.figures import approach_demos
-    from experiments.lfd import A4, APPROACH_EVAL_INDEX, _plan, evaluate, label, save, train_arch
+    from experiments.common.figures import approach_demos
+    from experiments.ch3.lfd import A4, APPROACH_EVAL_INDEX, _plan, evaluate, label, save, train_arch
     out, work = Path(a.out), Path(a.work)
     work.mkdir(parents=True, exist_ok=True)
     R = json.loads(out.read_text()) if out.exists() else {"nets": {}}

@@ -28,7 +28,7 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-from experiments.evaluate import Row, plan, row_summary, run_row
+from experiments.common.evaluate import Row, plan, row_summary, run_row
 
 CONTROLLERS = ("defined", "models/controller-best-env")
 

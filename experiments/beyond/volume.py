@@ -8,14 +8,14 @@ them.
 Our simulated Pioneer crosses the grid about 4.5x faster than the thesis's robot, so a run gives
 about a quarter of the thesis's pairs and chapter 3's 45 demonstrations hold 1,983 pairs. Here:
 
-1. the approach grid is recorded over the bus as `robograft demos` records it (experiments/demos.py:
+1. the approach grid is recorded over the bus as `robograft demos` records it (experiments/ch3/demos.py:
    the Pioneer stack, lockstep, MCAP), first with chapter 3's 5 runs per position (episodes 0-4:
    chapter 3's own demonstrations); `runs_needed` turns the pairs those gave into the runs per
    position the target takes, and the grid is recorded again with that many (episodes 0..n-1:
    the first 5 are chapter 3's, the rest new seeds), until the pairs reach the target;
 2. the split is chapter 3's kind: whole demonstrations, the same test fraction (5 of 45), drawn
    by `learning.data.split_demos` with seed 0, fixed for every net and seed;
-3. the nets of the thesis's table 3.1 are trained by `experiments.lfd_kit.train_arch` (thesis mode,
+3. the nets of the thesis's table 3.1 are trained by `experiments.ch3.lfd_kit.train_arch` (thesis mode,
    lfd's epochs and learning-rate ladder), on the thesis-volume set and, as a control with the
    same code, on the 5-run set: the shipped table 3.1 was made by an earlier version of the code;
 4. the results go to docs/chapter3-extra.json (`table_3_1_thesis_volume`) and docs/chapter3.md
@@ -52,7 +52,7 @@ SECTION = "table-3.1-volume"
 
 
 def _max_runs() -> int:
-    from experiments.lfd_kit import APPROACH_EVAL_INDEX
+    from experiments.ch3.lfd_kit import APPROACH_EVAL_INDEX
     return APPROACH_EVAL_INDEX
 
 
@@ -64,7 +64,7 @@ def runs_needed(pairs: Sequence[Sequence[int]], target: int = THESIS_PAIRS, max_
     it (episodes 0..n-1 record the same again, the runs are seeded). If not: the runs that reach
     it at the mean pairs per run so far, and at least one more than recorded, so that repeating
     record -> count -> decide ends. Demonstrations are episodes 0..runs-1 and evaluation starts at
-    episode 100 (experiments.lfd_kit.APPROACH_EVAL_INDEX), so more than 100 runs is refused."""
+    episode 100 (experiments.ch3.lfd_kit.APPROACH_EVAL_INDEX), so more than 100 runs is refused."""
     max_runs = _max_runs() if max_runs is None else max_runs
     if isinstance(target, bool) or not isinstance(target, int) or target < 1:
         raise ValueError(f"target={target!r}: the pairs to reach must be a positive integer")
@@ -104,7 +104,7 @@ def n_test_for(n_demos: int) -> int:
 
 # ---- recording ----------------------------------------------------------------------------------
 def _pairs(mcap: str) -> list[list[int]]:
-    from experiments.lfd_kit import A4
+    from experiments.ch3.lfd_kit import A4
     from learning.datasets import read_demos
     return by_position(read_demos(mcap, A4))
 
@@ -113,7 +113,7 @@ def record(out: Path, target: int = THESIS_PAIRS, listen: str | None = None, reu
     """Record the approach grid over the bus until it holds `target` pairs; returns the attempts
     (runs, pairs, wall) and the last one's manifest. A recording already under ``out/runs-<n>``
     is reused (`reuse`): lockstep runs are deterministic."""
-    from experiments import demos as demos_mod
+    from experiments.ch3 import demos as demos_mod
     attempts = []
     runs = PILOT_RUNS
     while True:
@@ -142,7 +142,7 @@ def record(out: Path, target: int = THESIS_PAIRS, listen: str | None = None, reu
 
 # ---- training -----------------------------------------------------------------------------------
 def _task(t: dict) -> dict:
-    from experiments.lfd_kit import A4, Budget, _tick, parse_arch, train_arch
+    from experiments.ch3.lfd_kit import A4, Budget, _tick, parse_arch, train_arch
     epochs = Budget().epochs[parse_arch(t["arch"])[0]]
     r = train_arch(t["arch"], t["train"], t["test"], A4, t["seed"], epochs, "thesis", t["recordings"])
     _tick(1)
@@ -152,8 +152,8 @@ def _task(t: dict) -> dict:
 
 
 def split(mcap: str) -> tuple[list, list]:
-    """Chapter 3's split of one approach recording (experiments.lfd.load_data's, at its fraction)."""
-    from experiments.lfd_kit import A4
+    """Chapter 3's split of one approach recording (experiments.ch3.lfd.load_data's, at its fraction)."""
+    from experiments.ch3.lfd_kit import A4
     from learning.data import split_demos
     from learning.datasets import read_demos
     demos = read_demos(mcap, A4)
@@ -170,7 +170,7 @@ def _summary(rs: list[dict]) -> dict:
 
 def shipped_3_1(docs: Path) -> dict:
     """Today's table 3.1 (docs/chapter3.json): net label -> (mean, sd) of its test MSE."""
-    from experiments.tables import table
+    from experiments.common.tables import table
     if not (docs / "chapter3.json").exists():
         return {}
     t = table(json.loads((docs / "chapter3.json").read_text())["tables"], "Table 3.1:")
@@ -184,7 +184,7 @@ def shipped_3_1(docs: Path) -> dict:
 
 def run(recordings: Path = Path("recordings/lfd"), docs: Path = Path("docs"), seeds: int = 3,
         recurrent_seeds: int = 1, jobs: int = 2, listen: str | None = None, target: int = THESIS_PAIRS) -> dict:
-    from experiments.lfd_kit import BLAS_ENV, THESIS, _jsonable, label, run_tasks
+    from experiments.ch3.lfd_kit import BLAS_ENV, THESIS, _jsonable, label, run_tasks
     from learning.datasets import n_samples
     for v in BLAS_ENV:
         os.environ.setdefault(v, "1")
@@ -236,7 +236,7 @@ def _pm(s: dict | None) -> str:
 
 def section(R: dict) -> list[str]:
     """docs/chapter3.md's section 3.1b, every sentence computed from R."""
-    from experiments.tables import render
+    from experiments.common.tables import render
     v, c = R["datasets"]["volume"], R["datasets"]["control"]
     nets = R["nets"]
     L = ["### Table 3.1b: approach test MSE at the thesis's volume (issue 10)\n"]
@@ -253,7 +253,7 @@ def section(R: dict) -> list[str]:
         f"at chapter 3's test fraction ({R['split']['test_fraction']}, `split_demos` seed 0): {v['train_demos']} / "
         f"{v['test_demos']} demonstrations, {v['train_pairs']:,} / {v['test_pairs']:,} pairs (thesis "
         f"{R['thesis']['train_pairs']:,} / {R['thesis']['test_pairs']:,}). Thesis settings, as table 3.1 "
-        "(`experiments.lfd.train_arch`, the same epochs and learning-rate ladder). *Same code, 5 runs*: "
+        "(`experiments.ch3.lfd.train_arch`, the same epochs and learning-rate ladder). *Same code, 5 runs*: "
         f"the same nets and seeds trained now on chapter 3's {c['demonstrations']} demonstrations ({c['pairs']:,} "
         "pairs, its split), so that the last two columns differ only in the demonstrations; table 3.1 above was made by an "
         "earlier version of the code. Each column's test MSE is on its own set's test demonstrations "
@@ -313,8 +313,8 @@ def _seeds_note(R: dict) -> str:
 
 def write(R: dict, docs: Path) -> None:
     """R into docs/chapter3-extra.json (its key) and docs/chapter3.md's section (then chapter3.json)."""
-    from experiments.select import patch
-    from experiments.tables import write_json
+    from experiments.common.tables import patch
+    from experiments.common.tables import write_json
     p = docs / "chapter3-extra.json"
     ex = json.loads(p.read_text()) if p.exists() else {"nets": {}}
     ex[KEY] = R

@@ -2,7 +2,7 @@
 
     robograft lfd [--quick] [--seeds N] [--jobs N] [--out-dir docs] [--models-dir models]
 
-1. demonstrations over the bus (experiments/demos.py): approach grid, avoid, extended sets -> MCAP;
+1. demonstrations over the bus (experiments/ch3/demos.py): approach grid, avoid, extended sets -> MCAP;
 2. datasets read back from those MCAP files (learning/datasets.py), split by demonstration;
 3. table 3.1: the net families on the approach demonstrations (thesis settings: SGD lr 0.05,
    momentum 0.8, 100 epochs, ESN 1000 annealing epochs; plus the modern option), N seeds;
@@ -32,8 +32,8 @@ from typing import Sequence
 
 import numpy as np
 
-from experiments.calibrate import QUICK_DIR  # where a --quick run writes unless told otherwise
-from experiments.lfd_kit import (A4, A5, APPROACH_EVAL_INDEX, BLAS_ENV, DAGGER_INDEX, LR_LADDER, O4, O5, OUT, THESIS,
+from experiments.common import QUICK_DIR  # where a --quick run writes unless told otherwise
+from experiments.ch3.lfd_kit import (A4, A5, APPROACH_EVAL_INDEX, BLAS_ENV, DAGGER_INDEX, LR_LADDER, O4, O5, OUT, THESIS,
                                  Budget, _jsonable, _tick, label, parse_arch, run_tasks, train_arch)
 from learning.selection import best_controller_stage
 
@@ -290,7 +290,7 @@ def run(out_dir: str | Path = "docs", models_dir: str | Path = "models", recordi
         quick: bool = False, seeds: int | None = None, jobs: int = 2, reuse_demos: bool = False,
         listen: str | None = None) -> dict:
     from learning.datasets import n_samples
-    from experiments import demos as demos_mod
+    from experiments.ch3 import demos as demos_mod
     b = Budget.make(quick, seeds)
     # One BLAS thread per worker process (they inherit the environment at spawn): the workers
     # already use the cores, and OpenBLAS's own threads on a busy 2-core machine made the ESN's
@@ -403,8 +403,8 @@ def retime_3_2(models_dir: str | Path = "models", docs: str | Path = "docs", job
     positions, each success watched on (watch_config). Writes docs/chapter3.md between its
     table-3.2-watch markers and docs/chapter3.json (the tables, and the runs under
     `table_3_2_watch`)."""
-    from experiments.select import patch
-    from experiments.tables import write_json
+    from experiments.common.tables import patch
+    from experiments.common.tables import write_json
     b = Budget.make(False, None)
     models_dir, docs = Path(models_dir), Path(docs)
     ctrls = [("defined", "defined", THESIS["3.2"]["defined"])]
@@ -510,7 +510,7 @@ def ship_models(approach: list, avoid: list, combined: list, models_dir: Path) -
 def ship_behaviour_best(arch_a: str, mse_a: dict, arch_o: str, mse_o: dict, models_dir: Path) -> dict:
     """models/approach-best and avoid-best: seed 0 of the architecture with the lowest mean test
     MSE over seeds (tables 3.1 and 3.3), the "best controller obtained in chapter 3" that chapter 4
-    takes (experiments/adapt.find_learned_controller looks for <behaviour>-best first)."""
+    takes (experiments/ch4/adapt.find_learned_controller looks for <behaviour>-best first)."""
     out = {}
     for beh, arch, errs in (("approach", arch_a, mse_a), ("avoid", arch_o, {f"ffnn-{k}": v for k, v in mse_o.items()})):
         src = models_dir / f"{beh}-{arch}"
@@ -679,7 +679,7 @@ def write_doc(R: dict, out_dir: Path) -> Path:
         w("|" + "---|" * len(row))
         w("| " + " | ".join(f"![{n}](figures/{f})" for n, f in row) + " |\n")
     # table 3.1 at the thesis's volume (`robograft lfd --thesis-volume`), kept across a rewrite
-    from experiments import volume
+    from experiments.beyond import volume
     w(volume.BEGIN.format(name=volume.SECTION))
     tv = volume.from_extra(out_dir)
     if tv:
@@ -750,7 +750,7 @@ def write_doc(R: dict, out_dir: Path) -> Path:
     w("| " + " | ".join(f"![avoid FFNN-{s}h](figures/ch3-avoid-ffnn-{s}.png)" for s in b["avoid_sizes"]) + " |\n")
     # ---- table 3.4
     w("## Table 3.4: combined behaviour, success rate\n")
-    from experiments.select import placeholder
+    from experiments.common.tables import placeholder
     w("Chosen on `combined_val`, reported on `combined_report` (`robograft select`, docs/selection.json):\n")
     w("\n".join(placeholder("table-3.4")) + "\n")
     w("This run's own table 3.4:\n")
@@ -846,7 +846,7 @@ def write_doc(R: dict, out_dir: Path) -> Path:
     text = text.replace(DISCUSSION_MARKER, disc)
     p = out_dir / "chapter3.md"
     p.write_text(text + "\n")
-    from experiments.tables import write_json
+    from experiments.common.tables import write_json
     write_json(p, {"budget": b, "timing": R["timing"]})  # docs/chapter3.json: the tables as data
     return p
 
@@ -892,7 +892,7 @@ def watch_stats(grids: list[dict]) -> dict:
 def watch_tables(rows: list[tuple], cfg: dict, runs_note: str) -> list[str]:
     """Table 3.2 timed as the thesis did (until the robot no longer moves), beside the success
     judgement's time; `rows`: (label, grids, thesis's 10 values or None); `cfg`: the SettleConfig."""
-    from experiments.tables import render
+    from experiments.common.tables import render
     st = [(name, watch_stats(grids), th) for name, grids, th in rows]
     L = ["### Table 3.2b: time until the robot no longer moves (issue 10)", "",
          f"{runs_note} Every success is watched on for {cfg['watch_s']:g} s after the success judgement (the "
@@ -1192,7 +1192,7 @@ def cmd_lfd(args) -> int:
               f"{len(R['controllers'])} controllers, {R['wall_s'] / 60:.1f} min")
         return 0
     if args.thesis_volume:
-        from experiments import volume
+        from experiments.beyond import volume
         R = volume.run(Path(args.recordings), Path(args.out_dir), args.seeds or 3, args.recurrent_seeds, args.jobs,
                        args.listen)
         v = R["datasets"]["volume"]

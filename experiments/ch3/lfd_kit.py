@@ -2,8 +2,8 @@
 learning-rate ladder a net of table 3.1 is trained down, and the pool the trainings and
 evaluations run in.
 
-`robograft lfd` (experiments/lfd.py) is built on it, and so is the study of table 3.1 at the
-thesis's volume (experiments/volume.py), which trains the same nets the same way.
+`robograft lfd` (experiments/ch3/lfd.py) is built on it, and so is the study of table 3.1 at the
+thesis's volume (experiments/beyond/volume.py), which trains the same nets the same way.
 """
 from __future__ import annotations
 

@@ -3,7 +3,7 @@ controller on the Nao's eyes.
 
   robograft adapt [--quick] [--out-dir docs] [--calibration recordings/calibration] [--models-dir models]
 
-1. The calibration (experiments/calibrate.py, 4.3.2) is read from its MCAP files, recorded
+1. The calibration (experiments/ch4/calibrate.py, 4.3.2) is read from its MCAP files, recorded
    first when they are missing (or with --recalibrate).
 2. Adapters (4.3.1): one feed-forward net per object and hidden size (5, 7, 10), Nao
    (x, y, size, yaw, pitch, visible) -> Pioneer (x, y, size, visible), with the thesis's
@@ -44,11 +44,12 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import calibrate as cal_mod
+from experiments.common import QUICK_DIR
+from experiments.ch4 import calibrate as cal_mod
 from learning.combine import combine
 from learning.selection import lowest_error_size
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parent.parent.parent
 DECISION = ("forward", "turn")
 BEHAVIOUR_OF = {"target": "approach", "obstacle": "avoid"}
 
@@ -774,7 +775,7 @@ def write_report(r: dict, path: Path) -> Path:
               "narrower image shows 35-50 %, farther away. The episode's judge (sim/episode.py) scores the approach "
               "band through a virtual Pioneer camera at the robot's body pose, whatever the body.", ""]
     moves = r.get("migration")
-    from experiments.select import placeholder
+    from experiments.common.tables import placeholder
     L += ["## The migration in closed loop (beyond chapter 4): the combined task on the Nao", "",
           "controller-best and adapter-best chosen on `combined_val`, every row on `combined_report` "
           "(`robograft select`, docs/selection.json; the Nao's rows from `robograft migrate`'s table 5.4):", "",
@@ -818,7 +819,7 @@ def write_report(r: dict, path: Path) -> Path:
                   "of the same design the epochs kept were 132-395. `robograft adapt` without --epochs runs 1000.\n")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(L) + "\n" + notes)
-    from experiments.tables import write_json
+    from experiments.common.tables import write_json
     write_json(path, {"timing": r.get("timing")})  # docs/chapter4.json: the tables as data
     return path
 
@@ -871,7 +872,7 @@ NOTES = """
 # ---- CLI ------------------------------------------------------------------------------------------
 def cmd_adapt(args) -> int:
     # A quick run never writes over the shipped docs/ and models/ unless told to.
-    base = Path(cal_mod.QUICK_DIR) if args.quick else Path(".")
+    base = Path(QUICK_DIR) if args.quick else Path(".")
     args.out_dir = args.out_dir or str(base / "docs")
     args.models_dir = args.models_dir or str(base / "models")
     cfg = QUICK if args.quick else AdaptConfig()

@@ -90,9 +90,6 @@ class CalibrationConfig:
 
 QUICK = CalibrationConfig(sweep_step_deg=8.7, pioneer_samples=5)
 
-# Where runs write by default. A --quick run never writes over the full one's files: its
-# calibration, and (lfd, adapt) its docs and models, live apart.
-QUICK_DIR = "recordings/quick"
 
 
 def calibration_dir(quick: bool = False) -> str:

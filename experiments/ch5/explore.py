@@ -254,7 +254,7 @@ def stack_of(robot, run_dir: Path) -> str:
     if str(robot) in ROBOTS:
         return f"explore-{robot}"
     path = Path(run_dir) / "explore-stack.yaml"
-    path.write_text(f"# derived from {body_of(robot).source} (experiments/explore.py explore_stack)\n"
+    path.write_text(f"# derived from {body_of(robot).source} (experiments/ch5/explore.py explore_stack)\n"
                     + yaml.safe_dump(explore_stack(robot), sort_keys=False))
     return str(path)
 
@@ -339,7 +339,7 @@ def load(manifest: str | Path | dict, limit: bool = True) -> Transitions:
 
 
 def cmd_explore(args) -> int:
-    from experiments.calibrate import QUICK_DIR
+    from experiments.common import QUICK_DIR
     cfg = QUICK if args.quick else ExploreConfig()
     if args.pairs:
         cfg = ExploreConfig(**{**asdict(cfg), "pairs": {**cfg.pairs, body_of(args.robot).name: args.pairs}})

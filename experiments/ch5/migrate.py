@@ -17,7 +17,7 @@ The adapter is models/adapter-best when it exists (made by `robograft calibrate`
 
 `--to BODY` migrates onto any declared body whose commands are normalised forward/strafe/turn
 (a name in sim/bodies, or a body file): the same procedure, each part read from its declaration
-(experiments/explore.py explores its API, experiments/mapper.py names the mappers' outputs by
+(experiments/ch5/explore.py explores its API, learning/mappers.py names the mappers' outputs by
 its command fields). A body without a head sees through the geometric adapter (learned
 adapters read a head's angles); table 5.4's rows are named after it. The Nao's models and
 report stay where they always were; another body's go under <models-dir>/<body>/ (its
@@ -32,9 +32,9 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from experiments import explore as explore_mod
-from experiments import mapper as mapper_mod
-from experiments.evaluate import Row, plan, row_summary, run_row
+from experiments.ch5 import explore as explore_mod
+from learning import mappers as mapper_mod
+from experiments.common.evaluate import Row, plan, row_summary, run_row
 from learning.selection import choose_mapper, mapper_ships
 
 THESIS_5_4 = {"pioneer_defined": (0.81, 30), "pioneer_learned": (0.87, 30), "nao_learned": (0.78, 23)}
@@ -89,7 +89,7 @@ def widen_adapter(cfg: MigrateConfig, ad: dict, work: Path, progress: bool = Tru
     """`--wide`: adapt-wide's candidates beside ad's adapter (the incumbent), all validated with
     cfg's controllers on the validation starts; ad with the adapter that validated best (ties:
     the incumbent) and what chose it."""
-    from experiments import adapt_wide
+    from experiments.beyond import adapt_wide
     if not _exists(ad["adapter"]):
         raise ValueError(f"migrate --wide widens a learned adapter (models/NAME); {ad['adapter']!r} is not one")
     cal = work / "calibration" / "calibration-target.mcap" if ad["made"] else DEFAULT_CALIBRATION
@@ -155,8 +155,8 @@ def ensure_adapter(cfg: MigrateConfig, quick: bool, work: Path, progress: bool =
             meta = {k: v for k, v in json.loads(Path(cfg.adapter).with_suffix(".json").read_text()).items()
                     if k in ("selected_on", "recordings", "parts_summary", "name")}
         return {"adapter": cfg.adapter, "made": False, "meta": meta}
-    from experiments import adapt as adapt_mod
-    from experiments import calibrate as cal_mod
+    from experiments.ch4 import adapt as adapt_mod
+    from experiments.ch4 import calibrate as cal_mod
     print(f"migrate: no adapter {cfg.adapter}: calibrating and training one first (robograft calibrate, adapt)",
           file=sys.stderr)
     models = work / "adapter-models"
@@ -284,7 +284,7 @@ ENVELOPE_INDICES = (0, 1, 2)
 def envelope_controllers(cfg: MigrateConfig, models_dir: Path, progress: bool = True) -> tuple[MigrateConfig, dict]:
     """cfg with each learned controller replaced by its enveloped copy in models_dir, and what
     each envelope is; the defined controller is kept as it is."""
-    from experiments import envelope as envelope_mod
+    from experiments.beyond import envelope as envelope_mod
     out, made = [], {}
     for c in cfg.controllers:
         if c == "defined":
@@ -369,7 +369,7 @@ def run(cfg: MigrateConfig, docs_dir: Path, models_dir: Path, rec_dir: Path, qui
                "best": {"method": best_method, "model": candidates[best_method],
                         "ships": ships, "modelled_val": val["modelled"]["mean_rate"]},
                "table_5_4": table, "rows_planned": [name for name, _ in rows], "stages": stages}
-    from experiments.chapter5_report import write_report
+    from experiments.ch5.chapter5_report import write_report
     for name, row in rows:
         eps = _cached_row(cache, row, tasks, cfg, progress, name)
         table[name] = {"row": asdict(row), "label": row.label(), **row_summary(eps)}
@@ -405,7 +405,7 @@ def shipped_line(ships: bool, models: Path, validation: dict, target: str = THES
 
 
 def cmd_migrate(args) -> int:
-    from experiments.calibrate import QUICK_DIR
+    from experiments.common import QUICK_DIR
     from sim.bodies import SOURCE
     source = getattr(args, "source", None) or SOURCE
     if source != SOURCE:

@@ -130,3 +130,18 @@ def row_summary(eps: list[dict]) -> dict:
     return {k: allr[k] for k in ("episodes", "successes", "rate", "ci95", "mean_time_s")} | {
         "kinds": kinds, "passed_right": sides.count("right"), "passed_left": sides.count("left"),
         **({"envelope": envelope} if envelope else {})}
+
+
+def episode_seeds(scenarios: str, indices, limit: int | None = None) -> list[int]:
+    """The episode seeds (sim.episode.episode_seed) of a plan: what a model was chosen on."""
+    from sim import scenario as scenario_mod
+    from sim.episode import episode_seed
+    return [episode_seed(s, i) for s in scenario_mod.load(scenarios)[:limit] for i in indices]
+
+
+def summary(eps: list[dict]) -> dict:
+    """The rate, its interval, the outcomes and the mean time of a run's episodes."""
+    from robograft.evaluation import summarise
+    s = summarise(eps)["all"]
+    return {"episodes": s["episodes"], "successes": s["successes"], "rate": s["rate"], "ci95": s["ci95"],
+            "outcomes": s["outcomes"], "mean_time_s": s["mean_time_s"]}

@@ -87,3 +87,27 @@ def write_json(md_path: Path, extra: dict | None = None) -> Path:
     data["tables"] = parse(md_path.read_text())
     out.write_text(json.dumps(data, indent=1, ensure_ascii=False) + "\n")
     return out
+
+
+# ---- the one doc patcher: a section between its markers, rewritten in place --------------------
+SELECT_BEGIN, SELECT_END = "<!-- select: {name} (written by `robograft select --patch-docs` from docs/selection.json) -->", \
+    "<!-- /select: {name} -->"
+
+
+def placeholder(name: str) -> list[str]:
+    """The markers for `name` around a line saying nothing was measured yet: what `robograft lfd`
+    (table-3.4) and `robograft adapt` (migration) write, so that `--patch-docs` can fill them in
+    a chapter they have just written (`robograft reproduce` runs it right after them)."""
+    return [SELECT_BEGIN.format(name=name), "*Not measured yet: `robograft select`, then `robograft select --patch-docs`.*",
+            SELECT_END.format(name=name)]
+
+
+def patch(doc: Path, name: str, lines: list[str], begin: str = SELECT_BEGIN, end: str = SELECT_END) -> None:
+    """Put `lines` between the doc's markers for `name` (the markers must be there)."""
+    b, e = begin.format(name=name), end.format(name=name)
+    text = Path(doc).read_text()
+    if b not in text or e not in text:
+        raise ValueError(f"{doc}: no markers for {name!r} ({b} ... {e})")
+    head, rest = text.split(b, 1)
+    _, tail = rest.split(e, 1)
+    Path(doc).write_text(head + b + "\n" + "\n".join(lines) + "\n" + e + tail)

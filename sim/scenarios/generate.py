@@ -15,7 +15,7 @@ approach_val / approach_report, avoid_val / avoid_report
           the same for the approach grid and the avoid presentations (moved at random, two
           disjoint draws with their own seeds).
 
-The demonstration sets of thesis chapter 3 (`robograft demos`, experiments/demos.py):
+The demonstration sets of thesis chapter 3 (`robograft demos`, experiments/ch3/demos.py):
 
 avoid_demo_train / avoid_demo_test
           the avoid demonstrations of 3.3.2 (table 3.3): the ball presented ahead of the
