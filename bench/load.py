@@ -4,7 +4,7 @@ this machine, each around its own embedded router, every service its own process
   from bench.load import bench_load; bench_load()
   python -m bench.load [--seconds S] [--pioneers N] [--naos N]
 
-Per stack, from a session attached like any service's (bench.run._Observer): frames seen and the
+Per stack, from a session attached like any service's (bench.harness.Observer): frames seen and the
 rate they came at, frame -> command latency (camera tick k arriving -> cmd tick k arriving) p50 and
 p99, and missed command deadlines: ticks whose command came more than one period (100 ms) after
 their frame, or never; the simulator's own count of stale commands (`stale_stops`: the robot
@@ -48,7 +48,7 @@ def _missed(obs) -> tuple[int, int]:
 
 
 def bench_load(seconds: float = 40.0, pioneers: int = 2, naos: int = 2) -> dict:
-    from bench.run import _Observer, _sim_counters, other_load
+    from bench.harness import Observer, other_load, sim_counters
     from robograft.launcher import Stack, free_endpoint
     robots = ["pioneer"] * pioneers + ["nao"] * naos
     out = {"name": "load", "seconds": seconds, "period_ms": PERIOD_S * 1e3, "cpus": os.cpu_count(), "stacks": []}
@@ -61,7 +61,7 @@ def bench_load(seconds: float = 40.0, pioneers: int = 2, naos: int = 2) -> dict:
                            run_dir=Path(tmp) / f"{robot}-{i}", quiet=True,
                            params={"scenarios": scen, "episodes": 20, "mode": "realtime", "behaviour": behaviour,
                                    "policy": "defined"})
-                ob = _Observer(st.endpoint, "client", robot)
+                ob = Observer(st.endpoint, "client", robot)
                 st.start(before_simulator=ob.attach)
                 stacks.append(st)
                 observers.append(ob)
@@ -96,7 +96,7 @@ def bench_load(seconds: float = 40.0, pioneers: int = 2, naos: int = 2) -> dict:
             out["stacks"].append({"robot": robot, "frames": len(ob.t["camera"]),
                                   "frames_per_s": round(len(ob.t["camera"]) / wall, 2),
                                   "frame_to_cmd": ob.segment("camera", "cmd"), "ticks": n, "missed_deadlines": missed,
-                                  "stale_stops": _sim_counters(status[i]).get("stale_stops", 0), "cpu_pct": cpu})
+                                  "stale_stops": sim_counters(status[i]).get("stale_stops", 0), "cpu_pct": cpu})
         out["wall_s"] = round(wall, 1)
         out["load_before"] = load0
     total = sum(s["missed_deadlines"] for s in out["stacks"])

@@ -621,7 +621,7 @@ def quick_lines(docs: Path) -> list[str]:
                      for r in runs)
     L.append(f"{len(runs)} runs ({', '.join(r['created'] for r in runs)}; commit {q['commit']}) on "
              f"{runs[0]['cores']} cores shared with other sessions (1-min load average at start -> end of each run: "
-             f"{load}; 2.0 would be the cores full): **{min(totals):.0f}-{max(totals):.0f} s**, "
+             f"{load}; {runs[0]['cores']:.1f} would be the cores full): **{min(totals):.0f}-{max(totals):.0f} s**, "
              f"target {'met' if max(totals) <= 300 else 'missed'}. Wall times are noisy here; CPU seconds "
              "(the process and its ended children: worker pools, stacks) vary less. The test suite runs it once "
              "(tests/conftest.py, `reproduce_quick`).")
