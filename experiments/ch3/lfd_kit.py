@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import dataclasses
+import math
 import multiprocessing as mp
 import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -252,3 +254,18 @@ def _jsonable(o):
     if isinstance(o, Path):
         return str(o)
     return o
+
+
+def watch_config(quick: bool = False):
+    """Table 3.2's watch after the success judgement: sim.episode.SettleConfig's defaults (--quick:
+    3 s, only to show the procedure runs)."""
+    from sim.episode import SettleConfig
+    return SettleConfig(watch_s=3.0) if quick else SettleConfig()
+
+
+# ---- the procedure ----------------------------------------------------------------------------
+def _mean_sd(xs: Sequence[float]) -> tuple[float, float]:
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    if not xs:
+        return float("nan"), float("nan")
+    return statistics.fmean(xs), (statistics.stdev(xs) if len(xs) > 1 else 0.0)
