@@ -178,7 +178,7 @@ EXPERIMENT_FLOORS = ("common", "ch3", "ch4", "ch5", "beyond", None)
 its own floor and the ones below; a later chapter may build on an earlier one."""
 STUDIES_IN_A_METHOD = {
     ("experiments.ch3.lfd", "experiments.beyond.volume"):
-        ("experiments/beyond/volume.py", "written by `robograft lfd --thesis-volume`"),
+        ("experiments/ch3/lfd_kit.py", "written by `robograft lfd --thesis-volume`"),
     ("experiments.ch5.migrate", "experiments.beyond.adapt_wide"):
         ("experiments/ch5/chapter5_report.py", "explores and runs through (`--wide`)"),
     ("experiments.ch5.migrate", "experiments.beyond.envelope"):

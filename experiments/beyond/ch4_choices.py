@@ -289,6 +289,6 @@ def section(R: dict) -> str:
 
 
 def write_docs(R: dict, md: Path) -> None:
-    from experiments.beyond.adapt_memory import patch_doc
+    from experiments.beyond.adapt_memory_report import patch_doc
     if md.exists():
         patch_doc(md, section(R), SECTION)

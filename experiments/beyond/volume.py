@@ -33,6 +33,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from experiments.ch3.lfd_kit import VOLUME_BEGIN, VOLUME_END, VOLUME_KEY, VOLUME_SECTION
+
 THESIS_PAIRS = 8254
 """approach pairs of the thesis's 45 demonstrations (3.3.2: 6,891 training + 1,363 test)"""
 THESIS_DEMOS = 45
@@ -45,10 +47,7 @@ FEEDFORWARD = ("ffnn-5", "ffnn-10", "ffnn-20", "mffnn-5", "mffnn-10", "mffnn-20"
 RECURRENT = ("rnn-5", "rnn-10", "rnn-20", "esn-100", "mesn-100")
 NETS = FEEDFORWARD + RECURRENT
 """the thesis's table 3.1 (its RNN-20h and ESN-100h beside the ones it reports)"""
-KEY = "table_3_1_thesis_volume"
-BEGIN = "<!-- lfd: {name} (written by `robograft lfd --thesis-volume` from docs/chapter3-extra.json's " + KEY + ") -->"
-END = "<!-- /lfd: {name} -->"
-SECTION = "table-3.1-volume"
+KEY, BEGIN, END, SECTION = VOLUME_KEY, VOLUME_BEGIN, VOLUME_END, VOLUME_SECTION  # chapter3.md's, lfd keeps them
 
 
 def _max_runs() -> int:

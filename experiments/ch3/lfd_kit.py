@@ -269,3 +269,12 @@ def _mean_sd(xs: Sequence[float]) -> tuple[float, float]:
     if not xs:
         return float("nan"), float("nan")
     return statistics.fmean(xs), (statistics.stdev(xs) if len(xs) > 1 else 0.0)
+
+
+# Table 3.1 at the thesis's volume: a study of its own (experiments/beyond/volume.py) writes it into
+# chapter3.md between these markers, and lfd's report keeps what is there.
+VOLUME_KEY = "table_3_1_thesis_volume"
+VOLUME_BEGIN = ("<!-- lfd: {name} (written by `robograft lfd --thesis-volume` from docs/chapter3-extra.json's "
+                + VOLUME_KEY + ") -->")
+VOLUME_END = "<!-- /lfd: {name} -->"
+VOLUME_SECTION = "table-3.1-volume"

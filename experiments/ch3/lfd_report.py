@@ -14,7 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.ch3.lfd_kit import APPROACH_EVAL_INDEX, LR_LADDER, THESIS, _mean_sd, label, parse_arch, watch_config
+from experiments.ch3.lfd_kit import (APPROACH_EVAL_INDEX, LR_LADDER, THESIS, VOLUME_BEGIN, VOLUME_END, VOLUME_SECTION,
+                                     _mean_sd, label, parse_arch, watch_config)
+from experiments.common.tables import between
 
 
 # ---- the document -----------------------------------------------------------------------------
@@ -141,13 +143,11 @@ def write_doc(R: dict, out_dir: Path) -> Path:
         w("| " + " | ".join(n for n, _ in row) + " |")
         w("|" + "---|" * len(row))
         w("| " + " | ".join(f"![{n}](figures/{f})" for n, f in row) + " |\n")
-    # table 3.1 at the thesis's volume (`robograft lfd --thesis-volume`), kept across a rewrite
-    from experiments.beyond import volume
-    w(volume.BEGIN.format(name=volume.SECTION))
-    tv = volume.from_extra(out_dir)
-    if tv:
-        L.extend(volume.section(tv))
-    w(volume.END.format(name=volume.SECTION) + "\n")
+    # table 3.1 at the thesis's volume: what `robograft lfd --thesis-volume` wrote is kept
+    vb, ve = VOLUME_BEGIN.format(name=VOLUME_SECTION), VOLUME_END.format(name=VOLUME_SECTION)
+    w(vb)
+    L.extend(between(out_dir / "chapter3.md", vb, ve))
+    w(ve + "\n")
     # ---- table 3.2
     w("## Table 3.2: time to completion from the 9 positions\n")
     w(f"Mean time (s) of the successful runs, {b['eval_runs']} runs per position and seed "

@@ -111,3 +111,13 @@ def patch(doc: Path, name: str, lines: list[str], begin: str = SELECT_BEGIN, end
     head, rest = text.split(b, 1)
     _, tail = rest.split(e, 1)
     Path(doc).write_text(head + b + "\n" + "\n".join(lines) + "\n" + e + tail)
+
+
+def between(doc: Path, begin: str, end: str) -> list[str]:
+    """The lines `patch` put between `begin` and `end` in `doc`; none if either is missing."""
+    doc = Path(doc)
+    text = doc.read_text() if doc.exists() else ""
+    if begin not in text or end not in text.split(begin, 1)[1]:
+        return []
+    inner = text.split(begin, 1)[1].split(end, 1)[0]
+    return inner.removeprefix("\n").removesuffix("\n").split("\n") if inner.strip() else []
