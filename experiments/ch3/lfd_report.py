@@ -478,6 +478,17 @@ def _esn_sentence(R: dict) -> str:
     return out
 
 
+SHARES = {1 / 2: "half", 1 / 3: "a third", 1 / 4: "a quarter", 1 / 5: "a fifth", 2 / 3: "two thirds",
+          3 / 4: "three quarters"}
+
+
+def share(x: float, within: float = 0.15) -> str:
+    """`x` (ours / theirs) in words where it lies within 15 % of a simple share ("about a quarter
+    of"), else as a number ("0.42x"): the words are computed, never written for a run."""
+    f = min(SHARES, key=lambda f: abs(x - f) / f)
+    return f"about {SHARES[f]} of" if abs(x - f) / f <= within else f"{x:.2f}x"
+
+
 def discussion(R: dict) -> str:
     """The differences, stated from this run's numbers (the reasoning is hand-written, every
     number is measured)."""
@@ -510,9 +521,17 @@ def discussion(R: dict) -> str:
         okr[a] = len(ts) / runs if runs else 0.0
     slowest_arch = max(avg, key=avg.get)
     slowest, ok_min = avg[slowest_arch], min(okr.values())
+    t32 = THESIS["3.2"]
+    d_share = share(d_avg / t32["defined"][9])
+    net_ratio = {a: (avg[a] + d_avg) / t32[a][9] for a in avg if a in t32 and math.isfinite(avg[a])}
+    alike = all(share(x) == d_share for x in net_ratio.values())
+    th_rel = [t32[a][9] - t32["defined"][9] for a in t32 if a != "defined"]
     out = []
-    out.append(f"* **Times (table 3.2) are about a quarter of the thesis's** (defined controller: "
-               f"{statistics.fmean(dtimes):.1f} s on average against 18.1 s), for every controller alike. The "
+    out.append(f"* **Times (table 3.2) are {d_share} the thesis's** (defined controller: "
+               f"{statistics.fmean(dtimes):.1f} s on average against {t32['defined'][9]} s), "
+               + ("for every controller alike. " if alike else
+                  f"the nets' {min(net_ratio.values()):.2f}-{max(net_ratio.values()):.2f}x theirs. " if net_ratio else "")
+               + "The "
                "simulated Pioneer responds from the first tick, accelerates at 1 m/s² to 0.3 m/s, and an episode "
                "ends 1 s after the robot stops in the band; the thesis's times include the real robot's start-up "
                "(\"time to get control architecture, camera initialization and initial detections and robot "
@@ -521,14 +540,16 @@ def discussion(R: dict) -> str:
                f"{per_run:.0f} pairs per run against the thesis's 183 (8,254 / 45). What can be compared is the "
                f"ranking: here every net reaches the band in {ok_min:.0%} or more of its runs and finishes within "
                f"{slowest:.1f} s of the defined controller on average (slowest: {label(slowest_arch)}), where the "
-               "thesis's nets ranged from 0.6 s faster to 5.2 s slower than its defined controller.")
-    out.append(f"* **Test MSEs (table 3.1) are about a third of the thesis's** (best {label(best_ff)} "
-               f"{ff[best_ff]:.4f} against the thesis's 0.0033-0.0037 for the FFNNs). The target is the same kind "
-               "of function (forward jumps between 1, 0 and -0.2 at the band edges, thesis figure 3.3; turn = "
-               "-x); we think the difference is the detector: the simulated one sees the same blob every frame, "
-               "with noise only from the sensor model, where a webcam under room light flickers, so there is "
-               "less irreducible error here. One net per output (mFFNN) is slightly "
-               "better than one net for both, as in the thesis.")
+               f"thesis's nets ranged from {-min(th_rel):.1f} s faster to {max(th_rel):.1f} s slower than its defined "
+               "controller.")
+    t31 = THESIS["3.1"]
+    th_ff = [v for a, v in t31.items() if parse_arch(a)[0] in ("ffnn", "mffnn")]
+    out.append(f"* **Test MSEs (table 3.1) are {share(ff[best_ff] / min(th_ff))} the thesis's** (best {label(best_ff)} "
+               f"{ff[best_ff]:.4f} against the thesis's {min(th_ff):.4f}-{max(th_ff):.4f} for the FFNNs). The target "
+               "is the same kind of function (forward jumps between 1, 0 and -0.2 at the band edges, thesis figure "
+               "3.3; turn = -x); we think the difference is the detector: the simulated one sees the same blob "
+               "every frame, with noise only from the sensor model, where a webcam under room light flickers, so "
+               "there is less irreducible error here." + _per_output_sentence(ff, t31))
     if lrs:
         n_all = len([r for r in ap + R["avoid"]])
         n_red = len([r for r in ap + R["avoid"] if r.get("lr") not in (None, 0.05)])
@@ -546,11 +567,15 @@ def discussion(R: dict) -> str:
                    "every episode, which is how this was found; none of its numbers is reported here.")
     if rec:
         worst = max(rec, key=rec.get)
-        out.append(f"* **Recurrent nets and ESNs**: the thesis's RNN-5/10 had 7-14x its FFNNs' test error, its "
+        out.append(f"* **Recurrent nets and ESNs**: the thesis's RNN-5/10 had {t31['rnn-5'] / min(th_ff):.0f}-"
+                   f"{t31['rnn-10'] / min(th_ff):.0f}x its FFNNs' test error, its "
                    "RNN-20h, mRNNs and most ESNs never reached the target; here the recurrent nets reach "
                    + ", ".join(f"{label(a)} {v:.4f}" for a, v in rec.items())
                    + f", {min(rec.values()) / ff[best_ff]:.1f}-{max(rec.values()) / ff[best_ff]:.1f}x the "
-                   "best FFNN's error, and every one of them reaches the band (table 3.2). We think the "
+                   "best FFNN's error, and "
+                   + ("every one of them reaches the band (table 3.2). " if all(okr[a] > 0 for a in rec) else
+                      ", ".join(label(a) for a in rec if okr[a] == 0) + " never reached the band (table 3.2). ")
+                   + "We think the "
                    "difference is in the training: pybrain made one update per whole sequence with the gradient "
                    "summed over its steps, which at lr 0.05 / momentum 0.8 diverged within 3 epochs when tried "
                    "here (learning/train.py); here an update is made per 20-step window. What remains of the "
@@ -558,13 +583,18 @@ def discussion(R: dict) -> str:
                    "own explanation, its 3.5). " + _esn_sentence(R))
     mo = [r for r in R["approach"] if r["mode"] == "modern"]
     if mo:
-        out.append("* **The modern option** (Adam, lr 1e-3, mini-batches of 32, early stopping on 20 % of the "
-                   "training demonstrations) ends worse within the same 100 epochs ("
-                   + ", ".join(f"{label(a)} {_mean_sd([r['test_mse'] for r in mo if r['arch'] == a])[0]:.4f}"
-                               for a in b["modern"])
-                   + "): it makes 55 updates per epoch where online SGD makes 1,751, and it had not stopped "
-                   "improving at epoch 100. Its test error is honest, though: the test demonstrations did not "
-                   "choose its epoch.")
+        m_mse = {a: _mean_sd([r["test_mse"] for r in mo if r["arch"] == a])[0] for a in b["modern"]}
+        worse = [m_mse[a] > ff.get(a, mean_of(a)) for a in b["modern"]]
+        ends = "worse" if all(worse) else "better" if not any(worse) else "worse for some nets, better for others,"
+        n_pairs = ds["approach"]["train_samples"]
+        last = all(r.get("best_epoch") is not None and r["history"]["epoch"]
+                   and r["best_epoch"] >= max(r["history"]["epoch"]) for r in mo)
+        out.append(f"* **The modern option** (Adam, lr 1e-3, mini-batches of 32, early stopping on 20 % of the "
+                   f"training demonstrations) ends {ends} within the same {b['epochs']['ffnn']} epochs ("
+                   + ", ".join(f"{label(a)} {m_mse[a]:.4f}" for a in b["modern"])
+                   + f"): it makes at most {math.ceil(n_pairs / 32)} updates per epoch where online SGD makes "
+                   f"{n_pairs:,}" + (f", and it had not stopped improving at epoch {b['epochs']['ffnn']}" if last else "")
+                   + ". Its test error is honest, though: the test demonstrations did not choose its epoch.")
     av = R["avoid"]
     out.append(f"* **Avoid MSEs (table 3.3) are not on the thesis's scale.** The defined avoid turn here reaches "
                f"±4 (gain 4, so that the small ball turns the robot at all) and flips sign where the ball crosses "
@@ -578,8 +608,13 @@ def discussion(R: dict) -> str:
     lo, hi = wilson(lk, ln)
     dlo, dhi = wilson(dk, dn)
     overlap = not (lo > dhi or hi < dlo)
-    out.append(f"* **Combined success (table 3.4): the defined controller succeeds {d_rate:.0%} here, 81 % in "
-               "the thesis.** Every failure is a crash into the ball. The ball leaves the view through the "
+    fails = [r for r in dres if r["outcome"] != "success"]
+    into_ball = sum(r["outcome"] == "crash" and r.get("crash_with") == "obstacle" for r in fails)
+    out.append(f"* **Combined success (table 3.4): the defined controller succeeds {d_rate:.0%} here, "
+               f"{100 * THESIS['3.4']['defined']:.0f} % in the thesis.** "
+               + ("Every failure is a crash into the ball. " if fails and into_ball == len(fails) else
+                  f"{into_ball} of its {len(fails)} failures are crashes into the ball. ")
+               + "The ball leaves the view through the "
                "bottom corner of the image, the detector holds the last blob (a sliver of a few pixels at the "
                "edge), and the remembered avoid turn, proportional to (1 - |x|) and to size², is next to "
                "nothing while the approach turn pulls the robot back towards the target just behind the ball "
@@ -591,8 +626,7 @@ def discussion(R: dict) -> str:
                   if overlap else
                   ("The learned controller is better, beyond the intervals. " if lk / ln > d_rate else
                    "The learned controller is worse, beyond the intervals. "))
-               + "The thesis's 87 % against 81 % over 30 runs each could not be told apart either (its Wilson "
-               "intervals are about ±13 points at n = 30). The thesis's explanation of its learned controller's "
+               + _thesis_34_sentence(overlap) + " The thesis's explanation of its learned controller's "
                "edge, that the net is smooth where the defined controller has if-then edges, applies here to "
                "the memory's edge: the sliver of ball at the image border.")
     if b["dagger_iters"]:
@@ -617,6 +651,36 @@ def discussion(R: dict) -> str:
                "thesis's (its 3.3); training uses its settings (SGD 0.05 / 0.8 with pybrain's online updates, "
                "its epochs, the lowest-test-error epoch kept); the split is by demonstration.")
     return "\n".join(out)
+
+
+def _per_output_sentence(ff: dict, t31: dict) -> str:
+    """mFFNN (one net per output) against FFNN over the sizes both have, here and in the thesis."""
+    sizes = [a.split("-")[1] for a in ff if a.startswith("mffnn-") and f"ffnn-{a.split('-')[1]}" in ff]
+    if not sizes:
+        return ""
+    m = statistics.fmean(ff[f"mffnn-{h}"] for h in sizes)
+    f = statistics.fmean(ff[f"ffnn-{h}"] for h in sizes)
+    th = [h for h in sizes if f"mffnn-{h}" in t31 and f"ffnn-{h}" in t31]
+    out = (f" One net per output (mFFNN) is {'better' if m < f else 'worse'} than one net for both ({m:.4f} against "
+           f"{f:.4f}, the mean over {', '.join(h + 'h' for h in sizes)})")
+    if th:
+        tm, tf = statistics.fmean(t31[f"mffnn-{h}"] for h in th), statistics.fmean(t31[f"ffnn-{h}"] for h in th)
+        out += f", {'as' if (tm < tf) == (m < f) else 'unlike'} in the thesis ({tm:.4f} against {tf:.4f})"
+    return out + "."
+
+
+def _thesis_34_sentence(overlap: bool) -> str:
+    """The thesis's own table 3.4, told apart or not by its Wilson intervals, as this run's are."""
+    from robograft.evaluation import wilson
+    t = THESIS["3.4"]
+    n = t["runs"]
+    (llo, lhi), (dlo, dhi) = wilson(round(t["learned"] * n), n), wilson(round(t["defined"] * n), n)
+    apart = llo > dhi or lhi < dlo
+    half = 100 * ((lhi - llo) + (dhi - dlo)) / 4
+    return (f"The thesis's {100 * t['learned']:.0f} % against {100 * t['defined']:.0f} % over {n} runs each "
+            + ("could be told apart" if apart else "could not be told apart")
+            + (" either" if overlap and not apart else "")
+            + f" (its Wilson intervals are about ±{half:.0f} points at n = {n}).")
 
 
 def plot_dagger(C: list, defined_rate: float, path: Path) -> Path:
