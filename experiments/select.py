@@ -62,9 +62,10 @@ class SelectConfig:
     nao_geometric: bool = True
     """also report the Nao with the geometric adapter (the modelled baseline)"""
     nao_report: bool = True
-    """report the Nao's rows here; False: `robograft migrate`'s table 5.4 measures the same rows
-    (same models, same report episodes) and `--patch-docs` takes them from docs/chapter5.json"""
+    """report the Nao's rows here (off: `robograft migrate`'s table 5.4 measures the same rows,
+    same models, same report episodes, and `--patch-docs` takes them from docs/chapter5.json)"""
     jobs: int = 2
+    """processes that run the episodes"""
     cached_only: bool = False
     """measure nothing: rebuild the results from the rows kept on disk (a row not there is left out)"""
 
@@ -252,6 +253,7 @@ def run(cfg: SelectConfig, models_dir: Path = Path("models"), out: Path = Path("
 
 
 def cmd_select(args) -> int:
+    from robograft.options import config_from_args
     if args.patch_docs:
         docs = Path(args.out).parent
         patch_docs(json.loads(Path(args.out).read_text()), docs)
@@ -259,14 +261,7 @@ def cmd_select(args) -> int:
         return 0
     cfg = SMOKE if args.smoke else SelectConfig()
     t_cmd = time.monotonic()
-    if args.jobs:
-        cfg = replace(cfg, jobs=args.jobs)
-    if args.no_identity:
-        cfg = replace(cfg, nao_identity=False)
-    if args.no_nao_report:
-        cfg = replace(cfg, nao_report=False)
-    if args.cached_only:
-        cfg = replace(cfg, cached_only=True)
+    cfg = config_from_args(cfg, args, FLAGS)
     models = Path(args.models_dir)
     cfg = with_candidates(cfg, models)
     missing = [c for c in cfg.controllers if not (models / Path(c).name).with_suffix(".pt").exists()]
@@ -285,7 +280,13 @@ def cmd_select(args) -> int:
     return 0
 
 
+FLAGS = {"jobs": "--jobs", "nao_identity": "--no-identity", "cached_only": "--cached-only",
+         "nao_report": "--no-nao-report"}
+"""SelectConfig's fields that are options of `robograft select`"""
+
+
 def add_parser(sub) -> None:
+    from robograft.options import config_flags
     p = sub.add_parser("select", help="issue 10: choose controller-best and adapter-best on validation seeds, "
                                       "report their rows on fresh seeds",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -294,12 +295,7 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default="docs/selection.json", help="results file (default docs/selection.json)")
     p.add_argument("--recordings", default="recordings/select", help="row cache (default recordings/select)")
     p.add_argument("--smoke", action="store_true", help="one episode a row, nothing shipped (seconds; a test)")
-    p.add_argument("--jobs", type=int, default=None, help="processes (default 2)")
-    p.add_argument("--no-identity", action="store_true", help="leave out the Nao-without-adapter rows")
-    p.add_argument("--cached-only", action="store_true",
-                   help="run no episode: rebuild the results from the rows already measured (recordings/select/rows)")
-    p.add_argument("--no-nao-report", action="store_true",
-                   help="leave the Nao's report rows to `robograft migrate` (table 5.4 measures the same ones)")
+    config_flags(p, SelectConfig, FLAGS)
     p.add_argument("--no-progress", action="store_true", help="no progress bar (logs and CI)")
     p.add_argument("--patch-docs", action="store_true",
                    help="only rewrite the rows of docs/chapter3.md and chapter4.md from docs/selection.json")

@@ -30,6 +30,7 @@ from robograft import catalog, control, runs
 from robograft.errors import check_run_args, explain
 from robograft.evaluation import disturbance_note, format_table, summarise
 from robograft.options import positive_float, positive_int, show_defaults
+from robograft.runspec import RunSpec
 
 INTERRUPTED = 130  # the shell's code for a command stopped by Ctrl-C (128 + SIGINT)
 
@@ -44,44 +45,43 @@ def _scenario_count(name: str) -> int:
     return len(scenario.load(name))
 
 
-def run_stack(args, on_episode=None) -> tuple[list[dict], dict]:
+def run_stack(spec: RunSpec, on_episode=None) -> tuple[list[dict], dict]:
     from robograft.launcher import RecordingIncomplete, Stack
-    params = {"episodes": args.episodes, "scenarios": args.scenarios, "mode": args.mode,
-              "behaviour": getattr(args, "behaviour", "combined"), "policy": getattr(args, "controller", "defined")}
-    if getattr(args, "adapter", None):  # a stack derived from a body takes its adapter as {adapter}
-        params["adapter"] = args.adapter
-    connect = getattr(args, "connect", None)
+    params = {"episodes": spec.episodes, "scenarios": spec.scenarios, "mode": spec.mode,
+              "behaviour": spec.behaviour, "policy": spec.controller}
+    if spec.adapter:  # a stack derived from a body takes its adapter as {adapter}
+        params["adapter"] = spec.adapter
+    connect = spec.connect
     # With --connect there is no embedded router: --listen is where the part's peers listen.
-    st = Stack(args.stack, endpoint=(None if connect else args.listen) or DEFAULT_ENDPOINT, params=params,
-               rerun=args.rerun, record=getattr(args, "record", "all"), run_dir=getattr(args, "run_dir", None),
-               extra_args=getattr(args, "extra_args", None) or {}, session_mode=getattr(args, "session", "auto"),
-               connect=connect, only=getattr(args, "only", None), peer_listen=args.listen if connect else None,
-               secure=getattr(args, "secure", False), insecure=getattr(args, "insecure", False),
-               router_access=getattr(args, "access", None), tls=getattr(args, "tls", None))
-    total = _scenario_count(args.scenarios) * args.episodes
+    st = Stack(spec.stack, endpoint=(None if connect else spec.listen) or DEFAULT_ENDPOINT, params=params,
+               rerun=spec.rerun, record=spec.record, run_dir=spec.run_dir, extra_args=spec.extra_args,
+               session_mode=spec.session, connect=connect, only=spec.only,
+               peer_listen=spec.listen if connect else None, secure=spec.secure, insecure=spec.insecure,
+               router_access=spec.access, tls=spec.tls)
+    total = _scenario_count(spec.scenarios) * spec.episodes
     paths = {}
     results = []
     run_file = bar = stop_error = None
     ran = False
     try:
-        run_file = runs.register_or_warn(st, command=getattr(args, "cmd", None) or "up")
+        run_file = runs.register_or_warn(st, command=spec.cmd)
         st.start()
         if st.secure and st.access_dir is not None:  # where the run's credentials went, said once
             print(f"secure: the run's credentials are in {st.access_dir}/ (mode 0600); an observer reads the bus with "
                   f"{st.access_dir}/observer.json5 (zenoh.Config.from_file)", file=sys.stderr)
         if "simulator" in st.only:
-            bar = _progress(total, f"{st.robot} {args.mode}")
+            bar = _progress(total, f"{st.robot} {spec.mode}")
 
             def each(d):
                 results.append(d)
                 bar.update(1)
                 if on_episode:
                     on_episode(d, bar)
-            st.run_episodes(each, timeout=getattr(args, "run_timeout", None))
+            st.run_episodes(each, timeout=spec.run_timeout)
             bar.close()
         else:  # the part of the stack on another host runs the episodes
             from robograft import hosts
-            print(hosts.describe_end(st, hosts.serve_until_run_end(st, timeout=getattr(args, "run_timeout", None))),
+            print(hosts.describe_end(st, hosts.serve_until_run_end(st, timeout=spec.run_timeout)),
                   file=sys.stderr)
         ran = True
     except KeyboardInterrupt:
@@ -215,10 +215,10 @@ def _run_body(ref: str):
         return None
 
 
-def _misfit_flags(args, body, robot_ref: str, cmd: str) -> int | None:
+def _misfit_flags(spec: RunSpec, body, cmd: str) -> int | None:
     """An exit code (said on stderr) where --adapter or --mapper does not fit `body` (_run_body's); else None."""
     from sim.bodies import SOURCE
-    adapter, mapper = getattr(args, "adapter", None), getattr(args, "mapper", None)
+    robot_ref, adapter, mapper = spec.stack, spec.adapter, spec.mapper
     if body is None or body.name == SOURCE:
         if adapter:
             print(f"robograft {cmd}: --adapter maps another body's observation into the {SOURCE}'s; "
@@ -233,47 +233,50 @@ def _misfit_flags(args, body, robot_ref: str, cmd: str) -> int | None:
     return None
 
 
-def _body_parts(args, body, advice: list[str]) -> tuple[str | None, str | None]:
+def _body_parts(spec: RunSpec, body, advice: list[str]) -> tuple[str | None, str | None]:
     """(adapter, mapper) a run of `robot_ref` uses, from the flags and the body's declaration: none
     on the controllers' own body; on a body with a head (the learned adapters' and mappers' format)
     what was asked, else what validation chose; on another body the asked or the geometric adapter
     and its modelled mapper."""
     from sim.bodies import SOURCE
-    adapter, mapper = getattr(args, "adapter", None), getattr(args, "mapper", None)
+    adapter, mapper = spec.adapter, spec.mapper
     if body is None or body.name == SOURCE:
         return None, None
     if body.head:
-        return _nao_parts(adapter, mapper, advice, getattr(args, "controller", None), body.name)
+        return _nao_parts(adapter, mapper, advice, spec.controller, body.name)
     return adapter or "geometric", "modelled"
 
 
-def _pass_parts(args, body, adapter: str | None, mapper: str | None) -> None:
-    """The stack's adapter and action mapper get their models: as extra arguments, and the
-    adapter as {adapter} too, which a stack derived from a body takes."""
+def _pass_parts(spec: RunSpec, body, adapter: str | None, mapper: str | None) -> RunSpec:
+    """`spec` with the stack's adapter and action mapper given their models: as extra arguments,
+    and the adapter as {adapter} too, which a stack derived from a body takes."""
     if adapter is None:
-        return
-    args.adapter = adapter
-    args.extra_args = {"adapter": ["--model", adapter]}
+        return spec
+    extra = {"adapter": ["--model", adapter]}
     if mapper != "modelled" or body.head:
-        args.extra_args["action_mapper"] = ["--model", mapper]
+        extra["action_mapper"] = ["--model", mapper]
+    return spec.but(adapter=adapter, extra_args=extra)
 
 
 def cmd_up(args) -> int:
+    return run_up(RunSpec.from_args(args, args.stack_name))
+
+
+def run_up(spec: RunSpec) -> int:
     def show(d, bar):
         extra = f" ({d['crash_with']})" if d.get("crash_with") else ""
         bar.write(f"{d['scenario']:<14} #{d['index']}  {d['outcome']}{extra}  {d['time_s']:.1f} s")
-    args.stack = args.stack_name
-    body = _run_body(args.stack)
-    if (rc := _misfit_flags(args, body, args.stack, "up")) is not None:
+    body = _run_body(spec.stack)
+    if (rc := _misfit_flags(spec, body, "up")) is not None:
         return rc
-    check_run_args(args, args.stack, args.controller)
+    check_run_args(spec)
     advice: list[str] = []
-    adapter, mapper = _body_parts(args, body, advice)
-    _pass_parts(args, body, adapter, mapper)
-    if getattr(args, "foxglove", None) is not None:  # the recorder serves its standard channels live
-        args.extra_args = {**(getattr(args, "extra_args", None) or {}), "recorder": ["--foxglove", str(args.foxglove)]}
-        print(f"Foxglove: open a connection to ws://127.0.0.1:{args.foxglove}", file=sys.stderr)
-    results, paths = run_stack(args, show)
+    adapter, mapper = _body_parts(spec, body, advice)
+    spec = _pass_parts(spec, body, adapter, mapper)
+    if spec.foxglove is not None:  # the recorder serves its standard channels live
+        spec = spec.but(extra_args={**spec.extra_args, "recorder": ["--foxglove", str(spec.foxglove)]})
+        print(f"Foxglove: open a connection to ws://127.0.0.1:{spec.foxglove}", file=sys.stderr)
+    results, paths = run_stack(spec, show)
     if results:
         summary = summarise(results)
         print(format_table(summary, paths["interrupted"] or ""))
@@ -292,24 +295,25 @@ def cmd_up(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    body = _run_body(args.robot)
-    if (rc := _misfit_flags(args, body, args.robot, "eval")) is not None:
+    spec = RunSpec.from_args(args, args.robot)
+    body = _run_body(spec.stack)
+    if (rc := _misfit_flags(spec, body, "eval")) is not None:
         return rc
-    check_run_args(args, args.robot, args.controller)
+    check_run_args(spec)
     advice: list[str] = []
-    adapter, mapper = _body_parts(args, body, advice)
-    _pass_parts(args, body, adapter, mapper)
-    if args.in_process:
+    adapter, mapper = _body_parts(spec, body, advice)
+    spec = _pass_parts(spec, body, adapter, mapper)
+    if spec.in_process:
         from tqdm import tqdm
 
         from robograft.pipeline import Pipeline
         from sim import scenario
         try:
-            pipe = Pipeline(args.robot, args.controller, args.behaviour, adapter=adapter, mapper=mapper or "modelled")
+            pipe = Pipeline(spec.stack, spec.controller, spec.behaviour, adapter=adapter, mapper=mapper or "modelled")
         except OSError as e:  # a model file that is not there: one line naming it, not a traceback
             print(f"robograft: error: {e}", file=sys.stderr)
             return 2
-        plan = [(s, i) for s in scenario.load(args.scenarios) for i in range(args.episodes)]
+        plan = [(s, i) for s in scenario.load(spec.scenarios) for i in range(spec.episodes)]
         results, interrupted = [], None
         try:
             for s, i in tqdm(plan, desc="in-process", unit="ep", file=sys.stderr, leave=False):
@@ -318,31 +322,30 @@ def cmd_eval(args) -> int:
             interrupted = f"run interrupted: {len(results)} of {len(plan)} episode(s)"  # the table's title says it
         paths = {}
     else:
-        args.stack = args.robot
-        results, paths = run_stack(args)
+        results, paths = run_stack(spec)
         interrupted = paths["interrupted"]
     summary = summarise(results)
-    where = "in-process" if args.in_process else f"over the bus ({args.mode})"
+    where = "in-process" if spec.in_process else f"over the bus ({spec.mode})"
     via = f" via adapter {adapter}, mapper {mapper}" if adapter else ""
-    print(format_table(summary, f"{args.robot}{via} / {args.controller} {args.behaviour} / {args.scenarios} / {where}"
+    print(format_table(summary, f"{spec.stack}{via} / {spec.controller} {spec.behaviour} / {spec.scenarios} / {where}"
                                 + (f" / {interrupted}" if interrupted else "")))
-    if not args.in_process and results:
+    if not spec.in_process and results:
         print(disturbance_note(summary))
     for k in ("mcap", "rrd"):
         if paths.get(k):
             print(f"{k}: {paths[k]}")
     if paths.get("run_dir"):
         print(runs.size_note(Path(paths["run_dir"])))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({"robot": args.robot, "adapter": adapter, "mapper": mapper,
-                                               "controller": args.controller,
-                                               "behaviour": args.behaviour, "scenarios": args.scenarios,
-                                               "episodes_per_scenario": args.episodes, "where": where,
+    if spec.json:
+        Path(spec.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(spec.json).write_text(json.dumps({"robot": spec.stack, "adapter": adapter, "mapper": mapper,
+                                               "controller": spec.controller,
+                                               "behaviour": spec.behaviour, "scenarios": spec.scenarios,
+                                               "episodes_per_scenario": spec.episodes, "where": where,
                                                "interrupted": interrupted,
                                                "error": str(paths["error"]) if paths.get("error") else None,
                                                "summary": summary, "episodes": results}, indent=1))
-        print(f"json: {args.json}")
+        print(f"json: {spec.json}")
     if paths.get("error") is not None:  # the recording stopped short: the run failed, table or not
         raise paths["error"]
     if interrupted:
@@ -389,18 +392,16 @@ def cmd_demo(args) -> int:
     policy = "defined"
     print("robograft demo, part 1: the Pioneer stack over the bus on the combined scenario set (lockstep,\n"
           "defined approach + avoid controller), recorded to MCAP and Rerun.\n")
-    ns = argparse.Namespace(stack_name="pioneer", episodes=1, scenarios="combined", mode="lockstep",
-                            rerun="save", listen=args.listen, behaviour="combined", controller="defined", run_dir=None)
-    rc = cmd_up(ns)
+    spec = RunSpec(stack="pioneer", scenarios="combined", rerun="save", listen=args.listen, behaviour="combined")
+    rc = run_up(spec)
     if rc == INTERRUPTED:
         return rc
     print(f"\nrobograft demo, part 2: the migration of chapter 4 — the Pioneer's controller ({policy}) on the Nao,\n"
           "through the Nao's input adapter (its view turned into what the Pioneer would see), the gaze moving\n"
           "its head, and the modelled action mapper (forward -> forward, turn -> turn), on the approach set.\n")
-    ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="approach", mode="lockstep", rerun="save",
-                            listen=args.listen, behaviour="approach", controller=policy, run_dir=None, adapter=None,
-                            mapper="modelled")
-    rc = cmd_up(ns) or rc
+    spec = RunSpec(stack="nao", scenarios="approach", rerun="save", listen=args.listen, behaviour="approach",
+                   controller=policy, mapper="modelled")
+    rc = run_up(spec) or rc
     if rc == INTERRUPTED:
         return rc
     from services.learned import model_exists
@@ -417,10 +418,9 @@ def cmd_demo(args) -> int:
               f"Nao through the wide learned adapter ({wide}, beyond chapter 4) and the action mapper learned from\n"
               f"both robots' random exploration ({reach}, reach matching, beyond chapter 5); on the combined set\n"
               f"(the ball between the Nao and the notebook).{_measured_line(VIA_WIDE_RESULTS, 'nao_learned_best', 'pioneer_learned')}\n")
-        ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
-                                listen=args.listen, behaviour="combined", controller=str(learned), run_dir=None,
-                                adapter=str(wide), mapper=str(reach))
-        rc = cmd_up(ns) or rc
+        spec = RunSpec(stack="nao", scenarios="combined", rerun="save", listen=args.listen, behaviour="combined",
+                       controller=str(learned), adapter=str(wide), mapper=str(reach))
+        rc = run_up(spec) or rc
     elif have("models/controller-best"):
         learned = Path("models/controller-best")
         mapper = Path("models/mapper-best")
@@ -430,10 +430,9 @@ def cmd_demo(args) -> int:
               + (f"and the action mapper learned from both robots' exploration ({mapper}, chapter 5),\n"
                  if has_mapper else "and the modelled action mapper (there is no models/mapper-best),\n")
               + "on the combined set (the ball between the Nao and the notebook). docs/chapter5.md measures it.\n")
-        ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
-                                listen=args.listen, behaviour="combined", controller=str(learned), run_dir=None,
-                                adapter=None, mapper=None)
-        rc = cmd_up(ns) or rc
+        spec = RunSpec(stack="nao", scenarios="combined", rerun="save", listen=args.listen, behaviour="combined",
+                       controller=str(learned))
+        rc = run_up(spec) or rc
     if rc == INTERRUPTED:
         return rc
     memory, via = Path("models/adapter-memory"), Path("models/mapper-via-memory")
@@ -442,10 +441,9 @@ def cmd_demo(args) -> int:
               f"controller on the Nao through the adapter that learns visibility and memory ({memory}, chapter 4)\n"
               f"and the action mapper learned from both robots' exploration through it ({via}, chapter 5),\n"
               f"on the combined set.{_measured_line(Path('docs/migrations/via-memory/chapter5.json'), 'nao_defined_best', 'pioneer_defined')}\n")
-        ns = argparse.Namespace(stack_name="nao", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
-                                listen=args.listen, behaviour="combined", controller="defined", run_dir=None,
-                                adapter=str(memory), mapper=str(via))
-        rc = cmd_up(ns) or rc
+        spec = RunSpec(stack="nao", scenarios="combined", rerun="save", listen=args.listen, behaviour="combined",
+                       adapter=str(memory), mapper=str(via))
+        rc = run_up(spec) or rc
         if rc == INTERRUPTED:
             return rc
     print("\nrobograft demo, part 5: a third body, declared only by its file (sim/bodies/omni.yaml: a holonomic\n"
@@ -453,9 +451,8 @@ def cmd_demo(args) -> int:
           "controller through the geometric adapter and the modelled mapper, both derived from the two bodies'\n"
           "declarations, on the combined set."
           f"{_fair_line(Path('docs/fairscore-omni.json'), 'defined', 'target, modelled parts')}\n")
-    ns = argparse.Namespace(stack_name="omni", episodes=1, scenarios="combined", mode="lockstep", rerun="save",
-                            listen=args.listen, behaviour="combined", controller="defined", run_dir=None)
-    rc = cmd_up(ns) or rc
+    spec = RunSpec(stack="omni", scenarios="combined", rerun="save", listen=args.listen, behaviour="combined")
+    rc = run_up(spec) or rc
     print("\nopen a timeline with:  .venv/bin/rerun <one of the .rrd files above>")
     return rc
 

@@ -17,6 +17,7 @@ from pathlib import Path
 # the access control and the run files need them without this module's pre-run checks).
 from robograft.endpoints import (ENDPOINT_FORM, NotRunning, UsageError, check_connect,  # noqa: F401 - the CLI's words
                                  check_listen, parse_endpoint)
+from robograft.runspec import RunSpec
 
 
 # ---- the viewer ----------------------------------------------------------------------------
@@ -104,37 +105,37 @@ def check_run_dir_free(run_dir, services: list[str], flag: str = "--run-dir") ->
                              "pick another")
 
 
-def check_run_args(args, robot: str, controller: str) -> None:
-    """Everything `up` and `eval` are given, checked before a process starts."""
+def check_run_args(spec: RunSpec) -> None:
+    """Everything `up` and `eval` are given (robograft.runspec.RunSpec), checked before a process starts."""
     from robograft.hosts import check_only
-    spec = check_stack(robot, "robot" if getattr(args, "cmd", "") == "eval" else "stack")
+    spec_file = check_stack(spec.stack, "robot" if spec.cmd == "eval" else "stack")
     # the services this launcher starts (`up --only`: a part of a stack; the rest, and their
     # models, are on other hosts)
-    part = set(check_only(spec, None if getattr(args, "in_process", False) else getattr(args, "only", None)))
-    check_scenarios(args.scenarios)
+    part = set(check_only(spec_file, None if spec.in_process else spec.only))
+    check_scenarios(spec.scenarios)
     if "controller" in part:
-        check_model(controller, "--controller", "controller",
+        check_model(spec.controller, "--controller", "controller",
                     ("defined",))
     if "adapter" in part:
-        check_model(getattr(args, "adapter", None), "--adapter", "input adapter", ("geometric", "identity"))
+        check_model(spec.adapter, "--adapter", "input adapter", ("geometric", "identity"))
     if "action_mapper" in part:
-        check_model(getattr(args, "mapper", None), "--mapper", "action mapper", ("modelled",))
-    if getattr(args, "json", None):
-        check_writable(args.json, "--json")
-    if not getattr(args, "in_process", False):
-        if getattr(args, "run_dir", None):
-            check_writable(args.run_dir, "--run-dir")
-            check_run_dir_free(args.run_dir, sorted(part))
-        if getattr(args, "connect", None):
+        check_model(spec.mapper, "--mapper", "action mapper", ("modelled",))
+    if spec.json:
+        check_writable(spec.json, "--json")
+    if not spec.in_process:
+        if spec.run_dir:
+            check_writable(spec.run_dir, "--run-dir")
+            check_run_dir_free(spec.run_dir, sorted(part))
+        if spec.connect:
             # A router elsewhere, which this part waits for (it may start after it, as containers
             # do); --listen is where this part's peers listen.
-            parse_endpoint(args.connect, "--connect")
-            if args.listen:
-                parse_endpoint(args.listen, "--listen", any_port=True)
+            parse_endpoint(spec.connect, "--connect")
+            if spec.listen:
+                parse_endpoint(spec.listen, "--listen", any_port=True)
         else:
             from bus_schema import DEFAULT_ENDPOINT
-            check_listen(args.listen or DEFAULT_ENDPOINT)
-        if getattr(args, "rerun", "off") == "connect":
+            check_listen(spec.listen or DEFAULT_ENDPOINT)
+        if spec.rerun == "connect":
             from robograft.launcher import Stack
             check_viewer(Stack.rerun_url)
 

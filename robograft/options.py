@@ -70,3 +70,54 @@ def show_defaults(parser: argparse.ArgumentParser) -> None:
                 continue
             if not _says_default(a.help):
                 a.help += " (default: %(default)s)"
+
+
+# ---- a config dataclass's fields as flags: default and help written once, in the dataclass ---
+def field_docs(cls) -> dict[str, str]:
+    """The docstring under each field of dataclass `cls` (`x: int = 1` then `\"\"\"what x is\"\"\"`)."""
+    import ast
+    import re
+    import sys
+    # the class's own lines, not inspect.getsource: that parses the whole module (tens of ms a
+    # class, paid by every `robograft --help`)
+    lines = open(sys.modules[cls.__module__].__file__, encoding="utf-8").read().splitlines()
+    start = next(i for i, ln in enumerate(lines) if re.match(rf"\s*class {cls.__name__}\b", ln))
+    indent = len(lines[start]) - len(lines[start].lstrip())
+    end = next((i for i in range(start + 1, len(lines))
+                if lines[i].strip() and len(lines[i]) - len(lines[i].lstrip()) <= indent), len(lines))
+    body = ast.parse("\n".join(ln[indent:] for ln in lines[start:end])).body[0].body
+    return {a.target.id: " ".join(b.value.value.split()) for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(a.target, ast.Name) and isinstance(b, ast.Expr)
+            and isinstance(b.value, ast.Constant) and isinstance(b.value.value, str)}
+
+
+def config_flags(parser: argparse.ArgumentParser, cls, flags: dict[str, str], quick=None) -> None:
+    """One option per field of `cls` named in `flags` (field -> flag): its help is the field's
+    docstring, its default the dataclass's (and `quick`'s, where that config differs). A bool
+    field is a switch that sets the other value (`--no-identity` for `nao_identity: bool = True`).
+    Unset, an option leaves the field to the config the command starts from (`config_from_args`)."""
+    import dataclasses
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    docs = {k: v.replace("%", "%%") for k, v in field_docs(cls).items()}  # argparse formats help with %
+    for name, flag in flags.items():
+        if name not in fields:
+            raise ValueError(f"{cls.__name__} has no field {name!r} for {flag}")
+        if name not in docs:
+            raise ValueError(f"{cls.__name__}.{name} has no docstring: {flag} would have no help")
+        default = fields[name].default
+        if isinstance(default, bool):
+            # the docstring says what the field does when true: a switch to false says so
+            parser.add_argument(flag, dest=name, action="store_const", const=not default, default=None,
+                                help=f"turns off: {docs[name]}" if default else docs[name])
+            continue
+        q = getattr(quick, name, default) if quick is not None else default
+        said = f"default {default}" + (f"; --quick {q}" if q != default else "")
+        typ = positive_int if isinstance(default, int) and default >= 1 else type(default)
+        parser.add_argument(flag, dest=name, type=typ, default=None, metavar="N" if typ is positive_int else None,
+                            help=f"{docs[name]} ({said})")
+
+
+def config_from_args(cfg, args: argparse.Namespace, flags: dict[str, str]):
+    """`cfg` with the fields whose options (config_flags's) were given."""
+    import dataclasses
+    return dataclasses.replace(cfg, **{n: v for n in flags if (v := getattr(args, n, None)) is not None})

@@ -19,7 +19,7 @@ from collections import defaultdict
 
 import pytest
 
-from robograft.cli import RENAMED, build_parser, main, subcommands
+from robograft.cli import RENAMED, build_parser, main, parse_args, subcommands
 
 # Names people reach for when they mean the same thing: at most one of each group may be used.
 SYNONYMS = [
@@ -153,3 +153,44 @@ def test_reproduces_stages_call_their_commands_with_flags_that_exist(mode, capsy
             parse_args(build_parser(), argv)
         except SystemExit:
             pytest.fail(f"reproduce runs `robograft {' '.join(argv)}`, which is refused: {capsys.readouterr().err}")
+
+
+def test_a_configs_flags_take_their_help_and_default_from_the_dataclass():
+    """config_flags: a field's default and docstring are written once, in its dataclass."""
+    import dataclasses
+
+    from robograft.options import config_flags, config_from_args
+
+    @dataclasses.dataclass(frozen=True)
+    class Cfg:
+        jobs: int = 2
+        """worker processes"""
+        report: bool = True
+        """report the rows here"""
+        bare: int = 3
+
+    p = argparse.ArgumentParser()
+    config_flags(p, Cfg, {"jobs": "--jobs", "report": "--no-report"}, quick=Cfg(jobs=1))
+    helps = {a.option_strings[0]: a.help for a in p._actions if a.option_strings}
+    assert helps["--jobs"] == "worker processes (default 2; --quick 1)"
+    assert helps["--no-report"] == "turns off: report the rows here"
+    assert config_from_args(Cfg(), p.parse_args([]), {"jobs": "", "report": ""}) == Cfg()  # unset: the config's own
+    assert config_from_args(Cfg(), p.parse_args(["--jobs", "4", "--no-report"]), {"jobs": "", "report": ""}) \
+        == Cfg(jobs=4, report=False)
+    with pytest.raises(SystemExit):
+        p.parse_args(["--jobs", "0"])  # a count: positive_int, as every --jobs
+    with pytest.raises(ValueError, match="Cfg.bare has no docstring"):
+        config_flags(argparse.ArgumentParser(), Cfg, {"bare": "--bare"})
+    with pytest.raises(ValueError, match="no field 'nope'"):
+        config_flags(argparse.ArgumentParser(), Cfg, {"nope": "--nope"})
+
+
+def test_select_and_adapt_read_their_options_into_their_configs():
+    from experiments.ch4 import adapt
+    from experiments import select
+    from robograft.options import config_from_args
+    p = build_parser()
+    a = config_from_args(adapt.QUICK, parse_args(p, ["adapt", "--quick", "--jobs", "3"]), adapt.FLAGS)
+    assert (a.workers, a.epochs) == (3, adapt.QUICK.epochs)
+    s = config_from_args(select.SelectConfig(), parse_args(p, ["select", "--no-identity", "--cached-only"]), select.FLAGS)
+    assert (s.nao_identity, s.cached_only, s.nao_report, s.jobs) == (False, True, True, 2)

@@ -60,6 +60,7 @@ class AdaptConfig:
     sizes: tuple = (5, 7, 10)
     """hidden units of the adapters (thesis: 5, 7, 10)"""
     epochs: int = 1000
+    """adapter training epochs (thesis: 1000)"""
     lr: float = 0.1
     momentum: float = 0.8
     lr_decay: float = 0.99
@@ -680,15 +681,13 @@ def run(cfg: AdaptConfig, ccfg, calibration_dir: Path, models_dir: Path, out_dir
 
 # ---- CLI ------------------------------------------------------------------------------------------
 def cmd_adapt(args) -> int:
+    from robograft.options import config_from_args
     # A quick run never writes over the shipped docs/ and models/ unless told to.
     base = Path(QUICK_DIR) if args.quick else Path(".")
     args.out_dir = args.out_dir or str(base / "docs")
     args.models_dir = args.models_dir or str(base / "models")
     cfg = QUICK if args.quick else AdaptConfig()
-    if args.epochs:
-        cfg = dataclasses.replace(cfg, epochs=args.epochs)
-    if args.jobs:
-        cfg = dataclasses.replace(cfg, workers=args.jobs)
+    cfg = config_from_args(cfg, args, FLAGS)
     ccfg = cal_mod.QUICK if args.quick else cal_mod.CalibrationConfig()
     cal_dir = Path(args.calibration or cal_mod.calibration_dir(args.quick))
     r = run(cfg, ccfg, cal_dir, Path(args.models_dir), Path(args.out_dir), recalibrate=args.recalibrate,
@@ -702,8 +701,12 @@ def cmd_adapt(args) -> int:
     return 0
 
 
+FLAGS = {"epochs": "--epochs", "workers": "--jobs"}
+"""AdaptConfig's fields that are options of `robograft adapt`"""
+
+
 def add_parser(sub) -> None:
-    from robograft.options import positive_int
+    from robograft.options import config_flags
     p = sub.add_parser("adapt", help="thesis chapter 4: train the adapters, measure tables 4.1-4.3 and figure 4.3",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="quick calibration and 60 epochs (minutes, not the thesis's budget)")
@@ -714,8 +717,7 @@ def add_parser(sub) -> None:
     p.add_argument("--models-dir", default=None,
                    help="where adapter-* are saved and learned controllers looked for (default models; "
                         "--quick recordings/quick/models, where `robograft lfd --quick` puts its controllers)")
-    p.add_argument("--epochs", type=positive_int, default=None, help="adapter epochs (default 1000, quick 60)")
-    p.add_argument("--jobs", type=positive_int, default=None, help="training processes (default 2)")
+    config_flags(p, AdaptConfig, FLAGS, quick=QUICK)
     p.add_argument("--thesis", default=None, help="thesis.txt to read tables 4.1-4.3 from")
     p.add_argument("--evaluate-only", action="store_true",
                    help="use the nets an earlier run saved (models/adapter-*, <calibration>/nets/) instead of training")
