@@ -29,3 +29,21 @@ def test_the_thesis_table_3_4_is_told_apart_by_its_own_intervals():
     assert said.startswith("The thesis's 87 % against 81 % over 30 runs each could not be told apart either")
     assert "about ±13 points at n = 30" in said
     assert "either" not in _thesis_34_sentence(overlap=False)  # this run told its rows apart: no "either"
+
+
+def test_the_pages_prose_is_the_templates_and_every_block_is_written():
+    """write_doc takes its run-independent prose from experiments/ch3/templates/chapter3.md: each
+    block it names is there, and each block there is written (none left over to drift)."""
+    import re
+
+    from experiments.ch3 import lfd_report
+    from experiments.common.tables import fill, prose_blocks
+    blocks = prose_blocks(lfd_report.PROSE)
+    named = set(re.findall(r'prose\("([^"]+)"', open(lfd_report.__file__).read()))
+    assert named == set(blocks) and len(blocks) >= 15
+    assert "{{approach,avoid}}" in blocks["how-static-world"]  # a brace of the text, not a field
+    assert "sim/scenarios/{approach,avoid}_ext_{train,test}.json" in fill(blocks, "how-static-world")
+    with pytest.raises(KeyError, match="'table-3.3' needs the value 'epochs_avoid'"):
+        fill(blocks, "table-3.3")
+    with pytest.raises(KeyError, match="no prose block 'nope'"):
+        fill(blocks, "nope")

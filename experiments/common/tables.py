@@ -121,3 +121,26 @@ def between(doc: Path, begin: str, end: str) -> list[str]:
         return []
     inner = text.split(begin, 1)[1].split(end, 1)[0]
     return inner.removeprefix("\n").removesuffix("\n").split("\n") if inner.strip() else []
+
+
+# ---- a report's prose as data -------------------------------------------------------------
+BLOCK = re.compile(r"^<!-- block: (\S+) -->\n", re.M)
+
+
+def prose_blocks(path: Path) -> dict[str, str]:
+    """A template of a report's run-independent prose: each block runs from its
+    `<!-- block: NAME -->` line to the next one (the line before that is the file's, not the
+    block's); text before the first block is a note to its reader."""
+    parts = BLOCK.split(Path(path).read_text())
+    return {name: text.removesuffix("\n") for name, text in zip(parts[1::2], parts[2::2])}
+
+
+def fill(blocks: dict[str, str], name: str, **values) -> str:
+    """Block `name` with the run's `values` in its {fields}; a block or a field that is not
+    there is an error naming it, not a page with a hole."""
+    if name not in blocks:
+        raise KeyError(f"no prose block {name!r} (blocks: {', '.join(blocks)})")
+    try:
+        return blocks[name].format_map(values)
+    except KeyError as e:
+        raise KeyError(f"prose block {name!r} needs the value {e.args[0]!r}; given: {', '.join(values) or 'none'}") from None
