@@ -11,7 +11,7 @@ service, Ray against the local pool, and migrate's wall time; each measured in t
 - **memory per service** of each body's stack, sampled from /proc during the peer run (the peak
   RSS and PSS per process), and the RSS of a bare interpreter after each heavy import, which says
   where a service's memory goes.
-- **Ray against the local pool** on the same sweep (experiments.evaluate.run_row, the Pioneer on
+- **Ray against the local pool** on the same sweep (experiments.common.evaluate.run_row, the Pioneer on
   the approach set): wall time, Ray on this machine (`ray.init`, its CPUs), and whether the
   episodes are the same.
 - **migrate** for an existing controller (`robograft migrate --quick`, or the full budget with
@@ -252,7 +252,7 @@ def service_imports() -> dict:
 # ---- Ray against the local pool -------------------------------------------------------------------
 _POOL = """
 import json, sys, time
-from experiments.evaluate import Row, plan, run_row
+from experiments.common.evaluate import Row, plan, run_row
 from robograft import pool
 backend, out = sys.argv[1], sys.argv[2]
 tasks = plan("approach", range(int(sys.argv[3])))
@@ -349,7 +349,7 @@ def render(res: dict) -> str:
     if "pool" in res:
         p = res["pool"]
         L += [f"Ray against the local pool: the same sweep ({p['local']['episodes']} Pioneer episodes of the approach "
-              "set, `experiments.evaluate.run_row`), each in a fresh process; Ray on this machine (`ray.init`, 2 CPUs). "
+              "set, `experiments.common.evaluate.run_row`), each in a fresh process; Ray on this machine (`ray.init`, 2 CPUs). "
               f"Same episodes: {'yes' if p['same_episodes'] else '**no**'}.", "",
               "| pool | process wall s | Ray start s | sweep s |", "|---|---|---|---|"]
         for k in ("local", "ray"):

@@ -1,6 +1,6 @@
 """The migrated pipeline's learned parts as torch layers, and back to saved parts.
 
-Fine-tuning (experiments/finetune.py) trains the parts in place: a saved net (ffnn, mffnn, linear,
+Fine-tuning (experiments/beyond/finetune.py) trains the parts in place: a saved net (ffnn, mffnn, linear,
 or a ``sum`` composite of them) becomes a :class:`NetLayer` that takes and returns raw units with
 the part's own normalisation held fixed, so that after training :meth:`NetLayer.to_policy` gives a
 part of the same family, sizes, fields and normalisation as the one it started from: a normal

@@ -1,4 +1,4 @@
-"""A chained migration (thesis 4.5: Pioneer -> Nao -> omni; experiments/chain.py): the outer links
+"""A chained migration (thesis 4.5: Pioneer -> Nao -> omni; experiments/ch5/chain.py): the outer links
 (services.adapter.ViaAdapter, services.action_mapper.ViaMapper) agree with the bodies' geometry and
 speeds, always give valid samples (fuzzed), the chained rows run and are scored beside the direct
 ones, and what cannot be chained is refused naming why. Also: a learned mapper of a body without
@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from bus_schema import encode, header, key
 from experiments import chain
-from experiments.evaluate import ChainRow, Row
+from experiments.common.evaluate import ChainRow, Row
 from services.action_mapper import ViaMapper
 from services.adapter import Adapter, GeometricAdapter, ViaAdapter
 from sim.bodies import load_body
@@ -226,7 +226,7 @@ def test_migrate_via_measures_chained_and_direct_rows_on_the_same_episodes_and_w
     from sim import scenario
     s = scenario.load("combined_report")[0]
     local = Pipeline("omni", "defined", "combined", adapter="geometric", mapper="modelled", via="nao").run(s, 0)
-    from experiments.evaluate import plan, run_row
+    from experiments.common.evaluate import plan, run_row
     got = run_row(ChainRow("omni", "defined", "geometric", "modelled", via="nao"), plan("combined_report", (0,), 1),
                   jobs=1, progress=False)
     assert [(e["outcome"], e["ticks"]) for e in got] == [(local.outcome, local.ticks)]

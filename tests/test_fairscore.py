@@ -3,8 +3,8 @@
 episodes, saying so."""
 import pytest
 
-from experiments import fairscore as fs
-from experiments.evaluate import Row
+from experiments.beyond import fairscore as fs
+from experiments.common.evaluate import Row
 
 
 def _eps(tasks, wins):

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from experiments.evaluate import Row, plan, run_row
+from experiments.common.evaluate import Row, plan, run_row
 from robograft import pool
 
 ROW = Row("pioneer")

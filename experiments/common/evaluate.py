@@ -7,6 +7,7 @@ row is a fixed set of episodes whatever the number of processes.
 """
 from __future__ import annotations
 
+import json
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -133,3 +134,48 @@ def row_summary(eps: list[dict]) -> dict:
     return {k: allr[k] for k in ("episodes", "successes", "rate", "ci95", "mean_time_s")} | {
         "kinds": kinds, "passed_right": sides.count("right"), "passed_left": sides.count("left"),
         **({"envelope": envelope} if envelope else {})}
+
+
+def episode_seeds(scenarios: str, indices, limit: int | None = None) -> list[int]:
+    """The episode seeds (sim.episode.episode_seed) of a plan: what a model was chosen on."""
+    from sim import scenario as scenario_mod
+    from sim.episode import episode_seed
+    return [episode_seed(s, i) for s in scenario_mod.load(scenarios)[:limit] for i in indices]
+
+
+def summary(eps: list[dict]) -> dict:
+    """The rate, its interval, the outcomes and the mean time of a run's episodes."""
+    from robograft.evaluation import summarise
+    s = summarise(eps)["all"]
+    return {"episodes": s["episodes"], "successes": s["successes"], "rate": s["rate"], "ci95": s["ci95"],
+            "outcomes": s["outcomes"], "mean_time_s": s["mean_time_s"]}
+
+
+# ---- comparing rows (the fair score, the chained migration, fine-tuning) ---------------------
+def retention(matched: list[dict], target: list[dict]) -> dict:
+    """Of the (scenario, index) pairs where `matched` succeeded, the share where `target` did too.
+    The two runs must be the same episodes: a missing or extra one is an error, not a smaller share."""
+    key = lambda e: (e["scenario"], e["index"])  # noqa: E731
+    a, b = {key(e): e for e in matched}, {key(e): e for e in target}
+    if set(a) != set(b) or len(a) != len(matched) or len(b) != len(target):
+        raise ValueError(f"retention compares the same episodes: {len(matched)} against {len(target)}, "
+                         f"{len(set(a) ^ set(b))} not in both")
+    wins = [k for k, e in a.items() if e["outcome"] == "success"]
+    kept = sum(b[k]["outcome"] == "success" for k in wins)
+    return {"source_successes": len(wins), "kept": kept, "retention": kept / len(wins) if wins else None}
+
+
+def copied_from(stem) -> str | None:
+    """The model a saved choice (models/<body>/.../adapter-best) is a copy of, from its selected_on."""
+    if not stem:
+        return None
+    try:
+        sel = json.loads(Path(stem).with_suffix(".json").read_text()).get("selected_on") or {}
+    except (OSError, ValueError):
+        return None
+    c = sel.get("copied_from")
+    return Path(c).name if isinstance(c, str) else None
+
+
+def pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"

@@ -2,13 +2,14 @@
 learning-rate ladder a net of table 3.1 is trained down, and the pool the trainings and
 evaluations run in.
 
-`robograft lfd` (experiments/lfd.py) is built on it, and so is the study of table 3.1 at the
-thesis's volume (experiments/volume.py), which trains the same nets the same way.
+`robograft lfd` (experiments/ch3/lfd.py) is built on it, and so is the study of table 3.1 at the
+thesis's volume (experiments/beyond/volume.py), which trains the same nets the same way.
 """
 from __future__ import annotations
 
 import dataclasses
-import os
+import math
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -212,3 +213,27 @@ def _jsonable(o):
     if isinstance(o, Path):
         return str(o)
     return o
+
+
+def watch_config(quick: bool = False):
+    """Table 3.2's watch after the success judgement: sim.episode.SettleConfig's defaults (--quick:
+    3 s, only to show the procedure runs)."""
+    from sim.episode import SettleConfig
+    return SettleConfig(watch_s=3.0) if quick else SettleConfig()
+
+
+# ---- the procedure ----------------------------------------------------------------------------
+def _mean_sd(xs: Sequence[float]) -> tuple[float, float]:
+    xs = [x for x in xs if x is not None and math.isfinite(x)]
+    if not xs:
+        return float("nan"), float("nan")
+    return statistics.fmean(xs), (statistics.stdev(xs) if len(xs) > 1 else 0.0)
+
+
+# Table 3.1 at the thesis's volume: a study of its own (experiments/beyond/volume.py) writes it into
+# chapter3.md between these markers, and lfd's report keeps what is there.
+VOLUME_KEY = "table_3_1_thesis_volume"
+VOLUME_BEGIN = ("<!-- lfd: {name} (written by `robograft lfd --thesis-volume` from docs/chapter3-extra.json's "
+                + VOLUME_KEY + ") -->")
+VOLUME_END = "<!-- /lfd: {name} -->"
+VOLUME_SECTION = "table-3.1-volume"

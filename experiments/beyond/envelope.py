@@ -149,7 +149,7 @@ def measure_rules(controller: str, work: Path, bodies=RULE_BODIES, limit: int | 
     source (every input), each rule's copy of `controller` written under `work`, and per rule
     and body the successes of RULE_INDICES of each `combined_val` start. `done`: rows already
     measured ({rule: {body: row}}), kept; `on_row(res)` after each row (to save progress)."""
-    from experiments.evaluate import Row, plan, row_summary, run_row
+    from experiments.common.evaluate import Row, plan, row_summary, run_row
     env = measure(controller, fields="all", limit=limit, progress=progress)
     tasks = plan(RULE_SCENARIOS, RULE_INDICES, limit)
     res = {"controller": controller, "scenarios": RULE_SCENARIOS, "indices": list(RULE_INDICES),
@@ -180,7 +180,7 @@ def decide_rule(res: dict) -> dict:
     """res with its choice: the rule with the most successes summed over the bodies (every body
     the same episodes), ties to the earlier listed, with the runner-up and whether the 95 %
     intervals separate; and per body the rule that would have won there alone."""
-    from experiments.bodydefaults import choose
+    from experiments.beyond.bodydefaults import choose
     from robograft.evaluation import wilson
     order = [r[0] for r in RULES if r[0] in res["rules"]]
     counts = {}
@@ -200,7 +200,7 @@ def rule_selected_on(res: dict) -> dict:
     """What the shipped copy's selected_on says of the rule's choice."""
     ch = res["choice"]
     r4 = lambda v: [round(x, 4) for x in v]  # noqa: E731
-    return {"what": "the envelope's rule (experiments/envelope.py RULES): closed-loop success of the learned "
+    return {"what": "the envelope's rule (experiments/beyond/envelope.py RULES): closed-loop success of the learned "
                     "controller on the target bodies' validation starts and seeds, summed over the bodies",
             "scenarios": res["scenarios"], "indices": res["indices"], "bodies": res["bodies"],
             "candidates": {name: {"successes": r["successes"], "episodes": r["episodes"], "ci95": r4(r["ci95"]),
@@ -360,7 +360,7 @@ def _earlier(ref: tuple, plan_ident: list) -> dict | None:
 def report(model: str, out_dir: Path, limit: int | None = None, jobs: int = 2, progress: bool = True) -> Path:
     """The enveloped controller on REPORT_ROWS over combined_report; writes envelope.json and
     envelope.md (rendered from it) in out_dir."""
-    from experiments.evaluate import Row, plan, row_summary, run_row
+    from experiments.common.evaluate import Row, plan, row_summary, run_row
     tasks = plan(REPORT_SCENARIOS, REPORT_INDICES, limit)
     ident = [REPORT_SCENARIOS, list(REPORT_INDICES), limit]
     meta = json.loads(Path(model).with_suffix(".json").read_text())
@@ -388,7 +388,7 @@ def _pct(r: dict | None) -> str:
 
 def render_report(res: dict) -> str:
     """envelope.md from envelope.json: every number and every verdict read from it."""
-    from experiments.tables import render
+    from experiments.common.tables import render
     env = res.get("envelope") or {}
     on = env.get("measured_on") or {}
     pioneer = res["rows"][0]

@@ -87,3 +87,60 @@ def write_json(md_path: Path, extra: dict | None = None) -> Path:
     data["tables"] = parse(md_path.read_text())
     out.write_text(json.dumps(data, indent=1, ensure_ascii=False) + "\n")
     return out
+
+
+# ---- the one doc patcher: a section between its markers, rewritten in place --------------------
+SELECT_BEGIN, SELECT_END = "<!-- select: {name} (written by `robograft select --patch-docs` from docs/selection.json) -->", \
+    "<!-- /select: {name} -->"
+
+
+def placeholder(name: str) -> list[str]:
+    """The markers for `name` around a line saying nothing was measured yet: what `robograft lfd`
+    (table-3.4) and `robograft adapt` (migration) write, so that `--patch-docs` can fill them in
+    a chapter they have just written (`robograft reproduce` runs it right after them)."""
+    return [SELECT_BEGIN.format(name=name), "*Not measured yet: `robograft select`, then `robograft select --patch-docs`.*",
+            SELECT_END.format(name=name)]
+
+
+def patch(doc: Path, name: str, lines: list[str], begin: str = SELECT_BEGIN, end: str = SELECT_END) -> None:
+    """Put `lines` between the doc's markers for `name` (the markers must be there)."""
+    b, e = begin.format(name=name), end.format(name=name)
+    text = Path(doc).read_text()
+    if b not in text or e not in text:
+        raise ValueError(f"{doc}: no markers for {name!r} ({b} ... {e})")
+    head, rest = text.split(b, 1)
+    _, tail = rest.split(e, 1)
+    Path(doc).write_text(head + b + "\n" + "\n".join(lines) + "\n" + e + tail)
+
+
+def between(doc: Path, begin: str, end: str) -> list[str]:
+    """The lines `patch` put between `begin` and `end` in `doc`; none if either is missing."""
+    doc = Path(doc)
+    text = doc.read_text() if doc.exists() else ""
+    if begin not in text or end not in text.split(begin, 1)[1]:
+        return []
+    inner = text.split(begin, 1)[1].split(end, 1)[0]
+    return inner.removeprefix("\n").removesuffix("\n").split("\n") if inner.strip() else []
+
+
+# ---- a report's prose as data -------------------------------------------------------------
+BLOCK = re.compile(r"^<!-- block: (\S+) -->\n", re.M)
+
+
+def prose_blocks(path: Path) -> dict[str, str]:
+    """A template of a report's run-independent prose: each block runs from its
+    `<!-- block: NAME -->` line to the next one (the line before that is the file's, not the
+    block's); text before the first block is a note to its reader."""
+    parts = BLOCK.split(Path(path).read_text())
+    return {name: text.removesuffix("\n") for name, text in zip(parts[1::2], parts[2::2])}
+
+
+def fill(blocks: dict[str, str], name: str, **values) -> str:
+    """Block `name` with the run's `values` in its {fields}; a block or a field that is not
+    there is an error naming it, not a page with a hole."""
+    if name not in blocks:
+        raise KeyError(f"no prose block {name!r} (blocks: {', '.join(blocks)})")
+    try:
+        return blocks[name].format_map(values)
+    except KeyError as e:
+        raise KeyError(f"prose block {name!r} needs the value {e.args[0]!r}; given: {', '.join(values) or 'none'}") from None

@@ -28,7 +28,7 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-from experiments.evaluate import Row, plan, row_summary, run_row
+from experiments.common.evaluate import Row, copied_from, pct, plan, retention, row_summary, run_row
 
 CONTROLLERS = ("defined", "models/controller-best-env")
 
@@ -47,19 +47,6 @@ def rows_for(target: str, controller: str) -> list[tuple[str, Row]]:
         out.append(("target, validated configuration", Row(target, controller, adapter=chosen["adapter"],
                                                             mapper=chosen["mapper"])))
     return out
-
-
-def retention(matched: list[dict], target: list[dict]) -> dict:
-    """Of the (scenario, index) pairs where `matched` succeeded, the share where `target` did too.
-    The two runs must be the same episodes: a missing or extra one is an error, not a smaller share."""
-    key = lambda e: (e["scenario"], e["index"])  # noqa: E731
-    a, b = {key(e): e for e in matched}, {key(e): e for e in target}
-    if set(a) != set(b) or len(a) != len(matched) or len(b) != len(target):
-        raise ValueError(f"retention compares the same episodes: {len(matched)} against {len(target)}, "
-                         f"{len(set(a) ^ set(b))} not in both")
-    wins = [k for k, e in a.items() if e["outcome"] == "success"]
-    kept = sum(b[k]["outcome"] == "success" for k in wins)
-    return {"source_successes": len(wins), "kept": kept, "retention": kept / len(wins) if wins else None}
 
 
 def _outcomes(eps: list[dict]) -> list:
@@ -144,22 +131,6 @@ def calls_for(target: str, controller: str) -> dict:
     return out
 
 
-def _copied_from(stem) -> str | None:
-    """The model a saved choice (models/<body>/.../adapter-best) is a copy of, from its selected_on."""
-    if not stem:
-        return None
-    try:
-        sel = json.loads(Path(stem).with_suffix(".json").read_text()).get("selected_on") or {}
-    except (OSError, ValueError):
-        return None
-    c = sel.get("copied_from")
-    return Path(c).name if isinstance(c, str) else None
-
-
-def pct(x) -> str:
-    return "-" if x is None else f"{100 * x:.1f} %"
-
-
 def write_doc(res: dict, path: Path) -> None:
     t = res["target"]
     lines = [f"# The fair score: Pioneer -> {t}\n",
@@ -178,7 +149,7 @@ def write_doc(res: dict, path: Path) -> None:
             ret = r.get("retention")
             ret_s = "-" if ret is None else f"{pct(ret['retention'])} ({ret['kept']} of {ret['source_successes']})"
             label = Row(**r["spec"]).label() if "spec" in r else r["row"]
-            copies = [_copied_from(r["spec"].get(part)) for part in ("adapter", "mapper")] if "spec" in r else []
+            copies = [copied_from(r["spec"].get(part)) for part in ("adapter", "mapper")] if "spec" in r else []
             if any(copies):
                 label += " (" + ", ".join(f"{part} = {c}" for part, c in zip(("adapter", "mapper"), copies) if c) + ")"
             if r.get("carried"):
