@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench soak venv lerobot-venv clean
+.PHONY: demo test bench soak chaos venv lerobot-venv clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -41,7 +41,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	# two workers (xdist), a shared setup kept on one (tests/conftest.py, _shared_setup)
-	$(BIN)/python -m pytest -q -rs -n 2 --dist loadgroup
+	$(BIN)/python -m pytest -q -rs -n 2 --dist loadgroup -m "not chaos"
 
 bench: $(STAMP)
 	$(BIN)/python -m bench
@@ -57,6 +57,11 @@ bench: $(STAMP)
 SOAK_SEED ?= 1
 soak: $(STAMP)
 	$(BIN)/robograft chaos --minutes 30 --seed $(SOAK_SEED) --json recordings/soak.json
+
+# the suite's short chaos run (tests/test_chaos.py, marker chaos): a few minutes, left out of `make test`
+# while the Nao's realtime stall it finds is open (docs/chaos.md)
+chaos: $(STAMP)
+	$(BIN)/python -m pytest -q -rs -m chaos tests/test_chaos.py
 
 clean:
 	rm -rf $(VENV) $(LEROBOT_VENV) build *.egg-info

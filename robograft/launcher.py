@@ -752,6 +752,7 @@ class Stack:
             out["mcap"] = str(mc) if mc.exists() else None
             incomplete = self._recording_faults(recorders, rec)
         out["recording_faults"] = incomplete
+        self._say_late_events()
         try:
             self.session.close()
         except Exception:  # noqa: BLE001
@@ -762,6 +763,18 @@ class Stack:
         if incomplete:
             raise RecordingIncomplete("; ".join(incomplete) + f". The run failed (logs: {self.run_dir}/logs)", out)
         return out
+
+    def _say_late_events(self) -> None:
+        """Faults that came after the run's events were followed (the recorder writes behind the
+        simulator, so a full disk can come after run_end): said all the same, before the session
+        closes."""
+        while True:
+            try:
+                ev = self.events.get_nowait()
+            except queue.Empty:
+                return
+            if ev["event"] in ("cmd_timeout", "fault") and not self.quiet:
+                print(f"[{ev['event']}] {ev['text']}", file=sys.stderr)
 
     @staticmethod
     def _recording_faults(recorders: list[Proc], sts: list[dict]) -> list[str]:

@@ -569,6 +569,10 @@ class IdentityAdapter:
         return {"kind": "pioneer", **{o: {f: obs[o][f] for f in OBS_FIELDS["pioneer"]} for o in OBJECTS}}
 
 
+BUILTIN = ("geometric", "geometric-hold", "identity")
+"""the adapters that are code, not a model file: derived from the two declarations, or none"""
+
+
 @dataclass
 class Adapter:
     """The adapter core: a spec ('geometric', 'identity', or models/NAME[,models/NAME2]) and the

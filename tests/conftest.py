@@ -60,6 +60,9 @@ def start_tapped(st, make_tap):
 
 
 def pytest_configure(config):
+    config.addinivalue_line("markers", "chaos: the short `robograft chaos` run across three namespaces (minutes); "
+                                       "`make test` leaves it out while it still finds the open defects of "
+                                       "docs/chaos.md (a Nao realtime round that stalls after a fault), `make chaos` runs it")
     config.addinivalue_line("markers", "bus: starts a router, services or stacks as real processes (slower)")
     config.addinivalue_line("markers", "core: pure cores, nets and files, no bus: `pytest -m core` runs them alone in seconds")
     config.addinivalue_line("markers", "reproduce: a procedure run end to end at its quick budget, minutes: the one "

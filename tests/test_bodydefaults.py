@@ -115,7 +115,7 @@ def test_eval_on_the_nao_runs_what_validation_chose_for_the_controller_and_says_
 
 
 def test_add_measures_only_the_new_candidates_and_carries_the_rest(monkeypatch):
-    from experiments import bodydefaults as bd
+    from experiments.beyond import bodydefaults as bd
     ran = []
 
     def run_row(row, tasks, jobs=1, desc=None):

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from bus_schema import encode, header, key
-from experiments import chain
+from experiments.ch5 import chain
 from experiments.common.evaluate import ChainRow, Row
 from services.action_mapper import ViaMapper
 from services.adapter import Adapter, GeometricAdapter, ViaAdapter
@@ -192,7 +192,7 @@ def test_a_chained_row_names_its_via_body_and_the_pipeline_refuses_a_chain_throu
 def test_migrate_via_measures_chained_and_direct_rows_on_the_same_episodes_and_writes_the_page(tmp_path, capsys):
     import argparse
 
-    from experiments import migrate
+    from experiments.ch5 import migrate
     p = argparse.ArgumentParser()
     migrate.add_parser(p.add_subparsers())
     args = p.parse_args(["migrate", "--quick", "--to", "omni", "--via", "nao", "--controller", "defined", "--also",
@@ -243,9 +243,9 @@ def test_compare_says_how_far_apart_the_rows_are_and_whether_their_intervals_sep
 
 # ---- a learned mapper on a body without a head, through the CLI ---------------------------------
 
-def _args(**kw):
-    import argparse
-    return argparse.Namespace(**{"adapter": None, "mapper": None, "controller": "defined", **kw})
+def _args(stack="omni", **kw):
+    from robograft.runspec import RunSpec
+    return RunSpec(stack=stack, **kw)
 
 
 def test_up_and_eval_take_a_learned_mapper_of_the_omni_and_refuse_one_that_does_not_fit(capsys, tmp_path):
@@ -253,19 +253,19 @@ def test_up_and_eval_take_a_learned_mapper_of_the_omni_and_refuse_one_that_does_
 
     from robograft import cli
     omni = load_body("omni")
-    assert cli._misfit_flags(_args(mapper=OMNI_MAPPER), omni, "omni", "up") is None
+    assert cli._misfit_flags(_args(mapper=OMNI_MAPPER), omni, "up") is None
     assert cli._body_parts(_args(mapper=OMNI_MAPPER), omni, []) == ("geometric", OMNI_MAPPER)
     # a mapper learned for another body (same fields, other speeds): refused before anything starts
     shutil.copyfile(Path(OMNI_MAPPER).with_suffix(".pt"), tmp_path / "other.pt")
     meta = json.loads(Path(OMNI_MAPPER).with_suffix(".json").read_text())
     meta["mapper"]["target"] = "nao"
     (tmp_path / "other.json").write_text(json.dumps(meta))
-    assert cli._misfit_flags(_args(mapper=str(tmp_path / "other")), omni, "omni", "up") == 2
+    assert cli._misfit_flags(_args(mapper=str(tmp_path / "other")), omni, "up") == 2
     err = capsys.readouterr().err
     assert f"--mapper {tmp_path / 'other'}" in err and "was learned for the nao" in err and "this body is the omni" in err
     # the Pioneer's conversion takes none, a differential body's neither
-    assert cli._misfit_flags(_args(mapper=OMNI_MAPPER), load_body("pioneer"), "pioneer", "up") == 2
-    assert cli._misfit_flags(_args(mapper="models/omni/mapper-nope"), omni, "omni", "eval") == 2
+    assert cli._misfit_flags(_args("pioneer", mapper=OMNI_MAPPER), load_body("pioneer"), "up") == 2
+    assert cli._misfit_flags(_args(mapper="models/omni/mapper-nope"), omni, "eval") == 2
     assert "--mapper models/omni/mapper-nope" in capsys.readouterr().err
 
 

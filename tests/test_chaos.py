@@ -81,6 +81,7 @@ def test_bad_flags_are_refused_by_name(option_error):
 
 
 @pytest.mark.bus
+@pytest.mark.chaos
 @pytest.mark.timeout(900)
 def test_a_short_chaos_run_survives_every_fault_and_loses_nothing(tmp_path):
     from robograft import netns

@@ -111,8 +111,9 @@ def test_refusals_name_what_is_wrong():
         starting_pipeline("pioneer", CONTROLLER)
     with pytest.raises(ValueError, match="defined controller has no weights"):
         starting_pipeline("nao", "defined")
-    with pytest.raises(ValueError, match=r"--train adapter: the omni's adapter is the geometric one"):
-        PipelineAgent(start("omni"), train=("adapter",))
+    omni = start("omni")  # what defaults --to omni chose: a built-in adapter, derived from the declarations
+    with pytest.raises(ValueError, match=rf"--train adapter: the omni's adapter is the {omni.adapter} one"):
+        PipelineAgent(omni, train=("adapter",))
     with pytest.raises(ValueError, match=r"\['gripper'\] not parts of the pipeline"):
         PipelineAgent(start(), train=("controller", "gripper"))
     from robograft.cli import main

@@ -47,6 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
+from services.adapter import BUILTIN as BUILTIN_ADAPTERS
+
 from bus_schema import OBS_FIELDS
 
 OBJECTS = ("target", "obstacle")
@@ -188,7 +190,6 @@ class PipelineAgent:
         from learning.layers import PartLayer
         from learning.policy import load_policy
         from services.action_mapper import LearnedMapper
-        from services.adapter import Adapter
         from services.learned import parse_envelope, resolve_model
         self.start, self.body = start, start.body
         bad = [p for p in train if p not in PARTS]
@@ -199,7 +200,7 @@ class PipelineAgent:
         env = parse_envelope(ctl.meta.get("input_envelope"), list(ctl.input_fields), start.controller)
         self.controller = PartLayer(ctl, P_FIELDS, env)
         self.adapter = None
-        if start.adapter not in ("geometric", "identity"):
+        if start.adapter not in BUILTIN_ADAPTERS:
             if "," in start.adapter:
                 raise ValueError(f"adapter {start.adapter!r}: fine-tuning takes one adapter model, not a list")
             pol = load_policy(resolve_model(start.adapter))
@@ -650,7 +651,7 @@ def run(cfg: FinetuneConfig, log=None) -> dict:
     res = {"config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(cfg).items()},
            "start": {"adapter": start.adapter, "controller": start.controller, "mapper": start.mapper,
                      "chosen_by": start.chosen_by}, "methods": {}}
-    before = PipelineAgent(start, train=PARTS if start.adapter not in ("geometric", "identity") else
+    before = PipelineAgent(start, train=PARTS if start.adapter not in BUILTIN_ADAPTERS else
                            ("controller", "mapper"))
     for method in cfg.methods:
         t0 = time.monotonic()

@@ -451,7 +451,7 @@ def from_refusal(ref: str) -> str:
 
 def cmd_chain(args, to: str) -> int:
     """`migrate --to B --via C` (experiments/ch5/chain.py): the chained rows beside the direct ones."""
-    from experiments import chain
+    from experiments.ch5 import chain
     try:
         b, c = chain.chain_bodies(to, args.via)
     except ValueError as e:
