@@ -767,14 +767,17 @@ class Stack:
     def _say_late_events(self) -> None:
         """Faults that came after the run's events were followed (the recorder writes behind the
         simulator, so a full disk can come after run_end): said all the same, before the session
-        closes."""
-        while True:
-            try:
-                ev = self.events.get_nowait()
-            except queue.Empty:
-                return
-            if ev["event"] in ("cmd_timeout", "fault") and not self.quiet:
-                print(f"[{ev['event']}] {ev['text']}", file=sys.stderr)
+        closes. The rest stays queued, in order: a run cut short takes its last episode_end
+        events from there (pending_results)."""
+        kept = []
+        while (ev := self.next_event(0.0)) is not None:
+            if ev["event"] in ("cmd_timeout", "fault"):
+                if not self.quiet:
+                    print(f"[{ev['event']}] {ev['text']}", file=sys.stderr)
+            else:
+                kept.append(ev)
+        for ev in kept:
+            self.events.put(ev)
 
     @staticmethod
     def _recording_faults(recorders: list[Proc], sts: list[dict]) -> list[str]:
