@@ -67,7 +67,7 @@ class EpisodeResult:
 RENDERS = ("exact", "geometric")
 """how a tick's detections are made: `exact` (the default) renders the parts of the frame that can
 show each object and searches their pixels, bit-identical to the services over the bus;
-`geometric` computes them from the scene's geometry (sim.camera.geometric_blobs), several times
+`geometric` computes them from the scene's geometry (sim.geometric.geometric_blobs), several times
 faster, equal within the tolerance tests/test_geometric.py states"""
 
 

@@ -23,7 +23,8 @@ import cv2
 import numpy as np
 
 from bus_schema import OBS_FIELDS
-from sim.camera import Blobs, Views
+from sim.camera import Views
+from sim.geometric import Blobs
 
 TIME_CAP = 60.0  # s: 'never seen' and 'seen long ago' look alike to every controller
 RERUN_JPEG_QUALITY = 80  # camera frames in the .rrd: the same picture for a person, ~20x smaller
@@ -126,7 +127,7 @@ class Detector:
         frame or its `sim.camera.Views`, where each object is looked for in its own part of
         the frame only (the same pixels, so the same blobs wherever no pixel outside that
         part has the object's colour: tests/test_views.py)."""
-        if isinstance(image, Blobs):  # found from the geometry (sim.camera.geometric_blobs), not the pixels
+        if isinstance(image, Blobs):  # found from the geometry (sim.geometric.geometric_blobs), not the pixels
             m = self.profile.min_area_px
             return {obj: (b if b is not None and b[2] >= m else None)
                     for obj, b in ((o, image.blobs.get(o)) for o in self.profile.colours)}

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.camera import Blobs, Camera, CameraConfig, Views
+from sim.camera import Camera, CameraConfig, Views
+from sim.geometric import Blobs, geometric_blobs
 from sim.scenario import Scenario
 from sim.world import DETECTED, World, WorldConfig
 
@@ -130,10 +131,10 @@ class Episode:
 
     def blobs(self, full: bool = False, names=DETECTED, noise=True) -> Blobs:
         """What a colour detector finds of each object of `names`, computed from the geometry
-        (`sim.camera.geometric_blobs`), drawing the same noise as `views`: the fast path, equal
+        (`sim.geometric.geometric_blobs`), drawing the same noise as `views`: the fast path, equal
         to the detections of `views` within a stated tolerance, not pixel for pixel."""
-        return self.camera.blobs(self.robot.camera_pose(), self.world.background, self.world.objects, names,
-                                 noise, full)
+        return geometric_blobs(self.camera, self.robot.camera_pose(), self.world.objects, names, noise, full,
+                               self.world.background)
 
     def judge_pose(self) -> tuple:
         """Where the Pioneer's camera would be, were the Pioneer standing where the robot stands."""

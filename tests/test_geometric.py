@@ -1,4 +1,4 @@
-"""The fast path: detections computed from the scene's geometry (sim.camera.geometric_blobs,
+"""The fast path: detections computed from the scene's geometry (sim.geometric.geometric_blobs,
 `Pipeline(render="geometric")`) instead of found in rendered pixels. It is not pixel for pixel
 the exact path (which stays the default, and which the bit-identical bus tests hold), so it is
 held to a stated tolerance against the exact detector, on the frames of closed-loop episodes and
@@ -26,7 +26,7 @@ from robograft.pipeline import Pipeline
 from services.detector import Detector
 from sim import scenario
 from sim.bodies import known_bodies
-from sim.camera import Blobs
+from sim.geometric import Blobs, geometric_blobs
 from sim.world import DETECTED
 from tests.test_views import _poses
 
@@ -70,7 +70,7 @@ def test_random_poses_give_the_exact_detections_within_the_tolerance(body):
         exact = det.blobs(cam.views(pose, bg, objs, DETECTED))
         after = cam.rng.bit_generator.state
         cam.reseed(i)
-        geo = cam.blobs(pose, bg, objs, DETECTED)
+        geo = geometric_blobs(cam, pose, objs, DETECTED, background=bg)
         assert cam.rng.bit_generator.state == after, "the geometric path drew other noise than the exact one"
         got = det.blobs(geo)
         pairs.extend((exact[o], got[o]) for o in DETECTED)
