@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from robograft import chaos
+from robograft import chaos, chaos_report
 from tests.conftest import write_scenarios
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -33,8 +33,9 @@ def test_the_schedule_is_the_seeds_and_every_kind_comes_up():
 
 def test_percentiles_are_nearest_rank():
     xs = [float(x) for x in range(1, 101)]
-    assert (chaos.percentile(xs, 50), chaos.percentile(xs, 99), chaos.percentile(xs, 100)) == (50.0, 99.0, 100.0)
-    assert chaos.percentile([3.0], 99) == 3.0 and chaos.percentile([], 50) is None
+    pct = chaos_report.percentile
+    assert (pct(xs, 50), pct(xs, 99), pct(xs, 100)) == (50.0, 99.0, 100.0)
+    assert chaos_report.percentile([3.0], 99) == 3.0 and chaos_report.percentile([], 50) is None
 
 
 def test_a_lost_or_doubled_lockstep_tick_is_found():
@@ -42,11 +43,11 @@ def test_a_lost_or_doubled_lockstep_tick_is_found():
         return ("rg/pioneer/pose", {"episode": ep, "tick": tick, "x": x, "y": 0.0})
     # the run's tick count goes on from episode to episode; a frame re-sent while held is one tick
     good = [pose(0, t, t / 10) for t in range(5)] + [pose(0, 2, 0.2)] + [pose(1, t, t / 10) for t in range(5, 9)]
-    assert chaos.tick_problems(good, "pioneer") == []
+    assert chaos_report.tick_problems(good, "pioneer") == []
     lost = [pose(0, t, t / 10) for t in (0, 1, 3, 4)]
-    assert chaos.tick_problems(lost, "pioneer") == ["episode 0: 1 tick(s) missing, from 2"]
+    assert chaos_report.tick_problems(lost, "pioneer") == ["episode 0: 1 tick(s) missing, from 2"]
     doubled = [pose(1, t, t / 10) for t in range(3)] + [pose(1, 1, 0.5)]  # tick 1 simulated twice
-    assert chaos.tick_problems(doubled, "pioneer") == ["episode 1: 1 tick(s) twice, from 1"]
+    assert chaos_report.tick_problems(doubled, "pioneer") == ["episode 1: 1 tick(s) twice, from 1"]
 
 
 def test_the_chaos_stack_restarts_its_recorder_and_keeps_the_rest(tmp_path):
