@@ -17,7 +17,7 @@ CONTROLLER = "models/controller-best-env"
 
 
 def start(body="nao"):
-    from experiments.beyond.finetune import starting_pipeline
+    from experiments.beyond.finetune_agents import starting_pipeline
     return starting_pipeline(body, CONTROLLER)
 
 
@@ -61,7 +61,8 @@ def test_the_agents_episodes_in_the_env_are_the_pipelines_episodes(body):
     """The fine-tuning's evaluation runs the pipeline's layers in the body's env: the same episode,
     tick for tick, as robograft.pipeline runs with the same parts (the choices on validation are
     choices of what the services would run)."""
-    from experiments.beyond.finetune import PipelineAgent, make_env, run_episodes
+    from experiments.beyond.finetune import run_episodes
+    from experiments.beyond.finetune_agents import PipelineAgent, make_env
     from robograft.pipeline import Pipeline
     from sim import scenario
     s = start(body)
@@ -79,7 +80,7 @@ def test_the_agents_episodes_in_the_env_are_the_pipelines_episodes(body):
 def test_a_trained_adapter_is_re_evaluated_to_the_rollouts_adapted_observation():
     """With --train adapter, the PPO update recomputes the adapted observation through the adapter
     layer; at the rollout's weights it is the numpy core's, held objects included."""
-    from experiments.beyond.finetune import PipelineAgent, _batch, make_env
+    from experiments.beyond.finetune_agents import PipelineAgent, _batch, make_env
     from sim import scenario
     agent = PipelineAgent(start(), train=("adapter", "controller", "mapper"))
     env = make_env(agent.body)
@@ -106,7 +107,7 @@ def test_a_trained_adapter_is_re_evaluated_to_the_rollouts_adapted_observation()
 
 
 def test_refusals_name_what_is_wrong():
-    from experiments.beyond.finetune import PipelineAgent, starting_pipeline
+    from experiments.beyond.finetune_agents import PipelineAgent, starting_pipeline
     with pytest.raises(ValueError, match="pioneer is the source body"):
         starting_pipeline("pioneer", CONTROLLER)
     with pytest.raises(ValueError, match="defined controller has no weights"):
@@ -199,7 +200,7 @@ def test_a_fine_tuned_controller_over_the_bus_equals_in_process(quick_run, tmp_p
 def test_the_rollouts_numpy_actions_are_the_layers_actions():
     """Rollouts act through numpy cores, PPO's update through the layers: at the rollout's weights
     both give the same mean, so the update's first probability ratio is 1 (not a hidden off-policy step)."""
-    from experiments.beyond.finetune import PipelineAgent, ScratchAgent, _batch, make_env
+    from experiments.beyond.finetune_agents import PipelineAgent, ScratchAgent, _batch, make_env
     from sim import scenario
     for body in ("nao", "omni"):
         env = make_env(body)
