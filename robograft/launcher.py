@@ -36,6 +36,7 @@ from bus_schema import (DEFAULT_ENDPOINT, LAUNCHER_SOURCE, active_key, active_pa
 # else on rg/<robot>/events (faults, swaps) only from a process of the stack.
 from bus_schema.events import SIMULATOR_EVENTS, event_data_problem
 from robograft import access, hosts, supervisor
+from robograft.rrd import merge_rrd
 from robograft.stackfile import StackError
 from services.runtime import RERUN_URL, TLS_ENV, query_status, zenoh_config
 from userfile import UnknownKeyError, refuse_unknown
@@ -793,29 +794,3 @@ class Stack:
                               "before it finished the file (it has no summary; read_messages reads it up to its "
                               "last whole record)")
         return faults
-
-
-def rerun_binary() -> str:
-    import rerun_cli
-    return str(Path(rerun_cli.__file__).parent / "rerun")
-
-
-def merge_rrd(src_dir: Path, out: Path) -> str | None:
-    """The per-service .rrd files (and the blueprint) of `src_dir` merged into one recording
-    in `out`; the sources are removed once it is written (kept if that fails)."""
-    src_dir = Path(src_dir)
-    files = sorted(str(p) for p in src_dir.glob("*.rrd"))
-    if not files:
-        return None
-    files += sorted(str(p) for p in src_dir.glob("*.rbl"))
-    # `optimize` merges and compacts the many small chunks the services flushed (half the bytes).
-    r = subprocess.run([rerun_binary(), "rrd", "optimize", *files, "-o", str(out)], capture_output=True, text=True)
-    if r.returncode != 0:
-        raise StackError(f"rerun rrd optimize failed (the sources are kept in {src_dir}): {r.stderr.strip()[-500:]}")
-    for f in files:
-        Path(f).unlink()
-    try:
-        src_dir.rmdir()
-    except OSError:  # something else in it: left alone
-        pass
-    return str(out)

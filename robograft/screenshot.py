@@ -92,7 +92,7 @@ def screenshot(rrd: str | Path, out: str | Path, timeout: float = 120.0, settle:
     the FPS counter has changed for `settle` seconds."""
     from PIL import ImageGrab
 
-    from robograft.launcher import rerun_binary
+    from robograft.rrd import rerun_binary
     rrd, out = Path(rrd), Path(out)
     if not rrd.exists():
         raise FileNotFoundError(f"no recording {rrd}")

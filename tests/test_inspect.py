@@ -155,7 +155,7 @@ def test_rerun_connect_sends_the_blueprint_to_the_viewer(tmp_path):
     import subprocess
     import time
 
-    from robograft.launcher import rerun_binary
+    from robograft.rrd import rerun_binary
     from tests.conftest import free_port
     port, agg = free_port(), tmp_path / "agg.rrd"
     hub = subprocess.Popen([rerun_binary(), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port),

@@ -82,7 +82,7 @@ def rerun_entities(mcap, tmp_path) -> dict:
     the file (its data columns; the per-channel static description left out)."""
     from rerun.chunk import RrdReader
 
-    from robograft.launcher import rerun_binary
+    from robograft.rrd import rerun_binary
     rrd = tmp_path / "converted.rrd"
     r = subprocess.run([rerun_binary(), "mcap", "convert", str(mcap), "-o", str(rrd)],
                        capture_output=True, text=True, timeout=120)
