@@ -170,16 +170,17 @@ def test_rerun_connect_sends_the_blueprint_to_the_viewer(tmp_path):
                 assert time.monotonic() < t_end and hub.poll() is None, "the rerun hub did not come up"
                 time.sleep(0.1)
         rerun_view.send_blueprint(f"rerun+http://127.0.0.1:{port}/proxy", "run-x", "nao")
+        want = {"/nao/camera", "/map", "/nao/obs/target", "/nao/obs_as/pioneer/target", "/nao/events"}
         t_end, origins = time.monotonic() + 30, set()
         while time.monotonic() < t_end:  # the hub saves what it receives as it comes: wait for it there
             try:
                 origins = {o for _, o, _ in blueprint_views(agg).values()}
             except Exception:  # noqa: BLE001 - not (wholly) written yet
                 origins = set()
-            if origins:
+            if want <= origins:  # the file grows as the hub gets the blueprint: a part of it is not all of it
                 break
             time.sleep(0.1)
     finally:
         hub.terminate()
         hub.wait(15)
-    assert {"/nao/camera", "/map", "/nao/obs/target", "/nao/obs_as/pioneer/target", "/nao/events"} <= origins
+    assert want <= origins
