@@ -28,7 +28,8 @@ import sys
 from dataclasses import asdict
 from pathlib import Path
 
-from experiments.common.evaluate import Row, copied_from, pct, plan, retention, row_summary, run_row
+from experiments.common.evaluate import (OUTCOME_HEADER, Row, copies_said, outcome_row, pct, plan,
+                                        retention, row_summary, run_row)
 
 CONTROLLERS = ("defined", "models/controller-best-env")
 
@@ -141,22 +142,12 @@ def write_doc(res: dict, path: Path) -> None:
              "Retention: of the episodes where the Pioneer with the target's footprint succeeds, the share where "
              "the target succeeds too.\n"]
     for controller, rows in res["controllers"].items():
-        lines += [f"\n## Controller `{controller}`\n",
-                  "| row | success | 95 % interval | crash: ball | crash: notebook | crash: other | lost | timeout | retention |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += [f"\n## Controller `{controller}`\n", *OUTCOME_HEADER]
         for name, r in rows.items():
-            k = r["kinds"]
-            ret = r.get("retention")
-            ret_s = "-" if ret is None else f"{pct(ret['retention'])} ({ret['kept']} of {ret['source_successes']})"
-            label = Row(**r["spec"]).label() if "spec" in r else r["row"]
-            copies = [copied_from(r["spec"].get(part)) for part in ("adapter", "mapper")] if "spec" in r else []
-            if any(copies):
-                label += " (" + ", ".join(f"{part} = {c}" for part, c in zip(("adapter", "mapper"), copies) if c) + ")"
+            label = Row(**r["spec"]).label() + copies_said(r["spec"]) if "spec" in r else r["row"]
             if r.get("carried"):
                 label += " (from the earlier run)"
-            lines.append(f"| {label} | {pct(r['rate'])} ({r['successes']}/{r['episodes']}) | "
-                         f"{pct(r['ci95'][0])} - {pct(r['ci95'][1])} | {k['crash: ball']} | {k['crash: notebook']} | "
-                         f"{k['crash: other']} | {k['lost']} | {k['timeout']} | {ret_s} |")
+            lines.append(outcome_row(label, r))
         held = [(Row(**r["spec"]).label() if "spec" in r else r["row"], r["envelope"]) for r in rows.values()
                 if r.get("envelope")]
         if held:

@@ -49,6 +49,7 @@ import numpy as np
 
 from experiments.beyond.finetune_agents import (PARTS, PipelineAgent, ScratchAgent, Start, _batch, make_env, potential,
                                                starting_pipeline)
+from experiments.common.evaluate import OUTCOME_HEADER, outcome_row, pct
 from services.adapter import BUILTIN as BUILTIN_ADAPTERS
 
 METHODS = ("dagger", "ppo", "scratch")
@@ -591,10 +592,6 @@ LABELS = {"source, target's footprint": "Pioneer with the target's footprint (fa
           "scratch": "PPO from scratch"}
 
 
-def _pct(x) -> str:
-    return "-" if x is None else f"{100 * x:.1f} %"
-
-
 def _target(rate: float) -> str:
     return "met" if rate >= 0.95 else f"missed by {100 * (0.95 - rate):.1f} points"
 
@@ -645,17 +642,11 @@ def write_doc(results: dict, path: Path) -> Path:
                  "a point).\n")
         for set_name, rep in (res.get("report") or {}).items():
             w.append(f"\n### {set_name}: episodes {rep['indices']} of each start ({rep['episodes_a_row']} a row)\n")
-            w.append("| row | success | 95 % interval | crash: ball | crash: notebook | crash: other | lost | timeout "
-                     "| retention |")
-            w.append("|---|---|---|---|---|---|---|---|---|")
+            w.extend(OUTCOME_HEADER)
             for name, r in rep["rows"].items():
-                k, ret = r["kinds"], r.get("retention")
-                ret_s = "-" if ret is None else f"{_pct(ret['retention'])} ({ret['kept']} of {ret['source_successes']})"
-                w.append(f"| {LABELS.get(name, name)} | {_pct(r['rate'])} ({r['successes']}/{r['episodes']}) | "
-                         f"{_pct(r['ci95'][0])} - {_pct(r['ci95'][1])} | {k['crash: ball']} | {k['crash: notebook']} | "
-                         f"{k['crash: other']} | {k['lost']} | {k['timeout']} | {ret_s} |")
+                w.append(outcome_row(LABELS.get(name, name), r))
             if body == "nao" and set_name == "combined_report":
-                w.append(f"| {THESIS_NAO['what']} (quoted, not measured here) | {_pct(THESIS_NAO['rate'])} "
+                w.append(f"| {THESIS_NAO['what']} (quoted, not measured here) | {pct(THESIS_NAO['rate'])} "
                          f"({THESIS_NAO['runs']} runs) | - | - | - | - | - | - | - |")
             before = rep["rows"]["before"]["rate"]
             for name in ("dagger", "ppo", "scratch"):
@@ -663,7 +654,7 @@ def write_doc(results: dict, path: Path) -> Path:
                     r = rep["rows"][name]
                     w.append(f"\n{LABELS[name]}: {100 * (r['rate'] - before):+.1f} points against the migrated pipeline; "
                              f"the 95 % target is {_target(r['rate'])}"
-                             f", Wilson lower bound {_pct(r['ci95'][0])} (target: above 90 % at 200+ episodes; "
+                             f", Wilson lower bound {pct(r['ci95'][0])} (target: above 90 % at 200+ episodes; "
                              f"{r['episodes']} measured).")
         n_val = res["methods"][next(iter(res["methods"]))]["curve"][0]["episodes"]
         w.append(f"\n### Success against environment steps (validation, {body})\n")
@@ -681,16 +672,16 @@ def write_doc(results: dict, path: Path) -> Path:
             ft, sc = first_reaching(ms["ppo"]["curve"], level), first_reaching(ms["scratch"]["curve"], level)
             dg = first_reaching(ms["dagger"]["curve"], level) if "dagger" in ms else None
             if level > 1.0:
-                w.append(f"\nSample efficiency: the migrated pipeline validates at {_pct(v0)}; +10 points is above "
+                w.append(f"\nSample efficiency: the migrated pipeline validates at {pct(v0)}; +10 points is above "
                          "100 %, so no method can show the target's sample efficiency on these validation episodes.")
             else:
-                w.append(f"\nSample efficiency: the migrated pipeline validates at {_pct(v0)}; the bar is {_pct(level)} "
+                w.append(f"\nSample efficiency: the migrated pipeline validates at {pct(v0)}; the bar is {pct(level)} "
                      "(+10 points). " + (f"PPO fine-tune reached it at {ft} steps" if ft is not None else
                                          f"PPO fine-tune did not reach it in {ms['ppo']['env_steps']} steps")
                      + "; " + (f"DAgger at {dg} steps" if dg is not None else "DAgger did not")
                      + "; " + (f"PPO from scratch at {sc} steps." if sc is not None else
                                f"PPO from scratch did not reach it in its {ms['scratch']['env_steps']} steps "
-                               f"(best {_pct(max(c['rate'] for c in ms['scratch']['curve']))}); its curve is above."))
+                               f"(best {pct(max(c['rate'] for c in ms['scratch']['curve']))}); its curve is above."))
             rep = (res.get("report") or {}).get("combined_report")
             for m, at in (("dagger", dg), ("ppo", ft)):
                 if at is not None and rep and m in rep["rows"] and rep["rows"][m]["rate"] < rep["rows"]["before"]["rate"] + 0.10:

@@ -34,7 +34,8 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from experiments.common.evaluate import ChainRow, Row, copied_from, pct, plan, retention, row_summary, run_row
+from experiments.common.evaluate import (OUTCOME_HEADER, ChainRow, Row, copies_said, outcome_row, plan,
+                                        retention, row_summary, run_row)
 
 CONTROLLERS = ("defined", "models/controller-best-env")
 MATCHED = "source, target's footprint"
@@ -155,20 +156,9 @@ def write_doc(res: dict, path: Path) -> None:
              "Retention: of the episodes where the Pioneer with the target's footprint succeeds, the share where "
              "the row succeeds too.\n"]
     for controller, rows in res["controllers"].items():
-        lines += [f"\n## Controller `{controller}`\n",
-                  "| row | success | 95 % interval | crash: ball | crash: notebook | crash: other | lost | timeout | retention |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+        lines += [f"\n## Controller `{controller}`\n", *OUTCOME_HEADER]
         for name, r in rows.items():
-            k = r["kinds"]
-            ret = r.get("retention")
-            ret_s = "-" if ret is None else f"{pct(ret['retention'])} ({ret['kept']} of {ret['source_successes']})"
-            label = r["label"]
-            copies = [(part, copied_from(r["spec"].get(part))) for part in ("adapter", "mapper")]
-            if any(c for _, c in copies):  # a saved choice: name the model it is a copy of
-                label += " (" + ", ".join(f"{part} = {c}" for part, c in copies if c) + ")"
-            lines.append(f"| {name}: {label} | {pct(r['rate'])} ({r['successes']}/{r['episodes']}) | "
-                         f"{pct(r['ci95'][0])} - {pct(r['ci95'][1])} | {k['crash: ball']} | {k['crash: notebook']} | "
-                         f"{k['crash: other']} | {k['lost']} | {k['timeout']} | {ret_s} |")
+            lines.append(outcome_row(f"{name}: {r['label']}{copies_said(r['spec'])}", r))
         said = compare(rows)
         if said:
             lines += [""] + [f"- {s}" for s in said]

@@ -179,3 +179,25 @@ def copied_from(stem) -> str | None:
 
 def pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f} %"
+
+
+OUTCOME_HEADER = ["| row | success | 95 % interval | crash: ball | crash: notebook | crash: other | lost | timeout "
+                  "| retention |", "|---|---|---|---|---|---|---|---|---|"]
+"""the head of a table of rows by outcome (outcome_row), as the fair score, the chained migration
+and fine-tuning write it"""
+
+
+def outcome_row(label: str, r: dict) -> str:
+    """One row of an OUTCOME_HEADER table: a row_summary (with its retention, when it has one)."""
+    k, ret = r["kinds"], r.get("retention")
+    ret_s = "-" if ret is None else f"{pct(ret['retention'])} ({ret['kept']} of {ret['source_successes']})"
+    return (f"| {label} | {pct(r['rate'])} ({r['successes']}/{r['episodes']}) | "
+            f"{pct(r['ci95'][0])} - {pct(r['ci95'][1])} | {k['crash: ball']} | {k['crash: notebook']} | "
+            f"{k['crash: other']} | {k['lost']} | {k['timeout']} | {ret_s} |")
+
+
+def copies_said(spec: dict) -> str:
+    """' (adapter = X, mapper = Y)' for the parts of `spec` that are saved choices (copies of a
+    model, copied_from), else ''."""
+    copies = [(part, copied_from(spec.get(part))) for part in ("adapter", "mapper")]
+    return (" (" + ", ".join(f"{part} = {c}" for part, c in copies if c) + ")") if any(c for _, c in copies) else ""
