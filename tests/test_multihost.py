@@ -12,7 +12,6 @@ both). Peer sessions listen on their host's address (`--listen tcp/192.0.2.N:0`)
 camera frames go from the sim host to the detector directly.
 """
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -36,20 +35,8 @@ def _ip(*args, check=True) -> subprocess.CompletedProcess:
     return subprocess.run(["ip", *args], capture_output=True, text=True, check=check)
 
 
-def namespaces_problem() -> str | None:
-    """Why this machine cannot run the test, or None."""
-    if sys.platform != "linux":
-        return f"network namespaces are Linux only (this is {sys.platform})"
-    if shutil.which("ip") is None:
-        return "no `ip` command (iproute2) to make network namespaces"
-    if os.geteuid() != 0:
-        return "making network namespaces needs root (CAP_SYS_ADMIN); run as root"
-    probe = f"rgprobe{os.getpid()}"
-    r = _ip("netns", "add", probe, check=False)
-    if r.returncode != 0:
-        return f"`ip netns add` refused here: {r.stderr.strip()}"
-    _ip("netns", "del", probe, check=False)
-    return None
+# why this machine cannot make the hosts, or None: the one check robograft chaos makes too
+from robograft.netns import problem as namespaces_problem  # noqa: E402
 
 
 class Hosts:
